@@ -118,7 +118,7 @@ class EnvConfig(Config):
 
     @property
     def max_steps(self) -> int:
-        return int(math.ceil(self.time_limit / self.time_step - 1e-9))
+        return math.ceil(self.time_limit / self.time_step - 1e-9)
 
 
 PRESETS: dict[str, dict] = {

@@ -21,7 +21,7 @@ import numpy as np
 from crowd_env.cases import Case, CaseCounter
 from crowd_env.config import EnvConfig
 from crowd_env.observation import ObservationBuilder
-from crowd_env.scenarios import generate_layout
+from crowd_env.scenarios import Layout, generate_layout
 
 try:
     import pyrvo
@@ -151,9 +151,19 @@ class CrowdSimBatch:
         self.obs = self.observer.build(self, np.arange(self.num_envs))
         return self.obs
 
+    def place(self, b: int, layout: Layout, case: Case | None = None) -> dict[str, np.ndarray]:
+        """Start env ``b`` from an explicit layout (constructed scenarios, tests); returns all observations."""
+        if layout.human_pos.shape != (self.num_humans, 2):
+            raise ValueError(f"layout.human_pos: expected shape ({self.num_humans}, 2), got {layout.human_pos.shape}")
+        self._start_episode(b, layout, case or Case("train", 0))
+        self.obs = self.observer.build(self, np.arange(self.num_envs))
+        return self.obs
+
     def _reset_env(self, b: int, case: Case) -> None:
+        self._start_episode(b, generate_layout(self.config, case.rng()), case)
+
+    def _start_episode(self, b: int, layout: Layout, case: Case) -> None:
         cfg = self.config
-        layout = generate_layout(cfg, case.rng())
         self.cases[b] = case
         self.human_pos[b] = layout.human_pos
         self.human_vel[b] = 0.0

@@ -65,7 +65,7 @@ def _check_type(path: str, value: Any, tp: Any) -> Any:
             return tuple(_check_type(f"{path}[{i}]", v, args[0]) for i, v in enumerate(value))
         if len(args) != len(value):
             raise ConfigError(f"{path}: expected {len(args)} items, got {len(value)}")
-        return tuple(_check_type(f"{path}[{i}]", v, a) for i, (v, a) in enumerate(zip(value, args)))
+        return tuple(_check_type(f"{path}[{i}]", v, a) for i, (v, a) in enumerate(zip(value, args, strict=True)))
     if _is_config_type(tp):
         if isinstance(value, tp):
             return value

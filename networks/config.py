@@ -1,0 +1,118 @@
+"""Observation-encoder configuration, the named presets and :func:`build_encoder`.
+
+Presets (see docs/star_encoder.md for the reasoning):
+
+``small`` (the default)
+    d_model 64, 4 heads, feed-forward 128, one layer per stage, no dropout.
+    Fast enough on a CPU for actors and for learner updates at batch 256.
+``paper``
+    d_model 128, 8 heads, feed-forward 1024, three layers per stage, dropout
+    0.1: the sizes of the official NaviSTAR code. Meant for a GPU learner.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import field
+from typing import Literal
+
+from navistar.config import Config, ConfigError, doc
+from networks.base import ObservationEncoder
+
+
+@dataclasses.dataclass(frozen=True)
+class EncoderConfig(Config):
+    """Observation encoder: the STAR transformer (paper §III-C) or the MLP baseline."""
+
+    kind: Literal["star", "mlp"] = field(
+        default="star", metadata=doc("encoder: 'star' (spatio-temporal transformer) or 'mlp' baseline")
+    )
+    d_model: int = field(default=64, metadata=doc("star: token width d (also the output feature size)"))
+    num_heads: int = field(default=4, metadata=doc("star: attention heads per attention layer"))
+    ff_dim: int = field(default=128, metadata=doc("star: hidden width of every feed-forward block"))
+    spatial_layers: int = field(default=1, metadata=doc("star: spatial transformer layers"))
+    temporal_layers: int = field(default=1, metadata=doc("star: temporal transformer layers"))
+    cross_layers: int = field(default=1, metadata=doc("star: cross-modal layers per modality"))
+    self_layers: int = field(
+        default=1, metadata=doc("star: self-attention layers over the crossed sequences")
+    )
+    cheb_order: int = field(
+        default=2, metadata=doc("star: Chebyshev order K of the graph conv (terms T_0..T_K)")
+    )
+    kernel_sigma: float = field(
+        default=2.0, metadata=doc("star: Gaussian-kernel bandwidth (m): A_ij = exp(-d²/(2σ²))")
+    )
+    cheb_lambda_max: Literal["fixed", "exact"] = field(
+        default="fixed",
+        metadata=doc("star: λ_max of the scaled Laplacian: 'fixed' (= 2) or 'exact' (eigenvalue)"),
+    )
+    dropout: float = field(default=0.0, metadata=doc("star: dropout on every residual branch"))
+    mlp_width: int = field(default=128, metadata=doc("mlp: hidden width of the MLP baseline"))
+
+    def validate(self) -> None:
+        self._require(self.d_model > 0, "d_model", "must be > 0")
+        self._require(self.num_heads > 0, "num_heads", "must be > 0")
+        self._require(
+            self.d_model % self.num_heads == 0,
+            "num_heads",
+            f"must divide d_model ({self.d_model})",
+        )
+        self._require(self.ff_dim > 0, "ff_dim", "must be > 0")
+        for name in ("spatial_layers", "temporal_layers", "cross_layers", "self_layers"):
+            self._require(getattr(self, name) >= 1, name, "must be >= 1")
+        self._require(1 <= self.cheb_order <= 16, "cheb_order", "must be in [1, 16]")
+        self._require(
+            math.isfinite(self.kernel_sigma) and self.kernel_sigma > 0, "kernel_sigma", "must be > 0"
+        )
+        self._require(0.0 <= self.dropout < 1.0, "dropout", "must be in [0, 1)")
+        self._require(self.mlp_width > 0, "mlp_width", "must be > 0")
+
+    # -- presets ---------------------------------------------------------------
+    @classmethod
+    def small(cls, **changes: object) -> EncoderConfig:
+        """The default: CPU-friendly widths, one layer per stage."""
+        return cls(**changes)  # type: ignore[arg-type]
+
+    @classmethod
+    def paper(cls, **changes: object) -> EncoderConfig:
+        """The official NaviSTAR sizes: width 128, ff 1024, 8 heads, 3 layers, dropout 0.1."""
+        base = {
+            "d_model": 128,
+            "num_heads": 8,
+            "ff_dim": 1024,
+            "spatial_layers": 3,
+            "temporal_layers": 3,
+            "cross_layers": 3,
+            "self_layers": 3,
+            "dropout": 0.1,
+        }
+        base.update(changes)
+        return cls(**base)  # type: ignore[arg-type]
+
+    @classmethod
+    def preset(cls, name: str, **changes: object) -> EncoderConfig:
+        """A named preset (``small`` or ``paper``) with optional field changes."""
+        if name not in PRESETS:
+            raise ConfigError(f"preset: must be one of {sorted(PRESETS)}, got {name!r}")
+        return PRESETS[name].replace(**changes)
+
+
+PRESETS: dict[str, EncoderConfig] = {"small": EncoderConfig.small(), "paper": EncoderConfig.paper()}
+
+
+def build_encoder(cfg: EncoderConfig, history_length: int, num_agents: int) -> ObservationEncoder:
+    """The encoder ``cfg`` describes, for T = ``history_length`` and N+1 = ``num_agents``."""
+    if history_length < 1:
+        raise ValueError(f"history_length must be >= 1, got {history_length}")
+    if num_agents < 1:
+        raise ValueError(f"num_agents must be >= 1 (robot + humans), got {num_agents}")
+    if cfg.kind == "mlp":
+        from networks.mlp import MlpEncoder
+
+        return MlpEncoder(history_length, width=cfg.mlp_width)
+    if cfg.kind == "star":
+        from networks.star import StarEncoder
+
+        return StarEncoder(cfg, history_length, num_agents)
+    raise ConfigError(f"kind: must be one of ['star', 'mlp'], got {cfg.kind!r}")

@@ -1,0 +1,77 @@
+"""The shared config mechanism and the command line."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from crowd_env.config import EnvConfig, preset
+from navistar.cli import main
+from navistar.config import ConfigError, describe
+
+
+def test_round_trip_through_json(tmp_path):
+    cfg = preset("paper-fov90", robot_visible=True)
+    cfg.save(tmp_path / "env.json")
+    assert EnvConfig.load(tmp_path / "env.json") == cfg
+
+
+def test_unknown_and_nested_fields_are_named():
+    with pytest.raises(ConfigError, match="^colour: unknown field"):
+        EnvConfig.from_dict({"colour": "red"})
+    with pytest.raises(ConfigError, match=r"^reward\.discomfort_dist: must be >= 0"):
+        EnvConfig.from_dict({"reward": {"discomfort_dist": -1}})
+    with pytest.raises(ConfigError, match=r"^reward\.bonus: unknown field"):
+        EnvConfig().with_overrides(["reward.bonus=3"])
+
+
+def test_overrides_parse_values():
+    cfg = EnvConfig().with_overrides(["num_humans=10", "robot_visible=true", "reward.success=5", "arena_size=[22,20]"])
+    assert (cfg.num_humans, cfg.robot_visible, cfg.reward.success, cfg.arena_size) == (10, True, 5.0, (22.0, 20.0))
+    with pytest.raises(ConfigError, match="key=value"):
+        EnvConfig().with_overrides(["num_humans"])
+
+
+def test_describe_documents_every_field():
+    lines = describe(EnvConfig)
+    assert any(line.startswith("reward.success = 10.0  # ") for line in lines)
+    assert all("  # " in line and not line.endswith("# ") for line in lines)
+
+
+def test_help_lists_commands(capsys):
+    with pytest.raises(SystemExit):
+        main(["--help"])
+    out = capsys.readouterr().out
+    for command in ("evaluate", "render", "config"):
+        assert command in out
+
+
+def test_evaluate_orca_writes_json(tmp_path, capsys):
+    path = tmp_path / "orca.json"
+    assert main(["evaluate", "--policy", "orca", "--episodes", "6", "--humans", "3", "--fov", "180",
+                 "--no-progress", "--json", str(path)]) == 0
+    assert "social score F_SC" in capsys.readouterr().out
+    data = json.loads(path.read_text())
+    for key in ("success_rate", "collision_rate", "timeout_rate", "nav_time", "discomfort_frequency",
+                "social_score", "min_separation", "path_length"):
+        assert key in data
+    assert data["episodes"] == 6 and data["env"]["fov_deg"] == 180.0
+    assert data["success_rate"] + data["collision_rate"] + data["timeout_rate"] == pytest.approx(1.0)
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [(["--humans", "0"], "num_humans: must be > 0"), (["--fov", "361"], "fov_deg"),
+     (["--set", "time_step=-1"], "time_step"), (["--policy", "magic"], "--policy"),
+     (["--set", "nonsense"], "key=value")],
+)
+def test_evaluate_bad_input_is_a_clear_error(argv, message, capsys):
+    assert main(["evaluate", "--episodes", "1", "--no-progress", *argv]) == 2
+    assert message in capsys.readouterr().err
+
+
+def test_render_writes_gif(tmp_path, capsys):
+    assert main(["render", "--cases", "0", "--humans", "2", "--out", str(tmp_path)]) == 0
+    gifs = list(tmp_path.glob("*.gif"))
+    assert len(gifs) == 1 and gifs[0].stat().st_size > 1000
