@@ -288,7 +288,7 @@ class CrowdSimBatch:
         pref = to_goal * (speed / np.maximum(dist, 1e-9))[..., None]
         pref_list = pref.tolist()
         N = self.num_humans
-        new_pos = np.empty_like(self.human_pos)
+        positions: list[tuple[float, float]] = []
         for b, sim in enumerate(self._sims):
             prefs = pref_list[b]
             for i in range(N):
@@ -300,7 +300,8 @@ class CrowdSimBatch:
                 sim.set_agent_pref_velocity(N, rv)
             sim.do_step()
             get = sim.get_agent_position
-            new_pos[b] = [get(i).to_tuple() for i in range(N)]
+            positions.extend([get(i).to_tuple() for i in range(N)])
+        new_pos = np.array(positions).reshape(self.human_pos.shape)
         self.human_vel = (new_pos - self.human_pos) / dt
         self.human_pos = new_pos
 

@@ -1,0 +1,80 @@
+"""Hyper-parameters of the SAC learner (networks heads, optimisers, targets, replay)."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import field
+from typing import Literal
+
+from navistar.config import Config, doc
+
+
+@dataclasses.dataclass(frozen=True)
+class LearnerConfig(Config):
+    """Soft actor-critic on top of a shared observation encoder (see docs/learner.md)."""
+
+    actor_hidden: tuple[int, ...] = field(
+        default=(256, 256), metadata=doc("hidden widths of the actor head (features -> tanh-normal)")
+    )
+    critic_hidden: tuple[int, ...] = field(
+        default=(256, 256), metadata=doc("hidden widths of each Q head ([features, action] -> Q)")
+    )
+    num_qvalue_nets: int = field(default=2, metadata=doc("number of Q heads (clipped double-Q: 2)"))
+    gamma: float = field(default=0.99, metadata=doc("discount factor per environment step"))
+    tau: float = field(
+        default=0.005, metadata=doc("Polyak rate of the target Q heads and the target encoder")
+    )
+    target_update_interval: int = field(
+        default=1, metadata=doc("update the targets every this many gradient updates")
+    )
+    actor_update_interval: int = field(
+        default=1, metadata=doc("update the actor and temperature every this many gradient updates")
+    )
+    batch_size: int = field(default=256, metadata=doc("transitions per gradient update"))
+    actor_lr: float = field(default=3e-4, metadata=doc("Adam learning rate of the actor head"))
+    critic_lr: float = field(
+        default=3e-4, metadata=doc("Adam learning rate of the Q heads and the shared encoder")
+    )
+    alpha_lr: float = field(default=3e-4, metadata=doc("Adam learning rate of log(temperature)"))
+    alpha_init: float = field(default=0.1, metadata=doc("initial entropy temperature"))
+    target_entropy: float | None = field(
+        default=None, metadata=doc("entropy target of the temperature; null = -action_dim (-2)")
+    )
+    loss_function: Literal["l2", "smooth_l1", "l1"] = field(
+        default="l2", metadata=doc("TD-error loss of the Q heads: l2, smooth_l1 or l1")
+    )
+    max_grad_norm: float = field(
+        default=10.0, metadata=doc("clip each optimiser's gradient norm to this; 0 = no clipping")
+    )
+    reward_scale: float = field(
+        default=1.0, metadata=doc("multiplies the reward function's output in the TD target")
+    )
+    replay_capacity: int = field(default=200_000, metadata=doc("replay buffer size (transitions)"))
+
+    def validate(self) -> None:
+        for name in ("actor_hidden", "critic_hidden"):
+            widths = getattr(self, name)
+            self._require(len(widths) >= 1, name, "needs at least one hidden layer")
+            self._require(all(w > 0 for w in widths), name, "widths must be > 0")
+        self._require(self.num_qvalue_nets >= 1, "num_qvalue_nets", "must be >= 1")
+        self._require(0.0 <= self.gamma < 1.0, "gamma", "must be in [0, 1)")
+        self._require(0.0 < self.tau <= 1.0, "tau", "must be in (0, 1]")
+        self._require(self.target_update_interval >= 1, "target_update_interval", "must be >= 1")
+        self._require(self.actor_update_interval >= 1, "actor_update_interval", "must be >= 1")
+        self._require(self.batch_size >= 1, "batch_size", "must be >= 1")
+        for name in ("actor_lr", "critic_lr", "alpha_lr"):
+            value = getattr(self, name)
+            self._require(math.isfinite(value) and value > 0, name, "must be > 0")
+        self._require(math.isfinite(self.alpha_init) and self.alpha_init > 0, "alpha_init", "must be > 0")
+        self._require(
+            self.target_entropy is None or math.isfinite(self.target_entropy),
+            "target_entropy", "must be finite or null",
+        )
+        self._require(self.max_grad_norm >= 0, "max_grad_norm", "must be >= 0 (0 = off)")
+        self._require(
+            math.isfinite(self.reward_scale) and self.reward_scale > 0, "reward_scale", "must be > 0"
+        )
+        self._require(
+            self.replay_capacity >= self.batch_size, "replay_capacity", "must be >= batch_size"
+        )
