@@ -95,6 +95,23 @@ class SacAgent:
         """A batched ``obs -> actions`` callable (for ``navistar.evaluation.evaluate_policy``)."""
         return lambda obs: self.act(obs, deterministic=deterministic)
 
+    @torch.no_grad()
+    def q_values(self, batch: TensorDictBase) -> torch.Tensor:
+        """Q of every head for the batch's (obs, action): (num_qvalue_nets, B); eval mode."""
+        was_training = self.encoder.training
+        self.encoder.eval()
+        try:
+            features = self.encode(batch)
+        finally:
+            self.encoder.train(was_training)
+        qnet = self.loss.qvalue_network
+        out = []
+        for i in range(self.config.num_qvalue_nets):
+            td = TensorDict({FEATURES: features, "action": batch.get("action")}, batch_size=batch.batch_size)
+            with self.loss.qvalue_network_params[i].to_module(qnet):
+                out.append(qnet(td).get("state_action_value").squeeze(-1))
+        return torch.stack(out)
+
     @property
     def alpha(self) -> float:
         return float(self.loss.log_alpha.detach().exp())
@@ -129,7 +146,7 @@ class SacAgent:
         loss_q, meta = self.loss.qvalue_v2_loss(td)
         self.critic_optim.zero_grad(set_to_none=True)
         loss_q.backward()
-        stats = {"loss_qvalue": float(loss_q), "td_error": float(meta["td_error"].mean())}
+        stats = {"loss_qvalue": float(loss_q.detach()), "td_error": float(meta["td_error"].mean())}
         stats["grad_norm_critic"] = self._clip(self.critic_params)
         self.critic_optim.step()
 
@@ -146,7 +163,7 @@ class SacAgent:
             self.alpha_optim.zero_grad(set_to_none=True)
             loss_alpha.backward()
             self.alpha_optim.step()
-            stats.update(loss_actor=float(loss_actor), loss_alpha=float(loss_alpha),
+            stats.update(loss_actor=float(loss_actor.detach()), loss_alpha=float(loss_alpha.detach()),
                          entropy=float(-log_prob.mean()))
 
         self.num_updates += 1

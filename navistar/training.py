@@ -72,7 +72,9 @@ class TrainConfig(Config):
         default="last", metadata=doc("policy of the final test: the last one or the best on validation")
     )
     eval_num_envs: int = field(default=16, metadata=doc("environments stepped together when evaluating"))
-    checkpoint_interval: int = field(default=50_000, metadata=doc("write checkpoints/last.pt every this many env steps"))
+    checkpoint_interval: int = field(
+        default=50_000, metadata=doc("write checkpoints/last.pt every this many env steps")
+    )
     log_interval: int = field(default=2000, metadata=doc("write training scalars every this many env steps"))
     log_dir: str = field(default="runs", metadata=doc("parent folder of run folders when no run_dir is given"))
     torch_threads: int = field(default=0, metadata=doc("torch CPU threads; 0 = torch's default"))
@@ -294,6 +296,7 @@ def train(
                 writer.add_scalar("train/episodes", state.episodes, state.env_steps)
                 if recent:
                     writer.add_scalar("train/success_rate", float(np.mean(recent)), state.env_steps)
+                if returns:
                     writer.add_scalar("train/episode_return", float(np.mean(returns)), state.env_steps)
                 postfix.update(upd_s=f"{ups:.0f}", succ=f"{np.mean(recent):.2f}" if recent else "-")
                 bar.set_postfix(postfix, refresh=False)

@@ -39,8 +39,8 @@ from __future__ import annotations
 import math
 
 import torch
-import torch.nn.functional as F
 from torch import nn
+from torch.nn.functional import scaled_dot_product_attention
 
 from networks.base import ObservationEncoder
 from networks.config import EncoderConfig
@@ -133,7 +133,7 @@ def masked_attention(
     (S, H, Lq, Lk) or None). Weights are exactly 0 on masked keys; rows of
     invalid queries and rows with no valid key are all 0, and so is their
     output. Without ``need_weights`` the fused
-    ``F.scaled_dot_product_attention`` kernel computes the same output
+    ``scaled_dot_product_attention`` kernel computes the same output
     (several times faster on CPU); a sequence without any valid key is then
     given all keys (finite values) and its output is zeroed by the query mask.
     """
@@ -141,7 +141,7 @@ def masked_attention(
     if not need_weights:
         has_key = key_mask.any(-1, keepdim=True)
         attn_mask = (key_mask | ~has_key)[:, None, None, :]
-        out = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask)
+        out = scaled_dot_product_attention(q, k, v, attn_mask=attn_mask)
         return out * qm, None
     scores = (q @ k.transpose(-1, -2)) * (q.shape[-1] ** -0.5)
     km = key_mask[:, None, None, :]

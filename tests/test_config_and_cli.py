@@ -18,7 +18,7 @@ def test_round_trip_through_json(tmp_path):
 
 
 def test_unknown_and_nested_fields_are_named():
-    with pytest.raises(ConfigError, match="^colour: unknown field"):
+    with pytest.raises(ConfigError, match=r"^colour: unknown field"):
         EnvConfig.from_dict({"colour": "red"})
     with pytest.raises(ConfigError, match=r"^reward\.discomfort_dist: must be >= 0"):
         EnvConfig.from_dict({"reward": {"discomfort_dist": -1}})

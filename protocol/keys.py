@@ -1,0 +1,59 @@
+"""Zenoh key expressions. Everything of one run lives under ``navistar/<run>/``."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from protocol.schemas import ID_PATTERN
+
+
+def check_id(kind: str, value: str) -> str:
+    if not ID_PATTERN.match(value):
+        raise ValueError(f"{kind}: {value!r} must be 1-64 characters of A-Z a-z 0-9 _ . -")
+    return value
+
+
+@dataclass(frozen=True)
+class Keys:
+    """Key expressions of one run (``run`` and ids: 1-64 of ``A-Za-z0-9_.-``)."""
+
+    run: str
+
+    def __post_init__(self) -> None:
+        check_id("run", self.run)
+
+    @property
+    def prefix(self) -> str:
+        return f"navistar/{self.run}"
+
+    def transitions(self, actor_id: str = "*") -> str:
+        """put, message ``transitions``: actor -> replay."""
+        return f"{self.prefix}/transitions/{actor_id if actor_id == '*' else check_id('actor_id', actor_id)}"
+
+    def episodes(self, actor_id: str = "*") -> str:
+        """put, message ``episodes``: actor -> anyone (supervisor, learner stats)."""
+        return f"{self.prefix}/episodes/{actor_id if actor_id == '*' else check_id('actor_id', actor_id)}"
+
+    def weights(self, model: str) -> str:
+        """put, message ``weights`` (model ``policy`` or ``reward``): learner/reward model -> consumers."""
+        if model not in ("policy", "reward"):
+            raise ValueError(f"model: must be policy or reward, got {model!r}")
+        return f"{self.prefix}/weights/{model}"
+
+    @property
+    def replay_sample(self) -> str:
+        """queryable: payload ``sample_request``, reply ``sample`` or ``sample_refused``."""
+        return f"{self.prefix}/replay/sample"
+
+    def status(self, role: str = "*", id: str = "*") -> str:
+        """put, message ``status``: every role, periodically."""
+        return f"{self.prefix}/status/{role}/{id}"
+
+    def alive(self, role: str = "*", id: str = "*") -> str:
+        """liveliness token of a running role instance."""
+        return f"{self.prefix}/alive/{role}/{id}"
+
+    @property
+    def control(self) -> str:
+        """put, message ``control``: supervisor -> all roles."""
+        return f"{self.prefix}/control"

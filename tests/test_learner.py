@@ -1,0 +1,202 @@
+"""SAC learner: update, reward swap, checkpoints, config validation (tiny networks, fast)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from crowd_env import CrowdSimBatch, EnvConfig
+from learner import (
+    ConstantReward,
+    EnvironmentReward,
+    LearnerConfig,
+    RewardFunction,
+    SacAgent,
+    load_checkpoint,
+    load_policy,
+    make_replay_buffer,
+    make_transitions,
+)
+from navistar.config import ConfigError
+from networks.config import EncoderConfig
+
+ENV = EnvConfig(time_limit=5.0)
+ENCODER = EncoderConfig(kind="mlp", mlp_width=16)
+LEARNER = LearnerConfig(actor_hidden=(32,), critic_hidden=(32,), batch_size=32, replay_capacity=256,
+                        actor_lr=1e-3, critic_lr=1e-3)
+
+
+def make_agent(**changes) -> SacAgent:
+    torch.manual_seed(0)
+    return SacAgent(ENV, ENCODER, LEARNER.replace(**changes))
+
+
+@pytest.fixture(scope="module")
+def batch():
+    """A fixed batch of 64 transitions from random actions."""
+    env = CrowdSimBatch(ENV, 8, seed=1)
+    obs = env.reset()
+    rng = np.random.default_rng(0)
+    buffer = make_replay_buffer(256, 64)
+    for _ in range(8):
+        actions = rng.uniform(-1, 1, (8, 2))
+        step = env.step(actions)
+        buffer.extend(make_transitions(obs, actions, step.obs, step.reward, step.terminated, step.truncated))
+        obs = env.obs
+    return buffer[:64]
+
+
+def test_transition_layout(batch):
+    assert batch.batch_size == torch.Size([64])
+    assert batch["agents"].shape == (64, ENV.history_length, ENV.num_humans + 1, 5)
+    assert batch["visible"].dtype == torch.bool
+    for key in ("reward", "done", "terminated"):
+        assert batch["next", key].shape == (64, 1)
+    assert batch["next", "done"].dtype == torch.bool
+
+
+def test_act_shapes_and_bounds(batch):
+    agent = make_agent()
+    obs = {k: batch[k].numpy() for k in ("agents", "visible", "robot")}
+    stochastic = agent.act(obs)
+    assert stochastic.shape == (64, 2) and stochastic.dtype == np.float32
+    assert np.all(np.abs(stochastic) <= ENV.robot_v_pref)
+    single = agent.act({k: v[0] for k, v in obs.items()}, deterministic=True)
+    assert single.shape == (2,)
+    np.testing.assert_allclose(single, agent.act(obs, deterministic=True)[0], atol=1e-6)
+
+
+def test_update_lowers_critic_loss(batch):
+    agent = make_agent()
+    losses = [agent.update(batch)["loss_qvalue"] for _ in range(60)]
+    assert np.mean(losses[-5:]) < 0.5 * np.mean(losses[:3])
+    assert agent.num_updates == 60
+
+
+def test_encoder_trained_by_critic_only(batch):
+    """The actor loss sends no gradient into the shared encoder."""
+    agent = make_agent()
+    agent.update(batch)  # creates .grad on every trained parameter
+    from learner.sac import ACTOR_FEATURES, FEATURES
+
+    features = agent.encode(batch)
+    td = batch.select("action").clone()
+    td.set(FEATURES, features.detach())
+    td.set(ACTOR_FEATURES, features.detach())
+    for p in agent.encoder.parameters():
+        p.grad = None
+    loss_actor, _ = agent.loss.actor_loss(td)
+    loss_actor.backward()
+    assert all(p.grad is None for p in agent.encoder.parameters())
+
+
+def test_reward_swap_changes_the_target(batch):
+    """With gamma=0 the TD target is the reward: Q fits the constant the reward function returns."""
+    agent = make_agent(gamma=0.0, critic_lr=3e-3)
+    assert isinstance(agent.reward_fn, EnvironmentReward)
+    agent.set_reward_function(ConstantReward(3.0, version=7))
+    for _ in range(150):
+        stats = agent.update(batch)
+    assert stats["reward_mean"] == pytest.approx(3.0)
+    assert stats["reward_version"] == 7
+    q = agent.q_values(batch)
+    assert q.shape == (2, 64)
+    assert float((q - 3.0).abs().mean()) < 0.3
+    # ... while the environment reward (mostly small shaping terms) gives a different fit.
+    env_agent = make_agent(gamma=0.0, critic_lr=3e-3)
+    for _ in range(150):
+        env_agent.update(batch)
+    assert float((env_agent.q_values(batch) - 3.0).abs().mean()) > 1.0
+
+
+def test_reward_function_protocol_and_shape_check(batch):
+    assert isinstance(EnvironmentReward(), RewardFunction)
+    assert isinstance(ConstantReward(1.0), RewardFunction)
+
+    class Bad:
+        version = 1
+
+        def __call__(self, b):
+            return torch.zeros(len(b))  # (B,) instead of (B, 1)
+
+    agent = make_agent()
+    agent.set_reward_function(Bad())
+    with pytest.raises(ValueError, match="shape"):
+        agent.update(batch)
+    with pytest.raises(TypeError):
+        agent.set_reward_function(lambda b: b["next", "reward"])  # no .version
+
+
+def test_checkpoint_roundtrip_gives_identical_actions(batch, tmp_path):
+    agent = make_agent()
+    for _ in range(5):
+        agent.update(batch)
+    obs = {k: batch[k].numpy() for k in ("agents", "visible", "robot")}
+    path = agent.save_checkpoint(tmp_path / "ckpt.pt", extra={"note": "x"})
+    assert not list(tmp_path.glob(".*tmp*"))  # atomic write leaves no temporary file
+    torch.load(path, weights_only=True)  # loadable without unpickling objects
+    loaded, extra = SacAgent.from_checkpoint(path)
+    assert extra == {"note": "x"}
+    np.testing.assert_array_equal(loaded.act(obs, deterministic=True), agent.act(obs, deterministic=True))
+    policy, env_cfg = load_policy(path)
+    assert env_cfg == ENV
+    np.testing.assert_array_equal(policy(obs), agent.act(obs, deterministic=True))
+
+
+def test_resume_restores_counters_and_continues_identically(batch, tmp_path):
+    agent = make_agent()
+    for _ in range(7):
+        agent.update(batch)
+    path = agent.save_checkpoint(tmp_path / "ckpt.pt")
+    other = make_agent()
+    other.load_checkpoint(path)
+    assert other.num_updates == 7
+    assert other.alpha == pytest.approx(agent.alpha)
+    assert other.critic_optim.state_dict()["state"][0]["step"] == 7
+    torch.manual_seed(123)
+    a = agent.update(batch)
+    torch.manual_seed(123)
+    b = other.update(batch)
+    assert a == pytest.approx(b)
+    with pytest.raises(ValueError, match="learner_config"):
+        make_agent(gamma=0.9).load_checkpoint(path)
+
+
+def test_failed_write_keeps_previous_checkpoint(batch, tmp_path, monkeypatch):
+    agent = make_agent()
+    path = agent.save_checkpoint(tmp_path / "ckpt.pt")
+    before = path.read_bytes()
+
+    def broken_save(*args, **kwargs):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(torch, "save", broken_save)
+    with pytest.raises(OSError):
+        agent.save_checkpoint(path)
+    assert path.read_bytes() == before
+    assert list(tmp_path.iterdir()) == [path]
+    assert load_checkpoint(path)["agent"]["num_updates"] == 0
+
+
+@pytest.mark.parametrize(
+    ("changes", "field"),
+    [
+        ({"gamma": 1.5}, "gamma"),
+        ({"tau": 0.0}, "tau"),
+        ({"batch_size": 0}, "batch_size"),
+        ({"actor_hidden": []}, "actor_hidden"),
+        ({"critic_lr": -1.0}, "critic_lr"),
+        ({"replay_capacity": 8, "batch_size": 16}, "replay_capacity"),
+        ({"loss_function": "huber"}, "loss_function"),
+    ],
+)
+def test_invalid_learner_config_names_the_field(changes, field):
+    with pytest.raises(ConfigError, match=rf"^{field}:"):
+        LearnerConfig.from_dict(changes)
+
+
+def test_learner_config_roundtrip():
+    cfg = LearnerConfig(actor_hidden=(64, 64), target_entropy=-1.0)
+    assert LearnerConfig.from_dict(cfg.to_dict()) == cfg
+    assert cfg.with_overrides(["gamma=0.9"]).gamma == 0.9

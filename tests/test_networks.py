@@ -1,0 +1,292 @@
+"""Tests of the observation encoders (networks/): STAR encoder, config, graph conv, plots."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from navistar.config import ConfigError
+from networks import (
+    EncoderConfig,
+    MlpEncoder,
+    StarEncoder,
+    build_encoder,
+    plot_attention_maps,
+)
+from networks.star import ChebGraphConv, chebyshev_terms, gaussian_adjacency, scaled_laplacian
+
+T, M = 4, 6  # history length, agents (robot + 5 humans)
+
+
+def make_batch(B: int = 5, T: int = T, M: int = M, p_visible: float = 0.6, seed: int = 0):
+    """A random observation batch laid out like crowd_env.observation (masked entries zero)."""
+    g = torch.Generator().manual_seed(seed)
+    agents = torch.randn(B, T, M, 5, generator=g) * 2.0
+    visible = torch.rand(B, T, M, generator=g) < p_visible
+    visible[:, :, 0] = True
+    visible[0, :, 2] = False  # a human never seen in sample 0
+    visible[1, :-1] = False  # sample 1: right after reset, only the newest step observed
+    agents = agents * visible[..., None]
+    robot = torch.randn(B, 8, generator=g)
+    return agents, visible.to(torch.int8), robot
+
+
+def star(preset: str = "small", **changes) -> StarEncoder:
+    torch.manual_seed(0)
+    enc = build_encoder(EncoderConfig.preset(preset, **changes), T, M)
+    assert isinstance(enc, StarEncoder)
+    return enc.eval()
+
+
+def randomise_masked(agents: torch.Tensor, visible: torch.Tensor, seed: int = 1) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    noise = torch.randn(agents.shape, generator=g) * 50.0
+    return torch.where(visible[..., None].bool(), agents, noise)
+
+
+# --------------------------------------------------------------------------- shapes
+@pytest.mark.parametrize("preset", ["small", "paper"])
+def test_star_output_shape(preset):
+    enc = star(preset)
+    agents, visible, robot = make_batch()
+    out = enc(agents, visible, robot)
+    assert out.shape == (5, enc.feature_dim)
+    assert enc.feature_dim == EncoderConfig.preset(preset).d_model
+    assert torch.isfinite(out).all()
+
+
+def test_mlp_kind_and_shape():
+    enc = build_encoder(EncoderConfig(kind="mlp", mlp_width=48), T, M)
+    assert isinstance(enc, MlpEncoder)
+    agents, visible, robot = make_batch()
+    assert enc(agents, visible, robot).shape == (5, 48) and enc.feature_dim == 48
+
+
+@pytest.mark.parametrize("B", [1, 3])
+def test_any_batch_size_and_batch_independence(B):
+    enc = star()
+    agents, visible, robot = make_batch(B=6)
+    full = enc(agents, visible, robot)
+    part = enc(agents[:B], visible[:B], robot[:B])
+    assert torch.allclose(full[:B], part, atol=1e-5)
+
+
+def test_paper_preset_sizes():
+    cfg = EncoderConfig.paper()
+    assert (cfg.d_model, cfg.ff_dim, cfg.num_heads, cfg.dropout) == (128, 1024, 8, 0.1)
+    assert cfg.spatial_layers == cfg.temporal_layers == cfg.cross_layers == cfg.self_layers == 3
+    assert EncoderConfig() == EncoderConfig.small()
+
+
+# --------------------------------------------------------------------------- masking
+@pytest.mark.parametrize(
+    ("preset", "changes"),
+    [("small", {}), ("small", {"cheb_lambda_max": "exact"}), ("paper", {})],
+)
+def test_masked_humans_do_not_change_output(preset, changes):
+    enc = star(preset, **changes)
+    agents, visible, robot = make_batch()
+    ref = enc(agents, visible, robot)
+    noisy = enc(randomise_masked(agents, visible), visible, robot)
+    assert torch.allclose(ref, noisy, atol=1e-5)
+
+
+def test_mlp_masked_humans_do_not_change_output():
+    torch.manual_seed(0)
+    enc = build_encoder(EncoderConfig(kind="mlp"), T, M)
+    agents, visible, robot = make_batch()
+    ref = enc(agents, visible, robot)
+    assert torch.allclose(ref, enc(randomise_masked(agents, visible), visible, robot), atol=1e-5)
+
+
+def test_never_seen_human_is_the_same_as_no_human():
+    """Dropping a never-visible human slot altogether gives the same features."""
+    enc = star()
+    agents, visible, robot = make_batch()
+    visible = visible.clone()
+    visible[:, :, 2] = 0
+    keep = [i for i in range(M) if i != 2]
+    full = enc(randomise_masked(agents, visible), visible, robot)
+    fewer = enc(agents[:, :, keep], visible[:, :, keep], robot)
+    assert torch.allclose(full, fewer, atol=1e-5)
+
+
+def test_permuting_humans_does_not_change_output():
+    enc = star()
+    agents, visible, robot = make_batch()
+    perm = [0, 3, 5, 1, 4, 2]
+    assert torch.allclose(
+        enc(agents, visible, robot), enc(agents[:, :, perm], visible[:, :, perm], robot), atol=1e-5
+    )
+
+
+@pytest.mark.parametrize("robot_steps", ["all", "newest"])
+@pytest.mark.parametrize("preset", ["small", "paper"])
+def test_only_robot_visible_is_finite(preset, robot_steps):
+    enc = star(preset).train()
+    agents, _, robot = make_batch()
+    visible = torch.zeros(5, T, M, dtype=torch.bool)
+    if robot_steps == "all":
+        visible[:, :, 0] = True
+    else:
+        visible[:, -1, 0] = True
+    out, maps = enc(randomise_masked(agents, visible), visible, robot, return_attention=True)
+    assert torch.isfinite(out).all()
+    assert all(torch.isfinite(m).all() for m in maps.values())
+    out.square().sum().backward()
+    assert all(torch.isfinite(p.grad).all() for p in enc.parameters() if p.grad is not None)
+
+
+def test_attention_path_matches_fused_path():
+    enc = star()
+    agents, visible, robot = make_batch()
+    plain = enc(agents, visible, robot)
+    with_maps, _ = enc(agents, visible, robot, return_attention=True)
+    assert torch.allclose(plain, with_maps, atol=1e-5)
+
+
+# --------------------------------------------------------------------------- gradients
+def test_gradients_reach_every_parameter():
+    enc = star().train()
+    agents, visible, robot = make_batch(B=8)
+    out = enc(agents, visible, robot)
+    (out * torch.randn_like(out)).sum().backward()
+    for name, p in enc.named_parameters():
+        assert p.grad is not None, f"{name}: no gradient"
+        assert p.grad.abs().sum() > 0, f"{name}: zero gradient"
+
+
+# --------------------------------------------------------------------------- attention maps
+def test_attention_maps_shapes_and_normalisation():
+    enc = star()
+    B, H, L = 5, enc.cfg.num_heads, T * M
+    agents, visible, robot = make_batch(B=B)
+    _, maps = enc(agents, visible, robot, return_attention=True)
+    assert set(maps) == {"spatial", "temporal", "cross_spatial", "cross_temporal", "self"}
+    assert maps["spatial"].shape == (B, T, H, M, M)
+    assert maps["temporal"].shape == (B, M, H, T, T)
+    assert maps["cross_spatial"].shape == (B, H, L, 2 * L)
+    assert maps["cross_temporal"].shape == (B, H, L, 2 * L)
+    assert maps["self"].shape == (B, H, 2 * L, 2 * L)
+
+    vis = visible.bool()
+    tok = vis.reshape(B, L)
+    fused = torch.cat([tok, tok], dim=1)
+    cases = [
+        # (weights, query mask (..., Lq), key mask (..., Lk)), heads at dim -3
+        (maps["spatial"], vis[:, :, None, :], vis[:, :, None, :]),
+        (maps["temporal"], vis.transpose(1, 2)[:, :, None, :], vis.transpose(1, 2)[:, :, None, :]),
+        (maps["cross_spatial"], tok[:, None], fused[:, None]),
+        (maps["cross_temporal"], tok[:, None], fused[:, None]),
+        (maps["self"], fused[:, None], fused[:, None]),
+    ]
+    for w, qmask, kmask in cases:
+        qmask = qmask.expand(w.shape[:-1])
+        kmask = kmask[..., None, :].expand(w.shape)
+        assert (w >= 0).all()
+        assert torch.all(w[~kmask] == 0), "weight on a masked key"
+        sums = w.sum(-1)
+        assert torch.allclose(sums[qmask], torch.ones_like(sums[qmask]), atol=1e-5)
+        assert torch.all(sums[~qmask] == 0), "invalid query rows must be zero"
+
+
+def test_plot_attention_maps_writes_png(tmp_path):
+    enc = star()
+    agents, visible, robot = make_batch(B=2)
+    _, maps = enc(agents, visible, robot, return_attention=True)
+    path = plot_attention_maps(maps, sample=0, path=tmp_path / "sub" / "att.png")
+    assert path.exists() and path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    with pytest.raises(IndexError):
+        plot_attention_maps(maps, sample=5, path=tmp_path / "x.png")
+
+
+# --------------------------------------------------------------------------- graph conv
+def _triangle(side: float):
+    h = side * math.sqrt(3) / 2
+    return torch.tensor([[[0.0, 0.0], [side, 0.0], [side / 2, h]]])
+
+
+def test_gaussian_adjacency_and_scaled_laplacian_by_hand():
+    sigma = 1.0
+    side = sigma * math.sqrt(2 * math.log(2))  # kernel value exp(-side²/(2σ²)) = 1/2
+    pos, mask = _triangle(side), torch.ones(1, 3, dtype=torch.bool)
+    A = gaussian_adjacency(pos, mask, sigma)[0]
+    assert torch.allclose(A, torch.tensor([[1, 0.5, 0.5], [0.5, 1, 0.5], [0.5, 0.5, 1.0]]), atol=1e-6)
+    # Degrees 2 -> L = I - A/2 = [[.5, -.25, -.25], ...]; λ_max(L) = 3a/(1+2a) = 0.75.
+    fixed = scaled_laplacian(pos, mask, sigma, "fixed")[0]  # L - I
+    expect_fixed = torch.tensor([[-0.5, -0.25, -0.25], [-0.25, -0.5, -0.25], [-0.25, -0.25, -0.5]])
+    assert torch.allclose(fixed, expect_fixed, atol=1e-6)
+    exact = scaled_laplacian(pos, mask, sigma, "exact")[0]  # 2L/0.75 - I
+    third = 1.0 / 3.0
+    expect_exact = torch.tensor(
+        [[third, -2 * third, -2 * third], [-2 * third, third, -2 * third], [-2 * third, -2 * third, third]]
+    )
+    assert torch.allclose(exact, expect_exact, atol=1e-5)
+
+    # Node 2 invisible: the graph is nodes 0-1 only (degree 1.5): L = [[1/3, -1/3], [-1/3, 1/3]].
+    mask = torch.tensor([[True, True, False]])
+    fixed = scaled_laplacian(pos, mask, sigma, "fixed")[0]
+    expect = torch.tensor([[-2 * third, -third, 0.0], [-third, -2 * third, 0.0], [0.0, 0.0, 0.0]])
+    assert torch.allclose(fixed, expect, atol=1e-6)
+
+    # Only one valid node: L = 0 and L^ = -I on it, for both λ_max choices.
+    mask = torch.tensor([[True, False, False]])
+    for mode in ("fixed", "exact"):
+        lap = scaled_laplacian(pos, mask, sigma, mode)[0]
+        assert torch.allclose(lap, torch.diag(torch.tensor([-1.0, 0.0, 0.0])))
+
+
+def test_chebyshev_graph_conv_by_hand():
+    sigma = 1.0
+    side = sigma * math.sqrt(2 * math.log(2))
+    lap = scaled_laplacian(_triangle(side), torch.ones(1, 3, dtype=torch.bool), sigma, "fixed")
+    x = torch.tensor([[[1.0], [0.0], [0.0]]])  # one feature, a unit signal on node 0
+    terms = chebyshev_terms(x, lap, order=2)
+    # T_1 x = L^ e_0 = [-.5, -.25, -.25]; L^² e_0 = [.375, .3125, .3125]; T_2 x = 2 L^² e_0 - e_0.
+    assert torch.allclose(terms[1][0, :, 0], torch.tensor([-0.5, -0.25, -0.25]))
+    assert torch.allclose(terms[2][0, :, 0], torch.tensor([-0.25, 0.625, 0.625]))
+
+    conv = ChebGraphConv(1, 1, order=2)
+    with torch.no_grad():
+        conv.theta.weight.copy_(torch.tensor([[2.0, -1.0, 0.5]]))  # θ_0, θ_1, θ_2
+        conv.theta.bias.fill_(0.1)
+    out = conv(x, lap)[0, :, 0]
+    expect = 2.0 * torch.tensor([1.0, 0, 0]) - torch.tensor([-0.5, -0.25, -0.25])
+    expect = expect + 0.5 * torch.tensor([-0.25, 0.625, 0.625]) + 0.1
+    assert torch.allclose(out, expect, atol=1e-6)
+    assert torch.allclose(out, torch.tensor([2.475, 0.6625, 0.6625]), atol=1e-6)
+
+
+# --------------------------------------------------------------------------- config
+@pytest.mark.parametrize(
+    ("changes", "field_name"),
+    [
+        ({"d_model": 30, "num_heads": 4}, "num_heads"),
+        ({"num_heads": 0}, "num_heads"),
+        ({"cheb_order": 0}, "cheb_order"),
+        ({"kind": "gru"}, "kind"),
+        ({"d_model": 0}, "d_model"),
+        ({"spatial_layers": 0}, "spatial_layers"),
+        ({"kernel_sigma": 0.0}, "kernel_sigma"),
+        ({"dropout": 1.0}, "dropout"),
+        ({"cheb_lambda_max": "power"}, "cheb_lambda_max"),
+    ],
+)
+def test_invalid_config_names_the_field(changes, field_name):
+    with pytest.raises(ConfigError, match=rf"^{field_name}:"):
+        EncoderConfig(**changes)
+    with pytest.raises(ConfigError, match=field_name):
+        EncoderConfig.from_dict(changes)
+
+
+def test_config_round_trip_and_presets():
+    cfg = EncoderConfig.paper(cheb_order=3)
+    assert EncoderConfig.from_dict(cfg.to_dict()) == cfg
+    assert EncoderConfig.preset("paper", cheb_order=3) == cfg
+    with pytest.raises(ConfigError, match="preset"):
+        EncoderConfig.preset("huge")
+    assert cfg.with_overrides(["num_heads=4"]).num_heads == 4
+    with pytest.raises(ConfigError, match="num_heads"):
+        cfg.with_overrides(["num_heads=3"])

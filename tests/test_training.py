@@ -1,0 +1,99 @@
+"""Serial training loop: a tiny run end to end, resume, presets and config checks."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from navistar.config import ConfigError
+from navistar.training import TRAIN_PRESETS, TrainConfig, load_policy, train
+
+TINY = {
+    "env": {"time_limit": 5.0},
+    "encoder": {"kind": "mlp", "mlp_width": 16},
+    "learner": {"actor_hidden": [32], "critic_hidden": [32], "batch_size": 32, "replay_capacity": 2000},
+    "total_env_steps": 240,
+    "num_envs": 4,
+    "warmup_steps": 64,
+    "updates_per_step": 0.25,
+    "eval_interval": 120,
+    "eval_episodes": 2,
+    "test_episodes": 2,
+    "eval_num_envs": 2,
+    "checkpoint_interval": 120,
+    "log_interval": 40,
+}
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("run")
+    config = TrainConfig.from_dict(TINY)
+    return config, run_dir, train(config, run_dir, progress=False)
+
+
+def test_tiny_run_writes_everything(tiny_run):
+    config, run_dir, summary = tiny_run
+    assert summary["env_steps"] == 240
+    # Updates start once warmup_steps transitions are stored: (240 - 64) * 0.25 ~ 44.
+    assert 40 <= summary["updates"] <= 48
+    assert (run_dir / "checkpoints" / "last.pt").is_file()
+    assert (run_dir / "checkpoints" / "best.pt").is_file()
+    assert TrainConfig.load(run_dir / "config.json") == config
+    assert list((run_dir / "tb").glob("events.out.tfevents.*"))
+    rows = (run_dir / "curve.csv").read_text().splitlines()
+    assert rows[0].startswith("wall_time_s,env_steps") and len(rows) == 3
+    test = json.loads((run_dir / "test.json").read_text())
+    assert test["episodes"] == 2 and 0.0 <= test["success_rate"] <= 1.0
+    assert "success rate" in summary["test_table"]
+    assert summary["val"]["episodes"] == 2
+
+
+def test_load_policy_from_run(tiny_run):
+    _, run_dir, _ = tiny_run
+    policy, env_cfg = load_policy(run_dir / "checkpoints" / "last.pt")
+    assert env_cfg.time_limit == 5.0
+    T, n = env_cfg.history_length, env_cfg.num_humans + 1
+    obs = {"agents": np.zeros((3, T, n, 5), np.float32), "visible": np.ones((3, T, n), np.int8),
+           "robot": np.zeros((3, 8), np.float32)}
+    actions = policy(obs)
+    assert actions.shape == (3, 2)
+    np.testing.assert_array_equal(actions, policy(obs))  # deterministic
+
+
+def test_resume_continues_the_run(tiny_run):
+    config, run_dir, first = tiny_run
+    longer = config.replace(total_env_steps=320, test_episodes=0)
+    summary = train(longer, run_dir, resume=True, progress=False)
+    assert summary["env_steps"] == 320
+    assert summary["episodes"] > first["episodes"]
+    # The replay buffer restarts empty: updates pause until it holds warmup_steps again.
+    assert first["updates"] <= summary["updates"] <= first["updates"] + (320 - 240 - 64) * 0.25 + 1
+    assert summary["wall_time_s"] > first["wall_time_s"]
+
+
+def test_resume_guards(tiny_run, tmp_path):
+    config, run_dir, _ = tiny_run
+    with pytest.raises(FileExistsError):
+        train(config, run_dir, progress=False)
+    with pytest.raises(FileNotFoundError):
+        train(config, tmp_path / "empty", resume=True, progress=False)
+    changed = config.with_overrides(["learner.gamma=0.9"])
+    with pytest.raises(ConfigError, match=r"^learner:"):
+        train(changed, run_dir, resume=True, progress=False)
+
+
+def test_presets_and_validation():
+    quick = TrainConfig.quick()
+    assert quick.env.num_humans == 5 and quick.env.circle_radius == 4.0 and quick.env.fov_deg == 360.0
+    assert TrainConfig.preset("quick", seed=3).seed == 3
+    assert set(TRAIN_PRESETS) >= {"default", "quick"}
+    with pytest.raises(ConfigError, match=r"^preset:"):
+        TrainConfig.preset("nope")
+    with pytest.raises(ConfigError, match=r"^updates_per_step:"):
+        TrainConfig(updates_per_step=0.0)
+    with pytest.raises(ConfigError, match=r"^learner\.gamma:"):
+        TrainConfig.from_dict({"learner": {"gamma": 2.0}})
+    assert TrainConfig.from_dict(json.loads(quick.to_json())) == quick
