@@ -359,7 +359,8 @@ class StarEncoder(ObservationEncoder):
         d = self.feature_dim
         mask = visible != 0  # (B, T, M)
         maskf = mask.to(dtype)[..., None]
-        x_in = agents.to(dtype) * maskf  # masked entries contribute nothing, whatever they hold
+        # Masked entries contribute nothing, whatever they hold (NaN/inf included).
+        x_in = torch.where(mask[..., None], agents.to(dtype), torch.zeros((), dtype=dtype))
         types = self._type_ids(M, agents.device)
 
         def want(stack: nn.ModuleList, i: int) -> bool:  # weights of the last layer only

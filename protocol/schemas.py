@@ -36,7 +36,7 @@ class Field:
     about: str = ""
 
     def validate(self, name: str, value: Any) -> None:
-        ok_type = (isinstance(value, self.kind) and not (self.kind is int and isinstance(value, bool))
+        ok_type = ((isinstance(value, self.kind) and not (self.kind is int and isinstance(value, bool)))
                    or (self.kind is float and isinstance(value, int) and not isinstance(value, bool)))
         if not ok_type:
             raise ProtocolError("schema", f"meta.{name}: expected {self.kind.__name__}, got {type(value).__name__}")

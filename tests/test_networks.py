@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 
 import pytest
@@ -33,10 +34,27 @@ def make_batch(B: int = 5, T: int = T, M: int = M, p_visible: float = 0.6, seed:
     return agents, visible.to(torch.int8), robot
 
 
-def star(preset: str = "small", **changes) -> StarEncoder:
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """One intra-op thread: these tiny batches gain nothing from more, and the CI box is shared."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@functools.cache
+def _cached_star(preset: str, changes: tuple) -> StarEncoder:
     torch.manual_seed(0)
-    enc = build_encoder(EncoderConfig.preset(preset, **changes), T, M)
+    enc = build_encoder(EncoderConfig.preset(preset, **dict(changes)), T, M)
     assert isinstance(enc, StarEncoder)
+    return enc
+
+
+def star(preset: str = "small", **changes) -> StarEncoder:
+    """A seeded encoder in eval mode with cleared gradients (built once per configuration)."""
+    enc = _cached_star(preset, tuple(sorted(changes.items())))
+    enc.zero_grad(set_to_none=True)
     return enc.eval()
 
 
@@ -91,6 +109,8 @@ def test_masked_humans_do_not_change_output(preset, changes):
     ref = enc(agents, visible, robot)
     noisy = enc(randomise_masked(agents, visible), visible, robot)
     assert torch.allclose(ref, noisy, atol=1e-5)
+    poisoned = agents.masked_fill(~visible.bool()[..., None], float("nan"))
+    assert torch.allclose(ref, enc(poisoned, visible, robot), atol=1e-5)
 
 
 def test_mlp_masked_humans_do_not_change_output():
@@ -148,8 +168,9 @@ def test_attention_path_matches_fused_path():
 
 
 # --------------------------------------------------------------------------- gradients
-def test_gradients_reach_every_parameter():
-    enc = star().train()
+@pytest.mark.parametrize(("preset", "changes"), [("small", {}), ("paper", {"cheb_lambda_max": "exact"})])
+def test_gradients_reach_every_parameter(preset, changes):
+    enc = star(preset, **changes).train()
     agents, visible, robot = make_batch(B=8)
     out = enc(agents, visible, robot)
     (out * torch.randn_like(out)).sum().backward()

@@ -123,7 +123,8 @@ def test_invalid_content_rejected_on_encode_and_decode(mutation, reason):
 
 def test_weights_reject_bad_names_and_nan():
     with pytest.raises(ProtocolError, match="parameter name"):
-        encode(Message("weights", {"version": 1, "model": "policy", "fingerprint": ""}, {"a b": np.ones(1, np.float32)}))
+        encode(Message("weights", {"version": 1, "model": "policy", "fingerprint": ""},
+                       {"a b": np.ones(1, np.float32)}))
     with pytest.raises(ProtocolError) as info:
         encode(Message("weights", {"version": 1, "model": "policy", "fingerprint": ""},
                        {"w": np.array([np.nan], np.float32)}))

@@ -1,0 +1,62 @@
+"""What every distributed role shares: a Zenoh session, a liveliness token, status reports, stop control."""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable
+
+import zenoh
+
+from protocol import Keys, Message, RejectionCounter, ZenohConfig, encode, open_session
+
+log = logging.getLogger("navistar.node")
+
+
+class Node:
+    """One role instance on the network (``role``/``node_id``) within run ``keys.run``.
+
+    Declares ``alive/<role>/<id>`` for as long as it lives, publishes ``status``
+    messages when asked, and sets :attr:`stop` when a ``control`` stop arrives.
+    """
+
+    def __init__(self, role: str, node_id: str, keys: Keys, zenoh_config: ZenohConfig) -> None:
+        self.role, self.id, self.keys = role, node_id, keys
+        self.session = open_session(zenoh_config)
+        self.stop = threading.Event()
+        self.rejections = RejectionCounter(f"{role}/{node_id}")
+        self._token = self.session.liveliness().declare_token(keys.alive(role, node_id))
+        self._status_pub = self.session.declare_publisher(keys.status(role, node_id))
+        self._subscribers = [self.session.declare_subscriber(keys.control, self._on_control)]
+        self._last_status = 0.0
+
+    def _on_control(self, sample: zenoh.Sample) -> None:
+        message = self.rejections.decode(sample.payload.to_bytes(), "control")
+        if message is not None and message.meta["command"] == "stop":
+            log.info("%s/%s: stop requested", self.role, self.id)
+            self.stop.set()
+
+    def subscribe(self, key: str, callback: Callable[[zenoh.Sample], None]) -> None:
+        self._subscribers.append(self.session.declare_subscriber(key, callback))
+
+    def publisher(self, key: str):
+        """A reliable publisher: BLOCK congestion control so experience and weights are never dropped."""
+        return self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+
+    def report(self, state: str, stats: dict[str, float], every_s: float = 1.0, force: bool = False) -> None:
+        """Publish a ``status`` message at most every ``every_s`` seconds."""
+        now = time.monotonic()
+        if not force and now - self._last_status < every_s:
+            return
+        self._last_status = now
+        stats = {**stats, "rejected": float(self.rejections.rejected)}
+        clean = {k[:64]: float(v) for k, v in stats.items() if v == v and abs(v) != float("inf")}
+        self._status_pub.put(encode(Message("status", {"role": self.role, "id": self.id, "state": state,
+                                                       "stats": clean})))
+
+    def close(self) -> None:
+        for sub in self._subscribers:
+            sub.undeclare()
+        self._token.undeclare()
+        self.session.close()

@@ -1,0 +1,195 @@
+"""Transports behind the :mod:`navistar.core` interfaces: in-process and Zenoh."""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from collections.abc import Callable
+
+import zenoh
+
+from navistar.node import Node
+from protocol import Keys, Message, encode
+
+log = logging.getLogger("navistar.transport")
+
+
+# ------------------------------------------------------------------ in-process
+class InProcessHub:
+    """Serial mode: one object plays replay service, weights channel and episode feed.
+
+    ``store`` is anything with ``insert(message)`` and ``sample(batch_size) -> Message``
+    (a :class:`replay.store.ReplayStore`).
+    """
+
+    def __init__(self, store) -> None:
+        self.store = store
+        self.episodes: list[Message] = []
+        self._weights: dict[str, Message] = {}
+
+    # ExperienceSink
+    def add(self, message: Message) -> None:
+        if message.type == "transitions":
+            self.store.insert(message)
+        elif message.type == "episodes":
+            self.episodes.append(message)
+
+    # BatchSource
+    def sample(self, batch_size: int, timeout: float = 0.0) -> Message | None:
+        reply = self.store.sample(batch_size)
+        return reply if reply.type == "sample" else None
+
+    # WeightsSink
+    def publish(self, message: Message) -> None:
+        self._weights[message.meta["model"]] = message
+
+    def weights_source(self, model: str = "policy") -> InProcessWeightsSource:
+        return InProcessWeightsSource(self, model)
+
+    def drain_episodes(self) -> list[Message]:
+        out, self.episodes = self.episodes, []
+        return out
+
+
+class InProcessWeightsSource:
+    def __init__(self, hub: InProcessHub, model: str) -> None:
+        self.hub, self.model, self._seen = hub, model, -1
+
+    def latest(self) -> Message | None:
+        message = self.hub._weights.get(self.model)
+        if message is None or message.meta["version"] <= self._seen:
+            return None
+        self._seen = message.meta["version"]
+        return message
+
+
+# ------------------------------------------------------------------------ zenoh
+class ZenohExperienceSink:
+    """Publishes an actor's ``transitions`` and ``episodes`` messages (BLOCK: never dropped)."""
+
+    def __init__(self, node: Node, actor_id: str) -> None:
+        self._transitions = node.publisher(node.keys.transitions(actor_id))
+        self._episodes = node.publisher(node.keys.episodes(actor_id))
+
+    def add(self, message: Message) -> None:
+        (self._transitions if message.type == "transitions" else self._episodes).put(encode(message))
+
+
+class ZenohWeightsSink:
+    def __init__(self, node: Node, model: str = "policy") -> None:
+        self._pub = node.publisher(node.keys.weights(model))
+
+    def publish(self, message: Message) -> None:
+        self._pub.put(encode(message))
+
+
+class ZenohWeightsSource:
+    """Keeps only the newest valid ``weights`` message of ``model``; older versions are ignored."""
+
+    def __init__(self, node: Node, model: str = "policy") -> None:
+        self._node, self._model = node, model
+        self._latest: Message | None = None
+        self._seen = -1
+        self._lock = threading.Lock()
+        node.subscribe(node.keys.weights(model), self._on_weights)
+
+    def _on_weights(self, sample: zenoh.Sample) -> None:
+        message = self._node.rejections.decode(sample.payload.to_bytes(), "weights")
+        if message is None or message.meta["model"] != self._model:
+            return
+        with self._lock:
+            if message.meta["version"] > self._seen and (
+                self._latest is None or message.meta["version"] > self._latest.meta["version"]
+            ):
+                self._latest = message
+
+    def latest(self) -> Message | None:
+        with self._lock:
+            message, self._latest = self._latest, None
+            if message is not None:
+                self._seen = message.meta["version"]
+            return message
+
+
+class ZenohBatchSource:
+    """Fetches ``sample`` batches from the replay queryable, keeping ``prefetch`` of them queued.
+
+    A background thread issues the queries so the learner's update loop rarely
+    waits; ``wait_s`` accumulates the time :meth:`sample` spent blocked.
+    """
+
+    def __init__(self, node: Node, learner_id: str, batch_size: int, prefetch: int = 4,
+                 query_timeout_s: float = 5.0) -> None:
+        self._node = node
+        self._request = encode(Message("sample_request", {"learner_id": learner_id, "batch_size": batch_size}))
+        self.batch_size = batch_size
+        self._queue: queue.Queue[Message] = queue.Queue(maxsize=max(prefetch, 1))
+        self._timeout = query_timeout_s
+        self.wait_s = 0.0
+        self.refusals = 0
+        self.last_refusal = ""
+        self._closed = threading.Event()
+        self._thread = threading.Thread(target=self._fetch_loop, name="replay-prefetch", daemon=True)
+        self._thread.start()
+
+    def _fetch_once(self) -> Message | None:
+        for reply in self._node.session.get(self._node.keys.replay_sample, payload=self._request,
+                                            timeout=self._timeout):
+            if reply.ok is None:
+                continue
+            message = self._node.rejections.decode(reply.ok.payload.to_bytes())
+            if message is None:
+                continue
+            if message.type == "sample":
+                return message
+            if message.type == "sample_refused":
+                self.refusals += 1
+                self.last_refusal = message.meta["reason"]
+                self._closed.wait(message.meta["retry_after"])
+        return None
+
+    def _fetch_loop(self) -> None:
+        while not self._closed.is_set():
+            try:
+                message = self._fetch_once()
+            except Exception as err:  # zenoh errors (e.g. session closing): log, back off, go on
+                if self._closed.is_set():
+                    return
+                log.warning("replay query failed: %s", err)
+                self._closed.wait(0.5)
+                continue
+            if message is None:
+                continue
+            while not self._closed.is_set():
+                try:
+                    self._queue.put(message, timeout=0.2)
+                    break
+                except queue.Full:
+                    continue
+
+    def sample(self, batch_size: int, timeout: float) -> Message | None:
+        if batch_size != self.batch_size:
+            raise ValueError(f"batch_size: this source prefetches batches of {self.batch_size}, got {batch_size}")
+        start = time.monotonic()
+        try:
+            return self._queue.get(timeout=timeout)
+        except queue.Empty:
+            return None
+        finally:
+            self.wait_s += time.monotonic() - start
+
+    def close(self) -> None:
+        self._closed.set()
+        self._thread.join(timeout=2.0)
+
+
+def poll(predicate: Callable[[], bool], timeout: float, interval: float = 0.05) -> bool:
+    """Wait until ``predicate()`` is true or ``timeout`` seconds pass; returns the last value."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(interval)
+    return predicate()

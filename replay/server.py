@@ -1,0 +1,80 @@
+"""The replay service process: Zenoh subscriber for transitions, queryable for samples."""
+
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+
+import zenoh
+
+from navistar.node import Node
+from protocol import Keys, ProtocolError, ZenohConfig, encode
+from protocol.codec import Message
+from replay.store import ReplayConfig, ReplayStore
+
+log = logging.getLogger("navistar.replay")
+
+
+class ReplayServer:
+    """Serves a :class:`ReplayStore` over Zenoh until stopped.
+
+    Every incoming ``transitions`` payload is decoded and validated; invalid ones
+    (or ones whose history/agent dimensions differ from ``expected_dims``) are
+    counted in the node's rejection counter and dropped. Sample queries get a
+    ``sample`` or ``sample_refused`` reply; malformed queries get no reply data
+    but a ``sample_refused`` naming the problem.
+    """
+
+    def __init__(self, config: ReplayConfig, keys: Keys, zenoh_config: ZenohConfig, directory: str | Path | None,
+                 expected_dims: tuple[int, int] | None = None, node_id: str = "replay-0") -> None:
+        self.store = ReplayStore(config, directory)
+        self.expected_dims = expected_dims
+        self.node = Node("replay", node_id, keys, zenoh_config)
+        self.node.subscribe(keys.transitions(), self._on_transitions)
+        self._queryable = self.node.session.declare_queryable(keys.replay_sample, self._on_query)
+        self._last_snapshot = time.monotonic()
+
+    def _on_transitions(self, sample: zenoh.Sample) -> None:
+        message = self.node.rejections.decode(sample.payload.to_bytes(), "transitions")
+        if message is None:
+            return
+        if self.expected_dims is not None:
+            dims = message.arrays["agents"].shape[1:3]
+            if tuple(dims) != self.expected_dims:
+                self.node.rejections.reject("shape", f"transitions with (T, A) = {tuple(dims)}, "
+                                                     f"this run stores {self.expected_dims}")
+                return
+        self.store.insert(message)
+
+    def _on_query(self, query: zenoh.Query) -> None:
+        payload = query.payload.to_bytes() if query.payload is not None else b""
+        request = self.node.rejections.decode(payload, "sample_request")
+        if request is None:
+            reply = Message("sample_refused", {"reason": f"bad request: {self.node.rejections.last_error}"[:512],
+                                               "retry_after": 1.0})
+        else:
+            reply = self.store.sample(request.meta["batch_size"])
+        try:
+            query.reply(query.key_expr, encode(reply))
+        except ProtocolError as err:  # only if the store produced something invalid: a bug worth logging
+            log.error("replay could not encode its reply: %s", err)
+
+    def serve(self, until: float | None = None) -> None:
+        """Block, reporting status every second and snapshotting, until stopped or ``until`` (monotonic)."""
+        interval = self.store.config.snapshot_interval_s
+        try:
+            while not self.node.stop.is_set() and (until is None or time.monotonic() < until):
+                self.node.report("running", self.store.stats())
+                if interval and time.monotonic() - self._last_snapshot > interval:
+                    self.store.snapshot()
+                    self._last_snapshot = time.monotonic()
+                self.node.stop.wait(0.2)
+        finally:
+            self.close()
+
+    def close(self) -> None:
+        self.node.report("stopped", self.store.stats(), force=True)
+        self._queryable.undeclare()
+        self.store.snapshot()
+        self.node.close()

@@ -1,0 +1,173 @@
+"""The replay store: a bounded TorchRL buffer on memory-mapped storage with a sample/insert rate limit.
+
+Pure logic, no transport: :class:`replay.server.ReplayServer` wires it to Zenoh
+and the serial runner calls it directly. Transitions are kept exactly as the
+``transitions`` message carries them (one flat key per protocol array), so a
+sample reply is the same schema the actors sent.
+
+Rate limit (after Reverb's SampleToInsertRatio): a request for ``n`` samples is
+granted only when the buffer holds ``min_size_to_sample`` transitions and
+``samples + n <= samples_per_insert * inserts + error_buffer``. The learner is
+told to retry shortly otherwise, so it cannot overfit a stalled stream, and
+never starves once actors produce.
+
+Persistence: the storage lives in memory-mapped files under ``directory``;
+:meth:`snapshot` writes a small JSON state (size, cursor, counters) atomically,
+and a new store on the same directory reloads the transitions.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import shutil
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+from torchrl.data import LazyMemmapStorage, LazyTensorStorage, ReplayBuffer
+
+from navistar.config import Config, doc
+from protocol.codec import Message
+from protocol.schemas import TRANSITION_ARRAYS
+
+log = logging.getLogger("navistar.replay")
+STATE_FILE = "state.json"
+
+
+@dataclass(frozen=True)
+class ReplayConfig(Config):
+    """Replay service settings."""
+
+    capacity: int = field(default=200_000, metadata=doc("maximum transitions kept (oldest overwritten)"))
+    min_size_to_sample: int = field(default=1_000, metadata=doc("transitions needed before any sample is served"))
+    samples_per_insert: float = field(
+        default=256.0, metadata=doc("max sampled transitions per inserted one (256 = 1 update/step at batch 256); 0 = off")
+    )
+    error_buffer: float = field(default=25_600.0, metadata=doc("slack (transitions) around the samples_per_insert ratio"))
+    snapshot_interval_s: float = field(default=60.0, metadata=doc("seconds between persisted snapshots (0 = only at exit)"))
+    memory_mapped: bool = field(default=True, metadata=doc("keep the buffer in memory-mapped files (persistable)"))
+
+    def validate(self) -> None:
+        self._require(self.capacity > 0, "capacity", "must be > 0")
+        self._require(0 < self.min_size_to_sample <= self.capacity, "min_size_to_sample", "must be in (0, capacity]")
+        self._require(self.samples_per_insert >= 0, "samples_per_insert", "must be >= 0")
+        self._require(self.error_buffer >= 0, "error_buffer", "must be >= 0")
+        self._require(self.snapshot_interval_s >= 0, "snapshot_interval_s", "must be >= 0")
+
+
+class ReplayStore:
+    """Thread-safe insert/sample over a TorchRL ReplayBuffer; see module docstring."""
+
+    def __init__(self, config: ReplayConfig, directory: str | Path | None = None, seed: int = 0) -> None:
+        self.config = config
+        self.directory = Path(directory) if directory is not None else None
+        self.inserts = 0
+        self.samples = 0
+        self.refusals = 0
+        self._lock = threading.Lock()
+        self._generator = torch.Generator().manual_seed(seed)
+        self._started = time.monotonic()
+        previous = self._previous_state()
+        self._generation = (previous["generation"] + 1) if previous else 0
+        self.buffer = ReplayBuffer(storage=self._make_storage(), batch_size=1)
+        if previous:
+            self._reload(previous)
+
+    # ---------------------------------------------------------------- storage
+    def _generation_dir(self, generation: int) -> Path:
+        assert self.directory is not None
+        return self.directory / f"storage-{generation}"
+
+    def _make_storage(self):
+        if self.config.memory_mapped and self.directory is not None:
+            path = self._generation_dir(self._generation)
+            shutil.rmtree(path, ignore_errors=True)
+            return LazyMemmapStorage(self.config.capacity, scratch_dir=str(path))
+        return LazyTensorStorage(self.config.capacity)
+
+    def _previous_state(self) -> dict | None:
+        if self.directory is None or not (self.directory / STATE_FILE).exists():
+            return None
+        try:
+            state = json.loads((self.directory / STATE_FILE).read_text())
+            if not isinstance(state, dict) or not {"generation", "size", "cursor", "inserts", "samples"} <= set(state):
+                raise ValueError("missing keys")
+            return state
+        except (OSError, ValueError) as err:
+            log.warning("ignoring unreadable replay state %s (%s)", self.directory / STATE_FILE, err)
+            return None
+
+    def _reload(self, state: dict) -> None:
+        old_dir = self._generation_dir(state["generation"])
+        size, cursor = int(state["size"]), int(state["cursor"])
+        if size > 0:
+            old = TensorDict.load_memmap(str(old_dir))
+            # Oldest first, so the ring buffer keeps the same eviction order.
+            order = (np.r_[cursor:size, 0:cursor] if size == old.batch_size[0] else np.arange(size))
+            keep = order[-self.config.capacity:]
+            self.buffer.extend(old[torch.as_tensor(keep)].clone())
+        self.inserts, self.samples = int(state["inserts"]), int(state["samples"])
+        log.info("replay reloaded %d transitions from %s", len(self.buffer), old_dir)
+        self.snapshot()
+        shutil.rmtree(old_dir, ignore_errors=True)
+
+    def snapshot(self) -> None:
+        """Persist size/cursor/counters atomically (the data itself is already in the memmap files)."""
+        if self.directory is None or not self.config.memory_mapped:
+            return
+        with self._lock:
+            state = {
+                "generation": self._generation, "size": len(self.buffer),
+                "cursor": int(self.buffer.writer.state_dict()["_cursor"]) if len(self.buffer) else 0,
+                "inserts": self.inserts, "samples": self.samples,
+            }
+        self.directory.mkdir(parents=True, exist_ok=True)
+        tmp = self.directory / (STATE_FILE + ".tmp")
+        tmp.write_text(json.dumps(state))
+        os.replace(tmp, self.directory / STATE_FILE)
+
+    # ------------------------------------------------------------ insert/sample
+    def insert(self, message: Message) -> int:
+        """Store the transitions of a validated ``transitions`` message; returns how many."""
+        td = TensorDict({name: torch.from_numpy(np.array(message.arrays[name])) for name in TRANSITION_ARRAYS},
+                        batch_size=[len(message.arrays["reward"])])
+        with self._lock:
+            self.buffer.extend(td)
+            self.inserts += td.batch_size[0]
+        return td.batch_size[0]
+
+    def refusal(self, batch_size: int) -> tuple[str, float] | None:
+        """Why a sample of ``batch_size`` may not be served now (reason, retry-after seconds), or None."""
+        cfg = self.config
+        if len(self.buffer) < cfg.min_size_to_sample:
+            return f"min_size: {len(self.buffer)} of {cfg.min_size_to_sample} transitions", 0.2
+        if cfg.samples_per_insert > 0 and self.samples + batch_size > cfg.samples_per_insert * self.inserts + cfg.error_buffer:
+            return "rate_limit: samples_per_insert reached; waiting for more experience", 0.02
+        return None
+
+    def sample(self, batch_size: int) -> Message:
+        """A ``sample`` reply with ``batch_size`` uniformly drawn transitions, or ``sample_refused``."""
+        with self._lock:
+            refused = self.refusal(batch_size)
+            if refused is not None:
+                self.refusals += 1
+                return Message("sample_refused", {"reason": refused[0], "retry_after": refused[1]})
+            index = torch.randint(0, len(self.buffer), (batch_size,), generator=self._generator)
+            batch = self.buffer.storage[index]
+            self.samples += batch_size
+            meta = {"replay_size": len(self.buffer), "inserts": self.inserts, "samples": self.samples}
+        return Message("sample", meta, {name: batch[name].numpy() for name in TRANSITION_ARRAYS})
+
+    def stats(self) -> dict[str, float]:
+        elapsed = max(time.monotonic() - self._started, 1e-9)
+        return {
+            "size": float(len(self.buffer)), "inserts": float(self.inserts), "samples": float(self.samples),
+            "refusals": float(self.refusals), "inserts_per_s": self.inserts / elapsed,
+            "samples_per_insert": self.samples / max(self.inserts, 1),
+        }

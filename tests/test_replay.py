@@ -1,0 +1,135 @@
+"""Replay store logic and the replay service over real loopback Zenoh."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+import zenoh
+
+from navistar.node import Node
+from navistar.transport import ZenohBatchSource, ZenohExperienceSink, poll
+from protocol import Keys, Message, decode, encode
+from replay.server import ReplayServer
+from replay.store import ReplayConfig, ReplayStore
+from tests.test_protocol import transitions
+
+
+def batch(n: int, first_id: int = 0) -> Message:
+    message = transitions(b=n, t=2, a=3, seed=first_id)
+    message.arrays["episode_id"] = np.arange(first_id, first_id + n, dtype=np.int64)
+    return message
+
+
+def test_insert_sample_and_rate_limit():
+    store = ReplayStore(ReplayConfig(capacity=100, min_size_to_sample=10, samples_per_insert=2.0, error_buffer=0))
+    assert store.sample(4).type == "sample_refused"  # empty
+    store.insert(batch(8))
+    refused = store.sample(4)
+    assert refused.type == "sample_refused" and refused.meta["reason"].startswith("min_size")
+    store.insert(batch(8, 8))
+    got = store.sample(16)
+    assert got.type == "sample" and got.arrays["agents"].shape == (16, 2, 3, 5)
+    assert set(got.arrays["episode_id"].tolist()) <= set(range(16))
+    assert store.sample(16).type == "sample"  # 32 samples = 2 x 16 inserts
+    limited = store.sample(1)
+    assert limited.type == "sample_refused" and limited.meta["reason"].startswith("rate_limit")
+    store.insert(batch(1, 16))
+    assert store.sample(1).type == "sample"
+
+
+def test_capacity_keeps_newest():
+    store = ReplayStore(ReplayConfig(capacity=10, min_size_to_sample=1, samples_per_insert=0))
+    for i in range(5):
+        store.insert(batch(4, 4 * i))
+    assert len(store.buffer) == 10
+    ids = store.sample(200).arrays["episode_id"]
+    assert ids.min() >= 10 and ids.max() == 19
+
+
+def test_persist_and_reload(tmp_path):
+    cfg = ReplayConfig(capacity=12, min_size_to_sample=1, samples_per_insert=0)
+    store = ReplayStore(cfg, tmp_path)
+    for i in range(4):
+        store.insert(batch(4, 4 * i))  # wraps: keeps ids 4..15
+    store.sample(3)
+    store.snapshot()
+    reloaded = ReplayStore(cfg, tmp_path)
+    assert len(reloaded.buffer) == 12 and reloaded.inserts == 16 and reloaded.samples == 3
+    assert sorted(set(reloaded.sample(500).arrays["episode_id"].tolist())) == list(range(4, 16))
+    reloaded.insert(batch(4, 16))  # evicts the oldest (4..7) first
+    assert sorted(set(reloaded.sample(500).arrays["episode_id"].tolist())) == list(range(8, 20))
+    assert len(list(tmp_path.glob("storage-*"))) == 1
+
+
+def test_invalid_config_rejected():
+    from navistar.config import ConfigError
+
+    with pytest.raises(ConfigError, match="min_size_to_sample"):
+        ReplayConfig(capacity=10, min_size_to_sample=11)
+
+
+@pytest.fixture
+def replay_service(zenoh_pair, tmp_path):
+    listen, connect = zenoh_pair
+    keys = Keys("test")
+    server = ReplayServer(ReplayConfig(capacity=1000, min_size_to_sample=8, samples_per_insert=0), keys, listen,
+                          tmp_path / "replay", expected_dims=(2, 3))
+    client = Node("learner", "l0", keys, connect)
+    yield server, client
+    client.close()
+    server.close()
+
+
+def test_transitions_reach_replay_and_batches_come_back(replay_service):
+    server, client = replay_service
+    time.sleep(0.3)
+    sink = ZenohExperienceSink(client, "a0")
+    for i in range(4):
+        sink.add(batch(4, 4 * i))
+    assert poll(lambda: len(server.store.buffer) == 16, 5.0)
+    source = ZenohBatchSource(client, "l0", batch_size=8, prefetch=2)
+    try:
+        sample = source.sample(8, timeout=5.0)
+        assert sample is not None and sample.arrays["reward"].shape == (8,)
+        assert sample.meta["replay_size"] == 16
+    finally:
+        source.close()
+
+
+def test_fuzzed_payloads_are_counted_and_service_survives(replay_service):
+    server, client = replay_service
+    time.sleep(0.3)
+    rng = np.random.default_rng(7)
+    pub = client.session.declare_publisher(client.keys.transitions("fuzzer"),
+                                           congestion_control=zenoh.CongestionControl.BLOCK)
+    valid = encode(batch(2))
+    sent = 0
+    for i in range(2000):
+        if i % 2:
+            payload = rng.bytes(int(rng.integers(0, 300)))
+        else:
+            raw = bytearray(valid)
+            for _ in range(4):
+                raw[int(rng.integers(0, len(raw)))] = int(rng.integers(0, 256))
+            payload = bytes(raw)
+        pub.put(payload)
+        sent += 1
+    # Wrong (T, A) for this run: valid message, still rejected.
+    pub.put(encode(transitions(b=2, t=5, a=3)))
+    # Malformed queries: empty, garbage, and a valid message of the wrong type.
+    for payload in (b"", b"garbage", valid):
+        replies = list(client.session.get(client.keys.replay_sample, payload=payload, timeout=3.0))
+        assert replies and decode(replies[0].ok.payload.to_bytes()).type == "sample_refused"
+    pub.put(valid)
+    assert poll(lambda: server.node.rejections.rejected + server.store.inserts // 2 >= sent + 2, 10.0)
+    assert server.node.rejections.counts["shape"] >= 1
+    assert server.node.rejections.rejected >= 1000
+    # Still serving.
+    for _ in range(5):
+        pub.put(valid)
+    assert poll(lambda: len(server.store.buffer) >= 8, 5.0)
+    replies = list(client.session.get(client.keys.replay_sample, timeout=3.0,
+                                      payload=encode(Message("sample_request", {"learner_id": "x", "batch_size": 4}))))
+    assert decode(replies[0].ok.payload.to_bytes()).type == "sample"
