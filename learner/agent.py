@@ -54,9 +54,10 @@ class SacAgent:
         self.critic_params = [
             *self.loss.qvalue_network_params.values(True, True), *self.encoder.parameters()
         ]
-        self.actor_optim = torch.optim.Adam(self.actor_params, lr=cfg.actor_lr)
-        self.critic_optim = torch.optim.Adam(self.critic_params, lr=cfg.critic_lr)
-        self.alpha_optim = torch.optim.Adam([self.loss.log_alpha], lr=cfg.alpha_lr)
+        # Fused Adam: one kernel per optimiser instead of a dozen small ops per parameter tensor.
+        self.actor_optim = torch.optim.Adam(self.actor_params, lr=cfg.actor_lr, fused=True)
+        self.critic_optim = torch.optim.Adam(self.critic_params, lr=cfg.critic_lr, fused=True)
+        self.alpha_optim = torch.optim.Adam([self.loss.log_alpha], lr=cfg.alpha_lr, fused=True)
         self.reward_fn: RewardFunction = reward_fn or EnvironmentReward()
         self.num_updates = 0
 

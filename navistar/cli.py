@@ -6,6 +6,7 @@ import argparse
 import json
 import sys
 from collections.abc import Callable, Sequence
+from pathlib import Path
 
 from navistar.config import ConfigError, describe
 
@@ -14,11 +15,17 @@ navistar: socially aware robot navigation with a spatio-temporal graph transform
 SAC and preference learning, on an ORCA crowd simulator.
 
 Commands:
+  train      train SAC over the STAR encoder: a local cluster of actor processes, a
+             replay service and a learner talking over Zenoh (or --serial: one process)
   evaluate   run a policy (ORCA baseline or a checkpoint) on the 500 test cases and
              print success/collision/timeout rates, navigation time, discomfort and
              the paper's social score F_SC
   render     write GIFs of a policy playing chosen test cases
+  attention  draw the STAR encoder's attention maps at one step of an episode
   config     list every configuration field with its default and meaning
+  replay, learner, actor
+             run one role of a distributed training run by hand (e.g. actors on
+             another machine): navistar actor --connect tcp/HOST:PORT --run-dir DIR
 
 Run `navistar COMMAND --help` for a command's options.
 """
@@ -56,17 +63,38 @@ def env_config_from_args(args: argparse.Namespace):
 
 
 def _policy_from_args(args: argparse.Namespace, env_cfg) -> tuple[Callable, str]:
+    if getattr(args, "checkpoint", None):
+        from learner.agent import load_policy
+
+        policy, _ = load_policy(args.checkpoint)
+        return policy, f"SAC ({Path(args.checkpoint).name})"
     if args.policy == "orca":
         from crowd_env.orca_policy import OrcaPolicy
 
         return OrcaPolicy(env_cfg), "ORCA"
-    raise ConfigError(f"--policy: unknown policy {args.policy!r} (available: orca)")
+    raise ConfigError(f"--policy: unknown policy {args.policy!r} (available: orca, or give a CHECKPOINT)")
+
+
+def _checkpoint_env(args: argparse.Namespace):
+    """The checkpoint's environment, with the scenario flags the user gave applied on top."""
+    from crowd_env.config import EnvConfig
+    from learner.checkpoint import load_checkpoint
+
+    path = Path(args.checkpoint)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint {str(path)!r} does not exist")
+    cfg = EnvConfig.from_dict(load_checkpoint(path)["env_config"])
+    changes = {k: v for k, v in (("scenario", args.scenario), ("num_humans", args.humans), ("fov_deg", args.fov))
+               if v is not None}
+    if changes:
+        cfg = EnvConfig.from_dict({**cfg.to_dict(), **changes})
+    return cfg.with_overrides(args.overrides)
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
     from navistar.evaluation import evaluate_policy
 
-    env_cfg = env_config_from_args(args)
+    env_cfg = _checkpoint_env(args) if args.checkpoint else env_config_from_args(args)
     policy, name = _policy_from_args(args, env_cfg)
     result = evaluate_policy(policy, env_cfg, episodes=args.episodes, stream=args.stream,
                              num_envs=args.num_envs, progress=not args.no_progress, name=name)
@@ -81,7 +109,7 @@ def cmd_render(args: argparse.Namespace) -> int:
     from crowd_env.cases import Case
     from navistar.evaluation import render_episodes
 
-    env_cfg = env_config_from_args(args)
+    env_cfg = _checkpoint_env(args) if args.checkpoint else env_config_from_args(args)
     policy, _ = _policy_from_args(args, env_cfg)
     cases = [Case(args.stream, i) for i in args.cases]
     for path in render_episodes(policy, env_cfg, cases, args.out):
@@ -91,12 +119,107 @@ def cmd_render(args: argparse.Namespace) -> int:
 
 def cmd_config(args: argparse.Namespace) -> int:
     from crowd_env.config import EnvConfig
+    from navistar.training import TrainConfig
 
     if args.json:
-        print(EnvConfig().to_json())
+        print((TrainConfig() if args.section == "train" else EnvConfig()).to_json())
+    elif args.section == "train":
+        print("# training run (TrainConfig); override with navistar train --set KEY=VALUE or --config FILE")
+        print("\n".join(describe(TrainConfig)))
     else:
         print("# environment (EnvConfig); override with --set KEY=VALUE or --env-config FILE")
         print("\n".join(describe(EnvConfig)))
+    return 0
+
+
+def train_config_from_args(args: argparse.Namespace):
+    from navistar.training import TrainConfig
+
+    cfg = TrainConfig.load(args.config) if args.config else TrainConfig.preset(args.preset)
+    if args.actors is not None:
+        cfg = cfg.with_overrides([f"cluster.num_actors={args.actors}"])
+    if args.minutes is not None:
+        cfg = cfg.replace(time_budget_s=60.0 * args.minutes)
+    return cfg.with_overrides(args.overrides)
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    import time
+
+    from navistar.training import TrainConfig
+
+    run_dir = Path(args.run_dir) if args.run_dir else Path("runs") / time.strftime("navistar-%Y%m%d-%H%M%S")
+    if args.resume:
+        cfg = TrainConfig.load(run_dir / "config.json")
+        if args.overrides or args.config:
+            raise ConfigError("--resume: the run's saved config.json is used; --set/--config are not allowed")
+    else:
+        cfg = train_config_from_args(args)
+        if (run_dir / "config.json").exists():
+            raise ConfigError(f"--run-dir: {str(run_dir)!r} already holds a run; use --resume or a new folder")
+    if args.serial:
+        from navistar.training import train
+
+        summary = train(cfg, run_dir, resume=args.resume, progress=not args.no_progress)
+        print(f"run folder: {summary['run_dir']}  checkpoint: {summary['checkpoint']}")
+        return 0
+    from navistar.cluster import launch
+
+    code, _ = launch(cfg, run_dir, run_id=args.run_id or run_dir.name.replace(" ", "-")[:64], resume=args.resume,
+                     progress=not args.no_progress)
+    if code != 0:
+        print(f"navistar train: the learner exited with code {code}; see {run_dir / 'logs'}", file=sys.stderr)
+        return code
+    return _final_test(cfg, run_dir, progress=not args.no_progress)
+
+
+def _final_test(cfg, run_dir: Path, progress: bool) -> int:
+    from learner.agent import load_policy
+    from navistar.evaluation import evaluate_policy
+
+    checkpoint = run_dir / "checkpoints" / "last.pt"
+    print(f"checkpoint: {checkpoint}")
+    if not cfg.test_episodes:
+        return 0
+    policy, env_cfg = load_policy(checkpoint)
+    result = evaluate_policy(policy, env_cfg, episodes=cfg.test_episodes, stream="test", num_envs=cfg.eval_num_envs,
+                             progress=progress, name="SAC (cluster)")
+    result.save_json(run_dir / "test.json")
+    print(result.table())
+    return 0
+
+
+def _role_common(args: argparse.Namespace):
+    from navistar.roles import zenoh_client
+    from navistar.training import TrainConfig
+    from protocol import Keys
+
+    run_dir = Path(args.run_dir)
+    cfg = TrainConfig.load(args.config or run_dir / "config.json")
+    return cfg, run_dir, Keys(args.run_id or run_dir.name), zenoh_client(args.connect)
+
+
+def cmd_role(args: argparse.Namespace) -> int:
+    import logging
+
+    from navistar import roles
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    cfg, run_dir, keys, zcfg = _role_common(args)
+    if args.command == "replay":
+        return roles.run_replay(cfg, run_dir, keys, zcfg)
+    if args.command == "learner":
+        return roles.run_learner(cfg, run_dir, keys, zcfg, resume=args.resume)
+    index = int(args.id.rsplit("-", 1)[-1]) if args.id.rsplit("-", 1)[-1].isdigit() else 0
+    return roles.run_actor(cfg, keys, zcfg, actor_id=args.id, index=index)
+
+
+def cmd_attention(args: argparse.Namespace) -> int:
+    from navistar.attention import render_attention
+
+    path = render_attention(args.checkpoint, case_index=args.case, step=args.step, out=args.out,
+                            stream=args.stream)
+    print(path)
     return 0
 
 
@@ -105,9 +228,50 @@ def build_parser() -> argparse.ArgumentParser:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
+    tr = sub.add_parser(
+        "train", help="train NaviSTAR (SAC + STAR encoder) on a local cluster or in one process",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Train SAC over the observation encoder. By default this starts a local cluster: a\n"
+                    "Zenoh router in this process, one replay service, one learner and --actors actor\n"
+                    "processes; Ctrl-C stops it cleanly with a final checkpoint. --serial runs collection,\n"
+                    "replay and updates in this one process. The run folder receives config.json,\n"
+                    "checkpoints/, tb/ (TensorBoard), logs/ and test.json (final test evaluation).\n"
+                    "See all fields: navistar config --section train.")
+    tr.add_argument("--serial", action="store_true", help="one process: no Zenoh, no child processes")
+    tr.add_argument("--preset", default="quick", help="training preset: quick (default; ~30 min on 2 CPU cores) "
+                                                      "or default")
+    tr.add_argument("--config", metavar="FILE", help="training config JSON (e.g. a run's config.json)")
+    tr.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                    help="override a field, e.g. --set env.num_humans=10 --set encoder.kind=star")
+    tr.add_argument("--actors", type=int, help="actor processes (cluster.num_actors)")
+    tr.add_argument("--minutes", type=float, help="wall-clock budget (time_budget_s = 60 x minutes)")
+    tr.add_argument("--run-dir", help="run folder (default runs/navistar-DATE-TIME)")
+    tr.add_argument("--run-id", help="Zenoh run id (default: the run folder's name)")
+    tr.add_argument("--resume", action="store_true", help="continue the run in --run-dir from its checkpoint")
+    tr.add_argument("--no-progress", action="store_true", help="hide progress bars")
+    tr.set_defaults(func=cmd_train)
+
+    for role, text in (("replay", "the replay service (stores transitions, serves sample batches)"),
+                       ("learner", "the SAC learner (samples from replay, publishes policy weights)"),
+                       ("actor", "an actor (steps environments, streams transitions)")):
+        rp = sub.add_parser(role, help=f"run {text} of a distributed run",
+                            description=f"Run {text}. It reads RUN_DIR/config.json (written by navistar train) "
+                                        "and joins the run's Zenoh network at --connect.")
+        rp.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                        help="Zenoh router endpoint, e.g. tcp/10.0.0.5:7447 (repeatable)")
+        rp.add_argument("--run-dir", required=True, help="the run folder (shared or copied config.json)")
+        rp.add_argument("--config", help="config JSON if not RUN_DIR/config.json")
+        rp.add_argument("--run-id", help="Zenoh run id (default: the run folder's name)")
+        if role == "actor":
+            rp.add_argument("--id", default="actor-0", help="actor id, unique within the run (default actor-0)")
+        if role == "learner":
+            rp.add_argument("--resume", action="store_true", help="start from RUN_DIR/checkpoints/last.pt")
+        rp.set_defaults(func=cmd_role)
+
     ev = sub.add_parser("evaluate", help="evaluate a policy on test cases and print the metrics table",
                         description="Run a policy on held-out cases (test cases by default, the same 500 "
                                     "for every run) and print the paper's metrics.")
+    ev.add_argument("checkpoint", nargs="?", help="a training checkpoint (.pt) to evaluate instead of --policy")
     ev.add_argument("--policy", default="orca", help="policy to evaluate: orca (the ORCA baseline)")
     ev.add_argument("--episodes", type=int, default=500, help="number of cases (default 500)")
     ev.add_argument("--stream", default="test", choices=["test", "val"], help="case stream (default test)")
@@ -120,13 +284,26 @@ def build_parser() -> argparse.ArgumentParser:
     rd = sub.add_parser("render", help="write GIFs of a policy playing test cases",
                         description="Play chosen cases with a policy and save one GIF per case.")
     rd.add_argument("--policy", default="orca", help="policy: orca")
+    rd.add_argument("--checkpoint", help="render a trained policy from this checkpoint instead")
     rd.add_argument("--cases", type=int, nargs="+", default=[0], help="case indices (default 0)")
     rd.add_argument("--stream", default="test", choices=["test", "val", "train"], help="case stream")
     rd.add_argument("--out", default="renders", help="output folder (default renders/)")
     _env_arguments(rd)
     rd.set_defaults(func=cmd_render)
 
+    at = sub.add_parser("attention", help="draw the STAR encoder's attention maps at one step of an episode",
+                        description="Play a case with a trained STAR policy up to --step and save a PNG of the "
+                                    "spatial, temporal, cross-modal and self-attention maps there.")
+    at.add_argument("checkpoint", help="a training checkpoint whose encoder is STAR")
+    at.add_argument("--case", type=int, default=0, help="case index (default 0)")
+    at.add_argument("--stream", default="test", choices=["test", "val", "train"], help="case stream")
+    at.add_argument("--step", type=int, default=10, help="episode step to inspect (default 10)")
+    at.add_argument("--out", default="attention.png", help="output PNG (default attention.png)")
+    at.set_defaults(func=cmd_attention)
+
     cf = sub.add_parser("config", help="list configuration fields, defaults and docs")
+    cf.add_argument("--section", choices=["env", "train"], default="train",
+                    help="train (the whole training run, default) or env (the environment alone)")
     cf.add_argument("--json", action="store_true", help="print the defaults as JSON instead")
     cf.set_defaults(func=cmd_config)
     return parser
@@ -143,7 +320,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ConfigError as err:
         print(f"navistar {args.command}: error: {err}", file=sys.stderr)
         return 2
-    except (FileNotFoundError, json.JSONDecodeError) as err:
+    except (FileNotFoundError, FileExistsError, json.JSONDecodeError) as err:
         print(f"navistar {args.command}: error: {err}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

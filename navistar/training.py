@@ -36,6 +36,7 @@ from crowd_env.sim import CrowdSimBatch
 from learner.agent import Policy, SacAgent, load_policy
 from learner.buffer import make_replay_buffer, make_transitions
 from learner.config import LearnerConfig
+from navistar.cluster import ClusterConfig
 from navistar.config import Config, ConfigError, doc
 from networks.config import EncoderConfig
 
@@ -79,6 +80,9 @@ class TrainConfig(Config):
     log_dir: str = field(default="runs", metadata=doc("parent folder of run folders when no run_dir is given"))
     torch_threads: int = field(default=0, metadata=doc("torch CPU threads; 0 = torch's default"))
     seed: int = field(default=0, metadata=doc("run seed: training cases, network init, sampling"))
+    cluster: ClusterConfig = field(
+        default_factory=ClusterConfig, metadata=doc("distributed mode: actor processes, replay, learner, router")
+    )
 
     def validate(self) -> None:
         self._require(self.total_env_steps > 0, "total_env_steps", "must be > 0")
@@ -114,8 +118,10 @@ class TrainConfig(Config):
 TRAIN_PRESETS: dict[str, dict[str, Any]] = {
     "default": {},
     # CrowdNav default scenario (5 humans, circle radius 4, FOV 360): small networks, one process.
+    # history_length 1: the observation still holds every agent's velocity; a 4-step window would
+    # quadruple the encoder's work for little gain with ORCA humans.
     "quick": {
-        "env": {},
+        "env": {"history_length": 1},
         "encoder": {"kind": "mlp", "mlp_width": 64},
         "learner": {"actor_hidden": [256, 256], "critic_hidden": [256, 256], "batch_size": 256,
                     "replay_capacity": 300_000},

@@ -11,7 +11,7 @@ from collections.abc import Callable
 import zenoh
 
 from navistar.node import Node
-from protocol import Keys, Message, encode
+from protocol import Message, encode
 
 log = logging.getLogger("navistar.transport")
 
@@ -47,6 +47,9 @@ class InProcessHub:
 
     def weights_source(self, model: str = "policy") -> InProcessWeightsSource:
         return InProcessWeightsSource(self, model)
+
+    def ahead(self) -> float:
+        return self.store.ahead()
 
     def drain_episodes(self) -> list[Message]:
         out, self.episodes = self.episodes, []
@@ -111,6 +114,23 @@ class ZenohWeightsSource:
             if message is not None:
                 self._seen = message.meta["version"]
             return message
+
+
+class ZenohReplayPace:
+    """Follows the replay service's ``ahead`` figure (from its status) so actors can pause."""
+
+    def __init__(self, node: Node) -> None:
+        self._node = node
+        self._ahead = 0.0
+        node.subscribe(node.keys.status("replay", "*"), self._on_status)
+
+    def _on_status(self, sample: zenoh.Sample) -> None:
+        message = self._node.rejections.decode(sample.payload.to_bytes(), "status")
+        if message is not None:
+            self._ahead = float(message.meta.get("stats", {}).get("ahead", 0.0))
+
+    def ahead(self) -> float:
+        return self._ahead
 
 
 class ZenohBatchSource:

@@ -65,7 +65,8 @@ class ReplayServer:
         interval = self.store.config.snapshot_interval_s
         try:
             while not self.node.stop.is_set() and (until is None or time.monotonic() < until):
-                self.node.report("running", self.store.stats())
+                # Frequent: actors pace themselves on the "ahead" figure.
+                self.node.report("running", self.store.stats(), every_s=0.2)
                 if interval and time.monotonic() - self._last_snapshot > interval:
                     self.store.snapshot()
                     self._last_snapshot = time.monotonic()

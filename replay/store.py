@@ -47,10 +47,15 @@ class ReplayConfig(Config):
     capacity: int = field(default=200_000, metadata=doc("maximum transitions kept (oldest overwritten)"))
     min_size_to_sample: int = field(default=1_000, metadata=doc("transitions needed before any sample is served"))
     samples_per_insert: float = field(
-        default=256.0, metadata=doc("max sampled transitions per inserted one (256 = 1 update/step at batch 256); 0 = off")
+        default=256.0,
+        metadata=doc("max sampled transitions per inserted one (256 = 1 update/step at batch 256); 0 = off"),
     )
-    error_buffer: float = field(default=25_600.0, metadata=doc("slack (transitions) around the samples_per_insert ratio"))
-    snapshot_interval_s: float = field(default=60.0, metadata=doc("seconds between persisted snapshots (0 = only at exit)"))
+    error_buffer: float = field(
+        default=25_600.0, metadata=doc("slack (transitions) around the samples_per_insert ratio")
+    )
+    snapshot_interval_s: float = field(
+        default=60.0, metadata=doc("seconds between persisted snapshots (0 = only at exit)")
+    )
     memory_mapped: bool = field(default=True, metadata=doc("keep the buffer in memory-mapped files (persistable)"))
 
     def validate(self) -> None:
@@ -147,7 +152,8 @@ class ReplayStore:
         cfg = self.config
         if len(self.buffer) < cfg.min_size_to_sample:
             return f"min_size: {len(self.buffer)} of {cfg.min_size_to_sample} transitions", 0.2
-        if cfg.samples_per_insert > 0 and self.samples + batch_size > cfg.samples_per_insert * self.inserts + cfg.error_buffer:
+        allowed = cfg.samples_per_insert * self.inserts + cfg.error_buffer
+        if cfg.samples_per_insert > 0 and self.samples + batch_size > allowed:
             return "rate_limit: samples_per_insert reached; waiting for more experience", 0.02
         return None
 
@@ -164,9 +170,22 @@ class ReplayStore:
             meta = {"replay_size": len(self.buffer), "inserts": self.inserts, "samples": self.samples}
         return Message("sample", meta, {name: batch[name].numpy() for name in TRANSITION_ARRAYS})
 
+    def ahead(self) -> float:
+        """Transitions inserted beyond what the sampling side can use at ``samples_per_insert`` (plus slack).
+
+        Positive values tell actors to pause (Reverb blocks such inserts); before the buffer
+        reaches ``min_size_to_sample`` inserting is always welcome.
+        """
+        cfg = self.config
+        if cfg.samples_per_insert <= 0:
+            return 0.0
+        usable = max(cfg.min_size_to_sample, (self.samples + cfg.error_buffer) / cfg.samples_per_insert)
+        return self.inserts - usable
+
     def stats(self) -> dict[str, float]:
         elapsed = max(time.monotonic() - self._started, 1e-9)
         return {
+            "ahead": self.ahead(),
             "size": float(len(self.buffer)), "inserts": float(self.inserts), "samples": float(self.samples),
             "refusals": float(self.refusals), "inserts_per_s": self.inserts / elapsed,
             "samples_per_insert": self.samples / max(self.inserts, 1),

@@ -1,0 +1,1 @@
+"""Actors: CPU processes stepping batches of environments with the latest policy."""

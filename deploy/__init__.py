@@ -1,0 +1,1 @@
+"""Deployment: the local cluster supervisor and launch helpers."""

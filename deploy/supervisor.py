@@ -1,0 +1,235 @@
+"""The local cluster supervisor: starts role processes, watches them, restarts dead actors, shows progress.
+
+It hosts the Zenoh router every role connects to, so a remote machine joins
+by pointing ``navistar actor --connect tcp/HOST:PORT`` at it. Children are
+started in their own session (a terminal Ctrl-C reaches only the supervisor,
+which then stops them in order) and with a parent-death signal, so no child
+outlives a killed supervisor.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import logging
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import zenoh
+from tqdm import tqdm
+
+from protocol import Keys, Message, RejectionCounter, ZenohConfig, encode, open_session
+
+log = logging.getLogger("navistar.deploy")
+_PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent() -> None:  # runs in the child between fork and exec
+    with contextlib.suppress(OSError):
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
+
+
+@dataclass
+class RoleProcess:
+    """One child process of the cluster."""
+
+    role: str
+    id: str
+    argv: list[str]
+    restart: bool
+    log_path: Path
+    process: subprocess.Popen | None = None
+    restarts: int = 0
+    started_at: float = 0.0
+
+    def start(self) -> None:
+        self.log_path.parent.mkdir(parents=True, exist_ok=True)
+        log_file = open(self.log_path, "ab")  # noqa: SIM115 - handed to the child, closed below
+        try:
+            self.process = subprocess.Popen(self.argv, stdout=log_file, stderr=subprocess.STDOUT,
+                                            stdin=subprocess.DEVNULL, start_new_session=True,
+                                            preexec_fn=_die_with_parent,
+                                            env={**os.environ, "NAVISTAR_RESTARTS": str(self.restarts)})
+        finally:
+            log_file.close()
+        self.started_at = time.monotonic()
+
+    def poll(self) -> int | None:
+        return None if self.process is None else self.process.poll()
+
+
+@dataclass
+class ClusterView:
+    """What the supervisor has heard: status stats per role instance, liveliness, recent episodes."""
+
+    status: dict[str, dict[str, float]] = field(default_factory=dict)
+    alive: set[str] = field(default_factory=set)
+    outcomes: deque = field(default_factory=lambda: deque(maxlen=200))
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def role_stats(self, role: str) -> list[dict[str, float]]:
+        with self.lock:
+            return [s for key, s in self.status.items() if key.startswith(f"{role}/")]
+
+
+class Supervisor:
+    """Runs the role processes of one training run until the learner finishes or a stop is requested."""
+
+    def __init__(self, keys: Keys, listen: str, processes: list[RoleProcess], restart_delay_s: float = 1.0,
+                 max_restarts: int = 20, shutdown_timeout_s: float = 30.0, progress: bool = True) -> None:
+        self.keys = keys
+        self.listen = listen
+        self.processes = processes
+        self.restart_delay_s = restart_delay_s
+        self.max_restarts = max_restarts
+        self.shutdown_timeout_s = shutdown_timeout_s
+        self.progress = progress
+        self.view = ClusterView()
+        self.rejections = RejectionCounter("supervisor")
+        self.stop_requested = threading.Event()
+        self.session = open_session(ZenohConfig(mode="router", listen=(listen,)))
+        self._subs = [
+            self.session.declare_subscriber(keys.status(), self._on_status),
+            self.session.declare_subscriber(keys.episodes(), self._on_episodes),
+            self.session.liveliness().declare_subscriber(keys.alive(), self._on_alive, history=True),
+        ]
+        self._control = self.session.declare_publisher(keys.control)
+
+    # ------------------------------------------------------------ callbacks
+    def _on_status(self, sample: zenoh.Sample) -> None:
+        message = self.rejections.decode(sample.payload.to_bytes(), "status")
+        if message is not None:
+            with self.view.lock:
+                self.view.status[f"{message.meta['role']}/{message.meta['id']}"] = {
+                    **message.meta.get("stats", {}), "_at": time.monotonic(),
+                    "_stopped": float(message.meta["state"] == "stopped"),
+                }
+
+    def _on_episodes(self, sample: zenoh.Sample) -> None:
+        message = self.rejections.decode(sample.payload.to_bytes(), "episodes")
+        if message is not None:
+            with self.view.lock:
+                self.view.outcomes.extend(message.arrays["outcome"].tolist())
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        name = str(sample.key_expr).removeprefix(f"{self.keys.prefix}/alive/")
+        with self.view.lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self.view.alive.add(name)
+            else:
+                self.view.alive.discard(name)
+
+    # ---------------------------------------------------------------- running
+    def run(self, done_role: str = "learner") -> int:
+        """Start everything, supervise until ``done_role`` exits (0 = success) or a stop; returns its exit code."""
+        previous = signal.signal(signal.SIGINT, lambda *_: self.stop_requested.set())
+        signal.signal(signal.SIGTERM, lambda *_: self.stop_requested.set())
+        for proc in self.processes:
+            proc.start()
+            log.info("started %s/%s (pid %d)", proc.role, proc.id, proc.process.pid)
+        code = 0
+        bar = tqdm(desc="training", unit="upd", disable=not self.progress, dynamic_ncols=True)
+        try:
+            while not self.stop_requested.is_set():
+                finished = self._check_processes(done_role)
+                if finished is not None:
+                    code = finished
+                    break
+                self._update_bar(bar)
+                self.stop_requested.wait(0.5)
+            else:
+                log.info("stop requested: shutting the cluster down")
+        finally:
+            bar.close()
+            self.shutdown()
+            signal.signal(signal.SIGINT, previous)
+        return code
+
+    def _check_processes(self, done_role: str) -> int | None:
+        for proc in self.processes:
+            code = proc.poll()
+            if code is None:
+                continue
+            if proc.role == done_role:
+                log.info("%s/%s exited with %d", proc.role, proc.id, code)
+                return code
+            if not proc.restart or proc.restarts >= self.max_restarts:
+                log.error("%s/%s exited with %d and will not be restarted; see %s", proc.role, proc.id, code,
+                          proc.log_path)
+                return code if code != 0 else 1
+            if time.monotonic() - proc.started_at < self.restart_delay_s:
+                continue
+            proc.restarts += 1
+            log.warning("%s/%s exited with %d; restart %d", proc.role, proc.id, code, proc.restarts)
+            tqdm.write(f"[supervisor] {proc.role}/{proc.id} died (exit {code}); restarting "
+                       f"({proc.restarts}/{self.max_restarts})")
+            proc.start()
+        return None
+
+    def summary(self) -> dict[str, float]:
+        learner = (self.view.role_stats("learner") or [{}])[0]
+        replay = (self.view.role_stats("replay") or [{}])[0]
+        actors = self.view.role_stats("actor")
+        with self.view.lock:
+            outcomes = list(self.view.outcomes)
+        return {
+            "updates": learner.get("updates", 0.0),
+            "updates_per_s": learner.get("updates_per_s", 0.0),
+            "learner_wait": learner.get("wait_fraction", 0.0),
+            "policy_lag": learner.get("policy_lag", 0.0),
+            "policy_version": learner.get("policy_version", 0.0),
+            "env_steps": sum(a.get("env_steps", 0.0) for a in actors),
+            "env_steps_per_s": sum(a.get("env_steps_per_s", 0.0) for a in actors),
+            "replay_size": replay.get("size", 0.0),
+            "success_rate": (outcomes.count(1) / len(outcomes)) if outcomes else 0.0,
+            "actors_alive": float(sum(1 for name in self.view.alive if name.startswith("actor/"))),
+            "actor_policy_version": max((a.get("policy_version", 0.0) for a in actors), default=0.0),
+            "rejected": sum(s.get("rejected", 0.0) for key, s in self._all_status()),
+        }
+
+    def _all_status(self) -> list[tuple[str, dict[str, float]]]:
+        with self.view.lock:
+            return list(self.view.status.items())
+
+    def _update_bar(self, bar: tqdm) -> None:
+        s = self.summary()
+        bar.n = int(s["updates"])
+        bar.set_postfix_str(
+            f"env {int(s['env_steps'])} ({s['env_steps_per_s']:.0f}/s) upd/s {s['updates_per_s']:.1f} "
+            f"replay {int(s['replay_size'])} lag {s['policy_lag']:.1f} succ {s['success_rate']:.2f} "
+            f"actors {int(s['actors_alive'])}", refresh=False)
+        bar.refresh()
+
+    def shutdown(self) -> None:
+        """Ask every role to stop (learner writes its final checkpoint), then terminate stragglers."""
+        self._control.put(encode(Message("control", {"command": "stop"})))
+        deadline = time.monotonic() + self.shutdown_timeout_s
+        # Actors first, replay last, so the learner's final state is saved while replay still answers.
+        for proc in sorted(self.processes, key=lambda p: {"actor": 0, "learner": 1}.get(p.role, 2)):
+            if proc.process is None:
+                continue
+            try:
+                proc.process.wait(timeout=max(deadline - time.monotonic(), 0.1))
+            except subprocess.TimeoutExpired:
+                log.warning("%s/%s did not stop in time; terminating", proc.role, proc.id)
+                proc.process.terminate()
+                try:
+                    proc.process.wait(timeout=5)
+                except subprocess.TimeoutExpired:
+                    proc.process.kill()
+                    proc.process.wait()
+        for sub in self._subs:
+            sub.undeclare()
+        self.session.close()
+
+
+def role_argv(role: str, *args: str) -> list[str]:
+    """The command line that starts ``navistar <role> ...`` with this interpreter."""
+    return [sys.executable, "-m", "navistar.cli", role, *args]

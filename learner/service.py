@@ -1,0 +1,106 @@
+"""The learner role: SAC updates on batches from a BatchSource, versioned weights to a WeightsSink.
+
+Transport-free like the other roles; :mod:`learner.process` runs it over Zenoh
+and the serial runner in-process.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+
+from learner.agent import SacAgent
+from navistar.core import BatchSource, WeightsSink
+from protocol.codec import Message
+from protocol.messages import weights_message
+
+
+def batch_from_message(message: Message) -> TensorDict:
+    """A ``sample`` message -> the learner's transition TensorDict (see learner.buffer)."""
+    a = message.arrays
+    B = len(a["reward"])
+
+    def obs(prefix: str) -> dict[str, torch.Tensor]:
+        return {
+            "agents": torch.from_numpy(np.array(a[f"{prefix}agents"], dtype=np.float32)),
+            "visible": torch.from_numpy(np.asarray(a[f"{prefix}visible"]) != 0),
+            "robot": torch.from_numpy(np.array(a[f"{prefix}robot"], dtype=np.float32)),
+        }
+
+    terminated = torch.from_numpy(np.asarray(a["terminated"]) != 0).reshape(B, 1)
+    truncated = torch.from_numpy(np.asarray(a["truncated"]) != 0).reshape(B, 1)
+    return TensorDict(
+        {
+            **obs(""),
+            "action": torch.from_numpy(np.array(a["action"], dtype=np.float32)),
+            "reward_components": torch.from_numpy(np.array(a["reward_components"], dtype=np.float32)),
+            "next": {
+                **obs("next_"),
+                "reward": torch.from_numpy(np.array(a["reward"], dtype=np.float32)).reshape(B, 1),
+                "done": terminated | truncated,
+                "terminated": terminated,
+            },
+        },
+        batch_size=[B],
+    )
+
+
+def policy_parameters(agent: SacAgent) -> dict[str, np.ndarray]:
+    """The parameters an actor needs (encoder + actor head), named ``encoder.*`` / ``actor.*``."""
+    params = {f"encoder.{k}": v for k, v in agent.encoder.state_dict().items()}
+    params.update({f"actor.{k}": v for k, v in agent.actor.state_dict().items()})
+    return {k: v.detach().cpu().numpy().astype(np.float32, copy=False) for k, v in params.items()
+            if v.dtype.is_floating_point}
+
+
+class LearnerWorker:
+    """Pulls batches, updates the agent, publishes policy weights every ``publish_every`` updates."""
+
+    def __init__(self, agent: SacAgent, source: BatchSource, weights: WeightsSink, publish_every: int = 50,
+                 sample_timeout_s: float = 1.0) -> None:
+        self.agent, self.source, self.weights = agent, source, weights
+        self.publish_every = publish_every
+        self.sample_timeout_s = sample_timeout_s
+        self.policy_version = 0
+        self.env_steps = 0  # transitions the replay service has received (from sample replies)
+        self.last_stats: dict[str, float] = {}
+        self.wait_s = 0.0
+        self._lag: list[float] = []
+        self._started = time.monotonic()
+        self._updates_at_start = agent.num_updates
+
+    def step(self) -> bool:
+        """One update if a batch arrives within the timeout; returns whether it updated."""
+        start = time.monotonic()
+        message = self.source.sample(self.agent.config.batch_size, self.sample_timeout_s)
+        self.wait_s += time.monotonic() - start
+        if message is None:
+            return False
+        self.env_steps = max(self.env_steps, int(message.meta["inserts"]))
+        versions = np.asarray(message.arrays["policy_version"])
+        acted = versions[versions > 0]
+        if acted.size:
+            self._lag = [*self._lag[-99:], float(self.agent.num_updates - acted.mean())]
+        self.last_stats = self.agent.update(batch_from_message(message))
+        if self.agent.num_updates % self.publish_every == 0:
+            self.publish()
+        return True
+
+    def publish(self) -> None:
+        self.policy_version = self.agent.num_updates
+        self.weights.publish(weights_message("policy", self.policy_version, policy_parameters(self.agent)))
+
+    def stats(self) -> dict[str, float]:
+        elapsed = max(time.monotonic() - self._started, 1e-9)
+        return {
+            **{k: float(v) for k, v in self.last_stats.items()},
+            "updates": float(self.agent.num_updates),
+            "updates_per_s": (self.agent.num_updates - self._updates_at_start) / elapsed,
+            "wait_fraction": self.wait_s / elapsed,
+            "policy_version": float(self.policy_version),
+            "policy_lag": float(np.mean(self._lag)) if self._lag else 0.0,
+            "env_steps": float(self.env_steps),
+        }

@@ -1,0 +1,131 @@
+"""Distributed training: the cluster section of the run config, role processes and the local launcher.
+
+``navistar train`` (the default, distributed mode) writes the run config to
+``RUN_DIR/config.json`` and starts, under a supervisor that hosts the Zenoh
+router: one replay service, one learner and ``cluster.num_actors`` actors, each
+``python -m navistar.cli <role> --connect ENDPOINT --run-dir RUN_DIR``. Each
+role can be started the same way by hand on another machine.
+
+Every knob exists once: actors take ``num_envs`` and ``warmup_policy`` from
+the run config, the replay service its capacity from ``learner.replay_capacity``,
+its minimum size from ``warmup_steps`` and its samples-per-insert limit from
+``updates_per_step * learner.batch_size``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import socket
+import time
+from dataclasses import field
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from navistar.config import Config, doc
+
+if TYPE_CHECKING:
+    from actors.worker import ActorConfig
+    from navistar.training import TrainConfig
+    from replay.store import ReplayConfig
+
+log = logging.getLogger("navistar.cluster")
+
+
+@dataclasses.dataclass(frozen=True)
+class ClusterConfig(Config):
+    """Where and how the distributed roles run."""
+
+    num_actors: int = field(default=2, metadata=doc("actor processes (each steps num_envs environments)"))
+    send_every: int = field(default=4, metadata=doc("actor env steps per transitions message"))
+    publish_every: int = field(default=50, metadata=doc("learner updates between policy weight publications"))
+    prefetch: int = field(default=4, metadata=doc("sample batches the learner keeps in flight"))
+    error_buffer_batches: float = field(
+        default=100.0, metadata=doc("samples-per-insert slack, in learner batches (replay rate limiter)")
+    )
+    snapshot_interval_s: float = field(default=60.0, metadata=doc("replay state snapshot period (s)"))
+    checkpoint_every_updates: int = field(default=5_000, metadata=doc("learner checkpoint period (updates)"))
+    actor_torch_threads: int = field(default=1, metadata=doc("torch threads per actor process"))
+    learner_torch_threads: int = field(default=0, metadata=doc("torch threads of the learner; 0 = torch's default"))
+    listen: str = field(
+        default="tcp/127.0.0.1:0",
+        metadata=doc("endpoint the supervisor's Zenoh router listens on (port 0 = pick a free one)"),
+    )
+    restart_delay_s: float = field(default=1.0, metadata=doc("wait before restarting a dead actor (s)"))
+    max_restarts: int = field(default=20, metadata=doc("restarts allowed per actor before giving up"))
+
+    def validate(self) -> None:
+        for name in ("num_actors", "send_every", "publish_every", "prefetch", "checkpoint_every_updates"):
+            self._require(getattr(self, name) >= 1, name, "must be >= 1")
+        self._require(self.error_buffer_batches >= 0, "error_buffer_batches", "must be >= 0")
+        self._require(self.snapshot_interval_s >= 0, "snapshot_interval_s", "must be >= 0")
+        self._require(self.actor_torch_threads >= 1, "actor_torch_threads", "must be >= 1")
+        self._require(self.learner_torch_threads >= 0, "learner_torch_threads", "must be >= 0")
+        self._require(self.listen.startswith("tcp/"), "listen", "must be a tcp/HOST:PORT endpoint")
+        self._require(self.restart_delay_s >= 0, "restart_delay_s", "must be >= 0")
+        self._require(self.max_restarts >= 0, "max_restarts", "must be >= 0")
+
+
+def actor_config(cfg: TrainConfig) -> ActorConfig:
+    from actors.worker import ActorConfig
+
+    return ActorConfig(num_envs=cfg.num_envs, send_every=cfg.cluster.send_every, warmup_policy=cfg.warmup_policy,
+                       torch_threads=cfg.cluster.actor_torch_threads)
+
+
+def replay_config(cfg: TrainConfig) -> ReplayConfig:
+    from replay.store import ReplayConfig
+
+    batch = cfg.learner.batch_size
+    return ReplayConfig(
+        capacity=cfg.learner.replay_capacity,
+        min_size_to_sample=min(max(batch, cfg.warmup_steps), cfg.learner.replay_capacity),
+        samples_per_insert=cfg.updates_per_step * batch,
+        error_buffer=cfg.cluster.error_buffer_batches * batch,
+        snapshot_interval_s=cfg.cluster.snapshot_interval_s,
+    )
+
+
+def resolve_listen(endpoint: str) -> str:
+    """Replace port 0 by a free port (the endpoint is handed to children, so it must be concrete)."""
+    host, _, port = endpoint.removeprefix("tcp/").rpartition(":")
+    if port != "0":
+        return endpoint
+    with socket.socket() as s:
+        s.bind((host, 0))
+        return f"tcp/{host}:{s.getsockname()[1]}"
+
+
+def launch(cfg: TrainConfig, run_dir: Path, run_id: str, resume: bool = False,
+           progress: bool = True) -> tuple[int, dict[str, float]]:
+    """Start the local cluster for ``cfg`` and supervise it to the end.
+
+    Returns the learner's exit code and the supervisor's last summary of the cluster.
+    """
+    from deploy.supervisor import RoleProcess, Supervisor, role_argv
+    from protocol import Keys
+
+    run_dir.mkdir(parents=True, exist_ok=True)
+    cfg.save(run_dir / "config.json")
+    endpoint = resolve_listen(cfg.cluster.listen)
+    common = ["--connect", endpoint, "--run-dir", str(run_dir), "--run-id", run_id]
+    logs = run_dir / "logs"
+    processes = [
+        RoleProcess("replay", "replay-0", role_argv("replay", *common), restart=True, log_path=logs / "replay.log"),
+        RoleProcess("learner", "learner-0", role_argv("learner", *common, *(["--resume"] if resume else [])),
+                    restart=False, log_path=logs / "learner.log"),
+    ]
+    for i in range(cfg.cluster.num_actors):
+        processes.append(RoleProcess("actor", f"actor-{i}", role_argv("actor", *common, "--id", f"actor-{i}"),
+                                     restart=True, log_path=logs / f"actor-{i}.log"))
+    supervisor = Supervisor(Keys(run_id), endpoint, processes, restart_delay_s=cfg.cluster.restart_delay_s,
+                            max_restarts=cfg.cluster.max_restarts, progress=progress)
+    started = time.monotonic()
+    print(f"cluster {run_id}: router on {endpoint}; logs in {logs}", flush=True)
+    code = supervisor.run(done_role="learner")
+    summary = supervisor.summary()
+    summary["restarts"] = float(sum(p.restarts for p in processes))
+    print(f"cluster {run_id}: finished in {time.monotonic() - started:.0f} s with exit code {code}; "
+          f"{int(summary['updates'])} updates, {int(summary['env_steps'])} env steps, "
+          f"{int(summary['restarts'])} restarts", flush=True)
+    return code, summary

@@ -1,0 +1,1 @@
+"""The replay service: a bounded TorchRL buffer served over Zenoh."""

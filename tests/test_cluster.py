@@ -1,0 +1,189 @@
+"""The distributed runtime: roles in one process, a real local cluster, SIGKILL, shutdown, fuzzing every key."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+
+from actors.policy import NetworkPolicy
+from actors.worker import ActorWorker
+from learner.agent import SacAgent
+from learner.service import LearnerWorker, policy_parameters
+from navistar.cluster import actor_config, launch, replay_config
+from navistar.node import Node
+from navistar.training import TrainConfig
+from navistar.transport import InProcessHub, ZenohReplayPace, ZenohWeightsSource, poll
+from protocol import Keys, Message, encode, open_session
+from protocol.messages import weights_message
+from replay.store import ReplayStore
+
+TINY = [
+    "env.num_humans=3", "encoder.kind=mlp", "encoder.mlp_width=32", "learner.actor_hidden=[32,32]",
+    "learner.critic_hidden=[32,32]", "learner.batch_size=32", "warmup_steps=200", "num_envs=4",
+    "test_episodes=0", "eval_interval=0", "cluster.publish_every=10", "cluster.restart_delay_s=0.5",
+]
+
+
+def tiny(**changes) -> TrainConfig:
+    return TrainConfig.quick().with_overrides(TINY).replace(time_budget_s=None, **changes)
+
+
+def processes_mentioning(text: str) -> list[int]:
+    pids = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit() and int(entry.name) != os.getpid():
+            try:
+                cmdline = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode()
+            except OSError:
+                continue
+            if text in cmdline:
+                pids.append(int(entry.name))
+    return pids
+
+
+def test_roles_run_in_one_process_and_weights_reach_the_actor():
+    cfg = tiny()
+    hub = InProcessHub(ReplayStore(replay_config(cfg)))
+    policy = NetworkPolicy(cfg.env, cfg.encoder, cfg.learner.actor_hidden)
+    actor = ActorWorker("a0", cfg.env, actor_config(cfg), policy, hub, hub.weights_source(), seed=0)
+    agent = SacAgent(cfg.env, cfg.encoder, cfg.learner)
+    learner = LearnerWorker(agent, hub, hub, publish_every=10, sample_timeout_s=0.0)
+    for _ in range(120):
+        if hub.ahead() <= 0:
+            actor.step()
+        learner.step()
+    assert agent.num_updates >= 10 and learner.policy_version >= 10
+    actor.step()  # acts with the newest published weights
+    assert actor.policy_version == learner.policy_version
+    learner.publish()
+    actor.refresh_weights()
+    assert actor.policy_version == agent.num_updates
+    obs = actor.sim.obs
+    assert np.allclose(policy.act(obs, deterministic=True), agent.act(obs, deterministic=True), atol=1e-6)
+    versions = hub.store.sample(256).arrays["policy_version"]
+    assert versions.max() > 0 and versions.min() == 0  # warm-up (ORCA) and policy transitions both stamped
+    assert learner.stats()["policy_lag"] >= 0
+    assert hub.drain_episodes()
+
+
+def test_fingerprint_mismatch_is_refused():
+    cfg = tiny()
+    policy = NetworkPolicy(cfg.env, cfg.encoder, cfg.learner.actor_hidden)
+    other = SacAgent(cfg.env, cfg.encoder, cfg.learner.replace(actor_hidden=(16,)))
+    with pytest.raises(ValueError, match="fingerprint"):
+        policy.load_weights(weights_message("policy", 5, policy_parameters(other)))
+    assert policy.version == 0
+
+
+def test_local_cluster_trains_survives_sigkill_and_leaves_nothing_behind(tmp_path):
+    run_dir = tmp_path / "run"
+    cfg = tiny(total_env_steps=2500)
+    seen: dict[str, object] = {}
+
+    def killer():
+        if not poll(lambda: len(processes_mentioning(f"{run_dir} --run-id cl --id actor-0")) == 1, 60, 0.2):
+            return
+        # Wait until the actor is really working, then kill it hard.
+        time.sleep(4.0)
+        victims = processes_mentioning(f"{run_dir} --run-id cl --id actor-0")
+        seen["killed"] = victims[0]
+        os.kill(victims[0], signal.SIGKILL)
+        killed_at = time.monotonic()
+        if poll(lambda: any(p != victims[0] for p in processes_mentioning(f"{run_dir} --run-id cl --id actor-0")),
+                15, 0.1):
+            seen["restart_s"] = time.monotonic() - killed_at
+
+    thread = threading.Thread(target=killer, daemon=True)
+    thread.start()
+    code, summary = launch(cfg, run_dir, run_id="cl", progress=False)
+    thread.join(timeout=5)
+    assert code == 0
+    assert "killed" in seen and seen.get("restart_s", 99) < 10, seen
+    assert summary["restarts"] >= 1
+    assert summary["updates"] > 0 and summary["actor_policy_version"] > 0
+    assert (run_dir / "checkpoints" / "last.pt").is_file()
+    assert (run_dir / "replay" / "state.json").is_file()
+    assert list((run_dir / "tb").glob("events.*"))
+    assert "learner done" in (run_dir / "logs" / "learner.log").read_text()
+    assert processes_mentioning(str(run_dir)) == []
+
+
+def test_ctrl_c_stops_the_cluster_cleanly(tmp_path):
+    run_dir = tmp_path / "run"
+    cmd = [sys.executable, "-m", "navistar.cli", "train", "--run-dir", str(run_dir), "--no-progress",
+           *[a for s in TINY for a in ("--set", s)], "--set", "total_env_steps=1000000000"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        # replay, learner and two actors up (their argv, unlike the supervisor's, has --run-dir DIR --run-id)
+        assert poll(lambda: len(processes_mentioning(f"--run-dir {run_dir} --run-id")) == 4, 60, 0.2)
+        time.sleep(8.0)
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, out
+    assert (run_dir / "checkpoints" / "last.pt").is_file(), out
+    assert processes_mentioning(str(run_dir)) == []
+
+
+def test_every_key_survives_fuzzing(zenoh_pair, tmp_path):
+    """Random and mutated payloads on every subscribed key: counted as rejections, receivers keep working."""
+    from replay.server import ReplayServer
+    from tests.test_protocol import transitions
+
+    listen, connect = zenoh_pair
+    # As in a cluster: a router (the supervisor's role) and every participant a client of it.
+    router = open_session(listen.replace(mode="router"))
+    client = connect.replace(mode="client")
+    keys = Keys("fuzz")
+    cfg = tiny()
+    server = ReplayServer(replay_config(cfg).replace(min_size_to_sample=1), keys, client, None)
+    actor_node = Node("actor", "a0", keys, client)
+    weights = ZenohWeightsSource(actor_node)
+    pace = ZenohReplayPace(actor_node)
+    attacker = open_session(client)
+    try:
+        time.sleep(0.5)
+        valid = {
+            keys.transitions("x"): encode(transitions(b=2, t=2, a=3)),
+            keys.weights("policy"): encode(weights_message("policy", 3, {"w": np.ones(4, np.float32)})),
+            keys.status("replay", "evil"): encode(Message("status", {"role": "replay", "id": "evil",
+                                                                      "state": "ok", "stats": {"ahead": 1.0}})),
+            keys.control: encode(Message("control", {"command": "stop"})),
+        }
+        rng = np.random.default_rng(0)
+        for i in range(4000):
+            key = list(valid)[i % len(valid)]
+            raw = bytearray(valid[key])
+            if i % 3 == 0:
+                raw = bytearray(rng.bytes(int(rng.integers(0, 200))))
+            else:
+                for _ in range(int(rng.integers(1, 6))):
+                    raw[int(rng.integers(0, len(raw)))] = int(rng.integers(0, 256))
+            attacker.put(key, bytes(raw), congestion_control=zenoh.CongestionControl.BLOCK)
+        assert poll(lambda: server.node.rejections.rejected > 500 and actor_node.rejections.rejected > 1000, 20), (
+            server.node.rejections.counts, actor_node.rejections.counts)
+        # Everyone still works: valid weights are taken, valid status read, a valid stop obeyed.
+        attacker.put(keys.weights("policy"), valid[keys.weights("policy")])
+        assert poll(lambda: (m := weights.latest()) is not None and m.meta["version"] == 3, 5)
+        attacker.put(keys.status("replay", "evil"), valid[keys.status("replay", "evil")])
+        assert poll(lambda: pace.ahead() == 1.0, 5)
+        attacker.put(keys.transitions("x"), valid[keys.transitions("x")])
+        assert poll(lambda: server.store.inserts >= 2, 5)
+        attacker.put(keys.control, valid[keys.control])
+        assert poll(lambda: actor_node.stop.is_set() and server.node.stop.is_set(), 5)
+    finally:
+        attacker.close()
+        actor_node.close()
+        server.close()
+        router.close()
