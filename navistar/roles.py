@@ -29,6 +29,8 @@ def zenoh_client(connect: list[str]) -> ZenohConfig:
 def run_replay(cfg: TrainConfig, run_dir: Path, keys: Keys, zenoh_cfg: ZenohConfig, node_id: str = "replay-0") -> int:
     from replay.server import ReplayServer
 
+    # Indexed writes/gathers are tiny; with several OpenMP threads on a busy machine they cost ~1000x more.
+    torch.set_num_threads(1)
     server = ReplayServer(replay_config(cfg), keys, zenoh_cfg, run_dir / "replay",
                           expected_dims=(cfg.env.history_length, cfg.env.num_humans + 1), node_id=node_id)
     log.info("replay serving with %d stored transitions", len(server.store.buffer))
