@@ -1,6 +1,6 @@
 """Learner throughput: SAC gradient updates per second at batch 256, per observation encoder.
 
-Usage: python bench/learner_speed.py [--batch 256] [--seconds 10] [--threads 0] [--env-preset crowdnav]
+Usage: python bench/learner_speed.py [--batch 256] [--seconds 10] [--threads 1] [--env-preset crowdnav]
 
 Fills a replay buffer from the environment (random actions), then times
 ``SacAgent.update`` on uniformly sampled batches (sampling included) for the
@@ -26,11 +26,12 @@ from crowd_env.config import preset
 from learner import LearnerConfig, SacAgent, make_replay_buffer, make_transitions
 from networks.config import EncoderConfig
 
+# name -> (encoder, observation window T or None for the scenario's own)
 ENCODERS = {
-    "STAR small": EncoderConfig.small(),
-    "STAR paper": EncoderConfig.paper(),
-    "MLP (width 128)": EncoderConfig(kind="mlp"),
-    "MLP (width 64)": EncoderConfig(kind="mlp", mlp_width=64),
+    "STAR small": (EncoderConfig.small(), None),
+    "STAR paper": (EncoderConfig.paper(), None),
+    "MLP (width 128)": (EncoderConfig(kind="mlp"), None),
+    "MLP 64, T=1 (quick)": (EncoderConfig(kind="mlp", mlp_width=64), 1),
 }
 
 
@@ -71,7 +72,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--batch", type=int, default=256, help="update batch size (default 256)")
     parser.add_argument("--seconds", type=float, default=10.0, help="timing window per encoder (default 10 s)")
-    parser.add_argument("--threads", type=int, default=0, help="torch threads; 0 = torch's default")
+    parser.add_argument("--threads", type=int, default=1,
+                        help="torch threads (default 1: robust on a shared CPU); 0 = torch's default")
     parser.add_argument("--env-preset", default="crowdnav", help="scenario preset (default crowdnav)")
     parser.add_argument("--only", action="append", choices=sorted(ENCODERS), help="time only these encoders")
     args = parser.parse_args(argv)
@@ -79,26 +81,31 @@ def main(argv: list[str] | None = None) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     env_cfg = preset(args.env_preset)
-    buffer = fill_buffer(env_cfg, max(4096, 4 * args.batch), args.batch)
     learner_cfg = LearnerConfig(batch_size=args.batch)
+    buffers: dict[int, object] = {}
     rows = []
-    for name, enc_cfg in ENCODERS.items():
+    for name, (enc_cfg, history) in ENCODERS.items():
         if args.only and name not in args.only:
             continue
+        cfg = env_cfg if history is None else env_cfg.replace(history_length=history)
+        if cfg.history_length not in buffers:
+            buffers[cfg.history_length] = fill_buffer(cfg, max(4096, 4 * args.batch), args.batch)
+        buffer = buffers[cfg.history_length]
         torch.manual_seed(0)
-        agent = SacAgent(env_cfg, enc_cfg, learner_cfg)
+        agent = SacAgent(cfg, enc_cfg, learner_cfg)
         enc_params = sum(p.numel() for p in agent.encoder.parameters())
         ups, n = time_updates(agent, buffer, args.seconds)
         act_ms = time_act(agent, buffer, 16)
         rows.append((name, enc_params, ups, 1e3 / ups, n, act_ms))
         print(f"  {name}: {ups:.1f} updates/s", flush=True)
-    print(f"\nSAC learner speed: batch {args.batch}, {env_cfg.num_humans} humans, T={env_cfg.history_length}, "
-          f"heads {learner_cfg.actor_hidden}/{learner_cfg.critic_hidden}, torch threads {torch.get_num_threads()}")
-    header = f"{'encoder':<18} {'enc params':>10} {'updates/s':>10} {'ms/update':>10} {'updates':>8} {'act(16) ms':>10}"
+    print(f"\nSAC learner speed: batch {args.batch}, {env_cfg.num_humans} humans, T={env_cfg.history_length} "
+          f"(quick: T=1), heads {learner_cfg.actor_hidden}/{learner_cfg.critic_hidden}, "
+          f"torch threads {torch.get_num_threads()}")
+    header = f"{'encoder':<20} {'enc params':>10} {'updates/s':>10} {'ms/update':>10} {'updates':>8} {'act(16) ms':>10}"
     print(header)
     print("-" * len(header))
     for name, params, ups, ms, n, act_ms in rows:
-        print(f"{name:<18} {params:>10,} {ups:>10.1f} {ms:>10.1f} {n:>8} {act_ms:>10.2f}")
+        print(f"{name:<20} {params:>10,} {ups:>10.1f} {ms:>10.1f} {n:>8} {act_ms:>10.2f}")
     return 0
 
 

@@ -36,7 +36,9 @@ log = logging.getLogger("navistar.cluster")
 class ClusterConfig(Config):
     """Where and how the distributed roles run."""
 
-    num_actors: int = field(default=2, metadata=doc("actor processes (each steps num_envs environments)"))
+    num_actors: int = field(
+        default=2, metadata=doc("local actor processes (each steps num_envs environments); 0 = only remote actors")
+    )
     send_every: int = field(default=4, metadata=doc("actor env steps per transitions message"))
     publish_every: int = field(default=50, metadata=doc("learner updates between policy weight publications"))
     prefetch: int = field(default=4, metadata=doc("sample batches the learner keeps in flight"))
@@ -55,7 +57,8 @@ class ClusterConfig(Config):
     max_restarts: int = field(default=20, metadata=doc("restarts allowed per actor before giving up"))
 
     def validate(self) -> None:
-        for name in ("num_actors", "send_every", "publish_every", "prefetch", "checkpoint_every_updates"):
+        self._require(self.num_actors >= 0, "num_actors", "must be >= 0")
+        for name in ("send_every", "publish_every", "prefetch", "checkpoint_every_updates"):
             self._require(getattr(self, name) >= 1, name, "must be >= 1")
         self._require(self.error_buffer_batches >= 0, "error_buffer_batches", "must be >= 0")
         self._require(self.snapshot_interval_s >= 0, "snapshot_interval_s", "must be >= 0")

@@ -134,6 +134,9 @@ TRAIN_PRESETS: dict[str, dict[str, Any]] = {
         "test_episodes": 500,
         "checkpoint_interval": 25_000,
         "time_budget_s": 1800.0,
+        # One intra-op thread: on a shared 2-core machine two threads stall whenever another
+        # process holds a core (measured: 0.9 vs 48 updates/s while a neighbour ran).
+        "torch_threads": 1,
     },
 }
 

@@ -57,3 +57,13 @@ class Keys:
     def control(self) -> str:
         """put, message ``control``: supervisor -> all roles."""
         return f"{self.prefix}/control"
+
+    @property
+    def prefs_query(self) -> str:
+        """queryable (reward model): payload ``query_request``, reply ``preference_query`` or ``no_query``."""
+        return f"{self.prefix}/prefs/query"
+
+    @property
+    def prefs_label(self) -> str:
+        """queryable (reward model): payload ``preference_label``, reply ``label_ack`` (after a durable write)."""
+        return f"{self.prefix}/prefs/label"

@@ -46,3 +46,25 @@ def weights_message(model: str, version: int, params: Mapping[str, np.ndarray]) 
     arrays = {k: np.ascontiguousarray(v, dtype=np.float32) for k, v in params.items()}
     meta = {"version": version, "model": model, "fingerprint": fingerprint({k: v.shape for k, v in arrays.items()})}
     return Message("weights", meta, arrays)
+
+
+def preference_query_message(query_id: str, offer: int, expires_in: float, time_step: float, labels: int,
+                             budget: int, left: Mapping[str, np.ndarray], right: Mapping[str, np.ndarray]) -> Message:
+    """A ``preference_query``: ``left``/``right`` hold a segment's arrays (leading dim L, see the schema)."""
+    cast = {"visible": np.uint8, "next_visible": np.uint8, "terminated": np.uint8, "truncated": np.uint8,
+            "valid": np.uint8}
+    arrays = {k: np.ascontiguousarray(np.stack([left[k], right[k]]), dtype=cast.get(k, np.float32))
+              for k in ("agents", "visible", "robot", "action", "next_agents", "next_visible", "next_robot",
+                        "terminated", "truncated", "valid")}
+    meta = {"query_id": query_id, "offer": int(offer), "expires_in": float(expires_in),
+            "time_step": float(time_step), "labels": int(labels), "budget": int(budget)}
+    return Message("preference_query", meta, arrays)
+
+
+def preference_label_message(query_id: str, source_id: str, label: str) -> Message:
+    return Message("preference_label", {"query_id": query_id, "source_id": source_id, "label": label})
+
+
+def label_ack_message(query_id: str, accepted: bool, reason: str, detail: str = "", labels: int = 0) -> Message:
+    return Message("label_ack", {"query_id": query_id[:64], "accepted": bool(accepted), "reason": reason[:32],
+                                 "detail": detail[:1000], "labels": int(labels)})

@@ -143,6 +143,48 @@ SCHEMAS: dict[str, Schema] = {
 }
 
 
+# ------------------------------------------------------------ preference learning
+# Preference sources (scripted teacher, terminal labeller, any remote program) pull queries from the reward
+# model's ``prefs/query`` queryable and submit labels to its ``prefs/label`` queryable (protocol/README.md).
+PREF_LABELS = ("left", "right", "equal", "skip")
+_SEGMENT_OBS = {
+    "agents": ArraySpec(F32, (2, "L", "T", "A", 5)),
+    "visible": ArraySpec(("uint8", "int8"), (2, "L", "T", "A"), 0, 1),
+    "robot": ArraySpec(F32, (2, "L", 8)),
+}
+PREFERENCE_QUERY_ARRAYS: dict[str, ArraySpec] = {
+    **_SEGMENT_OBS,
+    "action": ArraySpec(F32, (2, "L", 2)),
+    **{f"next_{k}": v for k, v in _SEGMENT_OBS.items()},
+    "terminated": ArraySpec(FLAG, (2, "L"), 0, 1),
+    "truncated": ArraySpec(FLAG, (2, "L"), 0, 1),
+    "valid": ArraySpec(FLAG, (2, "L"), 0, 1),
+}
+SCHEMAS.update({
+    s.type: s
+    for s in [
+        Schema("query_request", {"source_id": ID}, max_bytes=4096,
+               about="query payload: a preference source asks the reward model for a pair to label"),
+        Schema("preference_query", {
+            "query_id": ID, "offer": Field(int, min=1, max=1000), "expires_in": Field(float, min=0, max=86400),
+            "time_step": Field(float, min=1e-6, max=60), "labels": Field(int, min=0),
+            "budget": Field(int, min=0)}, PREFERENCE_QUERY_ARRAYS,
+               about="reply to query_request: two segments (left = index 0, right = index 1) to compare"),
+        Schema("no_query", {"reason": Field(str), "retry_after": Field(float, min=0, max=60)}, max_bytes=8192,
+               about="reply to query_request when no query is available"),
+        Schema("preference_label", {
+            "query_id": ID, "source_id": ID,
+            "label": Field(str, check=lambda v: v in PREF_LABELS, about="left, right, equal or skip")},
+               max_bytes=4096, about="query payload: a source's answer to a preference_query"),
+        Schema("label_ack", {
+            "query_id": Field(str, check=lambda v: len(v) <= 64, about="<= 64 characters"),
+            "accepted": Field(bool), "reason": Field(str, check=lambda v: len(v) <= 32, about="<= 32"),
+            "detail": Field(str), "labels": Field(int, min=0)},
+               max_bytes=8192, about="reply to preference_label, sent after the label is durably stored"),
+    ]
+})
+
+
 def validate(message) -> None:
     """Check ``message`` (a protocol.codec.Message) against its schema; raise ProtocolError."""
     schema = SCHEMAS.get(message.type)

@@ -1,0 +1,208 @@
+"""The learned reward r̂(s, a): per-transition features, the ensemble, Bradley-Terry loss, and the learner's
+:class:`LearnedReward`.
+
+Shared by the reward-model service (which trains it on preferences) and the
+learner (which relabels sampled batches with the newest weights it received).
+
+Features (:func:`reward_features`) are computed from a stored transition: the
+observation ``s`` (its newest history slot), the action ``a`` and the newest
+slot of the observation reached, so r̂ can see the consequence of the action
+(goal reached, contact with a human) without any handcrafted reward term:
+
+* ``robot`` (8) of ``s``, ``action`` (2), goal vector and velocity of ``s'`` (4);
+* goal distance in ``s``, in ``s'`` and their difference (3);
+* for the ``A - 1`` humans of ``s'`` sorted by surface distance (nearest first):
+  ``[px, py, vx, vy, d]`` with ``d = |p| - r_human - r_robot`` (invisible ones
+  are parked at ``d = FAR`` with zero position and velocity) (5 (A - 1));
+* the smallest surface distance (1);
+* ``terminated`` (1): the step ended the episode (arrival or collision; a timeout is not terminal).
+
+Positions, velocities and goal distances are divided by ``SCALE`` (4 m) and
+clipped, progress is multiplied by ``PROGRESS_SCALE``, surface distances are
+clipped to [-0.5, FAR = 2 m]: the network sees finite O(1) inputs. The
+ensemble is ``members`` MLPs (default 3 x 256, LeakyReLU, tanh output, after
+B-Pref/PEBBLE); r̂ is the ensemble mean.
+
+Preference predictor (paper eq. 17) and loss (eq. 19): for segments ε0, ε1 of
+``L`` steps with step masks, ``P[ε1 > ε0] = softmax(Σ_t r̂(ε0_t), Σ_t r̂(ε1_t))[1]``
+and ``L = -E[ω0 log P[ε0 > ε1] + ω1 log P[ε1 > ε0]]`` with ω = (1, 0) for
+"left better", (0, 1) for "right better", (0.5, 0.5) for "equal".
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+import torch
+from torch import nn
+
+FAR = 2.0  # surface distances (m) are clipped here; humans that are not visible get it
+SCALE = 4.0  # positions and velocities are divided by this (metres -> O(1))
+CLIP = 5.0  # ... and clipped to +-CLIP
+PROGRESS_SCALE = 4.0  # metres of progress per step (<= v_pref dt = 0.25) -> O(1)
+LABEL_TARGETS = {"left": (1.0, 0.0), "right": (0.0, 1.0), "equal": (0.5, 0.5)}
+
+
+def feature_dim(num_agents: int) -> int:
+    """Length of the feature vector for observations with ``num_agents`` (= humans + 1) agents."""
+    return 8 + 2 + 4 + 3 + 5 * (num_agents - 1) + 2
+
+
+def _t(x) -> torch.Tensor:
+    if isinstance(x, torch.Tensor):
+        return x.to(torch.float32)
+    return torch.as_tensor(np.asarray(x, dtype=np.float32))
+
+
+def reward_features(agents, visible, robot, action, next_agents, next_visible, next_robot,
+                    terminated=None) -> torch.Tensor:
+    """Features (..., F) of transitions with any leading dims; see the module docstring for the layout.
+
+    ``agents`` (..., T, A, 5), ``visible`` (..., T, A), ``robot`` (..., 8), ``action`` (..., 2) and the
+    ``next_`` counterparts, ``terminated`` (...) or (..., 1) whether the step ended the episode by a
+    collision or an arrival (None = no); numpy arrays or tensors.
+    """
+    robot, action, next_robot = _t(robot), _t(action), _t(next_robot)
+    nxt = _t(next_agents)[..., -1, 1:, :]  # (..., A-1, 5) newest slot, humans only
+    vis = _t(next_visible)[..., -1, 1:] > 0
+    robot_radius = next_robot[..., 5:6]
+    dist = torch.linalg.vector_norm(nxt[..., :2], dim=-1) - nxt[..., 4] - robot_radius
+    dist = torch.where(vis, dist, torch.full_like(dist, FAR)).clamp(-0.5, FAR)
+    order = torch.argsort(dist, dim=-1)
+    humans = torch.cat([(nxt[..., :4] / SCALE).clamp(-CLIP, CLIP), dist[..., None]], -1)
+    humans = torch.where(vis[..., None], humans, torch.cat([torch.zeros_like(humans[..., :4]),
+                                                            dist[..., None]], -1))
+    humans = torch.gather(humans, -2, order[..., None].expand(*order.shape, 5))
+    g0 = torch.linalg.vector_norm(robot[..., :2], dim=-1, keepdim=True)
+    g1 = torch.linalg.vector_norm(next_robot[..., :2], dim=-1, keepdim=True)
+    parts = [
+        (robot / SCALE).clamp(-CLIP, CLIP), action, (next_robot[..., :4] / SCALE).clamp(-CLIP, CLIP),
+        (g0 / SCALE).clamp(max=CLIP), (g1 / SCALE).clamp(max=CLIP), ((g0 - g1) * PROGRESS_SCALE).clamp(-2.0, 2.0),
+        humans.flatten(-2), dist.min(dim=-1, keepdim=True).values,
+        torch.zeros_like(g0) if terminated is None else _t(terminated).reshape(g0.shape),
+    ]
+    return torch.cat(parts, -1)
+
+
+def batch_features(batch) -> torch.Tensor:
+    """Features (B, F) of a learner batch (TensorDict with obs keys, ``action`` and ``("next", ...)``)."""
+    nxt = batch.get("next")
+    return reward_features(batch.get("agents"), batch.get("visible"), batch.get("robot"), batch.get("action"),
+                           nxt.get("agents"), nxt.get("visible"), nxt.get("robot"), nxt.get("terminated", None))
+
+
+def arrays_features(arrays: Mapping[str, np.ndarray]) -> torch.Tensor:
+    """Features of wire-format transition arrays (``agents``, ..., ``next_robot``), any leading dims."""
+    return reward_features(arrays["agents"], arrays["visible"], arrays["robot"], arrays["action"],
+                           arrays["next_agents"], arrays["next_visible"], arrays["next_robot"],
+                           arrays.get("terminated"))
+
+
+class RewardEnsemble(nn.Module):
+    """``members`` independent MLPs ``F -> hidden... -> 1`` (LeakyReLU, tanh output)."""
+
+    def __init__(self, in_dim: int, members: int = 3, hidden: Sequence[int] = (256, 256, 256)) -> None:
+        super().__init__()
+        self.in_dim, self.num_members, self.hidden = in_dim, members, tuple(hidden)
+
+        def mlp() -> nn.Sequential:
+            layers: list[nn.Module] = []
+            width = in_dim
+            for h in hidden:
+                layers += [nn.Linear(width, h), nn.LeakyReLU()]
+                width = h
+            layers += [nn.Linear(width, 1), nn.Tanh()]
+            return nn.Sequential(*layers)
+
+        self.members = nn.ModuleList([mlp() for _ in range(members)])
+
+    def forward(self, features: torch.Tensor) -> torch.Tensor:
+        """Per-member rewards (M, ..., 1) for features (..., F)."""
+        return torch.stack([m(features) for m in self.members])
+
+    def reward(self, features: torch.Tensor) -> torch.Tensor:
+        """Ensemble-mean reward (..., 1)."""
+        return self(features).mean(0)
+
+    def segment_returns(self, features: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """Σ_t r̂ per member over segments: features (N, L, F), mask (N, L) -> (M, N)."""
+        r = self(features).squeeze(-1)  # (M, N, L)
+        return (r * mask.to(r.dtype)).sum(-1)
+
+    def numpy_parameters(self) -> dict[str, np.ndarray]:
+        return {k: v.detach().cpu().numpy().astype(np.float32) for k, v in self.state_dict().items()}
+
+    def load_numpy_parameters(self, params: Mapping[str, np.ndarray]) -> None:
+        own = self.state_dict()
+        if set(params) != set(own) or any(tuple(params[k].shape) != tuple(own[k].shape) for k in own):
+            raise ValueError("reward weights: parameter names or shapes differ from this ensemble's")
+        self.load_state_dict({k: torch.as_tensor(np.array(v, dtype=np.float32)) for k, v in params.items()})
+
+
+def preference_logits(returns0: torch.Tensor, returns1: torch.Tensor) -> torch.Tensor:
+    """(..., 2) logits of [ε0 better, ε1 better] from segment returns (eq. 17 is their softmax)."""
+    return torch.stack([returns0, returns1], -1)
+
+
+def bradley_terry_loss(returns0: torch.Tensor, returns1: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
+    """Eq. 19: mean of ``-(ω0 log P[ε0 > ε1] + ω1 log P[ε1 > ε0])``; ``targets`` (..., 2) = ω."""
+    log_p = torch.log_softmax(preference_logits(returns0, returns1), -1)
+    return -(targets * log_p).sum(-1).mean()
+
+
+def prob_right_better(returns0: torch.Tensor, returns1: torch.Tensor) -> torch.Tensor:
+    """P[ε1 > ε0] (eq. 17)."""
+    return torch.sigmoid(returns1 - returns0)
+
+
+def label_targets(labels: Sequence[str]) -> torch.Tensor:
+    """ω (N, 2) for labels ``left`` / ``right`` / ``equal``."""
+    return torch.tensor([LABEL_TARGETS[x] for x in labels], dtype=torch.float32)
+
+
+class LearnedReward:
+    """A :class:`learner.rewards.RewardFunction` backed by a :class:`RewardEnsemble` and received weights.
+
+    ``version`` is the version of the weights message last loaded (0 before any).
+    Thread-safe: :meth:`load` may run on a subscriber thread while the learner calls it.
+    """
+
+    def __init__(self, num_agents: int, members: int = 3, hidden: Sequence[int] = (256, 256, 256)) -> None:
+        self.model = RewardEnsemble(feature_dim(num_agents), members, hidden).eval()
+        self.version = 0
+        self._lock = threading.Lock()
+
+    @property
+    def fingerprint(self) -> str:
+        from protocol.messages import fingerprint
+
+        return fingerprint({k: tuple(v.shape) for k, v in self.model.state_dict().items()})
+
+    def load(self, message) -> bool:
+        """Install a ``weights`` message (model ``reward``); returns False for an older version.
+
+        Raises ValueError for weights of another architecture (fingerprint or shapes differ).
+        """
+        if message.meta["model"] != "reward":
+            raise ValueError(f"expected reward weights, got model {message.meta['model']!r}")
+        if message.meta["fingerprint"] != self.fingerprint:
+            raise ValueError("reward weights: fingerprint differs from this reward network's")
+        version = int(message.meta["version"])
+        with self._lock:
+            if version <= self.version:
+                return False
+            self.model.load_numpy_parameters(message.arrays)
+            self.version = version
+        return True
+
+    def __call__(self, batch) -> torch.Tensor:
+        """r̂ (B, 1) of a learner batch; zeros until the first weights arrive (version 0)."""
+        with self._lock, torch.no_grad():
+            if self.version == 0:
+                return torch.zeros(*batch.batch_size, 1)
+            return self.model.reward(batch_features(batch))
+
+    def __repr__(self) -> str:
+        return f"LearnedReward(version={self.version})"

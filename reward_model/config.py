@@ -1,0 +1,100 @@
+"""Configuration of preference learning: the reward model, query schedule, sources and scripted teacher."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import field
+from typing import Literal
+
+from navistar.config import Config, doc
+
+
+@dataclasses.dataclass(frozen=True)
+class TeacherConfig(Config):
+    """Scripted teacher: social ground-truth return and B-Pref's teacher options (docs/reward_model.md)."""
+
+    progress_weight: float = field(default=1.0, metadata=doc("ground truth per metre of progress toward the goal"))
+    success_bonus: float = field(default=10.0, metadata=doc("ground truth for reaching the goal"))
+    collision_penalty: float = field(default=10.0, metadata=doc("ground-truth penalty for a collision"))
+    discomfort_dist: float = field(
+        default=0.45, metadata=doc("d_u (m): separation below which a step is uncomfortable (paper's social score)")
+    )
+    discomfort_weight: float = field(
+        default=2.0, metadata=doc("penalty per step and metre of intrusion below discomfort_dist")
+    )
+    time_penalty: float = field(default=0.05, metadata=doc("ground-truth cost of every step (time)"))
+    beta: float = field(default=0.0, metadata=doc("Bradley-Terry rationality; <= 0 = perfectly rational"))
+    gamma: float = field(default=1.0, metadata=doc("myopia: step t of L weighs gamma^(L-1-t); 1 = not myopic"))
+    eps_mistake: float = field(default=0.0, metadata=doc("probability of flipping a label"))
+    skip_threshold: float = field(
+        default=0.0, metadata=doc("skip when both |returns| < this x mean |segment return|; 0 = never")
+    )
+    equal_threshold: float = field(
+        default=0.0, metadata=doc("label equal when |R0 - R1| < this x mean |segment return|; 0 = never")
+    )
+    seed: int = field(default=0, metadata=doc("teacher RNG seed (noise, mistakes)"))
+
+    def validate(self) -> None:
+        for name in ("progress_weight", "success_bonus", "collision_penalty", "discomfort_dist",
+                     "discomfort_weight", "time_penalty", "skip_threshold", "equal_threshold"):
+            v = getattr(self, name)
+            self._require(math.isfinite(v) and v >= 0, name, "must be finite and >= 0")
+        self._require(math.isfinite(self.beta), "beta", "must be finite")
+        self._require(0 < self.gamma <= 1, "gamma", "must be in (0, 1]")
+        self._require(0 <= self.eps_mistake <= 0.5, "eps_mistake", "must be in [0, 0.5]")
+        self._require(self.seed >= 0, "seed", "must be >= 0")
+
+
+@dataclasses.dataclass(frozen=True)
+class RewardModelConfig(Config):
+    """Preference-based reward learning (PEBBLE/B-Pref/FAPL style; see docs/reward_model.md)."""
+
+    kind: Literal["handcrafted", "learned"] = field(
+        default="handcrafted",
+        metadata=doc("SAC's reward: 'handcrafted' (environment reward) or 'learned' (preference reward model)"),
+    )
+    segment_length: int = field(default=50, metadata=doc("steps per trajectory segment shown in a query"))
+    members: int = field(default=3, metadata=doc("reward ensemble size"))
+    hidden: tuple[int, ...] = field(default=(256, 256, 256), metadata=doc("hidden widths of each ensemble MLP"))
+    lr: float = field(default=3e-4, metadata=doc("Adam learning rate of the reward model"))
+    selection: Literal["uniform", "disagreement", "entropy"] = field(
+        default="disagreement", metadata=doc("query selection (B-Pref feed type); the first round is uniform")
+    )
+    large_batch: int = field(
+        default=10, metadata=doc("disagreement/entropy: candidate pairs = large_batch x queries of the round")
+    )
+    queries_per_round: int = field(default=100, metadata=doc("queries issued per feedback round"))
+    round_every_steps: int = field(default=5000, metadata=doc("env steps between feedback rounds"))
+    first_round_steps: int = field(default=2000, metadata=doc("env steps received before the first round"))
+    max_feedback: int = field(default=1400, metadata=doc("total label budget (queries answered)"))
+    max_segments: int = field(default=5000, metadata=doc("segment pool size (oldest dropped)"))
+    query_timeout_s: float = field(default=30.0, metadata=doc("a handed-out query not answered in this is re-offered"))
+    max_offers: int = field(default=3, metadata=doc("offers per query before it expires"))
+    reward_batch: int = field(default=128, metadata=doc("labelled pairs per reward-model gradient step"))
+    train_epochs: int = field(default=50, metadata=doc("max epochs over the labels per training round"))
+    early_stop_accuracy: float = field(
+        default=0.97, metadata=doc("stop a training round when training accuracy exceeds this")
+    )
+    train_every_labels: int = field(default=50, metadata=doc("retrain after this many new labels"))
+    holdout_fraction: float = field(
+        default=0.1, metadata=doc("share of labels held out (by query id hash) to measure label accuracy")
+    )
+    teacher: TeacherConfig = field(default_factory=TeacherConfig, metadata=doc("scripted teacher"))
+    scripted_teacher: bool = field(default=True, metadata=doc("cluster: also start a scripted-teacher process"))
+    seed: int = field(default=0, metadata=doc("reward-model seed (init, selection, holdout split)"))
+
+    def validate(self) -> None:
+        self._require(1 <= self.segment_length <= 1000, "segment_length", "must be in [1, 1000]")
+        self._require(self.members >= 1, "members", "must be >= 1")
+        self._require(len(self.hidden) >= 1 and all(h > 0 for h in self.hidden), "hidden", "widths must be > 0")
+        self._require(math.isfinite(self.lr) and self.lr > 0, "lr", "must be > 0")
+        for name in ("large_batch", "queries_per_round", "round_every_steps", "max_segments", "max_offers",
+                     "reward_batch", "train_epochs", "train_every_labels"):
+            self._require(getattr(self, name) >= 1, name, "must be >= 1")
+        self._require(self.first_round_steps >= 0, "first_round_steps", "must be >= 0")
+        self._require(self.max_feedback >= 0, "max_feedback", "must be >= 0")
+        self._require(self.query_timeout_s > 0, "query_timeout_s", "must be > 0")
+        self._require(0 < self.early_stop_accuracy <= 1, "early_stop_accuracy", "must be in (0, 1]")
+        self._require(0 <= self.holdout_fraction < 1, "holdout_fraction", "must be in [0, 1)")
+        self._require(self.seed >= 0, "seed", "must be >= 0")

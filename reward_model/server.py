@@ -1,0 +1,138 @@
+"""The reward-model service over Zenoh.
+
+* subscribes ``transitions/*`` (the actors' stream, the same messages the replay service stores);
+* queryable ``prefs/query``: a ``query_request`` gets a ``preference_query`` or ``no_query``;
+* queryable ``prefs/label``: a ``preference_label`` gets a ``label_ack`` once the label is on disk;
+* publishes ``weights/reward`` after every training round (and re-publishes the newest every few
+  seconds so a learner that joins or restarts late gets it);
+* reports ``status`` as role ``reward`` with labels, version, held-out accuracy, queries.
+
+Callbacks only touch in-memory queues and SQLite; training runs in :meth:`serve`'s loop.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+
+import zenoh
+
+from navistar.node import Node
+from navistar.transport import ZenohWeightsSink
+from protocol import Keys, Message, ProtocolError, ZenohConfig, encode
+from reward_model.config import RewardModelConfig
+from reward_model.service import RewardModel
+from reward_model.store import LabelStore
+
+log = logging.getLogger("navistar.reward_model")
+
+
+class RewardModelServer:
+    def __init__(self, cfg: RewardModelConfig, keys: Keys, zenoh_config: ZenohConfig, directory: str | Path | None,
+                 num_agents: int, time_step: float, node_id: str = "reward-0",
+                 republish_every_s: float = 5.0) -> None:
+        store = LabelStore(Path(directory) / "labels.sqlite" if directory is not None else None)
+        self.model = RewardModel(cfg, num_agents, time_step, store)
+        self.num_agents = num_agents
+        self.node = Node("reward", node_id, keys, zenoh_config)
+        self.node.subscribe(keys.transitions(), self._on_transitions)
+        self._weights = ZenohWeightsSink(self.node, "reward")
+        self._queryables = [
+            self.node.session.declare_queryable(keys.prefs_query, self._on_query_request),
+            self.node.session.declare_queryable(keys.prefs_label, self._on_label),
+        ]
+        self.republish_every_s = republish_every_s
+        self._last_publish = 0.0
+
+    def _on_transitions(self, sample: zenoh.Sample) -> None:
+        message = self.node.rejections.decode(sample.payload.to_bytes(), "transitions")
+        if message is None:
+            return
+        if message.arrays["agents"].shape[2] != self.num_agents:
+            self.node.rejections.reject("shape", f"transitions with {message.arrays['agents'].shape[2]} agents, "
+                                                 f"this run has {self.num_agents}")
+            return
+        self.model.add_transitions(message.arrays, message.meta["actor_id"])
+
+    def _reply(self, query: zenoh.Query, message: Message) -> None:
+        try:
+            query.reply(query.key_expr, encode(message))
+        except (ProtocolError, zenoh.ZError) as err:
+            log.error("reward model could not reply: %s", err)
+
+    def _on_query_request(self, query: zenoh.Query) -> None:
+        payload = query.payload.to_bytes() if query.payload is not None else b""
+        request = self.node.rejections.decode(payload, "query_request")
+        if request is None:
+            reply = Message("no_query", {"reason": f"bad request: {self.node.rejections.last_error}"[:512],
+                                         "retry_after": 1.0})
+        else:
+            reply = self.model.next_query(request.meta["source_id"])
+        self._reply(query, reply)
+
+    def _on_label(self, query: zenoh.Query) -> None:
+        payload = query.payload.to_bytes() if query.payload is not None else b""
+        ack = self.model.submit_label(payload)
+        if not ack.meta["accepted"]:
+            self.node.rejections.reject(ack.meta["reason"], ack.meta["detail"])
+        self._reply(query, ack)
+
+    def step(self) -> bool:
+        """One pass of the service loop: round, training, publication, status. True if it trained."""
+        self.model.maybe_start_round()
+        weights = self.model.maybe_train()
+        now = time.monotonic()
+        if weights is not None or (self.model.latest_weights is not None
+                                   and now - self._last_publish >= self.republish_every_s):
+            self._weights.publish(self.model.latest_weights)
+            self._last_publish = now
+        self.node.report("running", self.model.stats())
+        return weights is not None
+
+    def serve(self, until: float | None = None) -> None:
+        """Run until the supervisor's stop (or ``until``, monotonic seconds)."""
+        try:
+            while not self.node.stop.is_set() and (until is None or time.monotonic() < until):
+                if not self.step():
+                    self.node.stop.wait(0.1)
+        finally:
+            self.close()
+
+    def close(self) -> None:
+        self.node.report("stopped", self.model.stats(), force=True)
+        for q in self._queryables:
+            q.undeclare()
+        self.model.store.close()
+        self.node.close()
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m reward_model.server --connect EP --run-id RUN --dir DIR --agents A [--config JSON]``."""
+    import argparse
+
+    from navistar.roles import zenoh_client
+
+    p = argparse.ArgumentParser(description="the reward-model service alone (navistar reward-model wraps this)")
+    p.add_argument("--connect", action="append", default=[])
+    p.add_argument("--listen", action="append", default=[])
+    p.add_argument("--run-id", required=True)
+    p.add_argument("--dir", required=True, help="folder of labels.sqlite")
+    p.add_argument("--agents", type=int, required=True, help="agents per observation (humans + 1)")
+    p.add_argument("--time-step", type=float, default=0.25)
+    p.add_argument("--config", help="RewardModelConfig JSON file")
+    p.add_argument("--id", default="reward-0")
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    cfg = RewardModelConfig.load(args.config) if args.config else RewardModelConfig()
+    zcfg = ZenohConfig(listen=tuple(args.listen)) if args.listen else zenoh_client(args.connect)
+    server = RewardModelServer(cfg, Keys(args.run_id), zcfg, args.dir, args.agents, args.time_step, args.id)
+    print("reward model ready", flush=True)
+    server.serve()
+    return 0
+
+
+if __name__ == "__main__":
+    import sys
+
+    sys.exit(main())

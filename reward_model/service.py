@@ -1,0 +1,290 @@
+"""The reward model's logic, free of any transport (the Zenoh server and the serial loop both drive it).
+
+Life of a query: a feedback round (every ``round_every_steps`` env steps, after
+``first_round_steps``, while the label budget lasts) picks segment pairs from
+the pool (:mod:`reward_model.selection`) and queues them as *ready* queries.
+A source asking for work (:meth:`RewardModel.next_query`) gets the oldest ready
+query; it is *out* until answered. An out query not answered within
+``query_timeout_s`` goes back to ready (re-offered, possibly to another
+source); after ``max_offers`` offers it *expires*. Nothing here ever waits for
+a source: training and rounds go on with whatever labels exist.
+
+Labels (:meth:`RewardModel.submit_label`) are checked (malformed, unknown,
+expired, duplicate query ids are rejected with that reason), committed to the
+:class:`~reward_model.store.LabelStore` and only then acknowledged. Every
+``train_every_labels`` new labels the ensemble is trained with eq. 19
+(:meth:`RewardModel.train`), its held-out label accuracy measured, and a new
+reward version produced as a ``weights`` message.
+"""
+
+from __future__ import annotations
+
+import logging
+import secrets
+import threading
+import time
+import zlib
+from collections import deque
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from networks.reward import LABEL_TARGETS, RewardEnsemble, bradley_terry_loss, feature_dim
+from protocol.codec import Message, ProtocolError, decode
+from protocol.messages import label_ack_message, preference_query_message, weights_message
+from reward_model.config import RewardModelConfig
+from reward_model.segments import Segment, SegmentBuilder
+from reward_model.selection import select_pairs
+from reward_model.store import Label, LabelStore
+
+log = logging.getLogger("navistar.reward_model")
+
+
+@dataclass
+class Query:
+    id: str
+    left: Segment
+    right: Segment
+    offers: int = 0
+    deadline: float = 0.0
+    out: bool = False
+
+
+def is_holdout(query_id: str, fraction: float) -> bool:
+    """Deterministic held-out split by query id (stable across restarts)."""
+    return fraction > 0 and (zlib.crc32(query_id.encode()) % 10_000) < fraction * 10_000
+
+
+class RewardModel:
+    """Segments, queries, labels, the ensemble and its versions (see the module docstring)."""
+
+    def __init__(self, cfg: RewardModelConfig, num_agents: int, time_step: float,
+                 store: LabelStore | None = None) -> None:
+        self.cfg = cfg
+        self.time_step = time_step
+        self.store = store or LabelStore(None)
+        torch.manual_seed(cfg.seed)
+        self.model = RewardEnsemble(feature_dim(num_agents), cfg.members, cfg.hidden)
+        self.optim = torch.optim.Adam(self.model.parameters(), lr=cfg.lr)
+        self.segments = SegmentBuilder(cfg.segment_length, cfg.max_segments)
+        self.rng = np.random.default_rng(cfg.seed + 17)
+        self._lock = threading.RLock()
+        self._nonce = secrets.token_hex(4)
+        self._counter = 0
+        self.queries: dict[str, Query] = {}
+        self.ready: deque[str] = deque()
+        self.expired: set[str] = set()
+        self.answered: set[str] = self.store.query_ids()
+        self.labels: list[Label] = self.store.labels()
+        self.version = int(self.store.get_meta("version", "0"))
+        self.env_steps = 0
+        self.rounds = 0
+        self._next_round_at = cfg.first_round_steps
+        self._labels_at_train = 0
+        self.rejected: dict[str, int] = {}
+        self.holdout_accuracy = float("nan")
+        self.train_accuracy = float("nan")
+        self.last_loss = float("nan")
+        self.latest_weights: Message | None = None
+        self.offered = 0
+        if self.labels:
+            log.info("reward model: reloaded %d labels, version %d", len(self.labels), self.version)
+
+    # ------------------------------------------------------------- experience
+    def add_transitions(self, arrays: Mapping[str, np.ndarray], actor_id: str) -> int:
+        """Feed one ``transitions`` message's arrays; returns the segments it completed."""
+        with self._lock:
+            made = self.segments.add(arrays, actor_id)
+            self.env_steps += len(np.asarray(arrays["step"]))
+            return len(made)
+
+    # ---------------------------------------------------------------- queries
+    @property
+    def live(self) -> int:
+        return len(self.queries)
+
+    def budget_left(self) -> int:
+        return max(self.cfg.max_feedback - len(self.labels) - self.live, 0)
+
+    def maybe_start_round(self) -> int:
+        """Queue a feedback round if it is due; returns the queries added."""
+        cfg = self.cfg
+        with self._lock:
+            if self.env_steps < self._next_round_at or len(self.segments.pool) < 2:
+                return 0
+            n = min(cfg.queries_per_round - self.live, self.budget_left())
+            self._next_round_at = self.env_steps + cfg.round_every_steps
+            if n <= 0:
+                return 0
+            pool = list(self.segments.pool)
+        features = torch.stack([s.features for s in pool])
+        valid = torch.stack([s.valid for s in pool])
+        mode = cfg.selection if (self.rounds > 0 or self.labels) else "uniform"  # B-Pref: first round uniform
+        pairs = select_pairs(mode, n, self.model if mode != "uniform" else None, features, valid, self.rng,
+                             cfg.large_batch)
+        with self._lock:
+            for i, j in pairs:
+                self._counter += 1
+                qid = f"q{self._nonce}-{self._counter}"
+                self.queries[qid] = Query(qid, pool[int(i)], pool[int(j)])
+                self.ready.append(qid)
+            self.rounds += 1
+        return len(pairs)
+
+    def add_query(self, left: Segment, right: Segment) -> str:
+        """Queue one explicit pair (tests, benches); returns its id."""
+        with self._lock:
+            self._counter += 1
+            qid = f"q{self._nonce}-{self._counter}"
+            self.queries[qid] = Query(qid, left, right)
+            self.ready.append(qid)
+            return qid
+
+    def _expire_due(self, now: float) -> None:
+        for q in list(self.queries.values()):
+            if q.out and now >= q.deadline:
+                q.out = False
+                if q.offers >= self.cfg.max_offers:
+                    del self.queries[q.id]
+                    self.expired.add(q.id)
+                else:
+                    self.ready.appendleft(q.id)
+
+    def next_query(self, source_id: str, now: float | None = None) -> Message:
+        """A ``preference_query`` for ``source_id``, or a ``no_query`` saying why not."""
+        now = time.monotonic() if now is None else now
+        with self._lock:
+            self._expire_due(now)
+            while self.ready:
+                q = self.queries.get(self.ready.popleft())
+                if q is None or q.out:
+                    continue
+                q.offers += 1
+                q.out = True
+                q.deadline = now + self.cfg.query_timeout_s
+                self.offered += 1
+                return preference_query_message(q.id, q.offers, self.cfg.query_timeout_s, self.time_step,
+                                                len(self.labels), self.cfg.max_feedback, q.left.arrays,
+                                                q.right.arrays)
+            reason = "budget spent" if self.budget_left() == 0 and not self.queries else "no query ready"
+            return Message("no_query", {"reason": reason, "retry_after": 0.5})
+
+    # ----------------------------------------------------------------- labels
+    def _reject(self, query_id: str, reason: str, detail: str) -> Message:
+        self.rejected[reason] = self.rejected.get(reason, 0) + 1
+        return label_ack_message(query_id, False, reason, detail, len(self.labels))
+
+    def submit_label(self, payload: bytes | Message) -> Message:
+        """Check, durably store and acknowledge a ``preference_label``; always returns a ``label_ack``."""
+        try:
+            message = payload if isinstance(payload, Message) else decode(payload, "preference_label")
+            if message.type != "preference_label":
+                raise ProtocolError("unexpected_type", f"expected preference_label, got {message.type!r}")
+        except ProtocolError as err:
+            with self._lock:
+                return self._reject("", "malformed", str(err))
+        qid, source, label = message.meta["query_id"], message.meta["source_id"], message.meta["label"]
+        with self._lock:
+            if qid in self.answered:
+                return self._reject(qid, "duplicate", "this query was already labelled")
+            if qid in self.expired:
+                return self._reject(qid, "expired", "the query expired after its last offer")
+            q = self.queries.get(qid)
+            if q is None:
+                return self._reject(qid, "unknown", "no such query (never issued, or issued before a restart)")
+            record = Label(qid, source, label, is_holdout(qid, self.cfg.holdout_fraction),
+                           q.left.features.numpy(), q.right.features.numpy(), q.left.valid.numpy(),
+                           q.right.valid.numpy(), time.time())
+            if not self.store.add(record):  # durable before the ack
+                self.answered.add(qid)
+                return self._reject(qid, "duplicate", "this query was already labelled")
+            self.answered.add(qid)
+            del self.queries[qid]
+            self.labels.append(record)
+            return label_ack_message(qid, True, "ok", f"stored from {source}", len(self.labels))
+
+    # --------------------------------------------------------------- training
+    def _dataset(self, holdout: bool) -> tuple[torch.Tensor, ...] | None:
+        rows = [lab for lab in self.labels if lab.label != "skip" and lab.holdout == holdout]
+        if not rows:
+            return None
+        f = torch.from_numpy(np.stack([np.stack([r.features0, r.features1]) for r in rows]).astype(np.float32))
+        v = torch.from_numpy(np.stack([np.stack([r.valid0, r.valid1]) for r in rows]).astype(np.float32))
+        w = torch.tensor([LABEL_TARGETS[r.label] for r in rows], dtype=torch.float32)
+        return f, v, w
+
+    @torch.no_grad()
+    def accuracy(self, f: torch.Tensor, v: torch.Tensor, w: torch.Tensor) -> float:
+        """Share of non-equal labels whose preferred segment the ensemble-mean reward also prefers."""
+        n = len(f)
+        ret = self.model.segment_returns(f.flatten(0, 1), v.flatten(0, 1)).mean(0).reshape(n, 2)
+        decided = w[:, 0] != w[:, 1]
+        if not decided.any():
+            return float("nan")
+        agree = (ret[:, 1] > ret[:, 0]) == (w[:, 1] > w[:, 0])
+        return float(agree[decided].float().mean())
+
+    def train(self) -> Message | None:
+        """One training round on all labels (eq. 19); returns the new version's ``weights`` message."""
+        cfg = self.cfg
+        with self._lock:
+            self._labels_at_train = len(self.labels)
+            train = self._dataset(holdout=False)
+            held = self._dataset(holdout=True)
+        if train is None:
+            return None
+        f, v, w = train
+        n = len(f)
+        self.model.train()
+        for _ in range(cfg.train_epochs):
+            perms = [torch.from_numpy(self.rng.permutation(n)) for _ in range(self.model.num_members)]
+            losses = []
+            for start in range(0, n, cfg.reward_batch):
+                loss = 0.0
+                for m, member in enumerate(self.model.members):
+                    idx = perms[m][start:start + cfg.reward_batch]
+                    fb, vb = f[idx], v[idx]
+                    r = (member(fb).squeeze(-1) * vb).sum(-1)  # (b, 2)
+                    loss = loss + bradley_terry_loss(r[:, 0], r[:, 1], w[idx])
+                self.optim.zero_grad(set_to_none=True)
+                loss.backward()
+                self.optim.step()
+                losses.append(loss.item() / self.model.num_members)
+            self.last_loss = float(np.mean(losses))
+            self.train_accuracy = self.accuracy(f, v, w)
+            if self.train_accuracy > cfg.early_stop_accuracy:
+                break
+        self.model.eval()
+        self.holdout_accuracy = self.accuracy(*held) if held is not None else float("nan")
+        with self._lock:
+            self.version += 1
+            self.store.set_meta("version", str(self.version))
+            self.latest_weights = weights_message("reward", self.version, self.model.numpy_parameters())
+        log.info("reward model v%d: %d labels, loss %.3f, train acc %.3f, held-out acc %.3f", self.version,
+                 len(self.labels), self.last_loss, self.train_accuracy, self.holdout_accuracy)
+        return self.latest_weights
+
+    def maybe_train(self) -> Message | None:
+        if not self.labels:
+            return None
+        due = len(self.labels) - self._labels_at_train >= self.cfg.train_every_labels or self.latest_weights is None
+        return self.train() if due else None
+
+    def stats(self) -> dict[str, float]:
+        with self._lock:
+            s = {
+                "env_steps": float(self.env_steps), "segments": float(len(self.segments.pool)),
+                "labels": float(len(self.labels)), "live_queries": float(self.live),
+                "ready_queries": float(len(self.ready)), "expired_queries": float(len(self.expired)),
+                "offered": float(self.offered), "rounds": float(self.rounds), "reward_version": float(self.version),
+                "budget_left": float(self.budget_left()),
+            }
+            for key, value in (("holdout_accuracy", self.holdout_accuracy), ("train_accuracy", self.train_accuracy),
+                               ("reward_loss", self.last_loss)):
+                if value == value:
+                    s[key] = value
+            for reason, count in self.rejected.items():
+                s[f"rejected_{reason}"] = float(count)
+            return s

@@ -1,0 +1,113 @@
+"""Durable label storage: SQLite in WAL mode with ``synchronous=FULL`` (every commit is fsync'ed).
+
+A label is committed before the reward model acknowledges it, so an acknowledged
+label survives a SIGKILL or power loss right after the ack. Each row holds the
+two segments' reward features (float32, C order, no pickle) so a restarted
+service retrains on every label without the segments it has long dropped.
+"""
+
+from __future__ import annotations
+
+import sqlite3
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+SCHEMA = """
+CREATE TABLE IF NOT EXISTS labels (
+    query_id TEXT PRIMARY KEY,
+    source TEXT NOT NULL,
+    label TEXT NOT NULL,
+    created REAL NOT NULL,
+    holdout INTEGER NOT NULL,
+    length INTEGER NOT NULL,
+    dim INTEGER NOT NULL,
+    features0 BLOB NOT NULL,
+    features1 BLOB NOT NULL,
+    valid0 BLOB NOT NULL,
+    valid1 BLOB NOT NULL
+);
+CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+"""
+
+
+@dataclass
+class Label:
+    query_id: str
+    source: str
+    label: str  # left | right | equal | skip
+    holdout: bool
+    features0: np.ndarray  # (L, F) float32
+    features1: np.ndarray
+    valid0: np.ndarray  # (L,) float32 in {0, 1}
+    valid1: np.ndarray
+    created: float = 0.0
+
+
+class LabelStore:
+    """Labels in ``path`` (SQLite); ``path=None`` keeps them in memory only (tests, serial runs)."""
+
+    def __init__(self, path: str | Path | None) -> None:
+        self.path = Path(path) if path is not None else None
+        if self.path is not None:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._db = sqlite3.connect(str(self.path) if self.path else ":memory:", check_same_thread=False,
+                                   isolation_level=None)
+        self._lock = threading.Lock()
+        with self._lock:
+            if self.path is not None:
+                self._db.execute("PRAGMA journal_mode=WAL")
+            self._db.execute("PRAGMA synchronous=FULL")
+            self._db.executescript(SCHEMA)
+
+    def add(self, label: Label) -> bool:
+        """Durably insert ``label``; False if its query id is already stored (nothing written)."""
+        f0 = np.ascontiguousarray(label.features0, dtype="<f4")
+        f1 = np.ascontiguousarray(label.features1, dtype="<f4")
+        row = (label.query_id, label.source, label.label, label.created or time.time(), int(label.holdout),
+               f0.shape[0], f0.shape[1], f0.tobytes(), f1.tobytes(),
+               np.ascontiguousarray(label.valid0, dtype="<f4").tobytes(),
+               np.ascontiguousarray(label.valid1, dtype="<f4").tobytes())
+        with self._lock:
+            try:
+                self._db.execute("BEGIN IMMEDIATE")
+                self._db.execute("INSERT INTO labels VALUES (?,?,?,?,?,?,?,?,?,?,?)", row)
+                self._db.execute("COMMIT")
+            except sqlite3.IntegrityError:
+                self._db.execute("ROLLBACK")
+                return False
+        return True
+
+    def labels(self) -> list[Label]:
+        with self._lock:
+            rows = self._db.execute("SELECT * FROM labels ORDER BY created, query_id").fetchall()
+        out = []
+        for qid, source, label, created, holdout, length, dim, f0, f1, v0, v1 in rows:
+            out.append(Label(qid, source, label, bool(holdout), np.frombuffer(f0, "<f4").reshape(length, dim),
+                             np.frombuffer(f1, "<f4").reshape(length, dim), np.frombuffer(v0, "<f4"),
+                             np.frombuffer(v1, "<f4"), created))
+        return out
+
+    def query_ids(self) -> set[str]:
+        with self._lock:
+            return {r[0] for r in self._db.execute("SELECT query_id FROM labels")}
+
+    def count(self) -> int:
+        with self._lock:
+            return int(self._db.execute("SELECT COUNT(*) FROM labels").fetchone()[0])
+
+    def get_meta(self, key: str, default: str | None = None) -> str | None:
+        with self._lock:
+            row = self._db.execute("SELECT value FROM meta WHERE key = ?", (key,)).fetchone()
+        return row[0] if row else default
+
+    def set_meta(self, key: str, value: str) -> None:
+        with self._lock:
+            self._db.execute("INSERT OR REPLACE INTO meta VALUES (?, ?)", (key, value))
+
+    def close(self) -> None:
+        with self._lock:
+            self._db.close()

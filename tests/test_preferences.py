@@ -1,0 +1,179 @@
+"""Preference sources over loopback Zenoh: durable labels across SIGKILL, rejections, a small cluster."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from navistar.node import Node
+from navistar.transport import ZenohWeightsSource, poll
+from networks.reward import LearnedReward
+from protocol import Keys, ZenohConfig, encode
+from protocol.messages import transitions_message
+from reward_model.config import RewardModelConfig
+from reward_model.server import RewardModelServer
+from reward_model.service import RewardModel
+from reward_model.sources import PreferenceClient, run_scripted_teacher
+from reward_model.store import LabelStore
+from tests.conftest import free_port
+from tests.test_reward_model import rollout
+
+REPO = Path(__file__).resolve().parents[1]
+SMALL = RewardModelConfig(kind="learned", segment_length=5, first_round_steps=0, round_every_steps=40,
+                          queries_per_round=20, train_every_labels=10, train_epochs=3, hidden=(16, 16),
+                          query_timeout_s=5.0)
+
+
+def publish_transitions(node: Node, actor_id: str, steps: int, seed: int = 0) -> int:
+    pub = node.publisher(node.keys.transitions(actor_id))
+    for seq, arrays in enumerate(rollout(steps, seed=seed)):
+        pub.put(encode(transitions_message(actor_id, seq, arrays)))
+    return steps
+
+
+def fetch_query(client: PreferenceClient, node: Node, timeout: float = 20.0, republish=None):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        message = client.fetch()
+        if message is not None and message.type == "preference_query":
+            return message
+        if republish is not None:
+            republish()
+        time.sleep(0.2)
+    raise AssertionError("no preference query arrived")
+
+
+def test_acknowledged_label_survives_sigkill_of_the_reward_model(tmp_path):
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    cfg_path = tmp_path / "reward.json"
+    SMALL.replace(train_every_labels=1000).save(cfg_path)
+    state = tmp_path / "state"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "reward_model.server", "--listen", endpoint, "--run-id", "durable", "--dir",
+         str(state), "--agents", "4", "--config", str(cfg_path)],
+        cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)}, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    node = None
+    try:
+        assert proc.stdout.readline().strip() == b"reward model ready"
+        node = Node("source", "human-1", Keys("durable"), ZenohConfig(connect=(endpoint,)))
+        client = PreferenceClient(node, "human-1")
+        query = fetch_query(client, node, republish=lambda: publish_transitions(node, "a0", 20))
+        qid = query.meta["query_id"]
+        ack = client.send(qid, "right")
+        assert ack is not None and ack.meta["accepted"] and ack.meta["query_id"] == qid
+        os.kill(proc.pid, signal.SIGKILL)  # right after the acknowledgement
+        proc.wait(timeout=10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        if node is not None:
+            node.close()
+    store = LabelStore(state / "labels.sqlite")
+    stored = [(lab.query_id, lab.source, lab.label) for lab in store.labels()]
+    assert stored == [(qid, "human-1", "right")]
+    restarted = RewardModel(SMALL, 4, 0.25, store)  # a restart reloads every label and refuses a resend
+    assert len(restarted.labels) == 1
+    from protocol.messages import preference_label_message
+
+    again = restarted.submit_label(encode(preference_label_message(qid, "human-1", "right")))
+    assert not again.meta["accepted"] and again.meta["reason"] == "duplicate"
+    store.close()
+
+
+def test_cluster_reward_model_teacher_and_learner_reward_version_advances(tmp_path):
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    keys = Keys("prefs")
+    server = RewardModelServer(SMALL, keys, ZenohConfig(listen=(endpoint,)), tmp_path / "rm", num_agents=4,
+                               time_step=0.25, republish_every_s=0.5)
+    peer = ZenohConfig(connect=(endpoint,))
+    actor = Node("actor", "a0", keys, peer)
+    learner = Node("learner", "learner-0", keys, peer)
+    human = Node("source", "bad-source", keys, peer)
+    serving = threading.Thread(target=server.serve, kwargs={"until": time.monotonic() + 60}, daemon=True)
+    serving.start()
+    teacher = threading.Thread(target=run_scripted_teacher, args=(keys, peer), kwargs={"max_labels": 60},
+                               daemon=True)
+    reward = LearnedReward(4, SMALL.members, SMALL.hidden)
+    weights = ZenohWeightsSource(learner, "reward")
+    versions = []
+
+    def learner_sees_progress() -> bool:
+        message = weights.latest()
+        if message is not None and reward.load(message):
+            versions.append(reward.version)
+        return len(versions) >= 2
+
+    try:
+        publish_transitions(actor, "a0", 60)
+        teacher.start()
+        client = PreferenceClient(human, "bad-source")
+        # A remote source speaking nonsense gets reasons back and breaks nothing.
+        ack = client.send_raw(b"NVST garbage that is not a frame")
+        assert ack is not None and not ack.meta["accepted"] and ack.meta["reason"] == "malformed"
+        ack = client.send("q-made-up", "left")
+        assert ack is not None and ack.meta["reason"] == "unknown"
+        for i in range(20):
+            if poll(learner_sees_progress, timeout=1.0):
+                break
+            publish_transitions(actor, "a0", 20, seed=i + 1)
+        assert len(versions) >= 2 and versions == sorted(set(versions)), versions
+        stats = server.model.stats()
+        assert stats["labels"] >= 20 and stats["reward_version"] >= versions[-1]
+        assert {lab.source for lab in server.model.labels} == {"teacher-0"}
+    finally:
+        server.node.stop.set()
+        serving.join(timeout=10)
+        for n in (actor, learner, human):
+            n.close()
+    assert not serving.is_alive()
+
+
+@pytest.mark.parametrize("label", ["left", "equal", "skip"])
+def test_every_label_kind_is_stored_with_its_source(label):
+    model = RewardModel(SMALL, 4, 0.25)
+    for arrays in rollout(20):
+        model.add_transitions(arrays, "a0")
+    model.maybe_start_round()
+    query = model.next_query("remote-7")
+    from protocol.messages import preference_label_message
+
+    ack = model.submit_label(encode(preference_label_message(query.meta["query_id"], "remote-7", label)))
+    assert ack.meta["accepted"]
+    assert [(lab.source, lab.label) for lab in model.labels] == [("remote-7", label)]
+
+
+def test_terminal_labeller_renders_the_pair_and_sends_the_key(tmp_path):
+    from reward_model.labeller import run_labeller
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    keys = Keys("human")
+    server = RewardModelServer(SMALL.replace(train_every_labels=1000), keys, ZenohConfig(listen=(endpoint,)), None,
+                               num_agents=4, time_step=0.25)
+    serving = threading.Thread(target=server.serve, kwargs={"until": time.monotonic() + 30}, daemon=True)
+    serving.start()
+    actor = Node("actor", "a0", keys, ZenohConfig(connect=(endpoint,)))
+    answers = iter(["x", "r", "e"])
+    lines: list[str] = []
+    try:
+        publish_transitions(actor, "a0", 30)
+        assert poll(lambda: server.model.stats()["ready_queries"] >= 2, timeout=10)
+        accepted = run_labeller(keys, ZenohConfig(connect=(endpoint,)), "human-0", tmp_path / "png",
+                                read=lambda prompt: next(answers), write=lines.append, max_labels=2)
+    finally:
+        server.node.stop.set()
+        serving.join(timeout=10)
+        actor.close()
+    assert accepted == 2
+    assert [(lab.source, lab.label) for lab in server.model.labels] == [("human-0", "right"), ("human-0", "equal")]
+    images = sorted((tmp_path / "png").glob("*.png"))
+    assert len(images) == 2 and all(p.stat().st_size > 1000 for p in images)
+    text = "\n".join(lines)
+    assert "image:" in text and "left:" in text and "right:" in text and "stored" in text

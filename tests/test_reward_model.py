@@ -1,0 +1,265 @@
+"""Reward network, Bradley-Terry loss, query selection, segments, scripted teacher, LearnedReward."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+
+from crowd_env.cases import CaseCounter
+from crowd_env.config import EnvConfig
+from crowd_env.orca_policy import OrcaPolicy
+from crowd_env.sim import CrowdSimBatch
+from networks.reward import (
+    LearnedReward,
+    RewardEnsemble,
+    bradley_terry_loss,
+    feature_dim,
+    label_targets,
+    prob_right_better,
+    reward_features,
+)
+from protocol.codec import decode, encode
+from protocol.messages import preference_label_message, weights_message
+from reward_model.config import RewardModelConfig, TeacherConfig
+from reward_model.segments import SegmentBuilder
+from reward_model.selection import score_pairs, select_pairs
+from reward_model.serial import EpisodeTracker, SerialPreferences
+from reward_model.service import RewardModel
+from reward_model.teacher import ScriptedTeacher, segment_returns, step_rewards
+
+ENV = EnvConfig(num_humans=3, history_length=1)
+
+
+def rollout(steps: int, num_envs: int = 4, seed: int = 0, random_share: float = 0.5):
+    rng = np.random.default_rng(seed)
+    sim = CrowdSimBatch(ENV, num_envs, cases=CaseCounter("train", 0, seed))
+    obs = sim.reset()
+    orca = OrcaPolicy(ENV)
+    tracker = EpisodeTracker(num_envs)
+    out = []
+    for _ in range(steps):
+        a = orca(obs)
+        rand = rng.random(num_envs) < random_share
+        a[rand] = rng.uniform(-1, 1, (int(rand.sum()), 2))
+        result = sim.step(a)
+        out.append(tracker.arrays(obs, a, result))
+        obs = sim.obs
+    return out
+
+
+# ------------------------------------------------------------------ Bradley-Terry
+def test_bradley_terry_loss_matches_hand_computed_values():
+    r0 = torch.tensor([1.0, 0.0, 2.0, 0.0])
+    r1 = torch.tensor([0.0, 0.0, 0.0, 3.0])
+    # left better, equal returns + left label, equal label, right better
+    w = label_targets(["left", "left", "equal", "right"])
+    expected = [
+        math.log(1 + math.exp(-1.0)),  # -log(e^1 / (e^1 + e^0))
+        math.log(2.0),  # -log(1/2)
+        -(0.5 * math.log(math.exp(2) / (math.exp(2) + 1)) + 0.5 * math.log(1 / (math.exp(2) + 1))),
+        math.log(1 + math.exp(-3.0)),
+    ]
+    for k in range(4):
+        got = float(bradley_terry_loss(r0[k:k + 1], r1[k:k + 1], w[k:k + 1]))
+        assert got == pytest.approx(expected[k], rel=1e-5)
+    assert float(bradley_terry_loss(r0, r1, w)) == pytest.approx(np.mean(expected), rel=1e-5)
+    assert float(prob_right_better(torch.tensor(0.0), torch.tensor(math.log(3.0)))) == pytest.approx(0.75)
+
+
+def test_ensemble_learns_a_known_synthetic_preference():
+    torch.manual_seed(0)
+    rng = np.random.default_rng(0)
+    F, L, N, n_train = 4, 5, 500, 400
+    true_w = torch.tensor([0.3, -0.5, 0.2, 0.0])  # r*(x) = w.x: small enough not to saturate tanh
+    feats = torch.from_numpy(rng.normal(size=(N, 2, L, F)).astype(np.float32))
+    valid = torch.ones(N, 2, L)
+    ret = (feats @ true_w).sum(-1)
+    w = label_targets(["right" if ret[i, 1] > ret[i, 0] else "left" for i in range(N)])
+    model = RewardEnsemble(F, members=3, hidden=(32, 32))
+    optim = torch.optim.Adam(model.parameters(), lr=3e-3)
+    for _ in range(40):
+        for start in range(0, n_train, 100):
+            idx = slice(start, start + 100)
+            r = model.segment_returns(feats[idx].flatten(0, 1), valid[idx].flatten(0, 1)).reshape(3, -1, 2)
+            loss = sum(bradley_terry_loss(r[m, :, 0], r[m, :, 1], w[idx]) for m in range(3))
+            optim.zero_grad()
+            loss.backward()
+            optim.step()
+    test = slice(n_train, N)
+    with torch.no_grad():
+        r = model.segment_returns(feats[test].flatten(0, 1), valid[test].flatten(0, 1)).mean(0).reshape(-1, 2)
+    acc = float(((r[:, 1] > r[:, 0]) == (ret[test, 1] > ret[test, 0])).float().mean())
+    assert acc > 0.9
+
+
+# ---------------------------------------------------------------- selection
+class FixedEnsemble(RewardEnsemble):
+    """Members whose segment returns are given: returns[m, n]."""
+
+    def __init__(self, returns: torch.Tensor) -> None:
+        super().__init__(1, members=returns.shape[0], hidden=(1,))
+        self.fixed = returns
+
+    def segment_returns(self, features, mask):
+        return self.fixed
+
+
+def test_selection_modes_pick_what_they_should():
+    # Segments 0..5. Pair (0, 1): members split (one says 0 much better, one 1) -> disagreement.
+    # Pair (2, 3): all members think they are equal -> entropy (coin flip), no disagreement.
+    # Pair (4, 5): all members agree 5 is far better -> neither.
+    returns = torch.tensor([[4.0, 0.0, 1.0, 1.0, 0.0, 9.0],
+                            [0.0, 4.0, 1.0, 1.0, 0.0, 9.0]])
+    pairs = np.array([[0, 1], [2, 3], [4, 5]])
+    from reward_model.selection import member_probabilities
+
+    probs = member_probabilities(FixedEnsemble(returns), torch.zeros(6, 1, 1), torch.ones(6, 1), pairs)
+    assert int(torch.argmax(score_pairs("disagreement", probs))) == 0
+    assert int(torch.argmax(score_pairs("entropy", probs))) == 1
+    assert int(torch.argmin(score_pairs("entropy", probs))) == 2
+    assert int(torch.argmin(score_pairs("disagreement", probs))) != 0
+
+    rng = np.random.default_rng(0)
+    model = FixedEnsemble(returns)
+    features, valid = torch.zeros(6, 1, 1), torch.ones(6, 1)
+    picks = select_pairs("disagreement", 3, model, features, valid, rng, large_batch=20)
+    assert len(picks) == 3 and all(set(map(int, p)) == {0, 1} for p in picks)
+    picks = select_pairs("entropy", 2, model, features, valid, rng, large_batch=20)
+    assert all(set(map(int, p)) == {2, 3} for p in picks)
+    picks = select_pairs("uniform", 50, None, features, valid, rng)
+    assert len(picks) == 50 and (picks[:, 0] != picks[:, 1]).all() and len({tuple(p) for p in picks}) > 10
+
+
+# ---------------------------------------------------------------- segments, teacher
+def test_segments_follow_episodes_and_pad_their_ends():
+    builder = SegmentBuilder(length=5)
+    for arrays in rollout(60):
+        builder.add(arrays, "a0")
+    assert builder.pool
+    for seg in builder.pool:
+        k = seg.steps
+        assert 1 <= k <= 5
+        assert seg.arrays["agents"].shape == (5, 1, 4, 5) and seg.features.shape == (5, feature_dim(4))
+        if k < 5:  # only the last window of an episode is short, and it shows the end
+            assert seg.arrays["terminated"][k - 1] or seg.arrays["truncated"][k - 1]
+            assert not seg.arrays["terminated"][k:].any()
+
+
+def test_teacher_ground_truth_and_options():
+    cfg = TeacherConfig()
+    seg = {
+        "robot": np.array([[3.0, 0, 0, 0, 1, 0.3, 1, 0], [2.0, 0, 0, 0, 1, 0.3, 1, 0]], np.float32),
+        "next_robot": np.array([[2.0, 0, 0, 0, 1, 0.3, 1, 0], [0.1, 0, 0, 0, 1, 0.3, 1, 0]], np.float32),
+        "next_agents": np.zeros((2, 1, 2, 5), np.float32), "next_visible": np.array([[[1, 1]], [[1, 0]]]),
+        "valid": np.array([1, 1]), "terminated": np.array([0, 1]),
+    }
+    seg["next_agents"][0, 0, 1] = [0.0, 0.9, 0, 0, 0.3]  # surface distance 0.3 m < 0.45 m
+    r = step_rewards(seg, cfg)
+    assert r[0] == pytest.approx(1.0 - 2.0 * 0.15 - 0.05)
+    assert r[1] == pytest.approx(1.9 + 10.0 - 0.05)  # arrived: within a robot radius of the goal
+    seg["next_robot"][1, :2] = [1.0, 0.0]  # terminated away from the goal: a collision
+    assert step_rewards(seg, cfg)[1] == pytest.approx(-10.0 - 0.05)
+    myopic = TeacherConfig(gamma=0.5)
+    assert segment_returns(seg, myopic) == pytest.approx(0.5 * r[0] - 10.05)
+
+    rational = ScriptedTeacher(TeacherConfig())
+    assert rational.label_returns(1.0, 2.0) == "right" and rational.label_returns(2.0, 1.0) == "left"
+    assert ScriptedTeacher(TeacherConfig(eps_mistake=0.5, seed=1)).label_returns(0.0, 5.0) in ("left", "right")
+    mistakes = ScriptedTeacher(TeacherConfig(eps_mistake=0.3, seed=0))
+    flips = sum(mistakes.label_returns(0.0, 1.0) == "left" for _ in range(2000)) / 2000
+    assert 0.25 < flips < 0.35
+    equal = ScriptedTeacher(TeacherConfig(equal_threshold=0.5))
+    assert equal.label_returns(10.0, 10.5) == "equal" and equal.label_returns(1.0, 20.0) == "right"
+    skip = ScriptedTeacher(TeacherConfig(skip_threshold=0.5))
+    skip.label_returns(10.0, -10.0)
+    assert skip.label_returns(0.1, 0.2) == "skip"
+    noisy = ScriptedTeacher(TeacherConfig(beta=1.0, seed=0))
+    share = sum(noisy.label_returns(0.0, 1.0) == "right" for _ in range(2000)) / 2000
+    assert abs(share - 1 / (1 + math.exp(-1))) < 0.04
+
+
+# ---------------------------------------------------------------- learned reward
+def test_learned_reward_relabels_learner_batches_with_received_weights():
+    data = rollout(8)[0]
+    B = len(data["action"])
+    batch = TensorDict({
+        "agents": torch.from_numpy(data["agents"]), "visible": torch.from_numpy(data["visible"] != 0),
+        "robot": torch.from_numpy(data["robot"]), "action": torch.from_numpy(data["action"]),
+        "next": {"agents": torch.from_numpy(data["next_agents"]),
+                 "visible": torch.from_numpy(data["next_visible"] != 0),
+                 "robot": torch.from_numpy(data["next_robot"]), "reward": torch.zeros(B, 1)},
+    }, batch_size=[B])
+    source = RewardEnsemble(feature_dim(4), 3, (32, 32))
+    reward = LearnedReward(4, 3, (32, 32))
+    assert reward.version == 0
+    message = decode(encode(weights_message("reward", 3, source.numpy_parameters())))
+    assert reward.load(message) and reward.version == 3
+    assert not reward.load(decode(encode(weights_message("reward", 2, source.numpy_parameters()))))
+    out = reward(batch)
+    feats = reward_features(data["agents"], data["visible"], data["robot"], data["action"], data["next_agents"],
+                            data["next_visible"], data["next_robot"])
+    with torch.no_grad():
+        assert torch.allclose(out, source.reward(feats), atol=1e-6)
+    assert out.shape == (B, 1) and (out.abs() <= 1).all()
+    with pytest.raises(ValueError):
+        LearnedReward(4, 3, (16,)).load(message)
+
+    from learner.rewards import RewardFunction
+
+    assert isinstance(reward, RewardFunction)
+
+
+def test_serial_loop_trains_and_versions_the_reward():
+    cfg = RewardModelConfig(kind="learned", segment_length=10, first_round_steps=100, round_every_steps=200,
+                            queries_per_round=40, train_every_labels=40, train_epochs=5, hidden=(32, 32))
+    prefs = SerialPreferences(cfg, 4, ENV.time_step, num_envs=4)
+    sim = CrowdSimBatch(ENV, 4, cases=CaseCounter("train", 0, 0))
+    obs = sim.reset()
+    orca = OrcaPolicy(ENV)
+    versions = []
+    for _ in range(150):
+        a = orca(obs)
+        result = sim.step(a)
+        prefs.observe(obs, a, result)
+        obs = sim.obs
+        if prefs.tick():
+            versions.append(prefs.reward_fn.version)
+    assert versions and versions == sorted(versions) and versions[-1] >= 2
+    assert prefs.stats()["labels"] >= 80
+
+
+def test_labels_rejected_with_reasons():
+    cfg = RewardModelConfig(segment_length=5, first_round_steps=0, queries_per_round=3, max_offers=1,
+                            query_timeout_s=10.0, hidden=(16,))
+    model = RewardModel(cfg, 4, 0.25)
+    for arrays in rollout(30):
+        model.add_transitions(arrays, "a0")
+    assert model.maybe_start_round() == 3
+    q1 = model.next_query("s1", now=0.0)
+    q2 = model.next_query("s2", now=0.0)
+    q3 = model.next_query("s3", now=0.0)
+    assert {q.type for q in (q1, q2, q3)} == {"preference_query"}
+    assert model.next_query("s4", now=1.0).type == "no_query"
+    id1, id2 = q1.meta["query_id"], q2.meta["query_id"]
+
+    def submit(qid, label="left", source="s1"):
+        return model.submit_label(encode(preference_label_message(qid, source, label))).meta
+
+    assert submit(id1)["accepted"]
+    assert submit(id1, "right", "s2")["reason"] == "duplicate"
+    assert submit("q-never-issued")["reason"] == "unknown"
+    bad = model.submit_label(b"this is not a frame").meta
+    assert not bad["accepted"] and bad["reason"] == "malformed" and "bad_magic" in bad["detail"]
+    frame = bytearray(encode(preference_label_message(id2, "s2", "left")))
+    frame[frame.index(b'"left"'):frame.index(b'"left"') + 6] = b'"lfet"'
+    bad = model.submit_label(bytes(frame)).meta
+    assert bad["reason"] == "malformed" and "label" in bad["detail"]
+    model.next_query("s5", now=100.0)  # past the deadline with max_offers=1: q2, q3 expire
+    assert submit(id2, source="s2")["reason"] == "expired"
+    assert model.stats()["rejected_duplicate"] == 1 and model.stats()["labels"] == 1
+    labels = model.store.labels()
+    assert [(lab.query_id, lab.source, lab.label) for lab in labels] == [(id1, "s1", "left")]
