@@ -83,7 +83,8 @@ class Supervisor:
     """Runs the role processes of one training run until the learner finishes or a stop is requested."""
 
     def __init__(self, keys: Keys, listen: str, processes: list[RoleProcess], restart_delay_s: float = 1.0,
-                 max_restarts: int = 20, shutdown_timeout_s: float = 30.0, progress: bool = True) -> None:
+                 max_restarts: int = 20, shutdown_timeout_s: float = 30.0, progress: bool = True,
+                 curve_path: Path | None = None, curve_every_s: float = 10.0) -> None:
         self.keys = keys
         self.listen = listen
         self.processes = processes
@@ -92,6 +93,9 @@ class Supervisor:
         self.shutdown_timeout_s = shutdown_timeout_s
         self.progress = progress
         self.view = ClusterView()
+        self.curve_path, self.curve_every_s = curve_path, curve_every_s
+        self._last_curve = 0.0
+        self._started = time.monotonic()
         self.rejections = RejectionCounter("supervisor")
         self.stop_requested = threading.Event()
         self.session = open_session(ZenohConfig(mode="router", listen=(listen,)))
@@ -143,6 +147,7 @@ class Supervisor:
                     code = finished
                     break
                 self._update_bar(bar)
+                self._log_curve()
                 self.stop_requested.wait(0.5)
             else:
                 log.info("stop requested: shutting the cluster down")
@@ -197,6 +202,22 @@ class Supervisor:
     def _all_status(self) -> list[tuple[str, dict[str, float]]]:
         with self.view.lock:
             return list(self.view.status.items())
+
+    CURVE_COLUMNS = ("wall_time_s", "env_steps", "updates", "updates_per_s", "env_steps_per_s", "replay_size",
+                     "policy_lag", "learner_wait", "success_rate", "actors_alive")
+
+    def _log_curve(self) -> None:
+        """Append the cluster summary to ``curve_path`` (CSV) every ``curve_every_s`` seconds."""
+        now = time.monotonic()
+        if self.curve_path is None or now - self._last_curve < self.curve_every_s:
+            return
+        self._last_curve = now
+        s = {**self.summary(), "wall_time_s": now - self._started}
+        new = not self.curve_path.exists()
+        with open(self.curve_path, "a") as fh:
+            if new:
+                fh.write(",".join(self.CURVE_COLUMNS) + "\n")
+            fh.write(",".join(f"{s[c]:.6g}" for c in self.CURVE_COLUMNS) + "\n")
 
     def _update_bar(self, bar: tqdm) -> None:
         s = self.summary()

@@ -17,17 +17,16 @@ dropout) never runs under vmap.
 from __future__ import annotations
 
 import torch
-from tensordict.nn import NormalParamExtractor, TensorDictModule
 from torch import nn
-from torchrl.data import Bounded
-from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
+from torchrl.modules import MLP, ProbabilisticActor, ValueOperator
 from torchrl.objectives import SACLoss
 
 from learner.config import LearnerConfig
+from networks.actor import ACTION_DIM, ACTOR_FEATURES, action_spec, build_actor
+
+__all__ = ["ACTOR_FEATURES", "FEATURES", "QHead", "build_actor", "build_loss", "build_qvalue"]
 
 FEATURES = "features"
-ACTOR_FEATURES = "actor_features"
-ACTION_DIM = 2
 
 
 class QHead(nn.Module):
@@ -42,28 +41,6 @@ class QHead(nn.Module):
 
     def forward(self, features: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         return self.net(torch.cat([features, action], dim=-1))
-
-
-def action_spec(v_pref: float) -> Bounded:
-    return Bounded(-v_pref, v_pref, shape=(ACTION_DIM,), dtype=torch.float32)
-
-
-def build_actor(feature_dim: int, hidden: tuple[int, ...], v_pref: float) -> ProbabilisticActor:
-    """Tanh-normal policy over [vx, vy] in [-v_pref, v_pref]^2, reading ``actor_features``."""
-    net = nn.Sequential(
-        MLP(in_features=feature_dim, out_features=2 * ACTION_DIM, num_cells=list(hidden),
-            activation_class=nn.ReLU),
-        NormalParamExtractor(scale_mapping="biased_softplus_1.0", scale_lb=1e-4),
-    )
-    module = TensorDictModule(net, in_keys=[ACTOR_FEATURES], out_keys=["loc", "scale"])
-    return ProbabilisticActor(
-        module,
-        in_keys=["loc", "scale"],
-        spec=action_spec(v_pref),
-        distribution_class=TanhNormal,
-        distribution_kwargs={"low": -v_pref, "high": v_pref},
-        return_log_prob=True,
-    )
 
 
 def build_qvalue(feature_dim: int, hidden: tuple[int, ...]) -> ValueOperator:

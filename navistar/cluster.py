@@ -48,7 +48,11 @@ class ClusterConfig(Config):
     snapshot_interval_s: float = field(default=60.0, metadata=doc("replay state snapshot period (s)"))
     checkpoint_every_updates: int = field(default=5_000, metadata=doc("learner checkpoint period (updates)"))
     actor_torch_threads: int = field(default=1, metadata=doc("torch threads per actor process"))
-    learner_torch_threads: int = field(default=0, metadata=doc("torch threads of the learner; 0 = torch's default"))
+    learner_torch_threads: int = field(
+        default=1,
+        metadata=doc("torch threads of the learner; 0 = torch's default (1: actors share the cores; more threads "
+                     "then contend and run several times slower)"),
+    )
     listen: str = field(
         default="tcp/127.0.0.1:0",
         metadata=doc("endpoint the supervisor's Zenoh router listens on (port 0 = pick a free one)"),
@@ -122,7 +126,8 @@ def launch(cfg: TrainConfig, run_dir: Path, run_id: str, resume: bool = False,
         processes.append(RoleProcess("actor", f"actor-{i}", role_argv("actor", *common, "--id", f"actor-{i}"),
                                      restart=True, log_path=logs / f"actor-{i}.log"))
     supervisor = Supervisor(Keys(run_id), endpoint, processes, restart_delay_s=cfg.cluster.restart_delay_s,
-                            max_restarts=cfg.cluster.max_restarts, progress=progress)
+                            max_restarts=cfg.cluster.max_restarts, progress=progress,
+                            curve_path=run_dir / "cluster_curve.csv")
     started = time.monotonic()
     print(f"cluster {run_id}: router on {endpoint}; logs in {logs}", flush=True)
     code = supervisor.run(done_role="learner")
