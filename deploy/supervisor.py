@@ -188,7 +188,10 @@ class Supervisor:
             "updates": learner.get("updates", 0.0),
             "updates_per_s": learner.get("updates_per_s", 0.0),
             "learner_wait": learner.get("wait_fraction", 0.0),
-            "policy_lag": learner.get("policy_lag", 0.0),
+            # Updates between the newest published policy and the ones actors act with.
+            "policy_lag": (learner.get("policy_version", 0.0) - sum(a.get("policy_version", 0.0) for a in actors)
+                           / len(actors)) if actors else 0.0,
+            "sample_age": learner.get("sample_age", 0.0),
             "policy_version": learner.get("policy_version", 0.0),
             "env_steps": sum(a.get("env_steps", 0.0) for a in actors),
             "env_steps_per_s": sum(a.get("env_steps_per_s", 0.0) for a in actors),

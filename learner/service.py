@@ -68,7 +68,7 @@ class LearnerWorker:
         self.env_steps = 0  # transitions the replay service has received (from sample replies)
         self.last_stats: dict[str, float] = {}
         self.wait_s = 0.0
-        self._lag: list[float] = []
+        self._age: list[float] = []
         self._started = time.monotonic()
         self._updates_at_start = agent.num_updates
 
@@ -82,8 +82,8 @@ class LearnerWorker:
         self.env_steps = max(self.env_steps, int(message.meta["inserts"]))
         versions = np.asarray(message.arrays["policy_version"])
         acted = versions[versions > 0]
-        if acted.size:
-            self._lag = [*self._lag[-99:], float(self.agent.num_updates - acted.mean())]
+        if acted.size:  # how many updates old the (uniformly sampled) experience is
+            self._age = [*self._age[-99:], float(self.agent.num_updates - acted.mean())]
         self.last_stats = self.agent.update(batch_from_message(message))
         if self.agent.num_updates % self.publish_every == 0:
             self.publish()
@@ -101,6 +101,6 @@ class LearnerWorker:
             "updates_per_s": (self.agent.num_updates - self._updates_at_start) / elapsed,
             "wait_fraction": self.wait_s / elapsed,
             "policy_version": float(self.policy_version),
-            "policy_lag": float(np.mean(self._lag)) if self._lag else 0.0,
+            "sample_age": float(np.mean(self._age)) if self._age else 0.0,
             "env_steps": float(self.env_steps),
         }

@@ -71,7 +71,7 @@ def test_roles_run_in_one_process_and_weights_reach_the_actor():
     assert np.allclose(policy.act(obs, deterministic=True), agent.act(obs, deterministic=True), atol=1e-6)
     versions = hub.store.sample(256).arrays["policy_version"]
     assert versions.max() > 0 and versions.min() == 0  # warm-up (ORCA) and policy transitions both stamped
-    assert learner.stats()["policy_lag"] >= 0
+    assert learner.stats()["sample_age"] >= 0
     assert hub.drain_episodes()
 
 
