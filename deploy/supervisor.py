@@ -98,6 +98,7 @@ class Supervisor:
         self._started = time.monotonic()
         self.rejections = RejectionCounter("supervisor")
         self.stop_requested = threading.Event()
+        self.interrupted = False  # stopped by a signal (Ctrl-C / SIGTERM) rather than by the learner finishing
         self.session = open_session(ZenohConfig(mode="router", listen=(listen,)))
         self._subs = [
             self.session.declare_subscriber(keys.status(), self._on_status),
@@ -133,8 +134,12 @@ class Supervisor:
     # ---------------------------------------------------------------- running
     def run(self, done_role: str = "learner") -> int:
         """Start everything, supervise until ``done_role`` exits (0 = success) or a stop; returns its exit code."""
-        previous = signal.signal(signal.SIGINT, lambda *_: self.stop_requested.set())
-        signal.signal(signal.SIGTERM, lambda *_: self.stop_requested.set())
+        def interrupt(*_) -> None:
+            self.interrupted = True
+            self.stop_requested.set()
+
+        previous = signal.signal(signal.SIGINT, interrupt)
+        signal.signal(signal.SIGTERM, interrupt)
         for proc in self.processes:
             proc.start()
             log.info("started %s/%s (pid %d)", proc.role, proc.id, proc.process.pid)

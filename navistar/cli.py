@@ -165,8 +165,13 @@ def cmd_train(args: argparse.Namespace) -> int:
         return 0
     from navistar.cluster import launch
 
-    code, _ = launch(cfg, run_dir, run_id=args.run_id or run_dir.name.replace(" ", "-")[:64], resume=args.resume,
-                     progress=not args.no_progress)
+    code, summary = launch(cfg, run_dir, run_id=args.run_id or run_dir.name.replace(" ", "-")[:64],
+                           resume=args.resume, progress=not args.no_progress)
+    if summary["interrupted"]:
+        print(f"interrupted: final checkpoint {run_dir / 'checkpoints' / 'last.pt'}; continue with "
+              f"`navistar train --resume --run-dir {run_dir}`, or evaluate it with `navistar evaluate "
+              f"{run_dir / 'checkpoints' / 'last.pt'}`")
+        return 130
     if code != 0:
         print(f"navistar train: the learner exited with code {code}; see {run_dir / 'logs'}", file=sys.stderr)
         return code

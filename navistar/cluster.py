@@ -133,6 +133,7 @@ def launch(cfg: TrainConfig, run_dir: Path, run_id: str, resume: bool = False,
     code = supervisor.run(done_role="learner")
     summary = supervisor.summary()
     summary["restarts"] = float(sum(p.restarts for p in processes))
+    summary["interrupted"] = float(supervisor.interrupted)
     print(f"cluster {run_id}: finished in {time.monotonic() - started:.0f} s with exit code {code}; "
           f"{int(summary['updates'])} updates, {int(summary['env_steps'])} env steps, "
           f"{int(summary['restarts'])} restarts", flush=True)

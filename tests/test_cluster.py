@@ -131,8 +131,9 @@ def test_ctrl_c_stops_the_cluster_cleanly(tmp_path):
     finally:
         if proc.poll() is None:
             proc.kill()
-    assert proc.returncode == 0, out
+    assert proc.returncode == 130 and "interrupted: final checkpoint" in out, out
     assert (run_dir / "checkpoints" / "last.pt").is_file(), out
+    assert not (run_dir / "test.json").exists()  # no final test after Ctrl-C
     assert processes_mentioning(str(run_dir)) == []
 
 
