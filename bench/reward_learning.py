@@ -1,6 +1,6 @@
 """Reward-learning benchmark: the reward model alone, labelled by the scripted teacher.
 
-Usage: python bench/reward_learning.py [--labels 1400] [--per-round 200] [--steps 30000] [--selection disagreement]
+Usage: python bench/reward_learning.py [--labels 1400] [--per-round 280] [--steps 30000] [--selection disagreement]
 
 Rolls out a mix of behaviours in the CrowdNav default scenario (ORCA, ORCA with
 action noise, straight-to-goal at full speed, uniform random actions) and streams
@@ -89,10 +89,10 @@ def agreement(prefs: SerialPreferences, segments, pairs: int, rng: np.random.Gen
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--labels", type=int, default=1400, help="label budget (max_feedback)")
-    p.add_argument("--per-round", type=int, default=200, help="queries per feedback round")
+    p.add_argument("--per-round", type=int, default=280, help="queries per feedback round")
     p.add_argument("--steps", type=int, default=30_000, help="env transitions streamed to the reward model")
     p.add_argument("--selection", default="disagreement", choices=["uniform", "disagreement", "entropy"])
-    p.add_argument("--epochs", type=int, default=30, help="max epochs per training round")
+    p.add_argument("--epochs", type=int, default=50, help="max epochs per training round")
     p.add_argument("--eval-steps", type=int, default=8_000, help="transitions of the held-out rollouts")
     p.add_argument("--eval-pairs", type=int, default=5_000, help="held-out pairs scored")
     p.add_argument("--seed", type=int, default=0)

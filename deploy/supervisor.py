@@ -105,7 +105,8 @@ class Supervisor:
             self.session.declare_subscriber(keys.episodes(), self._on_episodes),
             self.session.liveliness().declare_subscriber(keys.alive(), self._on_alive, history=True),
         ]
-        self._control = self.session.declare_publisher(keys.control)
+        self._control = self.session.declare_publisher(keys.control,
+                                                       congestion_control=zenoh.CongestionControl.BLOCK)
 
     # ------------------------------------------------------------ callbacks
     def _on_status(self, sample: zenoh.Sample) -> None:
@@ -237,23 +238,29 @@ class Supervisor:
         bar.refresh()
 
     def shutdown(self) -> None:
-        """Ask every role to stop (learner writes its final checkpoint), then terminate stragglers."""
-        self._control.put(encode(Message("control", {"command": "stop"})))
+        """Ask every role to stop (learner writes its final checkpoint), then terminate stragglers.
+
+        The stop message is repeated until everyone has exited, so a role that was still
+        starting up when the first one went out hears a later one.
+        """
+        stop = encode(Message("control", {"command": "stop"}))
         deadline = time.monotonic() + self.shutdown_timeout_s
-        # Actors first, replay last, so the learner's final state is saved while replay still answers.
-        for proc in sorted(self.processes, key=lambda p: {"actor": 0, "learner": 1}.get(p.role, 2)):
-            if proc.process is None:
-                continue
+        running = [p for p in self.processes if p.process is not None]
+        while running and time.monotonic() < deadline:
+            self._control.put(stop)
+            time.sleep(0.5)
+            running = [p for p in running if p.process.poll() is None]
+        for proc in running:
+            log.warning("%s/%s did not stop in time; terminating", proc.role, proc.id)
+            tqdm.write(f"[supervisor] {proc.role}/{proc.id} did not stop in {self.shutdown_timeout_s:.0f} s; "
+                       "sending SIGTERM")
+            proc.process.terminate()
+        for proc in running:
             try:
-                proc.process.wait(timeout=max(deadline - time.monotonic(), 0.1))
+                proc.process.wait(timeout=10)
             except subprocess.TimeoutExpired:
-                log.warning("%s/%s did not stop in time; terminating", proc.role, proc.id)
-                proc.process.terminate()
-                try:
-                    proc.process.wait(timeout=5)
-                except subprocess.TimeoutExpired:
-                    proc.process.kill()
-                    proc.process.wait()
+                proc.process.kill()
+                proc.process.wait()
         for sub in self._subs:
             sub.undeclare()
         self.session.close()

@@ -23,9 +23,11 @@ Commands:
   render     write GIFs of a policy playing chosen test cases
   attention  draw the STAR encoder's attention maps at one step of an episode
   config     list every configuration field with its default and meaning
-  replay, learner, actor
+  replay, learner, actor, reward-model, teacher
              run one role of a distributed training run by hand (e.g. actors on
              another machine): navistar actor --connect tcp/HOST:PORT --run-dir DIR
+  label      label preference queries yourself: shows both segments (PNG + text)
+             and reads l/r/e/s: navistar label --connect tcp/HOST:PORT --run-id RUN
 
 Run `navistar COMMAND --help` for a command's options.
 """
@@ -215,8 +217,26 @@ def cmd_role(args: argparse.Namespace) -> int:
         return roles.run_replay(cfg, run_dir, keys, zcfg)
     if args.command == "learner":
         return roles.run_learner(cfg, run_dir, keys, zcfg, resume=args.resume)
+    if args.command == "reward-model":
+        from reward_model.roles import run_reward_model
+
+        return run_reward_model(cfg, run_dir, keys, zcfg)
+    if args.command == "teacher":
+        from reward_model.roles import run_teacher
+
+        return run_teacher(cfg, keys, zcfg, source_id=args.id)
     index = int(args.id.rsplit("-", 1)[-1]) if args.id.rsplit("-", 1)[-1].isdigit() else 0
     return roles.run_actor(cfg, keys, zcfg, actor_id=args.id, index=index)
+
+
+def cmd_label(args: argparse.Namespace) -> int:
+    from navistar.roles import zenoh_client
+    from protocol import Keys
+    from reward_model.labeller import run_labeller
+
+    accepted = run_labeller(Keys(args.run_id), zenoh_client(args.connect), args.id, args.out)
+    print(f"{accepted} labels stored")
+    return 0
 
 
 def cmd_attention(args: argparse.Namespace) -> int:
@@ -258,7 +278,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     for role, text in (("replay", "the replay service (stores transitions, serves sample batches)"),
                        ("learner", "the SAC learner (samples from replay, publishes policy weights)"),
-                       ("actor", "an actor (steps environments, streams transitions)")):
+                       ("actor", "an actor (steps environments, streams transitions)"),
+                       ("reward-model", "the reward model (segments, preference queries, labels, reward weights)"),
+                       ("teacher", "the scripted teacher (a preference source labelling by social ground truth)")):
         rp = sub.add_parser(role, help=f"run {text} of a distributed run",
                             description=f"Run {text}. It reads RUN_DIR/config.json (written by navistar train) "
                                         "and joins the run's Zenoh network at --connect.")
@@ -269,9 +291,22 @@ def build_parser() -> argparse.ArgumentParser:
         rp.add_argument("--run-id", help="Zenoh run id (default: the run folder's name)")
         if role == "actor":
             rp.add_argument("--id", default="actor-0", help="actor id, unique within the run (default actor-0)")
+        if role == "teacher":
+            rp.add_argument("--id", default="teacher-0", help="source id recorded with its labels (default teacher-0)")
         if role == "learner":
             rp.add_argument("--resume", action="store_true", help="start from RUN_DIR/checkpoints/last.pt")
         rp.set_defaults(func=cmd_role)
+
+    lb = sub.add_parser("label", help="label preference queries of a running reward model in the terminal",
+                        description="Be a preference source: for each query, write both segments side by side "
+                                    "to OUT/<query>.png, print its path and a summary, and read l (left better), "
+                                    "r (right), e (equal), s (skip) or q (quit).")
+    lb.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                    help="Zenoh router endpoint of the run, e.g. tcp/10.0.0.5:7447 (repeatable)")
+    lb.add_argument("--run-id", required=True, help="the run's Zenoh id (its run folder's name)")
+    lb.add_argument("--id", default="human-0", help="source id recorded with your labels (default human-0)")
+    lb.add_argument("--out", default="labels", help="folder for the pair images (default labels/)")
+    lb.set_defaults(func=cmd_label)
 
     ev = sub.add_parser("evaluate", help="evaluate a policy on test cases and print the metrics table",
                         description="Run a policy on held-out cases (test cases by default, the same 500 "

@@ -125,6 +125,9 @@ def launch(cfg: TrainConfig, run_dir: Path, run_id: str, resume: bool = False,
     for i in range(cfg.cluster.num_actors):
         processes.append(RoleProcess("actor", f"actor-{i}", role_argv("actor", *common, "--id", f"actor-{i}"),
                                      restart=True, log_path=logs / f"actor-{i}.log"))
+    from reward_model.roles import cluster_processes
+
+    processes += cluster_processes(cfg, common, logs)  # reward model + scripted teacher when reward.kind=learned
     supervisor = Supervisor(Keys(run_id), endpoint, processes, restart_delay_s=cfg.cluster.restart_delay_s,
                             max_restarts=cfg.cluster.max_restarts, progress=progress,
                             curve_path=run_dir / "cluster_curve.csv")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import signal
 import threading
 import time
 from collections.abc import Callable
@@ -30,6 +31,10 @@ class Node:
         self._status_pub = self.session.declare_publisher(keys.status(role, node_id))
         self._subscribers = [self.session.declare_subscriber(keys.control, self._on_control)]
         self._last_status = 0.0
+        if threading.current_thread() is threading.main_thread():
+            # SIGTERM (the supervisor's second resort) and Ctrl-C also mean "stop cleanly".
+            for sig in (signal.SIGTERM, signal.SIGINT):
+                signal.signal(sig, lambda *_: self.stop.set())
 
     def _on_control(self, sample: zenoh.Sample) -> None:
         message = self.rejections.decode(sample.payload.to_bytes(), "control")

@@ -91,6 +91,11 @@ def run_learner(cfg: TrainConfig, run_dir: Path, keys: Keys, zenoh_cfg: ZenohCon
         elapsed_before = float(extra.get("wall_time_s", 0.0))
         log.info("learner resumed from %s at %d updates", last, agent.num_updates)
     node = Node("learner", node_id, keys, zenoh_cfg)
+    refresh_reward = None
+    if cfg.reward.kind == "learned":  # relabel every batch with the newest reward-model weights
+        from reward_model.roles import learner_reward_hook
+
+        refresh_reward = learner_reward_hook(cfg, agent, node)
     source = ZenohBatchSource(node, node_id, cfg.learner.batch_size, prefetch=cfg.cluster.prefetch)
     worker = LearnerWorker(agent, source, ZenohWeightsSink(node), publish_every=cfg.cluster.publish_every)
     writer = SummaryWriter(str(run_dir / "tb"))
@@ -106,6 +111,8 @@ def run_learner(cfg: TrainConfig, run_dir: Path, keys: Keys, zenoh_cfg: ZenohCon
 
     try:
         while not node.stop.is_set() and not finished():
+            if refresh_reward is not None:
+                refresh_reward()
             if worker.step():
                 updates = agent.num_updates
                 if updates % 100 == 0:

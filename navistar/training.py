@@ -39,6 +39,7 @@ from learner.config import LearnerConfig
 from navistar.cluster import ClusterConfig
 from navistar.config import Config, ConfigError, doc
 from networks.config import EncoderConfig
+from reward_model.config import RewardModelConfig
 
 __all__ = ["TRAIN_PRESETS", "TrainConfig", "load_policy", "train"]
 
@@ -82,6 +83,11 @@ class TrainConfig(Config):
     seed: int = field(default=0, metadata=doc("run seed: training cases, network init, sampling"))
     cluster: ClusterConfig = field(
         default_factory=ClusterConfig, metadata=doc("distributed mode: actor processes, replay, learner, router")
+    )
+    reward: RewardModelConfig = field(
+        default_factory=RewardModelConfig,
+        metadata=doc("SAC's reward: kind=handcrafted (environment) or kind=learned (preference reward model "
+                     "trained on scripted-teacher labels; docs/reward_model.md)"),
     )
 
     def validate(self) -> None:
@@ -209,6 +215,13 @@ def train(
     torch.manual_seed(config.seed)
     rng = np.random.default_rng(config.seed)
     agent = SacAgent(config.env, config.encoder, config.learner)
+    prefs = None
+    if config.reward.kind == "learned":  # reward model + scripted teacher in this process
+        from reward_model.serial import SerialPreferences
+
+        prefs = SerialPreferences(config.reward, config.env.num_humans + 1, config.env.time_step, config.num_envs,
+                                  run_dir / "reward_model")
+        agent.set_reward_function(prefs.reward_fn)
     state = _LoopState()
     if resume:
         extra = agent.load_checkpoint(last_path)
@@ -270,6 +283,9 @@ def train(
             actions = warmup(obs) if use_warmup else agent.act(obs, deterministic=False)
             step = env.step(actions)
             buffer.extend(make_transitions(obs, actions, step.obs, step.reward, step.terminated, step.truncated))
+            if prefs is not None:
+                prefs.observe(obs, actions, step)
+                prefs.tick()
             obs = env.obs
             state.env_steps += config.num_envs
             for _, summary in step.episodes:
@@ -303,6 +319,9 @@ def train(
                 writer.add_scalar("speed/env_steps_per_s", sps, state.env_steps)
                 writer.add_scalar("train/updates", agent.num_updates, state.env_steps)
                 writer.add_scalar("train/episodes", state.episodes, state.env_steps)
+                if prefs is not None:
+                    for key, value in prefs.stats().items():
+                        writer.add_scalar(f"reward_model/{key}", value, state.env_steps)
                 if recent:
                     writer.add_scalar("train/success_rate", float(np.mean(recent)), state.env_steps)
                 if returns:
@@ -335,6 +354,7 @@ def train(
         "env_steps": state.env_steps, "updates": agent.num_updates, "episodes": state.episodes,
         "wall_time_s": state.wall_time_s, "val": last_val, "best_val_success": state.best_val_success,
         "test": None, "test_table": None,
+        "reward_model": prefs.stats() if prefs is not None else None,
     }
     if config.test_episodes:
         if config.test_checkpoint == "best":

@@ -14,14 +14,18 @@ slot of the observation reached, so r̂ can see the consequence of the action
 * for the ``A - 1`` humans of ``s'`` sorted by surface distance (nearest first):
   ``[px, py, vx, vy, d]`` with ``d = |p| - r_human - r_robot`` (invisible ones
   are parked at ``d = FAR`` with zero position and velocity) (5 (A - 1));
-* the smallest surface distance (1);
+* the smallest surface distance in ``s'`` and in ``s`` (2), the goal distance of ``s'`` in robot radii
+  (clipped to 3; below 1 = arrived) (1);
 * ``terminated`` (1): the step ended the episode (arrival or collision; a timeout is not terminal).
 
 Positions, velocities and goal distances are divided by ``SCALE`` (4 m) and
 clipped, progress is multiplied by ``PROGRESS_SCALE``, surface distances are
 clipped to [-0.5, FAR = 2 m]: the network sees finite O(1) inputs. The
 ensemble is ``members`` MLPs (default 3 x 256, LeakyReLU, tanh output, after
-B-Pref/PEBBLE); r̂ is the ensemble mean.
+B-Pref/PEBBLE) times ``output_scale``; r̂ is the ensemble mean. The scale matters
+here because episodes end inside segments: one step (an arrival, a collision)
+must be able to outweigh the rest of a segment, which a reward bounded by 1 per
+step cannot do when a segment holds one step against another's fifty.
 
 Preference predictor (paper eq. 17) and loss (eq. 19): for segments ε0, ε1 of
 ``L`` steps with step masks, ``P[ε1 > ε0] = softmax(Σ_t r̂(ε0_t), Σ_t r̂(ε1_t))[1]``
@@ -47,13 +51,21 @@ LABEL_TARGETS = {"left": (1.0, 0.0), "right": (0.0, 1.0), "equal": (0.5, 0.5)}
 
 def feature_dim(num_agents: int) -> int:
     """Length of the feature vector for observations with ``num_agents`` (= humans + 1) agents."""
-    return 8 + 2 + 4 + 3 + 5 * (num_agents - 1) + 2
+    return 8 + 2 + 4 + 3 + 5 * (num_agents - 1) + 4
 
 
 def _t(x) -> torch.Tensor:
     if isinstance(x, torch.Tensor):
         return x.to(torch.float32)
     return torch.as_tensor(np.asarray(x, dtype=np.float32))
+
+
+def _closest(agents, visible, robot) -> torch.Tensor:
+    """Smallest surface distance (..., 1) of a visible human in the newest slot, clipped to [-0.5, FAR]."""
+    humans = _t(agents)[..., -1, 1:, :]
+    vis = _t(visible)[..., -1, 1:] > 0
+    dist = torch.linalg.vector_norm(humans[..., :2], dim=-1) - humans[..., 4] - _t(robot)[..., 5:6]
+    return torch.where(vis, dist, torch.full_like(dist, FAR)).clamp(-0.5, FAR).min(dim=-1, keepdim=True).values
 
 
 def reward_features(agents, visible, robot, action, next_agents, next_visible, next_robot,
@@ -80,7 +92,8 @@ def reward_features(agents, visible, robot, action, next_agents, next_visible, n
     parts = [
         (robot / SCALE).clamp(-CLIP, CLIP), action, (next_robot[..., :4] / SCALE).clamp(-CLIP, CLIP),
         (g0 / SCALE).clamp(max=CLIP), (g1 / SCALE).clamp(max=CLIP), ((g0 - g1) * PROGRESS_SCALE).clamp(-2.0, 2.0),
-        humans.flatten(-2), dist.min(dim=-1, keepdim=True).values,
+        humans.flatten(-2), dist.min(dim=-1, keepdim=True).values, _closest(agents, visible, robot),
+        (g1 / robot_radius.clamp(min=1e-3)).clamp(max=3.0),
         torch.zeros_like(g0) if terminated is None else _t(terminated).reshape(g0.shape),
     ]
     return torch.cat(parts, -1)
@@ -103,9 +116,12 @@ def arrays_features(arrays: Mapping[str, np.ndarray]) -> torch.Tensor:
 class RewardEnsemble(nn.Module):
     """``members`` independent MLPs ``F -> hidden... -> 1`` (LeakyReLU, tanh output)."""
 
-    def __init__(self, in_dim: int, members: int = 3, hidden: Sequence[int] = (256, 256, 256)) -> None:
+    def __init__(self, in_dim: int, members: int = 3, hidden: Sequence[int] = (256, 256, 256),
+                 output_scale: float = 1.0) -> None:
         super().__init__()
         self.in_dim, self.num_members, self.hidden = in_dim, members, tuple(hidden)
+        # |r̂| per step <= output_scale; travels with the weights (a buffer), so the learner uses the same bound.
+        self.register_buffer("output_scale", torch.tensor([float(output_scale)]))
 
         def mlp() -> nn.Sequential:
             layers: list[nn.Module] = []
@@ -120,7 +136,11 @@ class RewardEnsemble(nn.Module):
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
         """Per-member rewards (M, ..., 1) for features (..., F)."""
-        return torch.stack([m(features) for m in self.members])
+        return torch.stack([m(features) for m in self.members]) * self.output_scale
+
+    def member(self, m: int, features: torch.Tensor) -> torch.Tensor:
+        """Rewards (..., 1) of member ``m`` alone."""
+        return self.members[m](features) * self.output_scale
 
     def reward(self, features: torch.Tensor) -> torch.Tensor:
         """Ensemble-mean reward (..., 1)."""

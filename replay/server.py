@@ -66,11 +66,11 @@ class ReplayServer:
         try:
             while not self.node.stop.is_set() and (until is None or time.monotonic() < until):
                 # Frequent: actors pace themselves on the "ahead" figure.
-                self.node.report("running", self.store.stats(), every_s=0.2)
+                self.node.report("running", self.store.stats(), every_s=0.05)
                 if interval and time.monotonic() - self._last_snapshot > interval:
                     self.store.snapshot()
                     self._last_snapshot = time.monotonic()
-                self.node.stop.wait(0.2)
+                self.node.stop.wait(0.05)
         finally:
             self.close()
 

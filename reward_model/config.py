@@ -57,6 +57,10 @@ class RewardModelConfig(Config):
     segment_length: int = field(default=50, metadata=doc("steps per trajectory segment shown in a query"))
     members: int = field(default=3, metadata=doc("reward ensemble size"))
     hidden: tuple[int, ...] = field(default=(256, 256, 256), metadata=doc("hidden widths of each ensemble MLP"))
+    output_scale: float = field(
+        default=10.0, metadata=doc("r̂ per step = output_scale x tanh(MLP): lets one step (arrival, collision) "
+                                   "outweigh a segment")
+    )
     lr: float = field(default=3e-4, metadata=doc("Adam learning rate of the reward model"))
     selection: Literal["uniform", "disagreement", "entropy"] = field(
         default="disagreement", metadata=doc("query selection (B-Pref feed type); the first round is uniform")
@@ -89,6 +93,7 @@ class RewardModelConfig(Config):
         self._require(self.members >= 1, "members", "must be >= 1")
         self._require(len(self.hidden) >= 1 and all(h > 0 for h in self.hidden), "hidden", "widths must be > 0")
         self._require(math.isfinite(self.lr) and self.lr > 0, "lr", "must be > 0")
+        self._require(math.isfinite(self.output_scale) and self.output_scale > 0, "output_scale", "must be > 0")
         for name in ("large_batch", "queries_per_round", "round_every_steps", "max_segments", "max_offers",
                      "reward_batch", "train_epochs", "train_every_labels"):
             self._require(getattr(self, name) >= 1, name, "must be >= 1")

@@ -66,7 +66,7 @@ class RewardModel:
         self.time_step = time_step
         self.store = store or LabelStore(None)
         torch.manual_seed(cfg.seed)
-        self.model = RewardEnsemble(feature_dim(num_agents), cfg.members, cfg.hidden)
+        self.model = RewardEnsemble(feature_dim(num_agents), cfg.members, cfg.hidden, cfg.output_scale)
         self.optim = torch.optim.Adam(self.model.parameters(), lr=cfg.lr)
         self.segments = SegmentBuilder(cfg.segment_length, cfg.max_segments)
         self.rng = np.random.default_rng(cfg.seed + 17)
@@ -238,22 +238,26 @@ class RewardModel:
         f, v, w = train
         n = len(f)
         self.model.train()
+        decided = w[:, 0] != w[:, 1]
         for _ in range(cfg.train_epochs):
             perms = [torch.from_numpy(self.rng.permutation(n)) for _ in range(self.model.num_members)]
-            losses = []
+            losses, correct, counted = [], 0.0, 0
             for start in range(0, n, cfg.reward_batch):
                 loss = 0.0
-                for m, member in enumerate(self.model.members):
+                for m in range(self.model.num_members):
                     idx = perms[m][start:start + cfg.reward_batch]
-                    fb, vb = f[idx], v[idx]
-                    r = (member(fb).squeeze(-1) * vb).sum(-1)  # (b, 2)
+                    r = (self.model.member(m, f[idx]).squeeze(-1) * v[idx]).sum(-1)  # (b, 2) segment returns
                     loss = loss + bradley_terry_loss(r[:, 0], r[:, 1], w[idx])
+                    with torch.no_grad():  # B-Pref: training accuracy from the batches themselves
+                        d = decided[idx]
+                        correct += float(((r[:, 1] > r[:, 0]) == (w[idx, 1] > w[idx, 0]))[d].sum())
+                        counted += int(d.sum())
                 self.optim.zero_grad(set_to_none=True)
                 loss.backward()
                 self.optim.step()
                 losses.append(loss.item() / self.model.num_members)
             self.last_loss = float(np.mean(losses))
-            self.train_accuracy = self.accuracy(f, v, w)
+            self.train_accuracy = correct / counted if counted else float("nan")
             if self.train_accuracy > cfg.early_stop_accuracy:
                 break
         self.model.eval()

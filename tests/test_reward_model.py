@@ -263,3 +263,24 @@ def test_labels_rejected_with_reasons():
     assert model.stats()["rejected_duplicate"] == 1 and model.stats()["labels"] == 1
     labels = model.store.labels()
     assert [(lab.query_id, lab.source, lab.label) for lab in labels] == [(id1, "s1", "left")]
+
+
+def test_unanswered_queries_are_reoffered_then_expire_and_budget_holds():
+    cfg = RewardModelConfig(segment_length=5, first_round_steps=0, queries_per_round=2, max_offers=2,
+                            query_timeout_s=10.0, max_feedback=3, hidden=(16,))
+    model = RewardModel(cfg, 4, 0.25)
+    for arrays in rollout(30):
+        model.add_transitions(arrays, "a0")
+    assert model.maybe_start_round() == 2
+    first = model.next_query("slow", now=0.0)
+    assert first.meta["offer"] == 1
+    model.next_query("other", now=0.0)
+    assert model.next_query("third", now=5.0).type == "no_query"  # both out, none timed out yet
+    again = model.next_query("fast", now=11.0)  # the first one timed out: offered again, to someone else
+    assert again.meta["query_id"] == first.meta["query_id"] and again.meta["offer"] == 2
+    ack = model.submit_label(encode(preference_label_message(first.meta["query_id"], "slow", "left")))
+    assert ack.meta["accepted"]  # the late answer of the first source still counts: the query is live
+    model.next_query("x", now=30.0)  # the second query's two offers ran out
+    assert model.stats()["expired_queries"] == 1 and model.live == 0
+    model._next_round_at = 0
+    assert model.maybe_start_round() == 2 and model.budget_left() == 0  # 1 label + 2 live = max_feedback 3
