@@ -117,11 +117,15 @@ class ZenohWeightsSource:
 
 
 class ZenohReplayPace:
-    """Follows the replay service's ``ahead`` figure (from its status) so actors can pause."""
+    """Follows the replay service's ``ahead`` figure (from its status) so actors can pause.
+
+    Until the first status arrives the replay service may not even be listening, so
+    :meth:`ahead` is infinite: actors wait instead of streaming into the void.
+    """
 
     def __init__(self, node: Node) -> None:
         self._node = node
-        self._ahead = 0.0
+        self._ahead = float("inf")
         node.subscribe(node.keys.status("replay", "*"), self._on_status)
 
     def _on_status(self, sample: zenoh.Sample) -> None:
