@@ -93,6 +93,7 @@ def main() -> int:
     p.add_argument("--steps", type=int, default=30_000, help="env transitions streamed to the reward model")
     p.add_argument("--selection", default="disagreement", choices=["uniform", "disagreement", "entropy"])
     p.add_argument("--epochs", type=int, default=50, help="max epochs per training round")
+    p.add_argument("--hidden", default="256,256,256", help="hidden widths of each ensemble MLP")
     p.add_argument("--eval-steps", type=int, default=8_000, help="transitions of the held-out rollouts")
     p.add_argument("--eval-pairs", type=int, default=5_000, help="held-out pairs scored")
     p.add_argument("--seed", type=int, default=0)
@@ -106,7 +107,8 @@ def main() -> int:
     cfg = RewardModelConfig(kind="learned", max_feedback=args.labels, queries_per_round=args.per_round,
                             first_round_steps=args.steps // (rounds + 1),
                             round_every_steps=max(1, args.steps // (rounds + 1)), selection=args.selection,
-                            train_every_labels=args.per_round, train_epochs=args.epochs, seed=args.seed)
+                            train_every_labels=args.per_round, train_epochs=args.epochs, seed=args.seed,
+                            hidden=tuple(int(h) for h in args.hidden.split(",")))
     prefs = SerialPreferences(cfg, env_cfg.num_humans + 1, env_cfg.time_step, num_envs)
     started = time.monotonic()
     history = []
@@ -131,6 +133,7 @@ def main() -> int:
         "holdout_label_accuracy": stats.get("holdout_accuracy"), "heldout_preference_agreement": result["agreement"],
         "heldout_pairs": result["pairs"], "return_correlation": result["return_correlation"],
         "eval_segments": len(builder.pool), "selection": args.selection, "per_round": args.per_round,
+        "hidden": list(cfg.hidden), "epochs": args.epochs,
         "steps": args.steps, "wall_s": time.monotonic() - started, "history": history,
     }
     print(f"labels used: {summary['labels']} (budget {args.labels}); held-out preference agreement "

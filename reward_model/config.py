@@ -80,7 +80,9 @@ class RewardModelConfig(Config):
     early_stop_accuracy: float = field(
         default=0.97, metadata=doc("stop a training round when training accuracy exceeds this")
     )
-    train_every_labels: int = field(default=50, metadata=doc("retrain after this many new labels"))
+    train_every_labels: int = field(
+        default=100, metadata=doc("retrain after this many new labels (default: once per round)")
+    )
     holdout_fraction: float = field(
         default=0.1, metadata=doc("share of labels held out (by query id hash) to measure label accuracy")
     )

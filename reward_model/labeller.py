@@ -140,9 +140,9 @@ def run_labeller(keys: Keys, zenoh_config: ZenohConfig, source_id: str = "human-
                 arrays = {k: v[side] for k, v in query.arrays.items()}
                 write("  " + summary_text("left" if side == 0 else "right", summary(arrays)))
             key = ""
-            while key not in KEYS and key != "q":
+            while key not in KEYS and key != "q" and not node.stop.is_set():
                 key = read("  better? [l]eft [r]ight [e]qual [s]kip [q]uit: ").strip().lower()[:1]
-            if key == "q":
+            if key == "q" or node.stop.is_set():  # Ctrl-C sets the node's stop (then Enter ends the prompt)
                 break
             ack = label_with_retry(client, qid, KEYS[key])
             if ack is None:

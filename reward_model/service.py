@@ -143,14 +143,16 @@ class RewardModel:
             return qid
 
     def _expire_due(self, now: float) -> None:
-        for q in list(self.queries.values()):
+        again = []
+        for q in list(self.queries.values()):  # oldest first
             if q.out and now >= q.deadline:
                 q.out = False
                 if q.offers >= self.cfg.max_offers:
                     del self.queries[q.id]
                     self.expired.add(q.id)
                 else:
-                    self.ready.appendleft(q.id)
+                    again.append(q.id)
+        self.ready.extendleft(reversed(again))  # re-offered before the fresh ones, oldest first
 
     def next_query(self, source_id: str, now: float | None = None) -> Message:
         """A ``preference_query`` for ``source_id``, or a ``no_query`` saying why not."""

@@ -9,6 +9,7 @@ The terminal labeller (:mod:`reward_model.labeller`) is the same loop with a hum
 from __future__ import annotations
 
 import logging
+import threading
 
 from navistar.node import Node
 from protocol import Keys, Message, ZenohConfig, encode
@@ -62,10 +63,14 @@ def label_with_retry(client: PreferenceClient, query_id: str, label: str, attemp
 
 
 def run_scripted_teacher(keys: Keys, zenoh_config: ZenohConfig, cfg: TeacherConfig | None = None,
-                         source_id: str = "teacher-0", max_labels: int | None = None) -> dict[str, int]:
-    """Answer queries with :class:`ScriptedTeacher` until stopped (or ``max_labels``); returns counts."""
+                         source_id: str = "teacher-0", max_labels: int | None = None,
+                         stop: threading.Event | None = None) -> dict[str, int]:
+    """Answer queries with :class:`ScriptedTeacher` until stopped (control message, ``stop`` set, or
+    ``max_labels`` accepted); returns counts."""
     teacher = ScriptedTeacher(cfg)
     node = Node("source", source_id, keys, zenoh_config)
+    if stop is not None:
+        node.stop = stop
     client = PreferenceClient(node, source_id)
     counts = {"accepted": 0, "rejected": 0, "queries": 0}
     try:

@@ -99,8 +99,9 @@ def test_cluster_reward_model_teacher_and_learner_reward_version_advances(tmp_pa
     human = Node("source", "bad-source", keys, peer)
     serving = threading.Thread(target=server.serve, kwargs={"until": time.monotonic() + 60}, daemon=True)
     serving.start()
-    teacher = threading.Thread(target=run_scripted_teacher, args=(keys, peer), kwargs={"max_labels": 60},
-                               daemon=True)
+    teacher_stop = threading.Event()
+    teacher = threading.Thread(target=run_scripted_teacher, args=(keys, peer),
+                               kwargs={"max_labels": 60, "stop": teacher_stop}, daemon=True)
     reward = LearnedReward(4, SMALL.members, SMALL.hidden)
     weights = ZenohWeightsSource(learner, "reward")
     versions = []
@@ -129,11 +130,14 @@ def test_cluster_reward_model_teacher_and_learner_reward_version_advances(tmp_pa
         assert stats["labels"] >= 20 and stats["reward_version"] >= versions[-1]
         assert {lab.source for lab in server.model.labels} == {"teacher-0"}
     finally:
+        teacher_stop.set()
+        if teacher.is_alive() or teacher.ident is not None:
+            teacher.join(timeout=10)
         server.node.stop.set()
         serving.join(timeout=10)
         for n in (actor, learner, human):
             n.close()
-    assert not serving.is_alive()
+    assert not serving.is_alive() and not teacher.is_alive()
 
 
 @pytest.mark.parametrize("label", ["left", "equal", "skip"])

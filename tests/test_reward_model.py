@@ -280,7 +280,8 @@ def test_unanswered_queries_are_reoffered_then_expire_and_budget_holds():
     assert again.meta["query_id"] == first.meta["query_id"] and again.meta["offer"] == 2
     ack = model.submit_label(encode(preference_label_message(first.meta["query_id"], "slow", "left")))
     assert ack.meta["accepted"]  # the late answer of the first source still counts: the query is live
-    model.next_query("x", now=30.0)  # the second query's two offers ran out
+    assert model.next_query("x", now=30.0).meta["offer"] == 2  # the second query, re-offered too
+    model.next_query("y", now=41.0)  # ... and unanswered again: its two offers are spent
     assert model.stats()["expired_queries"] == 1 and model.live == 0
     model._next_round_at = 0
     assert model.maybe_start_round() == 2 and model.budget_left() == 0  # 1 label + 2 live = max_feedback 3
