@@ -86,7 +86,7 @@ def test_fingerprint_mismatch_is_refused():
 
 def test_local_cluster_trains_survives_sigkill_and_leaves_nothing_behind(tmp_path):
     run_dir = tmp_path / "run"
-    cfg = tiny(total_env_steps=1500, updates_per_step=0.25)
+    cfg = tiny(total_env_steps=4000, updates_per_step=0.25)
     seen: dict[str, object] = {}
 
     def killer():
