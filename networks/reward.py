@@ -189,10 +189,18 @@ class LearnedReward:
     Thread-safe: :meth:`load` may run on a subscriber thread while the learner calls it.
     """
 
-    def __init__(self, num_agents: int, members: int = 3, hidden: Sequence[int] = (256, 256, 256)) -> None:
+    def __init__(self, num_agents: int, members: int = 3, hidden: Sequence[int] = (256, 256, 256),
+                 step_cost: float | None = None, baseline_rate: float = 0.01) -> None:
         self.model = RewardEnsemble(feature_dim(num_agents), members, hidden).eval()
         self.version = 0
         self._lock = threading.Lock()
+        # Episodes here end on success: with r̂ > 0 on ordinary steps, not arriving pays more than
+        # arriving. With ``step_cost`` set, the reward handed to SAC is r̂ - (running mean of r̂ over
+        # non-terminal steps) - step_cost, so living costs ~step_cost per step. A constant shift does
+        # not change Bradley-Terry preferences between segments of equal length.
+        self.step_cost = step_cost
+        self.baseline_rate = baseline_rate
+        self.baseline: float | None = None
 
     @property
     def fingerprint(self) -> str:
@@ -222,7 +230,15 @@ class LearnedReward:
         with self._lock, torch.no_grad():
             if self.version == 0:
                 return torch.zeros(*batch.batch_size, 1)
-            return self.model.reward(batch_features(batch))
+            reward = self.model.reward(batch_features(batch))
+            if self.step_cost is None:
+                return reward
+            ongoing = ~batch.get(("next", "terminated")).reshape(reward.shape)
+            if ongoing.any():
+                mean = float(reward[ongoing].mean())
+                self.baseline = mean if self.baseline is None else (
+                    self.baseline + self.baseline_rate * (mean - self.baseline))
+            return reward - (self.baseline or 0.0) - self.step_cost
 
     def __repr__(self) -> str:
         return f"LearnedReward(version={self.version})"

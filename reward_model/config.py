@@ -57,6 +57,11 @@ class RewardModelConfig(Config):
     segment_length: int = field(default=50, metadata=doc("steps per trajectory segment shown in a query"))
     members: int = field(default=3, metadata=doc("reward ensemble size"))
     hidden: tuple[int, ...] = field(default=(256, 256, 256), metadata=doc("hidden widths of each ensemble MLP"))
+    step_cost: float | None = field(
+        default=0.1,
+        metadata=doc("learner side: SAC gets r̂ - running mean of r̂ on non-terminal steps - step_cost, so living "
+                     "costs and arriving pays (episodes end on success); null = raw r̂"),
+    )
     output_scale: float = field(
         default=10.0, metadata=doc("r̂ per step = output_scale x tanh(MLP): lets one step (arrival, collision) "
                                    "outweigh a segment")
@@ -96,6 +101,8 @@ class RewardModelConfig(Config):
         self._require(len(self.hidden) >= 1 and all(h > 0 for h in self.hidden), "hidden", "widths must be > 0")
         self._require(math.isfinite(self.lr) and self.lr > 0, "lr", "must be > 0")
         self._require(math.isfinite(self.output_scale) and self.output_scale > 0, "output_scale", "must be > 0")
+        self._require(self.step_cost is None or (math.isfinite(self.step_cost) and self.step_cost >= 0),
+                      "step_cost", "must be >= 0 or null")
         for name in ("large_batch", "queries_per_round", "round_every_steps", "max_segments", "max_offers",
                      "reward_batch", "train_epochs", "train_every_labels"):
             self._require(getattr(self, name) >= 1, name, "must be >= 1")

@@ -49,7 +49,8 @@ def learner_reward_hook(cfg: TrainConfig, agent, node) -> Callable[[], bool]:
     from navistar.transport import ZenohWeightsSource
     from networks.reward import LearnedReward
 
-    reward = LearnedReward(cfg.env.num_humans + 1, cfg.reward.members, cfg.reward.hidden)
+    reward = LearnedReward(cfg.env.num_humans + 1, cfg.reward.members, cfg.reward.hidden,
+                           step_cost=cfg.reward.step_cost)
     agent.set_reward_function(reward)
     source = ZenohWeightsSource(node, "reward")
 

@@ -60,7 +60,7 @@ class SerialPreferences:
         self.model = RewardModel(cfg, num_agents, time_step, store)
         self.teacher = ScriptedTeacher(cfg.teacher)
         self.tracker = EpisodeTracker(num_envs)
-        self.reward_fn = LearnedReward(num_agents, cfg.members, cfg.hidden)
+        self.reward_fn = LearnedReward(num_agents, cfg.members, cfg.hidden, step_cost=cfg.step_cost)
         self.source_id = "teacher-serial"
 
     def observe(self, obs: dict[str, np.ndarray], actions: np.ndarray, result) -> None:
