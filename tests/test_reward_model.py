@@ -212,6 +212,14 @@ def test_learned_reward_relabels_learner_batches_with_received_weights():
 
     assert isinstance(reward, RewardFunction)
 
+    # With a step cost, ordinary steps average -step_cost (the baseline starts at their mean).
+    costly = LearnedReward(4, 3, (32, 32), step_cost=0.1)
+    costly.load(message)
+    batch.set(("next", "terminated"), torch.zeros(B, 1, dtype=torch.bool))
+    shifted = costly(batch)
+    assert torch.allclose(shifted, out - out.mean() - 0.1, atol=1e-5)
+    assert float(shifted.mean()) == pytest.approx(-0.1, abs=1e-5)
+
 
 def test_serial_loop_trains_and_versions_the_reward():
     cfg = RewardModelConfig(kind="learned", segment_length=10, first_round_steps=100, round_every_steps=200,
