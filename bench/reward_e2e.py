@@ -1,0 +1,131 @@
+"""End to end: SAC on the learned (preference) reward vs on the handcrafted reward, same budget, one run.
+
+    python bench/reward_e2e.py [--minutes 30] [--preset quick] [--out runs/reward_e2e] [--set key=value ...]
+
+Runs ``navistar train`` through the local cluster twice with the same preset,
+seed and wall-clock budget: once with ``reward.kind=handcrafted`` (the
+ablation) and once with ``reward.kind=learned`` (reward model + scripted
+teacher processes; the learner relabels every batch with the newest r̂).
+Each run ends with the 500-case test evaluation ``navistar train`` always
+does. Prints both test tables, the success ratio learned / handcrafted (issue
+target: >= 0.90) and the social scores, and writes into ``--out``:
+``reward_e2e.json``, ``reward_e2e.png`` (training success and env steps vs
+time for both) and the two run folders ``handcrafted/`` and ``learned/``.
+
+The learned run carries two extra processes on the same cores, so it gets
+fewer env steps and updates in the same wall time; the table shows both.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import sqlite3
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+KEYS = ("success_rate", "collision_rate", "timeout_rate", "nav_time", "discomfort_frequency", "social_score")
+TARGET_RATIO = 0.90
+
+
+def train(kind: str, args: argparse.Namespace, run_dir: Path) -> dict:
+    cmd = [sys.executable, "-m", "navistar.cli", "train", "--preset", args.preset, "--minutes", str(args.minutes),
+           "--run-dir", str(run_dir), "--no-progress", "--set", f"reward.kind={kind}", "--set", f"seed={args.seed}"]
+    for override in args.overrides:
+        cmd += ["--set", override]
+    print(f"[{time.strftime('%H:%M:%S')}] {kind}: {' '.join(cmd[2:])}", flush=True)
+    started = time.monotonic()
+    code = subprocess.call(cmd)
+    if code != 0:
+        raise SystemExit(f"reward_e2e: the {kind} run exited with code {code}; see {run_dir / 'logs'}")
+    test = json.loads((run_dir / "test.json").read_text())
+    curve = read_curve(run_dir / "cluster_curve.csv")
+    result = {"wall_s": time.monotonic() - started, "test": {k: test[k] for k in KEYS},
+              "env_steps": curve[-1]["env_steps"] if curve else 0.0, "updates": curve[-1]["updates"] if curve else 0.0,
+              "curve": curve}
+    labels = run_dir / "reward_model" / "labels.sqlite"
+    if labels.exists():
+        with sqlite3.connect(labels) as db:
+            result["labels"] = db.execute("select count(*) from labels").fetchone()[0]
+    return result
+
+
+def read_curve(path: Path) -> list[dict[str, float]]:
+    with open(path) as fh:
+        return [{k: float(v) for k, v in row.items()} for row in csv.DictReader(fh)]
+
+
+def plot(results: dict[str, dict], png: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax, ax_steps) = plt.subplots(1, 2, figsize=(10, 4))
+    for kind, res in results.items():
+        rows = [r for r in res["curve"] if r["env_steps"] > 0]
+        minutes = [r["wall_time_s"] / 60 for r in rows]
+        line, = ax.plot(minutes, [r["success_rate"] for r in rows], lw=1.2, label=f"{kind} (training episodes)")
+        ax.axhline(res["test"]["success_rate"], color=line.get_color(), ls="--", lw=1,
+                   label=f"{kind}: test {res['test']['success_rate']:.3f}")
+        ax_steps.plot(minutes, [r["env_steps"] / 1000 for r in rows], label=kind)
+    ax.set(xlabel="wall time (min)", ylabel="success rate", ylim=(-0.02, 1.02), title=title)
+    ax_steps.set(xlabel="wall time (min)", ylabel="env steps (thousands)", title="collection")
+    for a in (ax, ax_steps):
+        a.grid(alpha=0.3)
+        a.legend(fontsize=8, loc="lower right")
+    fig.tight_layout()
+    fig.savefig(png, dpi=120)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--minutes", type=float, default=30.0, help="wall-clock budget of each run (default 30)")
+    parser.add_argument("--preset", default="quick", help="training preset (default quick)")
+    parser.add_argument("--seed", type=int, default=0, help="run seed, the same for both runs")
+    parser.add_argument("--out", default=None, help="output folder (default runs/reward_e2e-<time>)")
+    parser.add_argument("--only", choices=("handcrafted", "learned"), help="run one of the two (for reruns)")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                        help="config override applied to both runs")
+    args = parser.parse_args(argv)
+    out = Path(args.out or time.strftime("runs/reward_e2e-%Y%m%d-%H%M%S"))
+    out.mkdir(parents=True, exist_ok=True)
+    kinds = [args.only] if args.only else ["handcrafted", "learned"]
+    results: dict[str, dict] = {}
+    for kind in kinds:
+        run_dir = out / kind
+        if (run_dir / "test.json").exists():  # a finished run from an earlier, interrupted bench
+            print(f"{kind}: reusing the finished run in {run_dir}")
+            test = json.loads((run_dir / "test.json").read_text())
+            curve = read_curve(run_dir / "cluster_curve.csv")
+            results[kind] = {"test": {k: test[k] for k in KEYS}, "curve": curve,
+                             "env_steps": curve[-1]["env_steps"], "updates": curve[-1]["updates"]}
+        else:
+            results[kind] = train(kind, args, run_dir)
+
+    print(f"\n{'':22s}" + "".join(f"{k:>14s}" for k in results))
+    for key in (*KEYS, "env_steps", "updates", "labels"):
+        cells = [results[k]["test"].get(key) if key in KEYS else results[k].get(key) for k in results]
+        print(f"{key:22s}" + "".join(f"{'-' if c is None else f'{c:.3f}' if abs(c) < 100 else f'{c:.0f}':>14s}"
+                                     for c in cells))
+    summary = {"minutes": args.minutes, "preset": args.preset, "seed": args.seed, "overrides": args.overrides,
+               **{k: {kk: v for kk, v in r.items() if kk != "curve"} for k, r in results.items()}}
+    if len(results) == 2:
+        ratio = results["learned"]["test"]["success_rate"] / max(results["handcrafted"]["test"]["success_rate"], 1e-9)
+        summary["success_ratio"] = ratio
+        verdict = "meets" if ratio >= TARGET_RATIO else "misses"
+        print(f"\nsuccess ratio learned / handcrafted: {ratio:.3f} ({verdict} the {TARGET_RATIO:.2f} target); "
+              f"social score {results['learned']['test']['social_score']:.1f} vs "
+              f"{results['handcrafted']['test']['social_score']:.1f}")
+    (out / "reward_e2e.json").write_text(json.dumps(summary, indent=2))
+    plot(results, out / "reward_e2e.png", f"{args.preset} preset, {args.minutes:g} min each")
+    print(f"wrote {out / 'reward_e2e.json'} and {out / 'reward_e2e.png'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
