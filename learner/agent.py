@@ -117,6 +117,22 @@ class SacAgent:
     def alpha(self) -> float:
         return float(self.loss.log_alpha.detach().exp())
 
+    @torch.no_grad()
+    def reset_critic(self) -> None:
+        """Re-initialise the Q heads, their targets and the critic optimiser (PEBBLE after pre-training).
+
+        The encoder is kept: the actor reads its features, and re-drawing them would
+        throw away the pre-trained policy along with the Q values of the old reward.
+        """
+        cfg = self.config
+        fresh = build_loss(self.actor, build_qvalue(self.encoder.feature_dim, cfg.critic_hidden), cfg,
+                           self.env_config.robot_v_pref)
+        for container in ("qvalue_network_params", "target_qvalue_network_params"):
+            ours = getattr(self.loss, container)
+            for key, value in fresh.qvalue_network_params.items(True, True):
+                ours.get(key).data.copy_(value.data)
+        self.critic_optim = torch.optim.Adam(self.critic_params, lr=cfg.critic_lr, fused=True)
+
     # ------------------------------------------------------------------ update
     def update(self, batch: TensorDictBase) -> dict[str, float]:
         """One SAC gradient step on ``batch`` (transitions, see learner.buffer); returns stats."""

@@ -19,6 +19,7 @@ hundreds of MB); after a resume, updates pause until it again holds
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
 import time
 from collections import deque
@@ -43,6 +44,8 @@ from reward_model.config import RewardModelConfig
 
 __all__ = ["TRAIN_PRESETS", "TrainConfig", "load_policy", "train"]
 
+
+log = logging.getLogger("navistar.training")
 
 @dataclasses.dataclass(frozen=True)
 class TrainConfig(Config):
@@ -289,7 +292,11 @@ def train(
             buffer.extend(make_transitions(obs, actions, step.obs, step.reward, step.terminated, step.truncated))
             if prefs is not None:
                 prefs.observe(obs, actions, step)
-                prefs.tick()
+                previous = prefs.reward_fn.version
+                if prefs.tick() and config.reward.resets_critic_on(previous, prefs.reward_fn.version):
+                    agent.reset_critic()  # PEBBLE: the exploration phase's Q values are for another reward
+                    log.info("first learned reward (v%d) replaces the exploration reward: Q heads re-initialised",
+                             prefs.reward_fn.version)
             obs = env.obs
             state.env_steps += config.num_envs
             for _, summary in step.episodes:

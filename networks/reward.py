@@ -60,12 +60,21 @@ def _t(x) -> torch.Tensor:
     return torch.as_tensor(np.asarray(x, dtype=np.float32))
 
 
-def _closest(agents, visible, robot) -> torch.Tensor:
-    """Smallest surface distance (..., 1) of a visible human in the newest slot, clipped to [-0.5, FAR]."""
-    humans = _t(agents)[..., -1, 1:, :]
+def human_block(agents, visible, robot) -> tuple[torch.Tensor, torch.Tensor]:
+    """Humans of the newest slot, nearest first: ``[px, py, vx, vy, d]`` (..., A-1, 5) and ``d`` (..., A-1).
+
+    ``d`` is the surface distance clipped to [-0.5, FAR]; invisible humans are parked at ``d = FAR`` with
+    zero position and velocity, so the block does not depend on where an unseen human is.
+    """
+    nxt = _t(agents)[..., -1, 1:, :]
     vis = _t(visible)[..., -1, 1:] > 0
-    dist = torch.linalg.vector_norm(humans[..., :2], dim=-1) - humans[..., 4] - _t(robot)[..., 5:6]
-    return torch.where(vis, dist, torch.full_like(dist, FAR)).clamp(-0.5, FAR).min(dim=-1, keepdim=True).values
+    dist = torch.linalg.vector_norm(nxt[..., :2], dim=-1) - nxt[..., 4] - _t(robot)[..., 5:6]
+    dist = torch.where(vis, dist, torch.full_like(dist, FAR)).clamp(-0.5, FAR)
+    order = torch.argsort(dist, dim=-1)
+    humans = torch.cat([(nxt[..., :4] / SCALE).clamp(-CLIP, CLIP), dist[..., None]], -1)
+    humans = torch.where(vis[..., None], humans, torch.cat([torch.zeros_like(humans[..., :4]),
+                                                            dist[..., None]], -1))
+    return torch.gather(humans, -2, order[..., None].expand(*order.shape, 5)), dist
 
 
 def reward_features(agents, visible, robot, action, next_agents, next_visible, next_robot,
@@ -77,22 +86,15 @@ def reward_features(agents, visible, robot, action, next_agents, next_visible, n
     collision or an arrival (None = no); numpy arrays or tensors.
     """
     robot, action, next_robot = _t(robot), _t(action), _t(next_robot)
-    nxt = _t(next_agents)[..., -1, 1:, :]  # (..., A-1, 5) newest slot, humans only
-    vis = _t(next_visible)[..., -1, 1:] > 0
+    humans, dist = human_block(next_agents, next_visible, next_robot)
+    closest_before = human_block(agents, visible, robot)[1].min(dim=-1, keepdim=True).values
     robot_radius = next_robot[..., 5:6]
-    dist = torch.linalg.vector_norm(nxt[..., :2], dim=-1) - nxt[..., 4] - robot_radius
-    dist = torch.where(vis, dist, torch.full_like(dist, FAR)).clamp(-0.5, FAR)
-    order = torch.argsort(dist, dim=-1)
-    humans = torch.cat([(nxt[..., :4] / SCALE).clamp(-CLIP, CLIP), dist[..., None]], -1)
-    humans = torch.where(vis[..., None], humans, torch.cat([torch.zeros_like(humans[..., :4]),
-                                                            dist[..., None]], -1))
-    humans = torch.gather(humans, -2, order[..., None].expand(*order.shape, 5))
     g0 = torch.linalg.vector_norm(robot[..., :2], dim=-1, keepdim=True)
     g1 = torch.linalg.vector_norm(next_robot[..., :2], dim=-1, keepdim=True)
     parts = [
         (robot / SCALE).clamp(-CLIP, CLIP), action, (next_robot[..., :4] / SCALE).clamp(-CLIP, CLIP),
         (g0 / SCALE).clamp(max=CLIP), (g1 / SCALE).clamp(max=CLIP), ((g0 - g1) * PROGRESS_SCALE).clamp(-2.0, 2.0),
-        humans.flatten(-2), dist.min(dim=-1, keepdim=True).values, _closest(agents, visible, robot),
+        humans.flatten(-2), dist.min(dim=-1, keepdim=True).values, closest_before,
         (g1 / robot_radius.clamp(min=1e-3)).clamp(max=3.0),
         torch.zeros_like(g0) if terminated is None else _t(terminated).reshape(g0.shape),
     ]
@@ -190,8 +192,11 @@ class LearnedReward:
     """
 
     def __init__(self, num_agents: int, members: int = 3, hidden: Sequence[int] = (256, 256, 256),
-                 step_cost: float | None = None, baseline_rate: float = 0.01) -> None:
+                 step_cost: float | None = None, baseline_rate: float = 0.01, exploration=None) -> None:
         self.model = RewardEnsemble(feature_dim(num_agents), members, hidden).eval()
+        # PEBBLE pre-training: until the first weights, SAC gets this reward (e.g. a
+        # networks.exploration.StateEntropyReward) instead of zero.
+        self.exploration = exploration
         self.version = 0
         self._lock = threading.Lock()
         # Episodes here end on success: with r̂ > 0 on ordinary steps, not arriving pays more than
@@ -226,9 +231,11 @@ class LearnedReward:
         return True
 
     def __call__(self, batch) -> torch.Tensor:
-        """r̂ (B, 1) of a learner batch; zeros until the first weights arrive (version 0)."""
+        """r̂ (B, 1) of a learner batch; before the first weights (version 0) the exploration reward or zeros."""
         with self._lock, torch.no_grad():
             if self.version == 0:
+                if self.exploration is not None:
+                    return self.exploration(batch)
                 return torch.zeros(*batch.batch_size, 1)
             reward = self.model.reward(batch_features(batch))
             if self.step_cost is None:

@@ -62,6 +62,17 @@ class RewardModelConfig(Config):
         metadata=doc("learner side: SAC gets r̂ - running mean of r̂ on non-terminal steps - step_cost, so living "
                      "costs and arriving pays (episodes end on success); null = raw r̂"),
     )
+    unsupervised_steps: int = field(
+        default=0,
+        metadata=doc("PEBBLE pre-training: SAC maximises state entropy (k-NN intrinsic reward) until the first "
+                     "reward weights, and the first feedback round waits for this many env steps; 0 = off"),
+    )
+    entropy_k: int = field(default=5, metadata=doc("k of the k-NN state-entropy estimate (PEBBLE pre-training)"))
+    reset_critic: bool = field(
+        default=True,
+        metadata=doc("PEBBLE: re-initialise the Q heads when the first learned reward replaces the intrinsic one "
+                     "(only with unsupervised_steps > 0)"),
+    )
     output_scale: float = field(
         default=10.0, metadata=doc("r̂ per step = output_scale x tanh(MLP): lets one step (arrival, collision) "
                                    "outweigh a segment")
@@ -107,8 +118,23 @@ class RewardModelConfig(Config):
                      "reward_batch", "train_epochs", "train_every_labels"):
             self._require(getattr(self, name) >= 1, name, "must be >= 1")
         self._require(self.first_round_steps >= 0, "first_round_steps", "must be >= 0")
+        self._require(self.unsupervised_steps >= 0, "unsupervised_steps", "must be >= 0")
+        self._require(self.entropy_k >= 1, "entropy_k", "must be >= 1")
         self._require(self.max_feedback >= 0, "max_feedback", "must be >= 0")
         self._require(self.query_timeout_s > 0, "query_timeout_s", "must be > 0")
         self._require(0 < self.early_stop_accuracy <= 1, "early_stop_accuracy", "must be in (0, 1]")
         self._require(0 <= self.holdout_fraction < 1, "holdout_fraction", "must be in [0, 1)")
         self._require(self.seed >= 0, "seed", "must be >= 0")
+
+    def learned_reward(self, num_agents: int):
+        """The learner's :class:`networks.reward.LearnedReward` for this config (with PEBBLE exploration)."""
+        from networks.exploration import StateEntropyReward
+        from networks.reward import LearnedReward
+
+        exploration = StateEntropyReward(self.entropy_k) if self.unsupervised_steps > 0 else None
+        return LearnedReward(num_agents, self.members, self.hidden, step_cost=self.step_cost,
+                             exploration=exploration)
+
+    def resets_critic_on(self, previous_version: int, version: int) -> bool:
+        """Whether the learner re-initialises its Q heads when the reward goes from one version to the next."""
+        return self.unsupervised_steps > 0 and self.reset_critic and previous_version == 0 and version > 0

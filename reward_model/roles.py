@@ -47,10 +47,7 @@ def run_teacher(cfg: TrainConfig, keys: Keys, zenoh_cfg: ZenohConfig, source_id:
 def learner_reward_hook(cfg: TrainConfig, agent, node) -> Callable[[], bool]:
     """Give ``agent`` a LearnedReward fed from ``weights/reward``; call the result to load newer weights."""
     from navistar.transport import ZenohWeightsSource
-    from networks.reward import LearnedReward
-
-    reward = LearnedReward(cfg.env.num_humans + 1, cfg.reward.members, cfg.reward.hidden,
-                           step_cost=cfg.reward.step_cost)
+    reward = cfg.reward.learned_reward(cfg.env.num_humans + 1)
     agent.set_reward_function(reward)
     source = ZenohWeightsSource(node, "reward")
 
@@ -58,11 +55,17 @@ def learner_reward_hook(cfg: TrainConfig, agent, node) -> Callable[[], bool]:
         message = source.latest()
         if message is None:
             return False
+        previous = reward.version
         try:
-            return reward.load(message)
+            loaded = reward.load(message)
         except ValueError as err:  # another architecture: keep the current reward
             node.rejections.reject("schema", str(err))
             return False
+        if loaded and cfg.reward.resets_critic_on(previous, reward.version):
+            agent.reset_critic()
+            log.info("first learned reward (v%d) replaces the exploration reward: Q heads re-initialised",
+                     reward.version)
+        return loaded
 
     return refresh
 

@@ -14,7 +14,6 @@ from pathlib import Path
 
 import numpy as np
 
-from networks.reward import LearnedReward
 from protocol.codec import decode, encode
 from protocol.messages import preference_label_message
 from reward_model.config import RewardModelConfig
@@ -60,7 +59,7 @@ class SerialPreferences:
         self.model = RewardModel(cfg, num_agents, time_step, store)
         self.teacher = ScriptedTeacher(cfg.teacher)
         self.tracker = EpisodeTracker(num_envs)
-        self.reward_fn = LearnedReward(num_agents, cfg.members, cfg.hidden, step_cost=cfg.step_cost)
+        self.reward_fn = cfg.learned_reward(num_agents)
         self.source_id = "teacher-serial"
 
     def observe(self, obs: dict[str, np.ndarray], actions: np.ndarray, result) -> None:

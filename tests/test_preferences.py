@@ -184,7 +184,7 @@ def test_terminal_labeller_renders_the_pair_and_sends_the_key(tmp_path):
 
 
 def test_learned_reward_cluster_launch_advances_the_learners_reward_version(tmp_path):
-    """navistar train with reward.kind=learned: reward model + scripted teacher processes join the cluster."""
+    """navistar train with reward.kind=learned (and PEBBLE pre-training): reward model + scripted teacher join."""
     from learner.checkpoint import load_checkpoint
     from navistar.cluster import launch
     from tests.test_cluster import processes_mentioning, tiny
@@ -193,7 +193,7 @@ def test_learned_reward_cluster_launch_advances_the_learners_reward_version(tmp_
     cfg = tiny(total_env_steps=4000, updates_per_step=0.25).with_overrides([
         "reward.kind=learned", "reward.segment_length=10", "reward.first_round_steps=100",
         "reward.round_every_steps=300", "reward.queries_per_round=20", "reward.train_every_labels=20",
-        "reward.train_epochs=5", "reward.hidden=[32,32]"])
+        "reward.train_epochs=5", "reward.hidden=[32,32]", "reward.unsupervised_steps=600"])
     code, _ = launch(cfg, run_dir, run_id="learned", progress=False)
     assert code == 0
     payload = load_checkpoint(run_dir / "checkpoints" / "last.pt")
@@ -203,4 +203,5 @@ def test_learned_reward_cluster_launch_advances_the_learners_reward_version(tmp_
     store.close()
     assert len(labels) >= 20 and {lab.source for lab in labels} == {"teacher-0"}
     assert "reward model" in (run_dir / "logs" / "reward-model.log").read_text()
+    assert "Q heads re-initialised" in (run_dir / "logs" / "learner.log").read_text()  # PEBBLE phase ended
     assert processes_mentioning(str(run_dir)) == []

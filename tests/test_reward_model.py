@@ -293,3 +293,92 @@ def test_unanswered_queries_are_reoffered_then_expire_and_budget_holds():
     assert model.stats()["expired_queries"] == 1 and model.live == 0
     model._next_round_at = 0
     assert model.maybe_start_round() == 2 and model.budget_left() == 0  # 1 label + 2 live = max_feedback 3
+
+
+# ------------------------------------------------------------------ PEBBLE pre-training
+def test_knn_log_distance_matches_hand_computed_values():
+    from networks.exploration import knn_log_distance
+
+    points = torch.tensor([[0.0, 0.0], [1.0, 0.0], [3.0, 0.0], [3.0, 4.0]])
+    # 1st neighbours: 1, 1, 2 (to x=1), 4 (to (3, 0)); 2nd: 3, 2, 3, sqrt(20) (to (1, 0)).
+    assert torch.allclose(knn_log_distance(points, 1), torch.log(1 + torch.tensor([1.0, 1.0, 2.0, 4.0])))
+    assert torch.allclose(knn_log_distance(points, 2), torch.log(1 + torch.tensor([3.0, 2.0, 3.0, 20**0.5])))
+    with pytest.raises(ValueError, match="B > k"):
+        knn_log_distance(points, 4)
+
+
+def _batch(data: dict[str, np.ndarray]) -> TensorDict:
+    B = len(data["action"])
+    return TensorDict({
+        "agents": torch.from_numpy(data["agents"]), "visible": torch.from_numpy(data["visible"] != 0),
+        "robot": torch.from_numpy(data["robot"]), "action": torch.from_numpy(data["action"]),
+        "next": {"agents": torch.from_numpy(data["next_agents"]),
+                 "visible": torch.from_numpy(data["next_visible"] != 0),
+                 "robot": torch.from_numpy(data["next_robot"]), "reward": torch.zeros(B, 1),
+                 "terminated": torch.zeros(B, 1, dtype=torch.bool), "done": torch.zeros(B, 1, dtype=torch.bool)},
+    }, batch_size=[B])
+
+
+def test_state_entropy_reward_pays_the_unusual_state_most():
+    from networks.exploration import StateEntropyReward
+
+    data = rollout(1, num_envs=16)[0]
+    crowd = {k: np.repeat(v[:1], 16, axis=0).copy() for k, v in data.items()}  # 16 copies of one state ...
+    crowd["next_robot"][-1, :2] += 3.0  # ... and one whose goal is 3 m elsewhere
+    crowd["next_robot"][:-1, :2] += np.random.default_rng(0).normal(0, 0.01, (15, 2)).astype(np.float32)
+    reward_fn = StateEntropyReward(k=3)
+    reward = reward_fn(_batch(crowd))
+    assert reward.shape == (16, 1) and torch.isfinite(reward).all()
+    assert int(reward.argmax()) == 15 and float(reward[15]) > 3 * float(reward[:15].max())
+
+
+def test_pebble_exploration_reward_until_the_first_weights_then_critic_reset():
+    from learner.agent import SacAgent
+    from networks.exploration import StateEntropyReward
+
+    cfg = RewardModelConfig(kind="learned", hidden=(32, 32), unsupervised_steps=500)
+    reward = cfg.learned_reward(4)
+    assert isinstance(reward.exploration, StateEntropyReward)
+    assert RewardModelConfig(kind="learned").learned_reward(4).exploration is None
+    batch = _batch(rollout(8, num_envs=16)[-1])
+    before = reward(batch)
+    assert reward.version == 0 and before.abs().sum() > 0  # intrinsic, not the zeros of a plain LearnedReward
+    source = RewardEnsemble(feature_dim(4), 3, (32, 32))
+    assert reward.load(decode(encode(weights_message("reward", 1, source.numpy_parameters()))))
+    with torch.no_grad():
+        expected = source.reward(reward_features(*(batch.get(k) for k in ("agents", "visible", "robot", "action")),
+                                                 *(batch.get(("next", k)) for k in ("agents", "visible", "robot")),
+                                                 batch.get(("next", "terminated"))))
+    after = reward(batch)
+    assert torch.allclose(after, expected - expected.mean() - cfg.step_cost, atol=1e-5)
+    assert cfg.resets_critic_on(0, 1) and not cfg.resets_critic_on(1, 2)
+    assert not RewardModelConfig(kind="learned").resets_critic_on(0, 1)  # no pre-training, nothing to forget
+    assert not RewardModelConfig(unsupervised_steps=10, reset_critic=False).resets_critic_on(0, 1)
+
+    agent = SacAgent(ENV)
+    q_key = next(iter(agent.loss.qvalue_network_params.keys(True, True)))
+    q_before = agent.loss.qvalue_network_params.get(q_key).detach().clone()
+    encoder_before = [p.detach().clone() for p in agent.encoder.parameters()]
+    actor_before = [p.detach().clone() for p in agent.actor_params]
+    agent.reset_critic()
+    q_after = agent.loss.qvalue_network_params.get(q_key)
+    assert not torch.equal(q_before, q_after)
+    assert torch.equal(q_after, agent.loss.target_qvalue_network_params.get(q_key))
+    assert all(torch.equal(a, b) for a, b in zip(encoder_before, agent.encoder.parameters(), strict=True))
+    assert all(torch.equal(a, b) for a, b in zip(actor_before, agent.actor_params, strict=True))
+    agent.set_reward_function(reward)
+    q_reset = q_after.detach().clone()
+    assert math.isfinite(agent.update(batch)["loss_qvalue"])
+    assert not torch.equal(q_reset, agent.loss.qvalue_network_params.get(q_key))  # the rebuilt optimiser trains them
+
+
+def test_first_feedback_round_waits_for_pebble_pre_training():
+    cfg = RewardModelConfig(kind="learned", segment_length=10, first_round_steps=50, unsupervised_steps=400,
+                            queries_per_round=10, hidden=(32, 32))
+    model = RewardModel(cfg, 4, ENV.time_step)
+    rounds_at = []
+    for arrays in rollout(130, num_envs=4):
+        model.add_transitions(arrays, "a")
+        if model.maybe_start_round():
+            rounds_at.append(model.env_steps)
+    assert rounds_at and rounds_at[0] >= 400

@@ -97,3 +97,20 @@ def test_presets_and_validation():
     with pytest.raises(ConfigError, match=r"^learner\.gamma:"):
         TrainConfig.from_dict({"learner": {"gamma": 2.0}})
     assert TrainConfig.from_dict(json.loads(quick.to_json())) == quick
+
+
+def test_serial_learned_reward_with_pebble_pre_training(tmp_path, caplog):
+    """reward.kind=learned in one process: explore on state entropy, then the first r̂ resets the Q heads."""
+    from learner.checkpoint import load_checkpoint
+
+    config = TrainConfig.from_dict({**TINY, "total_env_steps": 480, "reward": {
+        "kind": "learned", "segment_length": 5, "first_round_steps": 0, "unsupervised_steps": 160,
+        "round_every_steps": 80, "queries_per_round": 20, "train_every_labels": 20, "train_epochs": 3,
+        "hidden": [16]}})
+    with caplog.at_level("INFO", logger="navistar.training"):
+        summary = train(config, tmp_path, progress=False)
+    resets = [r for r in caplog.records if "Q heads re-initialised" in r.getMessage()]
+    assert len(resets) == 1
+    assert summary["reward_model"]["labels"] >= 20
+    assert load_checkpoint(tmp_path / "checkpoints" / "last.pt")["reward_version"] >= 1
+    assert (tmp_path / "reward_model" / "labels.sqlite").is_file()
