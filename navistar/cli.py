@@ -26,7 +26,7 @@ Commands:
   replay, learner, actor, reward-model, teacher
              run one role of a distributed training run by hand (e.g. actors on
              another machine): navistar actor --connect tcp/HOST:PORT --run-dir DIR
-  label      label preference queries yourself: shows both segments (PNG + text)
+  label      label preference queries yourself: shows both segments (PNG [+ GIF] + text)
              and reads l/r/e/s: navistar label --connect tcp/HOST:PORT --run-id RUN
 
 Run `navistar COMMAND --help` for a command's options.
@@ -234,7 +234,7 @@ def cmd_label(args: argparse.Namespace) -> int:
     from protocol import Keys
     from reward_model.labeller import run_labeller
 
-    accepted = run_labeller(Keys(args.run_id), zenoh_client(args.connect), args.id, args.out)
+    accepted = run_labeller(Keys(args.run_id), zenoh_client(args.connect), args.id, args.out, gif=args.gif)
     print(f"{accepted} labels stored")
     return 0
 
@@ -306,6 +306,8 @@ def build_parser() -> argparse.ArgumentParser:
     lb.add_argument("--run-id", required=True, help="the run's Zenoh id (its run folder's name)")
     lb.add_argument("--id", default="human-0", help="source id recorded with your labels (default human-0)")
     lb.add_argument("--out", default="labels", help="folder for the pair images (default labels/)")
+    lb.add_argument("--gif", action="store_true",
+                    help="also write an animated GIF of each pair, both sides stepping in sync (~1 s per query)")
     lb.set_defaults(func=cmd_label)
 
     ev = sub.add_parser("evaluate", help="evaluate a policy on test cases and print the metrics table",

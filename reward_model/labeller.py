@@ -1,8 +1,8 @@
 """The terminal labeller: a human as a preference source (``navistar label --connect ...``).
 
 For each query it draws both segments side by side into a PNG (robot path
-coloured by time, humans' paths, the goal, steps within d_u = 0.45 m of a human
-in red), prints the image's path and a text summary of each segment, and reads
+coloured by time, humans' paths, the goal; with ``--gif`` also an animation,
+both sides stepping in sync), prints the image's path and a text summary of each segment, and reads
 one key: ``l`` left better, ``r`` right better, ``e`` equal, ``s`` skip,
 ``q`` quit. The label goes to the reward model like any other source's; the
 acknowledgement (or the reason for a rejection, e.g. the query expired while
@@ -76,45 +76,102 @@ def summary_text(name: str, s: Mapping) -> str:
             f"{s['uncomfortable_steps']} steps within 0.45 m, end: {s['end']}")
 
 
+def _pair_tracks(query: Message) -> list[tuple[dict[str, np.ndarray], dict]]:
+    """(reconstructed tracks, summary) of the valid steps of each side of ``query``."""
+    dt = float(query.meta["time_step"])
+    sides = []
+    for side in (0, 1):
+        arrays = {k: v[side] for k, v in query.arrays.items()}
+        k = int(np.asarray(arrays["valid"]).sum())
+        arrays = {n: v[:k] for n, v in arrays.items()}
+        sides.append((reconstruct(arrays, dt), summary({**arrays, "valid": np.ones(k)})))
+    return sides
+
+
+def _draw_pair(fig, axes, query: Message, sides, upto: int | None = None) -> None:
+    """Draw both sides into ``axes`` up to step ``upto`` (None = the whole segment), on fixed limits."""
+    import matplotlib.pyplot as plt
+
+    for side, (ax, (rec, s)) in enumerate(zip(axes, sides, strict=True)):
+        ax.clear()
+        points = np.concatenate([rec["robot"], rec["humans"].reshape(-1, 2), rec["goal"][None]])
+        points = points[~np.isnan(points[:, 0])]
+        lo, hi = points.min(axis=0) - 0.6, points.max(axis=0) + 0.6
+        ax.set_xlim(lo[0], hi[0])
+        ax.set_ylim(lo[1], hi[1])
+        n = len(rec["humans"])
+        t_h = n - 1 if upto is None else min(upto, n - 1)
+        t_r = len(rec["robot"]) - 1 if upto is None else min(upto, len(rec["robot"]) - 1)
+        for i in range(rec["humans"].shape[1]):
+            track = rec["humans"][: t_h + 1, i]
+            ax.plot(track[:, 0], track[:, 1], "-", color="tab:blue", alpha=0.5)
+            last = track[~np.isnan(track[:, 0])]
+            if len(last):
+                ax.add_patch(plt.Circle(last[-1], 0.3, color="tab:blue", alpha=0.4))
+        robot = rec["robot"][: t_r + 1]
+        ax.scatter(robot[:, 0], robot[:, 1], c=np.arange(len(robot)), cmap="viridis", s=12,
+                   vmin=0, vmax=len(rec["robot"]) - 1)
+        ax.add_patch(plt.Circle(robot[-1], 0.3, color="tab:green", alpha=0.6))
+        ax.plot(*rec["goal"], "r*", markersize=14)
+        ax.set_aspect("equal")
+        step = "" if upto is None else f"  step {t_r}/{len(rec['robot']) - 1}"
+        ax.set_title(f"{'LEFT' if side == 0 else 'RIGHT'}: {s['end']}, progress {s['progress_m']:+.1f} m{step}\n"
+                     f"{s['uncomfortable_steps']} steps within 0.45 m")
+    fig.suptitle(f"query {query.meta['query_id']}: which robot behaves better?  l / r / e (equal) / s (skip)",
+                 fontsize=10)
+    fig.subplots_adjust(top=0.82, wspace=0.25)
+
+
 def render_pair(query: Message, path: str | Path) -> Path:
-    """Draw the query's two segments side by side into ``path`` (PNG)."""
+    """Draw the query's two segments side by side into ``path`` (PNG): whole paths, robot coloured by time."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    dt = float(query.meta["time_step"])
     fig, axes = plt.subplots(1, 2, figsize=(10, 5))
-    for side, ax in enumerate(axes):
-        arrays = {k: v[side] for k, v in query.arrays.items()}
-        k = int(np.asarray(arrays["valid"]).sum())
-        arrays = {n: v[:k] for n, v in arrays.items()}
-        rec = reconstruct(arrays, dt)
-        s = summary({**arrays, "valid": np.ones(k)})
-        for i in range(rec["humans"].shape[1]):
-            track = rec["humans"][:, i]
-            ax.plot(track[:, 0], track[:, 1], "-", color="tab:blue", alpha=0.5)
-            last = track[~np.isnan(track[:, 0])]
-            if len(last):
-                ax.add_patch(plt.Circle(last[-1], 0.3, color="tab:blue", alpha=0.4))
-        ax.scatter(rec["robot"][:, 0], rec["robot"][:, 1], c=np.arange(len(rec["robot"])), cmap="viridis", s=12)
-        ax.add_patch(plt.Circle(rec["robot"][-1], 0.3, color="tab:green", alpha=0.6))
-        ax.plot(*rec["goal"], "r*", markersize=14)
-        ax.set_aspect("equal")
-        ax.set_title(f"{'LEFT' if side == 0 else 'RIGHT'}: {s['end']}, progress {s['progress_m']:+.1f} m\n"
-                     f"{s['uncomfortable_steps']} steps within 0.45 m")
-    fig.suptitle(f"query {query.meta['query_id']}: which robot behaves better?  l / r / e (equal) / s (skip)")
+    try:
+        _draw_pair(fig, axes, query, _pair_tracks(query))
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fig.savefig(path, dpi=80)
+    finally:
+        plt.close(fig)
+    return path
+
+
+def render_pair_gif(query: Message, path: str | Path, fps: int = 8) -> Path:
+    """Animate both segments side by side, step by step and in sync, into ``path`` (GIF)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from PIL import Image
+
+    sides = _pair_tracks(query)
+    steps = max(len(rec["robot"]) for rec, _ in sides)
+    fig, axes = plt.subplots(1, 2, figsize=(10, 5), dpi=60)
+    frames = []
+    try:
+        for t in range(steps):
+            _draw_pair(fig, axes, query, sides, upto=t)
+            fig.canvas.draw()
+            frames.append(Image.fromarray(np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()))
+    finally:
+        plt.close(fig)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=80)
-    plt.close(fig)
+    frames[0].save(path, save_all=True, append_images=frames[1:], duration=int(1000 / fps), loop=0)
     return path
 
 
 def run_labeller(keys: Keys, zenoh_config: ZenohConfig, source_id: str = "human-0", out_dir: str | Path = "labels",
                  read: Callable[[str], str] = input, write: Callable[[str], None] = print,
-                 max_labels: int | None = None, idle_wait_s: float = 1.0) -> int:
-    """Label queries interactively until ``q`` (or ``max_labels``); returns the labels accepted."""
+                 max_labels: int | None = None, idle_wait_s: float = 1.0, gif: bool = False) -> int:
+    """Label queries interactively until ``q`` (or ``max_labels``); returns the labels accepted.
+
+    ``gif``: also write an animation of the pair (``<query_id>.gif``, ~1 s to render per query).
+    """
     node = Node("source", source_id, keys, zenoh_config)
     client = PreferenceClient(node, source_id)
     accepted = 0
@@ -136,6 +193,8 @@ def run_labeller(keys: Keys, zenoh_config: ZenohConfig, source_id: str = "human-
             image = render_pair(query, Path(out_dir) / f"{qid}.png")
             write(f"\nquery {qid} (offer {query.meta['offer']}, answer within {query.meta['expires_in']:.0f} s; "
                   f"{query.meta['labels']}/{query.meta['budget']} labels so far)\n  image: {image}")
+            if gif:
+                write(f"  animation: {render_pair_gif(query, Path(out_dir) / f'{qid}.gif')}")
             for side in (0, 1):
                 arrays = {k: v[side] for k, v in query.arrays.items()}
                 write("  " + summary_text("left" if side == 0 else "right", summary(arrays)))

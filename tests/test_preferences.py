@@ -170,7 +170,7 @@ def test_terminal_labeller_renders_the_pair_and_sends_the_key(tmp_path):
         publish_transitions(actor, "a0", 30)
         assert poll(lambda: server.model.stats()["ready_queries"] >= 2, timeout=10)
         accepted = run_labeller(keys, ZenohConfig(connect=(endpoint,)), "human-0", tmp_path / "png",
-                                read=lambda prompt: next(answers), write=lines.append, max_labels=2)
+                                read=lambda prompt: next(answers), write=lines.append, max_labels=2, gif=True)
     finally:
         server.node.stop.set()
         serving.join(timeout=10)
@@ -179,8 +179,14 @@ def test_terminal_labeller_renders_the_pair_and_sends_the_key(tmp_path):
     assert [(lab.source, lab.label) for lab in server.model.labels] == [("human-0", "right"), ("human-0", "equal")]
     images = sorted((tmp_path / "png").glob("*.png"))
     assert len(images) == 2 and all(p.stat().st_size > 1000 for p in images)
+    from PIL import Image
+
+    for gif in sorted((tmp_path / "png").glob("*.gif")):  # one frame per robot position, both sides in sync
+        with Image.open(gif) as animation:
+            assert animation.n_frames >= 2
+    assert len(list((tmp_path / "png").glob("*.gif"))) == 2
     text = "\n".join(lines)
-    assert "image:" in text and "left:" in text and "right:" in text and "stored" in text
+    assert "animation:" in text and "image:" in text and "left:" in text and "right:" in text and "stored" in text
 
 
 def test_learned_reward_cluster_launch_advances_the_learners_reward_version(tmp_path):
