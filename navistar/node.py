@@ -10,7 +10,7 @@ from collections.abc import Callable
 
 import zenoh
 
-from protocol import Keys, Message, RejectionCounter, ZenohConfig, encode, open_session
+from protocol import Keys, Message, ProtocolError, RejectionCounter, ZenohConfig, encode, open_session
 
 log = logging.getLogger("navistar.node")
 
@@ -30,6 +30,7 @@ class Node:
         self._token = self.session.liveliness().declare_token(keys.alive(role, node_id))
         self._status_pub = self.session.declare_publisher(keys.status(role, node_id))
         self._subscribers = [self.session.declare_subscriber(keys.control, self._on_control)]
+        self._queryables: list = []
         self._last_status = 0.0
         if threading.current_thread() is threading.main_thread():
             # SIGTERM (the supervisor's second resort) and Ctrl-C also mean "stop cleanly".
@@ -44,6 +45,27 @@ class Node:
 
     def subscribe(self, key: str, callback: Callable[[zenoh.Sample], None]) -> None:
         self._subscribers.append(self.session.declare_subscriber(key, callback))
+
+    def serve(self, key: str, answer: Callable[[bytes], Message]) -> None:
+        """Answer every Zenoh get on ``key`` with ``answer(payload)``, encoded; until :meth:`stop_serving`."""
+
+        def on_query(query: zenoh.Query) -> None:
+            payload = query.payload.to_bytes() if query.payload is not None else b""
+            try:
+                query.reply(query.key_expr, encode(answer(payload)))
+            except (ProtocolError, zenoh.ZError) as err:  # an invalid answer is our bug: log it, keep serving
+                log.error("%s/%s could not reply on %s: %s", self.role, self.id, key, err)
+
+        self._queryables.append(self.session.declare_queryable(key, on_query))
+
+    def bad_request(self, refusal: str) -> Message:
+        """The ``refusal`` message (``sample_refused``, ``no_query``) for the request that just failed to decode."""
+        return Message(refusal, {"reason": f"bad request: {self.rejections.last_error}"[:512], "retry_after": 1.0})
+
+    def stop_serving(self) -> None:
+        for queryable in self._queryables:
+            queryable.undeclare()
+        self._queryables.clear()
 
     def publisher(self, key: str):
         """A reliable publisher: BLOCK congestion control so experience and weights are never dropped."""
@@ -61,6 +83,7 @@ class Node:
                                                        "stats": clean})))
 
     def close(self) -> None:
+        self.stop_serving()
         for sub in self._subscribers:
             sub.undeclare()
         self._token.undeclare()

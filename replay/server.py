@@ -9,7 +9,7 @@ from pathlib import Path
 import zenoh
 
 from navistar.node import Node
-from protocol import Keys, ProtocolError, ZenohConfig, encode
+from protocol import Keys, ZenohConfig
 from protocol.codec import Message
 from replay.store import ReplayConfig, ReplayStore
 
@@ -32,7 +32,7 @@ class ReplayServer:
         self.expected_dims = expected_dims
         self.node = Node("replay", node_id, keys, zenoh_config)
         self.node.subscribe(keys.transitions(), self._on_transitions)
-        self._queryable = self.node.session.declare_queryable(keys.replay_sample, self._on_query)
+        self.node.serve(keys.replay_sample, self._answer_sample)
         self._last_snapshot = time.monotonic()
 
     def _on_transitions(self, sample: zenoh.Sample) -> None:
@@ -47,18 +47,11 @@ class ReplayServer:
                 return
         self.store.insert(message)
 
-    def _on_query(self, query: zenoh.Query) -> None:
-        payload = query.payload.to_bytes() if query.payload is not None else b""
+    def _answer_sample(self, payload: bytes) -> Message:
         request = self.node.rejections.decode(payload, "sample_request")
         if request is None:
-            reply = Message("sample_refused", {"reason": f"bad request: {self.node.rejections.last_error}"[:512],
-                                               "retry_after": 1.0})
-        else:
-            reply = self.store.sample(request.meta["batch_size"])
-        try:
-            query.reply(query.key_expr, encode(reply))
-        except ProtocolError as err:  # only if the store produced something invalid: a bug worth logging
-            log.error("replay could not encode its reply: %s", err)
+            return self.node.bad_request("sample_refused")
+        return self.store.sample(request.meta["batch_size"])
 
     def serve(self, until: float | None = None) -> None:
         """Block, reporting status every second and snapshotting, until stopped or ``until`` (monotonic)."""
@@ -76,6 +69,6 @@ class ReplayServer:
 
     def close(self) -> None:
         self.node.report("stopped", self.store.stats(), force=True)
-        self._queryable.undeclare()
+        self.node.stop_serving()  # no sampling while the snapshot is written
         self.store.snapshot()
         self.node.close()

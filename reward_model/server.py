@@ -20,7 +20,7 @@ import zenoh
 
 from navistar.node import Node
 from navistar.transport import ZenohWeightsSink
-from protocol import Keys, Message, ProtocolError, ZenohConfig, encode
+from protocol import Keys, Message, ZenohConfig
 from reward_model.config import RewardModelConfig
 from reward_model.service import RewardModel
 from reward_model.store import LabelStore
@@ -38,10 +38,8 @@ class RewardModelServer:
         self.node = Node("reward", node_id, keys, zenoh_config)
         self.node.subscribe(keys.transitions(), self._on_transitions)
         self._weights = ZenohWeightsSink(self.node, "reward")
-        self._queryables = [
-            self.node.session.declare_queryable(keys.prefs_query, self._on_query_request),
-            self.node.session.declare_queryable(keys.prefs_label, self._on_label),
-        ]
+        self.node.serve(keys.prefs_query, self._answer_query_request)
+        self.node.serve(keys.prefs_label, self._answer_label)
         self.republish_every_s = republish_every_s
         self._last_publish = 0.0
 
@@ -55,28 +53,17 @@ class RewardModelServer:
             return
         self.model.add_transitions(message.arrays, message.meta["actor_id"])
 
-    def _reply(self, query: zenoh.Query, message: Message) -> None:
-        try:
-            query.reply(query.key_expr, encode(message))
-        except (ProtocolError, zenoh.ZError) as err:
-            log.error("reward model could not reply: %s", err)
-
-    def _on_query_request(self, query: zenoh.Query) -> None:
-        payload = query.payload.to_bytes() if query.payload is not None else b""
+    def _answer_query_request(self, payload: bytes) -> Message:
         request = self.node.rejections.decode(payload, "query_request")
         if request is None:
-            reply = Message("no_query", {"reason": f"bad request: {self.node.rejections.last_error}"[:512],
-                                         "retry_after": 1.0})
-        else:
-            reply = self.model.next_query(request.meta["source_id"])
-        self._reply(query, reply)
+            return self.node.bad_request("no_query")
+        return self.model.next_query(request.meta["source_id"])
 
-    def _on_label(self, query: zenoh.Query) -> None:
-        payload = query.payload.to_bytes() if query.payload is not None else b""
+    def _answer_label(self, payload: bytes) -> Message:
         ack = self.model.submit_label(payload)
         if not ack.meta["accepted"]:
             self.node.rejections.reject(ack.meta["reason"], ack.meta["detail"])
-        self._reply(query, ack)
+        return ack
 
     def step(self) -> bool:
         """One pass of the service loop: round, training, publication, status. True if it trained."""
@@ -101,8 +88,7 @@ class RewardModelServer:
 
     def close(self) -> None:
         self.node.report("stopped", self.model.stats(), force=True)
-        for q in self._queryables:
-            q.undeclare()
+        self.node.stop_serving()
         self.model.store.close()
         self.node.close()
 
