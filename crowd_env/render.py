@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from pathlib import Path
 
 import matplotlib
@@ -61,16 +62,12 @@ def render_frame(cfg: EnvConfig, frames: list[dict], goal: np.ndarray, radius: n
         plt.close(fig)
 
 
-def save_episode_gif(cfg: EnvConfig, frames: list[dict], goal: np.ndarray, radius: np.ndarray,
-                     path: str | Path, title: str = "", fps: int = 8) -> Path:
-    """Write the whole recorded trajectory as an animated GIF (one frame per step)."""
-    if not frames:
-        raise ValueError("save_episode_gif: no frames recorded (create the simulator with record=True)")
-    fig, ax = plt.subplots(figsize=(5, 5), dpi=80)
+def write_gif(fig, draw: Callable[[int], None], frames: int, path: str | Path, fps: int = 8) -> Path:
+    """Call ``draw(t)`` for t = 0..frames-1 on ``fig`` and write the frames as a looping GIF; closes ``fig``."""
     images = []
     try:
-        for t in range(len(frames)):
-            _draw(ax, cfg, frames, t, goal, radius, title)
+        for t in range(frames):
+            draw(t)
             fig.canvas.draw()
             images.append(Image.fromarray(np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()))
     finally:
@@ -79,3 +76,12 @@ def save_episode_gif(cfg: EnvConfig, frames: list[dict], goal: np.ndarray, radiu
     path.parent.mkdir(parents=True, exist_ok=True)
     images[0].save(path, save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0)
     return path
+
+
+def save_episode_gif(cfg: EnvConfig, frames: list[dict], goal: np.ndarray, radius: np.ndarray,
+                     path: str | Path, title: str = "", fps: int = 8) -> Path:
+    """Write the whole recorded trajectory as an animated GIF (one frame per step)."""
+    if not frames:
+        raise ValueError("save_episode_gif: no frames recorded (create the simulator with record=True)")
+    fig, ax = plt.subplots(figsize=(5, 5), dpi=80)
+    return write_gif(fig, lambda t: _draw(ax, cfg, frames, t, goal, radius, title), len(frames), path, fps)

@@ -142,27 +142,14 @@ def render_pair(query: Message, path: str | Path) -> Path:
 
 def render_pair_gif(query: Message, path: str | Path, fps: int = 8) -> Path:
     """Animate both segments side by side, step by step and in sync, into ``path`` (GIF)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from PIL import Image
+
+    from crowd_env.render import write_gif
 
     sides = _pair_tracks(query)
-    steps = max(len(rec["robot"]) for rec, _ in sides)
     fig, axes = plt.subplots(1, 2, figsize=(10, 5), dpi=60)
-    frames = []
-    try:
-        for t in range(steps):
-            _draw_pair(fig, axes, query, sides, upto=t)
-            fig.canvas.draw()
-            frames.append(Image.fromarray(np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()))
-    finally:
-        plt.close(fig)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    frames[0].save(path, save_all=True, append_images=frames[1:], duration=int(1000 / fps), loop=0)
-    return path
+    steps = max(len(rec["robot"]) for rec, _ in sides)
+    return write_gif(fig, lambda t: _draw_pair(fig, axes, query, sides, upto=t), steps, path, fps)
 
 
 def run_labeller(keys: Keys, zenoh_config: ZenohConfig, source_id: str = "human-0", out_dir: str | Path = "labels",
