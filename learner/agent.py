@@ -242,14 +242,17 @@ class SacAgent:
         )
 
     def load_checkpoint(self, path: str | Path) -> dict[str, Any]:
-        """Restore this agent from ``path`` (same configs required); returns the ``extra`` dict."""
+        """Restore this agent from ``path`` (same configs required).
+
+        Returns the ``extra`` dict, with ``reward_version``: the reward version it was trained with last.
+        """
         payload = _read_checkpoint(path)
         for key, mine in (("env_config", self.env_config), ("encoder_config", self.encoder_config),
                           ("learner_config", self.config)):
             if payload[key] != mine.to_dict():
                 raise ValueError(f"checkpoint {str(path)!r}: {key} differs from this agent's")
         self.load_state_dict(payload["agent"])
-        return payload["extra"]
+        return {**payload["extra"], "reward_version": int(payload.get("reward_version", 0))}
 
     @classmethod
     def from_checkpoint(

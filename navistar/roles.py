@@ -85,17 +85,17 @@ def run_learner(cfg: TrainConfig, run_dir: Path, keys: Keys, zenoh_cfg: ZenohCon
     torch.manual_seed(cfg.seed)
     agent = SacAgent(cfg.env, cfg.encoder, cfg.learner)
     last = run_dir / "checkpoints" / "last.pt"
-    elapsed_before = 0.0
+    elapsed_before, resumed_reward = 0.0, 0
     if resume and last.exists():
         extra = agent.load_checkpoint(last)
-        elapsed_before = float(extra.get("wall_time_s", 0.0))
+        elapsed_before, resumed_reward = float(extra.get("wall_time_s", 0.0)), extra["reward_version"]
         log.info("learner resumed from %s at %d updates", last, agent.num_updates)
     node = Node("learner", node_id, keys, zenoh_cfg)
     refresh_reward = None
     if cfg.reward.kind == "learned":  # relabel every batch with the newest reward-model weights
         from reward_model.roles import learner_reward_hook
 
-        refresh_reward = learner_reward_hook(cfg, agent, node)
+        refresh_reward = learner_reward_hook(cfg, agent, node, resumed_reward)
     source = ZenohBatchSource(node, node_id, cfg.learner.batch_size, prefetch=cfg.cluster.prefetch)
     worker = LearnerWorker(agent, source, ZenohWeightsSink(node), publish_every=cfg.cluster.publish_every)
     writer = SummaryWriter(str(run_dir / "tb"))
@@ -113,6 +113,11 @@ def run_learner(cfg: TrainConfig, run_dir: Path, keys: Keys, zenoh_cfg: ZenohCon
         while not node.stop.is_set() and not finished():
             if refresh_reward is not None:
                 refresh_reward()
+                if resumed_reward and agent.reward_fn.version == 0:
+                    # A resumed learner waits for the (restarting) reward model rather than learn a zero reward.
+                    node.report("waiting for reward", worker.stats())
+                    node.stop.wait(0.05)
+                    continue
             if worker.step():
                 updates = agent.num_updates
                 if updates % 100 == 0:

@@ -232,6 +232,9 @@ def train(
     state = _LoopState()
     if resume:
         extra = agent.load_checkpoint(last_path)
+        if prefs is not None and extra["reward_version"] > 0:  # trained on r̂ already: no exploration, no reset
+            prefs.reward_fn.exploration = None
+            prefs.resumed_version = extra["reward_version"]
         state = _LoopState.from_dict(extra["loop"])
         torch.set_rng_state(extra["torch_rng"])
         rng.bit_generator.state = extra["numpy_rng"]
@@ -292,7 +295,7 @@ def train(
             buffer.extend(make_transitions(obs, actions, step.obs, step.reward, step.terminated, step.truncated))
             if prefs is not None:
                 prefs.observe(obs, actions, step)
-                previous = prefs.reward_fn.version
+                previous = prefs.reward_fn.version or prefs.resumed_version
                 if prefs.tick() and config.reward.resets_critic_on(previous, prefs.reward_fn.version):
                     agent.reset_critic()  # PEBBLE: the exploration phase's Q values are for another reward
                     log.info("first learned reward (v%d) replaces the exploration reward: Q heads re-initialised",

@@ -126,12 +126,17 @@ class RewardModelConfig(Config):
         self._require(0 <= self.holdout_fraction < 1, "holdout_fraction", "must be in [0, 1)")
         self._require(self.seed >= 0, "seed", "must be >= 0")
 
-    def learned_reward(self, num_agents: int):
-        """The learner's :class:`networks.reward.LearnedReward` for this config (with PEBBLE exploration)."""
+    def learned_reward(self, num_agents: int, resumed_version: int = 0):
+        """The learner's :class:`networks.reward.LearnedReward` for this config.
+
+        With PEBBLE pre-training, it explores until the first weights, unless the learner resumes a
+        checkpoint already trained on a learned reward (``resumed_version`` > 0).
+        """
         from networks.exploration import StateEntropyReward
         from networks.reward import LearnedReward
 
-        exploration = StateEntropyReward(self.entropy_k) if self.unsupervised_steps > 0 else None
+        explore = self.unsupervised_steps > 0 and resumed_version == 0
+        exploration = StateEntropyReward(self.entropy_k) if explore else None
         return LearnedReward(num_agents, self.members, self.hidden, step_cost=self.step_cost,
                              exploration=exploration)
 

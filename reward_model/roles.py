@@ -44,10 +44,14 @@ def run_teacher(cfg: TrainConfig, keys: Keys, zenoh_cfg: ZenohConfig, source_id:
     return 0
 
 
-def learner_reward_hook(cfg: TrainConfig, agent, node) -> Callable[[], bool]:
-    """Give ``agent`` a LearnedReward fed from ``weights/reward``; call the result to load newer weights."""
+def learner_reward_hook(cfg: TrainConfig, agent, node, resumed_version: int = 0) -> Callable[[], bool]:
+    """Give ``agent`` a LearnedReward fed from ``weights/reward``; call the result to load newer weights.
+
+    ``resumed_version``: the reward version of the checkpoint the learner resumed (0 = a fresh learner).
+    """
     from navistar.transport import ZenohWeightsSource
-    reward = cfg.reward.learned_reward(cfg.env.num_humans + 1)
+
+    reward = cfg.reward.learned_reward(cfg.env.num_humans + 1, resumed_version)
     agent.set_reward_function(reward)
     source = ZenohWeightsSource(node, "reward")
 
@@ -55,7 +59,7 @@ def learner_reward_hook(cfg: TrainConfig, agent, node) -> Callable[[], bool]:
         message = source.latest()
         if message is None:
             return False
-        previous = reward.version
+        previous = reward.version or resumed_version
         try:
             loaded = reward.load(message)
         except ValueError as err:  # another architecture: keep the current reward

@@ -60,6 +60,7 @@ class SerialPreferences:
         self.teacher = ScriptedTeacher(cfg.teacher)
         self.tracker = EpisodeTracker(num_envs)
         self.reward_fn = cfg.learned_reward(num_agents)
+        self.resumed_version = 0  # the reward version of a resumed checkpoint (set by the training loop)
         self.source_id = "teacher-serial"
 
     def observe(self, obs: dict[str, np.ndarray], actions: np.ndarray, result) -> None:

@@ -114,3 +114,10 @@ def test_serial_learned_reward_with_pebble_pre_training(tmp_path, caplog):
     assert summary["reward_model"]["labels"] >= 20
     assert load_checkpoint(tmp_path / "checkpoints" / "last.pt")["reward_version"] >= 1
     assert (tmp_path / "reward_model" / "labels.sqlite").is_file()
+
+    caplog.clear()  # resuming a learner already trained on r̂: no exploration phase, no second reset
+    with caplog.at_level("INFO", logger="navistar.training"):
+        resumed = train(config.replace(total_env_steps=560, test_episodes=0), tmp_path, resume=True, progress=False)
+    assert resumed["env_steps"] == 560
+    assert not [r for r in caplog.records if "Q heads re-initialised" in r.getMessage()]
+    assert load_checkpoint(tmp_path / "checkpoints" / "last.pt")["reward_version"] >= 1
