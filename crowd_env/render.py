@@ -64,6 +64,9 @@ def render_frame(cfg: EnvConfig, frames: list[dict], goal: np.ndarray, radius: n
 
 def write_gif(fig, draw: Callable[[int], None], frames: int, path: str | Path, fps: int = 8) -> Path:
     """Call ``draw(t)`` for t = 0..frames-1 on ``fig`` and write the frames as a looping GIF; closes ``fig``."""
+    if frames < 1:
+        plt.close(fig)
+        raise ValueError(f"write_gif: need at least one frame, got {frames}")
     images = []
     try:
         for t in range(frames):

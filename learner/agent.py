@@ -60,6 +60,7 @@ class SacAgent:
         self.alpha_optim = torch.optim.Adam([self.loss.log_alpha], lr=cfg.alpha_lr, fused=True)
         self.reward_fn: RewardFunction = reward_fn or EnvironmentReward()
         self.num_updates = 0
+        self.loaded_reward_version = 0  # of the checkpoint this agent resumed; kept in later checkpoints
 
     # ------------------------------------------------------------------ reward
     def set_reward_function(self, reward_fn: RewardFunction) -> None:
@@ -119,7 +120,7 @@ class SacAgent:
 
     @torch.no_grad()
     def reset_critic(self) -> None:
-        """Re-initialise the Q heads, their targets and the critic optimiser (PEBBLE after pre-training).
+        """Re-initialise the Q heads, their targets and their optimiser state (PEBBLE after pre-training).
 
         The encoder is kept: the actor reads its features, and re-drawing them would
         throw away the pre-trained policy along with the Q values of the old reward.
@@ -131,7 +132,8 @@ class SacAgent:
             ours = getattr(self.loss, container)
             for key, value in fresh.qvalue_network_params.items(True, True):
                 ours.get(key).data.copy_(value.data)
-        self.critic_optim = torch.optim.Adam(self.critic_params, lr=cfg.critic_lr, fused=True)
+        for param in self.loss.qvalue_network_params.values(True, True):
+            self.critic_optim.state.pop(param, None)  # fresh Adam moments for the heads; the encoder's stay
 
     # ------------------------------------------------------------------ update
     def update(self, batch: TensorDictBase) -> dict[str, float]:
@@ -235,7 +237,8 @@ class SacAgent:
                 "encoder_config": self.encoder_config.to_dict(),
                 "learner_config": self.config.to_dict(),
                 "agent": self.state_dict(),
-                "reward_version": int(self.reward_fn.version),
+                # A resumed learner still waiting for reward weights keeps the version it was trained with.
+                "reward_version": max(int(self.reward_fn.version), self.loaded_reward_version),
                 "extra": extra or {},
             },
             path,
@@ -252,7 +255,8 @@ class SacAgent:
             if payload[key] != mine.to_dict():
                 raise ValueError(f"checkpoint {str(path)!r}: {key} differs from this agent's")
         self.load_state_dict(payload["agent"])
-        return {**payload["extra"], "reward_version": int(payload.get("reward_version", 0))}
+        self.loaded_reward_version = int(payload.get("reward_version", 0))
+        return {**payload["extra"], "reward_version": self.loaded_reward_version}
 
     @classmethod
     def from_checkpoint(

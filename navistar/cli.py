@@ -160,7 +160,13 @@ def cmd_train(args: argparse.Namespace) -> int:
         if (run_dir / "config.json").exists():
             raise ConfigError(f"--run-dir: {str(run_dir)!r} already holds a run; use --resume or a new folder")
     if args.serial:
+        import logging
+
         from navistar.training import train
+
+        # One process: show our own milestones (reward-model versions, the PEBBLE switch), not libraries' chatter.
+        logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+        logging.getLogger("navistar").setLevel(logging.INFO)
 
         summary = train(cfg, run_dir, resume=args.resume, progress=not args.no_progress)
         print(f"run folder: {summary['run_dir']}  checkpoint: {summary['checkpoint']}")

@@ -47,6 +47,7 @@ __all__ = ["TRAIN_PRESETS", "TrainConfig", "load_policy", "train"]
 
 log = logging.getLogger("navistar.training")
 
+
 @dataclasses.dataclass(frozen=True)
 class TrainConfig(Config):
     """Serial SAC training run (collection, replay and updates in one process)."""

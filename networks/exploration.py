@@ -11,7 +11,8 @@ Here the sample is the learner's batch (PEBBLE samples its replay buffer the
 same way) and the state is the observation reached, ``s'``, in the normalised
 O(1) coordinates the reward model sees (:func:`state_features`). The reward is
 divided by a running standard deviation, as in PEBBLE, so its scale is fixed
-whatever the crowd density.
+whatever the crowd density, and centred on its running mean, because our
+episodes end on arrival: a reward positive everywhere would pay for not arriving.
 """
 
 from __future__ import annotations
@@ -47,15 +48,23 @@ class StateEntropyReward:
         if k < 1:
             raise ValueError(f"k must be >= 1, got {k}")
         self.k, self.momentum = k, momentum
+        self.mean: float | None = None
         self.std: float | None = None
 
     def __call__(self, batch) -> torch.Tensor:
         nxt = batch.get("next")
         states = state_features(nxt.get("agents"), nxt.get("visible"), nxt.get("robot"))
-        reward = knn_log_distance(states.reshape(-1, states.shape[-1]), min(self.k, states.shape[0] - 1))
-        std = float(reward.std()) if reward.numel() > 1 else 0.0
-        self.std = std if self.std is None else self.std + self.momentum * (std - self.std)
-        return (reward / max(self.std, 1e-6)).reshape(*batch.batch_size, 1)
+        states = states.reshape(-1, states.shape[-1])
+        if len(states) < 3:  # no meaningful neighbour statistics
+            return torch.zeros(*batch.batch_size, 1)
+        reward = knn_log_distance(states, min(self.k, len(states) - 1))
+        mean, std = float(reward.mean()), float(reward.std())
+        if std > 0:  # a degenerate batch (all states alike) must not set the scale
+            self.std = std if self.std is None else self.std + self.momentum * (std - self.std)
+        self.mean = mean if self.mean is None else self.mean + self.momentum * (mean - self.mean)
+        # Centred: PEBBLE's episodes have a fixed length, ours end on arrival or collision, and a
+        # reward >= 0 everywhere would pay the robot for staying out of the goal.
+        return ((reward - self.mean) / (self.std or 1.0)).reshape(*batch.batch_size, 1)
 
     def __repr__(self) -> str:
         return f"StateEntropyReward(k={self.k})"

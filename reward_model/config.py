@@ -65,7 +65,8 @@ class RewardModelConfig(Config):
     unsupervised_steps: int = field(
         default=0,
         metadata=doc("PEBBLE pre-training: SAC maximises state entropy (k-NN intrinsic reward) until the first "
-                     "reward weights, and the first feedback round waits for this many env steps; 0 = off"),
+                     "reward weights; the first feedback round waits max(first_round_steps, this) env steps; "
+                     "0 = off"),
     )
     entropy_k: int = field(default=5, metadata=doc("k of the k-NN state-entropy estimate (PEBBLE pre-training)"))
     reset_critic: bool = field(

@@ -81,7 +81,9 @@ class RewardModel:
         self.version = int(self.store.get_meta("version", "0"))
         self.env_steps = 0
         self.rounds = 0
-        self._next_round_at = max(cfg.first_round_steps, cfg.unsupervised_steps)  # PEBBLE: explore first
+        # PEBBLE: explore first; a restarted service with labels goes on at the usual pace.
+        self._next_round_at = cfg.round_every_steps if self.labels else max(cfg.first_round_steps,
+                                                                            cfg.unsupervised_steps)
         self._labels_at_train = 0
         self.rejected: dict[str, int] = {}
         self.holdout_accuracy = float("nan")

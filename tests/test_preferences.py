@@ -209,5 +209,17 @@ def test_learned_reward_cluster_launch_advances_the_learners_reward_version(tmp_
     store.close()
     assert len(labels) >= 20 and {lab.source for lab in labels} == {"teacher-0"}
     assert "reward model" in (run_dir / "logs" / "reward-model.log").read_text()
-    assert "Q heads re-initialised" in (run_dir / "logs" / "learner.log").read_text()  # PEBBLE phase ended
+    learner_log = run_dir / "logs" / "learner.log"
+    assert learner_log.read_text().count("Q heads re-initialised") == 1  # PEBBLE phase ended
+    assert processes_mentioning(str(run_dir)) == []
+
+    # Resume: the reward model reloads its labels and republishes; the learner (trained on r̂ already)
+    # neither explores nor resets its critic again, and its reward version keeps counting.
+    code, _ = launch(cfg.replace(total_env_steps=5000), run_dir, run_id="learned", resume=True, progress=False)
+    assert code == 0
+    resumed = load_checkpoint(run_dir / "checkpoints" / "last.pt")
+    assert resumed["reward_version"] > payload["reward_version"]
+    assert resumed["agent"]["num_updates"] > payload["agent"]["num_updates"]
+    assert learner_log.read_text().count("Q heads re-initialised") == 1
+    assert "reloaded" in (run_dir / "logs" / "reward-model.log").read_text()
     assert processes_mentioning(str(run_dir)) == []

@@ -329,7 +329,12 @@ def test_state_entropy_reward_pays_the_unusual_state_most():
     reward_fn = StateEntropyReward(k=3)
     reward = reward_fn(_batch(crowd))
     assert reward.shape == (16, 1) and torch.isfinite(reward).all()
-    assert int(reward.argmax()) == 15 and float(reward[15]) > 3 * float(reward[:15].max())
+    assert int(reward.argmax()) == 15 and float(reward[15]) > float(reward[:15].max()) + 2.0
+    assert abs(float(reward.mean())) < 1e-4  # centred: no pay for merely staying alive
+    same = {k: np.repeat(v[:1], 16, axis=0).copy() for k, v in data.items()}
+    fresh = StateEntropyReward(k=3)
+    assert torch.isfinite(fresh(_batch(same))).all() and fresh.std is None  # a degenerate batch sets no scale
+    assert (StateEntropyReward()(_batch({k: v[:2] for k, v in data.items()})) == 0).all()  # too few states
 
 
 def test_pebble_exploration_reward_until_the_first_weights_then_critic_reset():
@@ -356,6 +361,7 @@ def test_pebble_exploration_reward_until_the_first_weights_then_critic_reset():
     assert not RewardModelConfig(unsupervised_steps=10, reset_critic=False).resets_critic_on(0, 1)
 
     agent = SacAgent(ENV)
+    agent.update(batch)  # Adam has moments for every critic parameter now
     q_key = next(iter(agent.loss.qvalue_network_params.keys(True, True)))
     q_before = agent.loss.qvalue_network_params.get(q_key).detach().clone()
     encoder_before = [p.detach().clone() for p in agent.encoder.parameters()]
@@ -366,10 +372,13 @@ def test_pebble_exploration_reward_until_the_first_weights_then_critic_reset():
     assert torch.equal(q_after, agent.loss.target_qvalue_network_params.get(q_key))
     assert all(torch.equal(a, b) for a, b in zip(encoder_before, agent.encoder.parameters(), strict=True))
     assert all(torch.equal(a, b) for a, b in zip(actor_before, agent.actor_params, strict=True))
+    state = agent.critic_optim.state  # the heads' Adam moments are gone, the encoder's kept
+    assert not any(p in state for p in agent.loss.qvalue_network_params.values(True, True))
+    assert all(p in state for p in agent.encoder.parameters())
     agent.set_reward_function(reward)
     q_reset = q_after.detach().clone()
     assert math.isfinite(agent.update(batch)["loss_qvalue"])
-    assert not torch.equal(q_reset, agent.loss.qvalue_network_params.get(q_key))  # the rebuilt optimiser trains them
+    assert not torch.equal(q_reset, agent.loss.qvalue_network_params.get(q_key))  # the heads train on
 
 
 def test_first_feedback_round_waits_for_pebble_pre_training():
@@ -382,3 +391,40 @@ def test_first_feedback_round_waits_for_pebble_pre_training():
         if model.maybe_start_round():
             rounds_at.append(model.env_steps)
     assert rounds_at and rounds_at[0] >= 400
+
+
+def test_restarted_reward_model_with_labels_skips_the_pre_training_wait(tmp_path):
+    from reward_model.store import LabelStore
+
+    cfg = RewardModelConfig(kind="learned", segment_length=5, first_round_steps=0, unsupervised_steps=100_000,
+                            round_every_steps=40, queries_per_round=4, hidden=(16,))
+    model = RewardModel(cfg.replace(unsupervised_steps=0), 4, ENV.time_step, LabelStore(tmp_path / "l.sqlite"))
+    for arrays in rollout(30):
+        model.add_transitions(arrays, "a0")
+    assert model.maybe_start_round() == 4
+    query = model.next_query("t")
+    assert model.submit_label(encode(preference_label_message(query.meta["query_id"], "t", "left"))).meta["accepted"]
+    model.store.close()
+
+    restarted = RewardModel(cfg, 4, ENV.time_step, LabelStore(tmp_path / "l.sqlite"))
+    assert len(restarted.labels) == 1
+    rounds_at = []
+    for arrays in rollout(30, seed=1):
+        restarted.add_transitions(arrays, "a0")
+        if restarted.maybe_start_round():
+            rounds_at.append(restarted.env_steps)
+    assert rounds_at and rounds_at[0] <= 60  # round_every_steps, not unsupervised_steps
+    restarted.store.close()
+
+
+def test_checkpoint_keeps_the_reward_version_while_a_resumed_learner_waits_for_weights(tmp_path):
+    from learner.agent import SacAgent
+    from learner.checkpoint import load_checkpoint
+    from learner.rewards import ConstantReward
+
+    trained = SacAgent(ENV, reward_fn=ConstantReward(0.0, version=3))
+    trained.save_checkpoint(tmp_path / "a.pt")
+    resumed = SacAgent(ENV, reward_fn=RewardModelConfig(kind="learned", hidden=(16,)).learned_reward(4, 3))
+    assert resumed.load_checkpoint(tmp_path / "a.pt")["reward_version"] == 3
+    resumed.save_checkpoint(tmp_path / "b.pt")  # no reward weights yet (version 0): still "trained on v3"
+    assert load_checkpoint(tmp_path / "b.pt")["reward_version"] == 3
