@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import shutil
 import sqlite3
 import subprocess
 import sys
@@ -46,11 +47,15 @@ def train(kind: str, args: argparse.Namespace, run_dir: Path) -> dict:
     result = {"wall_s": time.monotonic() - started, "test": {k: test[k] for k in KEYS},
               "env_steps": curve[-1]["env_steps"] if curve else 0.0, "updates": curve[-1]["updates"] if curve else 0.0,
               "curve": curve}
+    return {**result, **label_count(run_dir)}
+
+
+def label_count(run_dir: Path) -> dict[str, int]:
     labels = run_dir / "reward_model" / "labels.sqlite"
-    if labels.exists():
-        with sqlite3.connect(labels) as db:
-            result["labels"] = db.execute("select count(*) from labels").fetchone()[0]
-    return result
+    if not labels.exists():
+        return {}
+    with sqlite3.connect(labels) as db:
+        return {"labels": db.execute("select count(*) from labels").fetchone()[0]}
 
 
 def read_curve(path: Path) -> list[dict[str, float]]:
@@ -103,8 +108,12 @@ def main(argv: list[str] | None = None) -> int:
             test = json.loads((run_dir / "test.json").read_text())
             curve = read_curve(run_dir / "cluster_curve.csv")
             results[kind] = {"test": {k: test[k] for k in KEYS}, "curve": curve,
-                             "env_steps": curve[-1]["env_steps"], "updates": curve[-1]["updates"]}
+                             "env_steps": curve[-1]["env_steps"], "updates": curve[-1]["updates"],
+                             **label_count(run_dir)}
         else:
+            if run_dir.exists():  # an unfinished run: training starts over, it is not resumed
+                print(f"{kind}: {run_dir} holds an unfinished run; removing it and training again")
+                shutil.rmtree(run_dir)
             results[kind] = train(kind, args, run_dir)
 
     print(f"\n{'':22s}" + "".join(f"{k:>14s}" for k in results))
