@@ -26,6 +26,7 @@ import sqlite3
 import subprocess
 import sys
 import time
+from contextlib import closing
 from pathlib import Path
 
 KEYS = ("success_rate", "collision_rate", "timeout_rate", "nav_time", "discomfort_frequency", "social_score")
@@ -54,7 +55,7 @@ def label_count(run_dir: Path) -> dict[str, int]:
     labels = run_dir / "reward_model" / "labels.sqlite"
     if not labels.exists():
         return {}
-    with sqlite3.connect(labels) as db:
+    with closing(sqlite3.connect(labels)) as db:
         return {"labels": db.execute("select count(*) from labels").fetchone()[0]}
 
 
