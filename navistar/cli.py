@@ -267,10 +267,14 @@ def build_parser() -> argparse.ArgumentParser:
                     "processes; Ctrl-C stops it cleanly with a final checkpoint. --serial runs collection,\n"
                     "replay and updates in this one process. The run folder receives config.json,\n"
                     "checkpoints/, tb/ (TensorBoard), logs/ and test.json (final test evaluation).\n"
-                    "See all fields: navistar config --section train.")
+                    "The reward: --set reward.kind=learned (NaviSTAR: a preference reward model trained on\n"
+                    "a scripted teacher's labels, two more processes) or reward.kind=handcrafted (the\n"
+                    "environment's reward; the ablation). See all fields: navistar config --section train.")
     tr.add_argument("--serial", action="store_true", help="one process: no Zenoh, no child processes")
-    tr.add_argument("--preset", default="quick", help="training preset: quick (default; ~30 min on 2 CPU cores) "
-                                                      "or default")
+    tr.add_argument("--preset", default="quick",
+                    help="training preset: quick (default; MLP encoder, CrowdNav scenario, ~30 min on 2 CPU cores), "
+                         "navistar (the paper: STAR encoder, learned reward, paper scenario; needs many cores) "
+                         "or default (every field's default)")
     tr.add_argument("--config", metavar="FILE", help="training config JSON (e.g. a run's config.json)")
     tr.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                     help="override a field, e.g. --set env.num_humans=10 --set encoder.kind=star")

@@ -32,6 +32,7 @@ import torch
 from tqdm import tqdm
 
 from crowd_env.cases import CaseCounter
+from crowd_env.config import PRESETS as ENV_PRESETS
 from crowd_env.config import EnvConfig
 from crowd_env.sim import CrowdSimBatch
 from learner.agent import Policy, SacAgent, load_policy
@@ -151,6 +152,20 @@ TRAIN_PRESETS: dict[str, dict[str, Any]] = {
         # One intra-op thread: on a shared 2-core machine two threads stall whenever another
         # process holds a core (measured: 0.9 vs 48 updates/s while a neighbour ran).
         "torch_threads": 1,
+    },
+    # NaviSTAR as the paper trains it: STAR encoder at the official sizes, SAC on the learned
+    # (preference) reward with the scripted teacher, the paper's open space (10 humans, 8 m circle,
+    # 18 m goal, 4-step history). Sized for many cores: STAR-paper runs ~0.1 updates/s on one CPU core
+    # (bench/learner_speed.py), so on a laptop use `quick` (or this with --set encoder.d_model=64 ...).
+    "navistar": {
+        "env": {**ENV_PRESETS["paper"], "history_length": 4},
+        "encoder": EncoderConfig.paper().to_dict(),
+        "reward": {"kind": "learned"},
+        "num_envs": 16,
+        "warmup_steps": 10_000,
+        "warmup_policy": "orca",
+        "eval_interval": 50_000,
+        "test_episodes": 500,
     },
 }
 

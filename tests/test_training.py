@@ -97,6 +97,11 @@ def test_presets_and_validation():
     with pytest.raises(ConfigError, match=r"^learner\.gamma:"):
         TrainConfig.from_dict({"learner": {"gamma": 2.0}})
     assert TrainConfig.from_dict(json.loads(quick.to_json())) == quick
+    paper = TrainConfig.preset("navistar")  # the paper's method and scenario
+    assert (paper.encoder.kind, paper.encoder.d_model, paper.reward.kind) == ("star", 128, "learned")
+    assert (paper.env.num_humans, paper.env.circle_radius, paper.env.goal_distance) == (10, 8.0, 18.0)
+    with pytest.raises(ConfigError, match="unknown training preset 'paper'"):
+        TrainConfig.preset("paper")
 
 
 def test_serial_learned_reward_with_pebble_pre_training(tmp_path, caplog):
