@@ -200,12 +200,16 @@ class LearnedReward:
         self.version = 0
         self._lock = threading.Lock()
         # Episodes here end on success: with r̂ > 0 on ordinary steps, not arriving pays more than
-        # arriving. With ``step_cost`` set, the reward handed to SAC is r̂ - (running mean of r̂ over
-        # non-terminal steps) - step_cost, so living costs ~step_cost per step. A constant shift does
-        # not change Bradley-Terry preferences between segments of equal length.
+        # arriving. With ``step_cost`` set, SAC gets r̂ standardised on non-terminal steps,
+        # (r̂ - running mean) / running std, minus step_cost. The shift makes an ordinary step worth
+        # 0 on average; the scale matters because Bradley-Terry fixes r̂ only up to its scale, and
+        # a fixed step cost against a small-scale r̂ made colliding (ending the costs) optimal: a
+        # measured r̂ gave collisions -0.13 below an ordinary step, so a cost of 0.1 per step
+        # (~10 over the horizon) paid for suicide. Per unit of std that collision is -1.
         self.step_cost = step_cost
         self.baseline_rate = baseline_rate
         self.baseline: float | None = None
+        self.scale: float | None = None
 
     @property
     def fingerprint(self) -> str:
@@ -228,6 +232,7 @@ class LearnedReward:
                 return False
             self.model.load_numpy_parameters(message.arrays)
             self.version = version
+            self.baseline = self.scale = None  # the statistics of the new r̂ start afresh
         return True
 
     def __call__(self, batch) -> torch.Tensor:
@@ -240,12 +245,14 @@ class LearnedReward:
             reward = self.model.reward(batch_features(batch))
             if self.step_cost is None:
                 return reward
-            ongoing = ~batch.get(("next", "terminated")).reshape(reward.shape)
-            if ongoing.any():
-                mean = float(reward[ongoing].mean())
+            ongoing = reward[~batch.get(("next", "terminated")).reshape(reward.shape)]
+            if len(ongoing) > 1:
+                mean, std = float(ongoing.mean()), float(ongoing.std())
                 self.baseline = mean if self.baseline is None else (
                     self.baseline + self.baseline_rate * (mean - self.baseline))
-            return reward - (self.baseline or 0.0) - self.step_cost
+                if std > 0:
+                    self.scale = std if self.scale is None else self.scale + self.baseline_rate * (std - self.scale)
+            return (reward - (self.baseline or 0.0)) / max(self.scale or 1.0, 1e-4) - self.step_cost
 
     def __repr__(self) -> str:
         return f"LearnedReward(version={self.version})"

@@ -58,9 +58,10 @@ class RewardModelConfig(Config):
     members: int = field(default=3, metadata=doc("reward ensemble size"))
     hidden: tuple[int, ...] = field(default=(256, 256, 256), metadata=doc("hidden widths of each ensemble MLP"))
     step_cost: float | None = field(
-        default=0.1,
-        metadata=doc("learner side: SAC gets r̂ - running mean of r̂ on non-terminal steps - step_cost, so living "
-                     "costs and arriving pays (episodes end on success); null = raw r̂"),
+        default=0.0,
+        metadata=doc("learner side: SAC gets r̂ standardised on non-terminal steps ((r̂ - running mean) / running "
+                     "std) minus this, in units of that std (an ordinary step is worth 0, so not arriving does not "
+                     "pay; keep it << (1 - gamma) x the collision penalty); null = raw r̂"),
     )
     unsupervised_steps: int = field(
         default=0,

@@ -212,13 +212,22 @@ def test_learned_reward_relabels_learner_batches_with_received_weights():
 
     assert isinstance(reward, RewardFunction)
 
-    # With a step cost, ordinary steps average -step_cost (the baseline starts at their mean).
+    # With a step cost, r̂ is standardised on ordinary steps (the statistics start at the first batch's),
+    # then shifted: ordinary steps average -step_cost with unit spread; terminal steps do not count.
     costly = LearnedReward(4, 3, (32, 32), step_cost=0.1)
     costly.load(message)
-    batch.set(("next", "terminated"), torch.zeros(B, 1, dtype=torch.bool))
+    terminated = torch.zeros(B, 1, dtype=torch.bool)
+    terminated[0] = True
+    batch.set(("next", "terminated"), terminated)
     shifted = costly(batch)
-    assert torch.allclose(shifted, out - out.mean() - 0.1, atol=1e-5)
-    assert float(shifted.mean()) == pytest.approx(-0.1, abs=1e-5)
+    raw = reward(batch)  # step_cost None: r̂ itself (the terminated flag is one of its features)
+    ordinary = raw[1:]
+    assert torch.allclose(shifted, (raw - ordinary.mean()) / ordinary.std() - 0.1, atol=1e-4)
+    assert float(shifted[1:].mean()) == pytest.approx(-0.1, abs=1e-5)
+    assert float(shifted[1:].std()) == pytest.approx(1.0, abs=1e-4)
+    costly.load(decode(encode(weights_message("reward", 4, RewardEnsemble(feature_dim(4), 3, (32, 32))
+                                              .numpy_parameters()))))
+    assert costly.baseline is None and costly.scale is None  # a new r̂: its statistics start afresh
 
 
 def test_serial_loop_trains_and_versions_the_reward():
@@ -355,7 +364,7 @@ def test_pebble_exploration_reward_until_the_first_weights_then_critic_reset():
                                                  *(batch.get(("next", k)) for k in ("agents", "visible", "robot")),
                                                  batch.get(("next", "terminated"))))
     after = reward(batch)
-    assert torch.allclose(after, expected - expected.mean() - cfg.step_cost, atol=1e-5)
+    assert torch.allclose(after, (expected - expected.mean()) / expected.std() - cfg.step_cost, atol=1e-4)
     assert cfg.resets_critic_on(0, 1) and not cfg.resets_critic_on(1, 2)
     assert not RewardModelConfig(kind="learned").resets_critic_on(0, 1)  # no pre-training, nothing to forget
     assert not RewardModelConfig(unsupervised_steps=10, reset_critic=False).resets_critic_on(0, 1)
