@@ -115,6 +115,11 @@ def arrays_features(arrays: Mapping[str, np.ndarray]) -> torch.Tensor:
                            arrays.get("terminated"))
 
 
+def ordinary_steps(features: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Valid steps that did not end the episode (the last feature is ``terminated``), as 0/1 floats."""
+    return mask.to(features.dtype) * (features[..., -1] < 0.5).to(features.dtype)
+
+
 class RewardEnsemble(nn.Module):
     """``members`` independent MLPs ``F -> hidden... -> 1`` (LeakyReLU, tanh output)."""
 
@@ -124,6 +129,10 @@ class RewardEnsemble(nn.Module):
         self.in_dim, self.num_members, self.hidden = in_dim, members, tuple(hidden)
         # |r̂| per step <= output_scale; travels with the weights (a buffer), so the learner uses the same bound.
         self.register_buffer("output_scale", torch.tensor([float(output_scale)]))
+        # Statistics of r̂ on ordinary (valid, non-terminal) labelled steps, set by fit_statistics()
+        # after each training round and shipped with the weights: per-member mean, ensemble-mean std.
+        self.register_buffer("baseline", torch.zeros(members))
+        self.register_buffer("scale", torch.ones(1))
 
         def mlp() -> nn.Sequential:
             layers: list[nn.Module] = []
@@ -149,9 +158,37 @@ class RewardEnsemble(nn.Module):
         return self(features).mean(0)
 
     def segment_returns(self, features: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        """Σ_t r̂ per member over segments: features (N, L, F), mask (N, L) -> (M, N)."""
-        r = self(features).squeeze(-1)  # (M, N, L)
+        """Σ_t (r̂ - baseline) per member over segments: features (N, L, F), mask (N, L) -> (M, N)."""
+        r = self(features).squeeze(-1) - self.baseline[:, None, None]  # (M, N, L)
         return (r * mask.to(r.dtype)).sum(-1)
+
+    def centred_member_returns(self, m: int, features: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """Training form of :meth:`segment_returns` for member ``m``: centred on this batch's ordinary steps.
+
+        The mean is taken with its gradient, so the loss cannot move r̂ by a constant: a step after
+        the end of an episode (padding) is worth exactly an average step, and an arrival or a
+        collision has to be told apart by the reward of its own step, not by the length of the
+        segment it ends (which SAC, bootstrapping nothing after a terminal step, would not see).
+        """
+        r = self.member(m, features).squeeze(-1)  # (N, L)
+        ordinary = ordinary_steps(features, mask)
+        centre = (r * ordinary).sum() / ordinary.sum().clamp(min=1.0)
+        return ((r - centre) * mask.to(r.dtype)).sum(-1)
+
+    @torch.no_grad()
+    def fit_statistics(self, features: torch.Tensor, mask: torch.Tensor) -> None:
+        """Set ``baseline`` and ``scale`` from the ordinary steps of segments (N, L, F) / (N, L)."""
+        ordinary = ordinary_steps(features, mask).bool()
+        if not ordinary.any():
+            return
+        r = self(features[ordinary]).squeeze(-1)  # (M, K)
+        self.baseline.copy_(r.mean(-1))
+        centred = (r - self.baseline[:, None]).mean(0)
+        self.scale.fill_(max(float(centred.std()) if centred.numel() > 1 else 1.0, 1e-4))
+
+    def standardised(self, features: torch.Tensor) -> torch.Tensor:
+        """(r̂ - mean baseline) / scale (..., 1): an average ordinary step is 0, their spread 1."""
+        return (self.reward(features) - self.baseline.mean()) / self.scale
 
     def numpy_parameters(self) -> dict[str, np.ndarray]:
         return {k: v.detach().cpu().numpy().astype(np.float32) for k, v in self.state_dict().items()}
@@ -192,24 +229,17 @@ class LearnedReward:
     """
 
     def __init__(self, num_agents: int, members: int = 3, hidden: Sequence[int] = (256, 256, 256),
-                 step_cost: float | None = None, baseline_rate: float = 0.01, exploration=None) -> None:
+                 step_cost: float | None = None, exploration=None) -> None:
         self.model = RewardEnsemble(feature_dim(num_agents), members, hidden).eval()
         # PEBBLE pre-training: until the first weights, SAC gets this reward (e.g. a
         # networks.exploration.StateEntropyReward) instead of zero.
         self.exploration = exploration
         self.version = 0
         self._lock = threading.Lock()
-        # Episodes here end on success: with r̂ > 0 on ordinary steps, not arriving pays more than
-        # arriving. With ``step_cost`` set, SAC gets r̂ standardised on non-terminal steps,
-        # (r̂ - running mean) / running std, minus step_cost. The shift makes an ordinary step worth
-        # 0 on average; the scale matters because Bradley-Terry fixes r̂ only up to its scale, and
-        # a fixed step cost against a small-scale r̂ made colliding (ending the costs) optimal: a
-        # measured r̂ gave collisions -0.13 below an ordinary step, so a cost of 0.1 per step
-        # (~10 over the horizon) paid for suicide. Per unit of std that collision is -1.
+        # Episodes here end on arrival or collision, B-Pref's do not: SAC gets r̂ standardised with
+        # the statistics the reward model shipped (an ordinary step 0 +- 1, the value the model was
+        # trained to give a step after the end), minus step_cost; docs/reward_model.md, "What SAC gets".
         self.step_cost = step_cost
-        self.baseline_rate = baseline_rate
-        self.baseline: float | None = None
-        self.scale: float | None = None
 
     @property
     def fingerprint(self) -> str:
@@ -232,7 +262,6 @@ class LearnedReward:
                 return False
             self.model.load_numpy_parameters(message.arrays)
             self.version = version
-            self.baseline = self.scale = None  # the statistics of the new r̂ start afresh
         return True
 
     def __call__(self, batch) -> torch.Tensor:
@@ -242,17 +271,10 @@ class LearnedReward:
                 if self.exploration is not None:
                     return self.exploration(batch)
                 return torch.zeros(*batch.batch_size, 1)
-            reward = self.model.reward(batch_features(batch))
+            features = batch_features(batch)
             if self.step_cost is None:
-                return reward
-            ongoing = reward[~batch.get(("next", "terminated")).reshape(reward.shape)]
-            if len(ongoing) > 1:
-                mean, std = float(ongoing.mean()), float(ongoing.std())
-                self.baseline = mean if self.baseline is None else (
-                    self.baseline + self.baseline_rate * (mean - self.baseline))
-                if std > 0:
-                    self.scale = std if self.scale is None else self.scale + self.baseline_rate * (std - self.scale)
-            return (reward - (self.baseline or 0.0)) / max(self.scale or 1.0, 1e-4) - self.step_cost
+                return self.model.reward(features)
+            return self.model.standardised(features) - self.step_cost
 
     def __repr__(self) -> str:
         return f"LearnedReward(version={self.version})"

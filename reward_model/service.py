@@ -250,7 +250,7 @@ class RewardModel:
                 loss = 0.0
                 for m in range(self.model.num_members):
                     idx = perms[m][start:start + cfg.reward_batch]
-                    r = (self.model.member(m, f[idx]).squeeze(-1) * v[idx]).sum(-1)  # (b, 2) segment returns
+                    r = self.model.centred_member_returns(m, f[idx].flatten(0, 1), v[idx].flatten(0, 1)).reshape(-1, 2)
                     loss = loss + bradley_terry_loss(r[:, 0], r[:, 1], w[idx])
                     with torch.no_grad():  # B-Pref: training accuracy from the batches themselves
                         d = decided[idx]
@@ -265,6 +265,9 @@ class RewardModel:
             if self.train_accuracy > cfg.early_stop_accuracy:
                 break
         self.model.eval()
+        segments = [f] if held is None else [f, held[0]]
+        masks = [v] if held is None else [v, held[1]]
+        self.model.fit_statistics(torch.cat(segments).flatten(0, 1), torch.cat(masks).flatten(0, 1))
         self.holdout_accuracy = self.accuracy(*held) if held is not None else float("nan")
         with self._lock:
             self.version += 1

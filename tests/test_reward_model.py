@@ -16,6 +16,7 @@ from crowd_env.sim import CrowdSimBatch
 from networks.reward import (
     LearnedReward,
     RewardEnsemble,
+    batch_features,
     bradley_terry_loss,
     feature_dim,
     label_targets,
@@ -212,22 +213,25 @@ def test_learned_reward_relabels_learner_batches_with_received_weights():
 
     assert isinstance(reward, RewardFunction)
 
-    # With a step cost, r̂ is standardised on ordinary steps (the statistics start at the first batch's),
-    # then shifted: ordinary steps average -step_cost with unit spread; terminal steps do not count.
-    costly = LearnedReward(4, 3, (32, 32), step_cost=0.1)
-    costly.load(message)
+    # With a step cost, r̂ is standardised with the statistics shipped in the weights (fit on ordinary
+    # steps by the reward model), then shifted by the cost.
     terminated = torch.zeros(B, 1, dtype=torch.bool)
     terminated[0] = True
     batch.set(("next", "terminated"), terminated)
+    feats = batch_features(batch)
+    source.fit_statistics(feats[None], torch.ones(1, B))
+    with torch.no_grad():
+        ordinary = source(feats[1:]).squeeze(-1)  # (M, B-1): the terminal step does not count
+        assert torch.allclose(source.baseline, ordinary.mean(-1))
+        assert float(source.scale) == pytest.approx(float((ordinary - source.baseline[:, None]).mean(0).std()))
+    costly = LearnedReward(4, 3, (32, 32), step_cost=0.1)
+    assert costly.load(decode(encode(weights_message("reward", 4, source.numpy_parameters()))))
     shifted = costly(batch)
-    raw = reward(batch)  # step_cost None: r̂ itself (the terminated flag is one of its features)
-    ordinary = raw[1:]
-    assert torch.allclose(shifted, (raw - ordinary.mean()) / ordinary.std() - 0.1, atol=1e-4)
-    assert float(shifted[1:].mean()) == pytest.approx(-0.1, abs=1e-5)
-    assert float(shifted[1:].std()) == pytest.approx(1.0, abs=1e-4)
-    costly.load(decode(encode(weights_message("reward", 4, RewardEnsemble(feature_dim(4), 3, (32, 32))
-                                              .numpy_parameters()))))
-    assert costly.baseline is None and costly.scale is None  # a new r̂: its statistics start afresh
+    with torch.no_grad():
+        raw = source.reward(feats)
+    assert torch.allclose(shifted, (raw - source.baseline.mean()) / source.scale - 0.1, atol=1e-5)
+    assert float(shifted[1:].mean()) == pytest.approx(-0.1, abs=1e-4)
+    assert float(shifted[1:].std()) == pytest.approx(1.0, abs=1e-3)
 
 
 def test_serial_loop_trains_and_versions_the_reward():
@@ -363,8 +367,8 @@ def test_pebble_exploration_reward_until_the_first_weights_then_critic_reset():
         expected = source.reward(reward_features(*(batch.get(k) for k in ("agents", "visible", "robot", "action")),
                                                  *(batch.get(("next", k)) for k in ("agents", "visible", "robot")),
                                                  batch.get(("next", "terminated"))))
-    after = reward(batch)
-    assert torch.allclose(after, (expected - expected.mean()) / expected.std() - cfg.step_cost, atol=1e-4)
+    after = reward(batch)  # a fresh ensemble ships baseline 0, scale 1
+    assert torch.allclose(after, expected - cfg.step_cost, atol=1e-5)
     assert cfg.resets_critic_on(0, 1) and not cfg.resets_critic_on(1, 2)
     assert not RewardModelConfig(kind="learned").resets_critic_on(0, 1)  # no pre-training, nothing to forget
     assert not RewardModelConfig(unsupervised_steps=10, reset_critic=False).resets_critic_on(0, 1)
@@ -437,3 +441,24 @@ def test_checkpoint_keeps_the_reward_version_while_a_resumed_learner_waits_for_w
     assert resumed.load_checkpoint(tmp_path / "a.pt")["reward_version"] == 3
     resumed.save_checkpoint(tmp_path / "b.pt")  # no reward weights yet (version 0): still "trained on v3"
     assert load_checkpoint(tmp_path / "b.pt")["reward_version"] == 3
+
+
+def test_training_returns_are_centred_on_ordinary_steps():
+    """Padding after an episode's end is worth an average step: length alone cannot make a segment worse."""
+    torch.manual_seed(0)
+    model = RewardEnsemble(5, 2, (8,))
+    features = torch.randn(3, 4, 5)
+    features[..., -1] = 0.0
+    features[0, 1, -1] = 1.0  # segment 0 ends (terminal step) at t = 1, then padding
+    mask = torch.tensor([[1.0, 1.0, 0.0, 0.0], [1.0, 1.0, 1.0, 1.0], [1.0, 1.0, 1.0, 0.0]])
+    with torch.no_grad():
+        r = model.member(1, features).squeeze(-1)
+    ordinary = mask.clone()
+    ordinary[0, 1] = 0.0
+    centre = (r * ordinary).sum() / ordinary.sum()
+    got = model.centred_member_returns(1, features, mask)
+    assert torch.allclose(got, ((r - centre) * mask).sum(-1), atol=1e-6)
+    model.fit_statistics(features, mask)
+    with torch.no_grad():
+        assert float((model.standardised(features).squeeze(-1)[ordinary.bool()]).mean()) == pytest.approx(0, abs=1e-5)
+        assert torch.allclose(model.segment_returns(features, mask)[1], got, atol=1e-5)  # stats of the same data
