@@ -147,8 +147,10 @@ TRAIN_PRESETS: dict[str, dict[str, Any]] = {
         "time_budget_s": 1800.0,
         # With reward.kind=learned: the 3x128 reward model reaches the 3x256 model's held-out
         # agreement (93 %) in a third of the time (bench/reward_learning.py), and 20 epochs per round
-        # keep the reward-model process from starving the learner on 2 cores.
-        "reward": {"hidden": [128, 128, 128], "train_epochs": 20},
+        # keep the reward-model process from starving the learner on 2 cores. PEBBLE pre-training for
+        # the first 10k steps: queries drawn from ORCA warm-up segments alone taught r̂ that moving
+        # at all is bad (it scored standing still above driving to the goal; docs/reward_model.md).
+        "reward": {"hidden": [128, 128, 128], "train_epochs": 20, "unsupervised_steps": 10_000},
         # One intra-op thread: on a shared 2-core machine two threads stall whenever another
         # process holds a core (measured: 0.9 vs 48 updates/s while a neighbour ran).
         "torch_threads": 1,

@@ -280,8 +280,12 @@ class RewardModel:
     def maybe_train(self) -> Message | None:
         if not self.labels:
             return None
-        due = len(self.labels) - self._labels_at_train >= self.cfg.train_every_labels or self.latest_weights is None
-        return self.train() if due else None
+        with self._lock:
+            new = len(self.labels) - self._labels_at_train
+            # The first model waits for its round to be answered (a model fit to its first two labels
+            # misleads SAC for a whole round); after a restart with stored labels that is at once.
+            first = self.latest_weights is None and not self.queries and not self.ready
+        return self.train() if new >= self.cfg.train_every_labels or first else None
 
     def stats(self) -> dict[str, float]:
         with self._lock:
