@@ -462,3 +462,18 @@ def test_training_returns_are_centred_on_ordinary_steps():
     with torch.no_grad():
         assert float((model.standardised(features).squeeze(-1)[ordinary.bool()]).mean()) == pytest.approx(0, abs=1e-5)
         assert torch.allclose(model.segment_returns(features, mask)[1], got, atol=1e-5)  # stats of the same data
+
+
+def test_first_reward_model_waits_for_its_round_to_be_answered():
+    cfg = RewardModelConfig(kind="learned", segment_length=5, first_round_steps=0, queries_per_round=4,
+                            train_every_labels=100, hidden=(16,))
+    model = RewardModel(cfg, 4, ENV.time_step)
+    for arrays in rollout(30):
+        model.add_transitions(arrays, "a0")
+    assert model.maybe_start_round() == 4
+    for n in range(4):
+        query = model.next_query("t")
+        model.submit_label(encode(preference_label_message(query.meta["query_id"], "t", "left")))
+        weights = model.maybe_train()
+        assert (weights is None) == (n < 3), n  # not on 1, 2 or 3 labels: on the whole round
+    assert model.version == 1
