@@ -12,18 +12,23 @@ from navistar.config import Config, doc
 
 @dataclasses.dataclass(frozen=True)
 class TeacherConfig(Config):
-    """Scripted teacher: social ground-truth return and B-Pref's teacher options (docs/reward_model.md)."""
+    """Scripted teacher: social ground-truth return and B-Pref's teacher options (docs/reward_model.md).
 
-    progress_weight: float = field(default=1.0, metadata=doc("ground truth per metre of progress toward the goal"))
+    The defaults rank, per step on the quick scenario: ORCA +0.065 > standing still -0.106 > driving
+    straight at the goal -0.276. The first defaults (progress 1, time 0.05, discomfort 2) ranked standing
+    still first (-0.062 vs ORCA -0.19), and SAC on the learned reward stopped moving.
+    """
+
+    progress_weight: float = field(default=2.0, metadata=doc("ground truth per metre of progress toward the goal"))
     success_bonus: float = field(default=10.0, metadata=doc("ground truth for reaching the goal"))
     collision_penalty: float = field(default=10.0, metadata=doc("ground-truth penalty for a collision"))
     discomfort_dist: float = field(
         default=0.45, metadata=doc("d_u (m): separation below which a step is uncomfortable (paper's social score)")
     )
     discomfort_weight: float = field(
-        default=2.0, metadata=doc("penalty per step and metre of intrusion below discomfort_dist")
+        default=1.0, metadata=doc("penalty per step and metre of intrusion below discomfort_dist")
     )
-    time_penalty: float = field(default=0.05, metadata=doc("ground-truth cost of every step (time)"))
+    time_penalty: float = field(default=0.1, metadata=doc("ground-truth cost of every step (time)"))
     beta: float = field(default=0.0, metadata=doc("Bradley-Terry rationality; <= 0 = perfectly rational"))
     gamma: float = field(default=1.0, metadata=doc("myopia: step t of L weighs gamma^(L-1-t); 1 = not myopic"))
     eps_mistake: float = field(default=0.0, metadata=doc("probability of flipping a label"))

@@ -151,7 +151,7 @@ def test_segments_follow_episodes_and_pad_their_ends():
 
 
 def test_teacher_ground_truth_and_options():
-    cfg = TeacherConfig()
+    cfg = TeacherConfig(progress_weight=1.0, discomfort_weight=2.0, time_penalty=0.05)  # hand-computed below
     seg = {
         "robot": np.array([[3.0, 0, 0, 0, 1, 0.3, 1, 0], [2.0, 0, 0, 0, 1, 0.3, 1, 0]], np.float32),
         "next_robot": np.array([[2.0, 0, 0, 0, 1, 0.3, 1, 0], [0.1, 0, 0, 0, 1, 0.3, 1, 0]], np.float32),
@@ -164,7 +164,7 @@ def test_teacher_ground_truth_and_options():
     assert r[1] == pytest.approx(1.9 + 10.0 - 0.05)  # arrived: within a robot radius of the goal
     seg["next_robot"][1, :2] = [1.0, 0.0]  # terminated away from the goal: a collision
     assert step_rewards(seg, cfg)[1] == pytest.approx(-10.0 - 0.05)
-    myopic = TeacherConfig(gamma=0.5)
+    myopic = cfg.replace(gamma=0.5)
     assert segment_returns(seg, myopic) == pytest.approx(0.5 * r[0] - 10.05)
 
     rational = ScriptedTeacher(TeacherConfig())
