@@ -145,9 +145,9 @@ TRAIN_PRESETS: dict[str, dict[str, Any]] = {
         "test_episodes": 500,
         "checkpoint_interval": 25_000,
         "time_budget_s": 1800.0,
-        # With reward.kind=learned: the 3x128 reward model reaches the 3x256 model's held-out
-        # agreement (93 %) in a third of the time (bench/reward_learning.py), and 20 epochs per round
-        # keep the reward-model process from starving the learner on 2 cores. PEBBLE pre-training for
+        # With reward.kind=learned: the 3x128 reward model, 20 epochs per round, trains in a quarter of
+        # the 3x256 model's time for 1.7 points less held-out agreement (89.2 vs 90.9 %,
+        # bench/reward_learning.py), and keeps the reward-model process from starving the learner. PEBBLE pre-training for
         # the first 10k steps: queries drawn from ORCA warm-up segments alone taught r̂ that moving
         # at all is bad (it scored standing still above driving to the goal; docs/reward_model.md).
         "reward": {"hidden": [128, 128, 128], "train_epochs": 20, "unsupervised_steps": 10_000},
