@@ -147,11 +147,12 @@ TRAIN_PRESETS: dict[str, dict[str, Any]] = {
         "time_budget_s": 1800.0,
         # With reward.kind=learned: the 3x128 reward model, 20 epochs per round, trains in a quarter of
         # the 3x256 model's time for 1.7 points less held-out agreement (89.2 vs 90.9 %,
-        # bench/reward_learning.py), and keeps the reward-model process from starving the learner. PEBBLE pre-training for
-        # the first 10k steps: queries drawn from ORCA warm-up segments alone taught r̂ that moving
-        # at all is bad (it scored standing still above driving to the goal; docs/reward_model.md).
+        # bench/reward_learning.py), and keeps the reward-model process from starving the learner.
+        # PEBBLE pre-training for the first 10k steps: queries drawn from ORCA warm-up segments alone
+        # taught r̂ that moving at all is bad (it scored standing still above driving to the goal).
         # Rounds every 2,500 steps spend the 1,400 labels by ~45k steps, so most of the run trains on a
-        # settled r̂ (every 5,000: no run rose above 0.45 training success; 2,500: 0.85 at 15 min).
+        # settled r̂ (every 5,000, this session's four runs peaked at <= 0.46 training success; every
+        # 2,500: 0.85 at 15 min, then down again: docs/reward_model.md, "Measured").
         "reward": {"hidden": [128, 128, 128], "train_epochs": 20, "unsupervised_steps": 10_000,
                    "round_every_steps": 2500},
         # One intra-op thread: on a shared 2-core machine two threads stall whenever another
