@@ -151,7 +151,7 @@ TRAIN_PRESETS: dict[str, dict[str, Any]] = {
         # PEBBLE pre-training for the first 10k steps: queries drawn from ORCA warm-up segments alone
         # taught r̂ that moving at all is bad (it scored standing still above driving to the goal).
         # Rounds every 2,500 steps spend the 1,400 labels by ~45k steps, so most of the run trains on a
-        # settled r̂ (every 5,000, this session's four runs peaked at <= 0.46 training success; every
+        # settled r̂ (every 5,000, four runs never beat the ORCA warm-up's 0.49 training success; every
         # 2,500: 0.85 at 15 min, then down again: docs/reward_model.md, "Measured").
         "reward": {"hidden": [128, 128, 128], "train_epochs": 20, "unsupervised_steps": 10_000,
                    "round_every_steps": 2500},
