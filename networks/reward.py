@@ -28,9 +28,11 @@ must be able to outweigh the rest of a segment, which a reward bounded by 1 per
 step cannot do when a segment holds one step against another's fifty.
 
 Preference predictor (paper eq. 17) and loss (eq. 19): for segments ε0, ε1 of
-``L`` steps with step masks, ``P[ε1 > ε0] = softmax(Σ_t r̂(ε0_t), Σ_t r̂(ε1_t))[1]``
+``L`` steps with step masks, ``P[ε1 > ε0] = softmax(Σ_t r̂(ε0_t) - b, Σ_t r̂(ε1_t) - b)[1]``
 and ``L = -E[ω0 log P[ε0 > ε1] + ω1 log P[ε1 > ε0]]`` with ω = (1, 0) for
-"left better", (0, 1) for "right better", (0.5, 0.5) for "equal".
+"left better", (0, 1) for "right better", (0.5, 0.5) for "equal". ``b`` is the
+mean r̂ of an ordinary (valid, non-terminal) step, so the masked steps after an
+episode's end count as average steps (see :meth:`RewardEnsemble.centred_member_returns`).
 """
 
 from __future__ import annotations
