@@ -141,9 +141,11 @@ def test_segments_follow_episodes_and_pad_their_ends():
     for arrays in rollout(60):
         builder.add(arrays, "a0")
     assert builder.pool
+    assert any(seg.steps < 5 for seg in builder.pool)  # episodes ended inside windows: padding is exercised
     for seg in builder.pool:
         k = seg.steps
-        assert 1 <= k <= 5
+        assert k >= 1 and seg.valid.tolist() == [1.0] * k + [0.0] * (5 - k)  # valid steps first, then padding
+        assert seg.arrays["valid"].tolist() == [1] * k + [0] * (5 - k)  # the wire copy says the same
         assert seg.arrays["agents"].shape == (5, 1, 4, 5) and seg.features.shape == (5, feature_dim(4))
         if k < 5:  # only the last window of an episode is short, and it shows the end
             assert seg.arrays["terminated"][k - 1] or seg.arrays["truncated"][k - 1]
