@@ -55,8 +55,20 @@ class Node:
                 query.reply(query.key_expr, encode(answer(payload)))
             except (ProtocolError, zenoh.ZError) as err:  # an invalid answer is our bug: log it, keep serving
                 log.error("%s/%s could not reply on %s: %s", self.role, self.id, key, err)
+                self._reply_error(query, f"internal error: {err}")
+            except Exception as err:  # a bug in answer(): the client hears it now instead of timing out
+                log.exception("%s/%s failed to answer on %s", self.role, self.id, key)
+                self._reply_error(query, f"internal error: {type(err).__name__}: {err}")
+            finally:
+                query.drop()  # finalise now: the client's reply stream ends here, not at its timeout
 
         self._queryables.append(self.session.declare_queryable(key, on_query))
+
+    def _reply_error(self, query: zenoh.Query, reason: str) -> None:
+        try:
+            query.reply_err(reason[:512].encode())
+        except zenoh.ZError as err:
+            log.error("%s/%s could not send an error reply: %s", self.role, self.id, err)
 
     def bad_request(self, refusal: str) -> Message:
         """The ``refusal`` message (``sample_refused``, ``no_query``) for the request that just failed to decode."""

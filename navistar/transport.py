@@ -162,6 +162,10 @@ class ZenohBatchSource:
         for reply in self._node.session.get(self._node.keys.replay_sample, payload=self._request,
                                             timeout=self._timeout):
             if reply.ok is None:
+                reason = reply.err.payload.to_bytes().decode(errors="replace") if reply.err else "no reply"
+                self.refusals += 1
+                self.last_refusal = reason[:512]
+                self._closed.wait(0.5)  # the service failed internally: do not hammer it
                 continue
             message = self._node.rejections.decode(reply.ok.payload.to_bytes())
             if message is None:

@@ -32,6 +32,8 @@ class PreferenceClient:
             replies = self.node.session.get(key, payload=payload, timeout=self.timeout_s)
             for reply in replies:
                 if reply.ok is None:
+                    reason = reply.err.payload.to_bytes().decode(errors="replace") if reply.err else "no reply"
+                    log.warning("%s: %s answered with an error: %s", self.source_id, key, reason[:512])
                     continue
                 message = self.node.rejections.decode(reply.ok.payload.to_bytes())
                 if message is not None and message.type in expected:

@@ -188,3 +188,33 @@ def test_every_key_survives_fuzzing(zenoh_pair, tmp_path):
         actor_node.close()
         server.close()
         router.close()
+
+
+def test_a_failing_answer_gets_an_error_reply_not_a_timeout(zenoh_pair, caplog):
+    """A bug inside a service's answer reaches the client at once, with a reason; the service keeps serving."""
+    listen, connect = zenoh_pair
+    keys = Keys("errors")
+    server = Node("replay", "r0", keys, listen)
+    client = open_session(connect)
+    calls = []
+
+    def answer(payload: bytes) -> Message:
+        calls.append(payload)
+        if len(calls) == 1:
+            raise RuntimeError("boom")
+        return Message("no_query", {"reason": "empty", "retry_after": 1.0})
+
+    server.serve(keys.replay_sample, answer)
+    try:
+        time.sleep(0.5)  # let the peers connect
+        started = time.monotonic()
+        replies = list(client.get(keys.replay_sample, payload=b"x", timeout=10.0))
+        assert time.monotonic() - started < 5.0
+        assert [r.ok for r in replies] == [None]
+        assert replies[0].err.payload.to_bytes() == b"internal error: RuntimeError: boom"
+        replies = list(client.get(keys.replay_sample, payload=b"x", timeout=10.0))
+        assert replies[0].ok is not None  # still serving
+    finally:
+        client.close()
+        server.close()
+    assert "failed to answer" in caplog.text
