@@ -150,11 +150,11 @@ TRAIN_PRESETS: dict[str, dict[str, Any]] = {
         # bench/reward_learning.py), and keeps the reward-model process from starving the learner.
         # PEBBLE pre-training for the first 10k steps: queries drawn from ORCA warm-up segments alone
         # taught r̂ that moving at all is bad (it scored standing still above driving to the goal).
-        # Rounds every 2,500 steps spend the 1,400 labels by ~45k steps, so most of the run trains on a
-        # settled r̂ (every 5,000, four runs never beat the ORCA warm-up's 0.49 training success; every
-        # 2,500: 0.85 at 15 min, then down again: docs/reward_model.md, "Measured").
+        # 60 queries every 2,500 steps spend the 1,400 labels by ~68k steps (about 20 of 30 min): early
+        # labels shape the first r̂, late ones label what the policy does by then, which is where it
+        # exploits r̂ (docs/reward_model.md, "Measured").
         "reward": {"hidden": [128, 128, 128], "train_epochs": 20, "unsupervised_steps": 10_000,
-                   "round_every_steps": 2500},
+                   "round_every_steps": 2500, "queries_per_round": 60},
         # One intra-op thread: on a shared 2-core machine two threads stall whenever another
         # process holds a core (measured: 0.9 vs 48 updates/s while a neighbour ran).
         "torch_threads": 1,

@@ -9,23 +9,33 @@ observation ``s`` (its newest history slot), the action ``a`` and the newest
 slot of the observation reached, so r̂ can see the consequence of the action
 (goal reached, contact with a human) without any handcrafted reward term:
 
-* ``robot`` (8) of ``s``, ``action`` (2), goal vector and velocity of ``s'`` (4);
-* goal distance in ``s``, in ``s'`` and their difference (3);
+* ``robot`` of ``s`` without its goal vector (6), the unit direction to the goal in ``s`` (2),
+  ``action`` (2), the velocity of ``s'`` (2);
+* progress: goal distance in ``s`` minus in ``s'`` (1);
 * for the ``A - 1`` humans of ``s'`` sorted by surface distance (nearest first):
   ``[px, py, vx, vy, d]`` with ``d = |p| - r_human - r_robot`` (invisible ones
   are parked at ``d = FAR`` with zero position and velocity) (5 (A - 1));
-* the smallest surface distance in ``s'`` and in ``s`` (2), the goal distance of ``s'`` in robot radii
-  (clipped to 3; below 1 = arrived) (1);
-* ``terminated`` (1): the step ended the episode (arrival or collision; a timeout is not terminal).
+* the smallest surface distance in ``s'`` and in ``s`` (2);
+* the outcome switch (2): the goal distance of ``s'`` in robot radii (clipped to 3; below 1 =
+  arrived) and ``terminated``: the step ended the episode (arrival or collision; a timeout is
+  not terminal).
 
-Positions, velocities and goal distances are divided by ``SCALE`` (4 m) and
-clipped, progress is multiplied by ``PROGRESS_SCALE``, surface distances are
-clipped to [-0.5, FAR = 2 m]: the network sees finite O(1) inputs. The
+The MLPs read everything but the outcome switch, and nothing that says how far the
+goal is: the teacher's return (and any sensible one) pays for how a step moves
+relative to the goal, not for where the goal is, and an MLP that could see the
+distance learned "close to the goal is good" from the arrivals and paid SAC more
+for hovering 0.1 m short of the goal than for arriving (docs/reward_model.md). A
+terminal step's r̂ is not the MLP's but a learned value per outcome and member
+(``outcome``: arrival, collision), chosen by the outcome switch.
+
+Positions and velocities are divided by ``SCALE`` (4 m) and clipped, progress is
+multiplied by ``PROGRESS_SCALE``, surface distances are clipped to [-0.5, FAR = 2 m]:
+the network sees finite O(1) inputs. The
 ensemble is ``members`` MLPs (default 3 x 256, LeakyReLU, tanh output, after
-B-Pref/PEBBLE) times ``output_scale``; r̂ is the ensemble mean. The scale matters
-here because episodes end inside segments: one step (an arrival, a collision)
-must be able to outweigh the rest of a segment, which a reward bounded by 1 per
-step cannot do when a segment holds one step against another's fifty.
+B-Pref/PEBBLE) times ``output_scale``; r̂ is the ensemble mean. The outcome values
+are unbounded: one step (an arrival, a collision) must be able to outweigh the
+rest of a segment, which a bounded reward cannot do when a segment holds one step
+against another's fifty.
 
 Preference predictor (paper eq. 17) and loss (eq. 19): for segments ε0, ε1 of
 ``L`` steps with step masks, ``P[ε1 > ε0] = softmax(Σ_t r̂(ε0_t) - b, Σ_t r̂(ε1_t) - b)[1]``
@@ -53,7 +63,10 @@ LABEL_TARGETS = {"left": (1.0, 0.0), "right": (0.0, 1.0), "equal": (0.5, 0.5)}
 
 def feature_dim(num_agents: int) -> int:
     """Length of the feature vector for observations with ``num_agents`` (= humans + 1) agents."""
-    return 8 + 2 + 4 + 3 + 5 * (num_agents - 1) + 4
+    return 6 + 2 + 2 + 2 + 1 + 5 * (num_agents - 1) + 2 + OUTCOME_FEATURES
+
+
+OUTCOME_FEATURES = 2  # the last features: goal distance in robot radii, terminated
 
 
 def _t(x) -> torch.Tensor:
@@ -93,9 +106,10 @@ def reward_features(agents, visible, robot, action, next_agents, next_visible, n
     robot_radius = next_robot[..., 5:6]
     g0 = torch.linalg.vector_norm(robot[..., :2], dim=-1, keepdim=True)
     g1 = torch.linalg.vector_norm(next_robot[..., :2], dim=-1, keepdim=True)
+    to_goal = robot[..., :2] / g0.clamp(min=1e-6)
     parts = [
-        (robot / SCALE).clamp(-CLIP, CLIP), action, (next_robot[..., :4] / SCALE).clamp(-CLIP, CLIP),
-        (g0 / SCALE).clamp(max=CLIP), (g1 / SCALE).clamp(max=CLIP), ((g0 - g1) * PROGRESS_SCALE).clamp(-2.0, 2.0),
+        (robot[..., 2:] / SCALE).clamp(-CLIP, CLIP), to_goal, action,
+        (next_robot[..., 2:4] / SCALE).clamp(-CLIP, CLIP), ((g0 - g1) * PROGRESS_SCALE).clamp(-2.0, 2.0),
         humans.flatten(-2), dist.min(dim=-1, keepdim=True).values, closest_before,
         (g1 / robot_radius.clamp(min=1e-3)).clamp(max=3.0),
         torch.zeros_like(g0) if terminated is None else _t(terminated).reshape(g0.shape),
@@ -123,7 +137,11 @@ def ordinary_steps(features: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
 
 
 class RewardEnsemble(nn.Module):
-    """``members`` independent MLPs ``F -> hidden... -> 1`` (LeakyReLU, tanh output)."""
+    """``members`` independent MLPs ``F - 2 -> hidden... -> 1`` (LeakyReLU, tanh output) and outcome values.
+
+    Features (..., F) end with the outcome switch (goal distance in robot radii, terminated); see the
+    module docstring.
+    """
 
     def __init__(self, in_dim: int, members: int = 3, hidden: Sequence[int] = (256, 256, 256),
                  output_scale: float = 1.0) -> None:
@@ -135,10 +153,13 @@ class RewardEnsemble(nn.Module):
         # after each training round and shipped with the weights: per-member mean, ensemble-mean std.
         self.register_buffer("baseline", torch.zeros(members))
         self.register_buffer("scale", torch.ones(1))
+        # r̂ of a step that ends the episode, per member: [arrival, collision]. Learned scalars, not the
+        # MLP, so the arrival bonus stays on the arrival step instead of leaking into the states before it.
+        self.outcome = nn.Parameter(torch.zeros(members, 2))
 
         def mlp() -> nn.Sequential:
             layers: list[nn.Module] = []
-            width = in_dim
+            width = in_dim - OUTCOME_FEATURES
             for h in hidden:
                 layers += [nn.Linear(width, h), nn.LeakyReLU()]
                 width = h
@@ -149,11 +170,26 @@ class RewardEnsemble(nn.Module):
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
         """Per-member rewards (M, ..., 1) for features (..., F)."""
-        return torch.stack([m(features) for m in self.members]) * self.output_scale
+        steps = torch.stack([m(features[..., :-OUTCOME_FEATURES]) for m in self.members]) * self.output_scale
+        outcome = self.outcome.reshape(self.num_members, *([1] * (features.dim() - 1)), 2)
+        return self._with_outcomes(features, steps, outcome)
 
     def member(self, m: int, features: torch.Tensor) -> torch.Tensor:
         """Rewards (..., 1) of member ``m`` alone."""
-        return self.members[m](features) * self.output_scale
+        steps = self.members[m](features[..., :-OUTCOME_FEATURES]) * self.output_scale
+        return self._with_outcomes(features, steps, self.outcome[m])
+
+    @staticmethod
+    def _with_outcomes(features: torch.Tensor, steps: torch.Tensor, outcome: torch.Tensor) -> torch.Tensor:
+        """``steps`` with terminal steps replaced by the arrival or the collision value (``outcome`` (..., 2)).
+
+        Reads the last two features: ``terminated`` and the goal distance in robot radii (< 1 = arrived),
+        the environment's own outcome rule (a terminal step that did not arrive collided).
+        """
+        terminal = features[..., -1:] > 0.5
+        arrived = features[..., -2:-1] < 1.0
+        value = torch.where(arrived, outcome[..., 0:1], outcome[..., 1:2])
+        return torch.where(terminal, value, steps)
 
     def reward(self, features: torch.Tensor) -> torch.Tensor:
         """Ensemble-mean reward (..., 1)."""

@@ -81,10 +81,14 @@ class RewardModelConfig(Config):
                      "(only with unsupervised_steps > 0)"),
     )
     output_scale: float = field(
-        default=10.0, metadata=doc("r̂ per step = output_scale x tanh(MLP): lets one step (arrival, collision) "
+        default=10.0, metadata=doc("r̂ of a step that does not end the episode = output_scale x tanh(MLP) "
                                    "outweigh a segment")
     )
     lr: float = field(default=3e-4, metadata=doc("Adam learning rate of the reward model"))
+    outcome_lr: float = field(
+        default=0.03, metadata=doc("Adam learning rate of the learned arrival and collision values (one scalar "
+                                   "each per member, which must travel further than a weight)")
+    )
     selection: Literal["uniform", "disagreement", "entropy"] = field(
         default="disagreement", metadata=doc("query selection (B-Pref feed type); the first round is uniform")
     )
@@ -118,6 +122,7 @@ class RewardModelConfig(Config):
         self._require(self.members >= 1, "members", "must be >= 1")
         self._require(len(self.hidden) >= 1 and all(h > 0 for h in self.hidden), "hidden", "widths must be > 0")
         self._require(math.isfinite(self.lr) and self.lr > 0, "lr", "must be > 0")
+        self._require(math.isfinite(self.outcome_lr) and self.outcome_lr > 0, "outcome_lr", "must be > 0")
         self._require(math.isfinite(self.output_scale) and self.output_scale > 0, "output_scale", "must be > 0")
         self._require(self.step_cost is None or (math.isfinite(self.step_cost) and self.step_cost >= 0),
                       "step_cost", "must be >= 0 or null")

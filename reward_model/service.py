@@ -67,7 +67,9 @@ class RewardModel:
         self.store = store or LabelStore(None)
         torch.manual_seed(cfg.seed)
         self.model = RewardEnsemble(feature_dim(num_agents), cfg.members, cfg.hidden, cfg.output_scale)
-        self.optim = torch.optim.Adam(self.model.parameters(), lr=cfg.lr)
+        outcome = [self.model.outcome]
+        mlps = [p for name, p in self.model.named_parameters() if name != "outcome"]
+        self.optim = torch.optim.Adam([{"params": mlps}, {"params": outcome, "lr": cfg.outcome_lr}], lr=cfg.lr)
         self.segments = SegmentBuilder(cfg.segment_length, cfg.max_segments)
         self.rng = np.random.default_rng(cfg.seed + 17)
         self._lock = threading.RLock()
@@ -78,6 +80,11 @@ class RewardModel:
         self.expired: set[str] = set()
         self.answered: set[str] = self.store.query_ids()
         self.labels: list[Label] = self.store.labels()
+        stale = [lab for lab in self.labels if lab.features0.shape[-1] != self.model.in_dim]
+        if stale:
+            raise ValueError(f"label store {self.store.path}: {len(stale)} labels hold reward features of another "
+                             f"layout (e.g. query {stale[0].query_id}: {stale[0].features0.shape[-1]} features, this "
+                             f"model reads {self.model.in_dim}); they were written by another version of navistar")
         self.version = int(self.store.get_meta("version", "0"))
         self.env_steps = 0
         self.rounds = 0
@@ -89,6 +96,7 @@ class RewardModel:
         self.holdout_accuracy = float("nan")
         self.train_accuracy = float("nan")
         self.last_loss = float("nan")
+        self.arrival_value = self.collision_value = float("nan")
         self.latest_weights: Message | None = None
         self.offered = 0
         if self.labels:
@@ -269,12 +277,16 @@ class RewardModel:
         masks = [v] if held is None else [v, held[1]]
         self.model.fit_statistics(torch.cat(segments).flatten(0, 1), torch.cat(masks).flatten(0, 1))
         self.holdout_accuracy = self.accuracy(*held) if held is not None else float("nan")
+        with torch.no_grad():  # what SAC will get for an arrival / a collision, in std of an ordinary step
+            values = (self.model.outcome.mean(0) - self.model.baseline.mean()) / self.model.scale
+        self.arrival_value, self.collision_value = (float(v) for v in values)
         with self._lock:
             self.version += 1
             self.store.set_meta("version", str(self.version))
             self.latest_weights = weights_message("reward", self.version, self.model.numpy_parameters())
-        log.info("reward model v%d: %d labels, loss %.3f, train acc %.3f, held-out acc %.3f", self.version,
-                 len(self.labels), self.last_loss, self.train_accuracy, self.holdout_accuracy)
+        log.info("reward model v%d: %d labels, loss %.3f, train acc %.3f, held-out acc %.3f, arrival %+.1f, "
+                 "collision %+.1f (std of a step)", self.version, len(self.labels), self.last_loss,
+                 self.train_accuracy, self.holdout_accuracy, self.arrival_value, self.collision_value)
         return self.latest_weights
 
     def maybe_train(self) -> Message | None:
@@ -297,7 +309,8 @@ class RewardModel:
                 "budget_left": float(self.budget_left()),
             }
             for key, value in (("holdout_accuracy", self.holdout_accuracy), ("train_accuracy", self.train_accuracy),
-                               ("reward_loss", self.last_loss)):
+                               ("reward_loss", self.last_loss), ("arrival_value", self.arrival_value),
+                               ("collision_value", self.collision_value)):
                 if value == value:
                     s[key] = value
             for reason, count in self.rejected.items():

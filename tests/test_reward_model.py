@@ -74,9 +74,10 @@ def test_bradley_terry_loss_matches_hand_computed_values():
 def test_ensemble_learns_a_known_synthetic_preference():
     torch.manual_seed(0)
     rng = np.random.default_rng(0)
-    F, L, N, n_train = 4, 5, 500, 400
-    true_w = torch.tensor([0.3, -0.5, 0.2, 0.0])  # r*(x) = w.x: small enough not to saturate tanh
+    F, L, N, n_train = 6, 5, 1000, 800
+    true_w = torch.tensor([0.3, -0.5, 0.2, 0.0, 0.0, 0.0])  # r*(x) = w.x: small enough not to saturate tanh
     feats = torch.from_numpy(rng.normal(size=(N, 2, L, F)).astype(np.float32))
+    feats[..., -2:] = torch.tensor([3.0, 0.0])  # outcome switch: far from the goal, not terminal
     valid = torch.ones(N, 2, L)
     ret = (feats @ true_w).sum(-1)
     w = label_targets(["right" if ret[i, 1] > ret[i, 0] else "left" for i in range(N)])
@@ -97,12 +98,82 @@ def test_ensemble_learns_a_known_synthetic_preference():
     assert acc > 0.9
 
 
+def _one_step(goal_x: float, progress: float, terminated: float = 0.0):
+    """Features of one hand-built transition: robot at ``goal_x`` m from its goal, moving ``progress`` m."""
+    agents = torch.zeros(1, 1, 4, 5)
+    agents[..., 1:, 0] = torch.tensor([1.0, 2.0, 3.0])  # three humans ahead, radius 0.3
+    agents[..., 1:, 4] = 0.3
+    visible = torch.ones(1, 1, 4)
+    robot = torch.tensor([[goal_x, 0.0, 1.0, 0.0, 1.0, 0.3, 1.0, 0.0]])
+    next_robot = robot.clone()
+    next_robot[0, 0] = goal_x - progress
+    return reward_features(agents, visible, robot, torch.tensor([[1.0, 0.0]]), agents, visible, next_robot,
+                           torch.tensor([terminated]))
+
+
+def test_step_reward_sees_the_progress_not_how_far_the_goal_is():
+    """Only the outcome switch (last two features) may differ between the same step far from and near the goal."""
+    far, near, slower = _one_step(6.0, 0.25), _one_step(1.0, 0.25), _one_step(1.0, 0.125)
+    assert torch.equal(far[..., :-2], near[..., :-2])
+    assert not torch.equal(near[..., :-2], slower[..., :-2])
+    model = RewardEnsemble(far.shape[-1], 2, (8,))
+    with torch.no_grad():
+        assert torch.equal(model(far), model(near))
+
+
+def test_terminal_steps_get_the_learned_arrival_and_collision_values():
+    model = RewardEnsemble(feature_dim(4), 2, (8,))
+    with torch.no_grad():
+        model.outcome.copy_(torch.tensor([[5.0, -7.0], [3.0, -9.0]]))
+        arrival = _one_step(0.4, 0.25, terminated=1.0)  # ends 0.15 m from the goal: inside the 0.3 m radius
+        collision = _one_step(2.0, 0.25, terminated=1.0)
+        ordinary = _one_step(0.4, 0.25)
+        assert model(arrival).flatten().tolist() == [5.0, 3.0]
+        assert model(collision).flatten().tolist() == [-7.0, -9.0]
+        assert model.member(1, collision).item() == -9.0
+        assert torch.equal(model(ordinary), model(_one_step(0.4, 0.25)))
+        assert abs(model(ordinary)).max() <= model.output_scale
+
+
+def test_outcome_values_are_learned_from_preferences():
+    """Same steps, one segment ends in an arrival, the other in a collision: the arrival value ends up higher."""
+    cfg = RewardModelConfig(kind="learned", hidden=(16,), members=2)
+    model = RewardModel(cfg, 4, ENV.time_step)
+    steps = torch.cat([_one_step(3.0 - 0.25 * t, 0.25) for t in range(4)])
+    arrive = torch.cat([steps, _one_step(0.4, 0.25, terminated=1.0)])
+    crash = torch.cat([steps, _one_step(2.0, 0.25, terminated=1.0)])
+    f = torch.stack([torch.stack([arrive, crash]), torch.stack([crash, arrive])])  # (2 pairs, 2, L, F)
+    valid = torch.ones(2, 2, 5)
+    w = label_targets(["left", "right"])
+    for _ in range(30):
+        returns = [model.model.centred_member_returns(m, f.flatten(0, 1), valid.flatten(0, 1)).reshape(-1, 2)
+                   for m in range(2)]
+        loss = sum(bradley_terry_loss(r[:, 0], r[:, 1], w) for r in returns)
+        model.optim.zero_grad()
+        loss.backward()
+        model.optim.step()
+    arrival_value, collision_value = model.model.outcome.detach().mean(0).tolist()
+    assert arrival_value - collision_value > 1.0  # 30 steps at outcome_lr 0.03: ~1.8 if both move all the way
+
+
+def test_label_store_of_another_feature_layout_is_refused(tmp_path):
+    from reward_model.store import Label, LabelStore
+
+    store = LabelStore(tmp_path / "labels.sqlite")
+    old = np.zeros((5, feature_dim(4) + 3), np.float32)
+    store.add(Label("q1", "teacher", "left", False, old, old, np.ones(5, np.float32), np.ones(5, np.float32)))
+    store.close()
+    with pytest.raises(ValueError, match=r"q1: 35 features, this model reads 32"):
+        RewardModel(RewardModelConfig(kind="learned", hidden=(8,)), 4, ENV.time_step,
+                    LabelStore(tmp_path / "labels.sqlite"))
+
+
 # ---------------------------------------------------------------- selection
 class FixedEnsemble(RewardEnsemble):
     """Members whose segment returns are given: returns[m, n]."""
 
     def __init__(self, returns: torch.Tensor) -> None:
-        super().__init__(1, members=returns.shape[0], hidden=(1,))
+        super().__init__(3, members=returns.shape[0], hidden=(1,))
         self.fixed = returns
 
     def segment_returns(self, features, mask):
