@@ -95,6 +95,7 @@ class Supervisor:
         self.view = ClusterView()
         self.curve_path, self.curve_every_s = curve_path, curve_every_s
         self._last_curve = 0.0
+        self._curve_columns: tuple[str, ...] | None = None
         self._started = time.monotonic()
         self.rejections = RejectionCounter("supervisor")
         self.stop_requested = threading.Event()
@@ -202,7 +203,10 @@ class Supervisor:
             "env_steps": sum(a.get("env_steps", 0.0) for a in actors),
             "env_steps_per_s": sum(a.get("env_steps_per_s", 0.0) for a in actors),
             "replay_size": replay.get("size", 0.0),
+            # Of the newest 200 episodes (protocol OUTCOME_CODES: 1 success, 2 collision, 3 timeout).
             "success_rate": (outcomes.count(1) / len(outcomes)) if outcomes else 0.0,
+            "collision_rate": (outcomes.count(2) / len(outcomes)) if outcomes else 0.0,
+            "timeout_rate": (outcomes.count(3) / len(outcomes)) if outcomes else 0.0,
             "actors_alive": float(sum(1 for name in self.view.alive if name.startswith("actor/"))),
             "actor_policy_version": max((a.get("policy_version", 0.0) for a in actors), default=0.0),
             "rejected": sum(s.get("rejected", 0.0) for key, s in self._all_status()),
@@ -213,7 +217,7 @@ class Supervisor:
             return list(self.view.status.items())
 
     CURVE_COLUMNS = ("wall_time_s", "env_steps", "updates", "updates_per_s", "env_steps_per_s", "replay_size",
-                     "policy_lag", "learner_wait", "success_rate", "actors_alive")
+                     "policy_lag", "learner_wait", "success_rate", "actors_alive", "collision_rate", "timeout_rate")
 
     def _log_curve(self) -> None:
         """Append the cluster summary to ``curve_path`` (CSV) every ``curve_every_s`` seconds."""
@@ -222,11 +226,16 @@ class Supervisor:
             return
         self._last_curve = now
         s = {**self.summary(), "wall_time_s": now - self._started}
-        new = not self.curve_path.exists()
+        if self._curve_columns is None:  # a resumed run keeps the columns its file started with
+            if self.curve_path.exists():
+                with open(self.curve_path) as fh:
+                    header = fh.readline().strip().split(",")
+                self._curve_columns = tuple(header)
+            else:
+                self._curve_columns = self.CURVE_COLUMNS
+                self.curve_path.write_text(",".join(self.CURVE_COLUMNS) + "\n")
         with open(self.curve_path, "a") as fh:
-            if new:
-                fh.write(",".join(self.CURVE_COLUMNS) + "\n")
-            fh.write(",".join(f"{s[c]:.6g}" for c in self.CURVE_COLUMNS) + "\n")
+            fh.write(",".join(f"{s.get(c, float('nan')):.6g}" for c in self._curve_columns) + "\n")
 
     def _update_bar(self, bar: tqdm) -> None:
         s = self.summary()
@@ -234,6 +243,7 @@ class Supervisor:
         bar.set_postfix_str(
             f"env {int(s['env_steps'])} ({s['env_steps_per_s']:.0f}/s) upd/s {s['updates_per_s']:.1f} "
             f"replay {int(s['replay_size'])} lag {s['policy_lag']:.1f} succ {s['success_rate']:.2f} "
+            f"coll {s['collision_rate']:.2f} "
             f"actors {int(s['actors_alive'])}", refresh=False)
         bar.refresh()
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import os
 import signal
 import subprocess
@@ -16,6 +17,7 @@ import zenoh
 
 from actors.policy import NetworkPolicy
 from actors.worker import ActorWorker
+from deploy.supervisor import Supervisor
 from learner.agent import SacAgent
 from learner.service import LearnerWorker, policy_parameters
 from navistar.cluster import actor_config, launch, replay_config
@@ -25,6 +27,7 @@ from navistar.transport import InProcessHub, ZenohReplayPace, ZenohWeightsSource
 from protocol import Keys, Message, encode, open_session
 from protocol.messages import weights_message
 from replay.store import ReplayStore
+from tests.conftest import free_port
 
 TINY = [
     "env.num_humans=3", "encoder.kind=mlp", "encoder.mlp_width=32", "learner.actor_hidden=[32,32]",
@@ -218,3 +221,22 @@ def test_a_failing_answer_gets_an_error_reply_not_a_timeout(zenoh_pair, caplog):
         client.close()
         server.close()
     assert "failed to answer" in caplog.text
+
+
+def test_supervisor_curve_reports_outcome_rates_and_keeps_a_resumed_files_columns(tmp_path):
+    fresh, resumed = tmp_path / "fresh.csv", tmp_path / "resumed.csv"
+    resumed.write_text("wall_time_s,env_steps,success_rate\n1,2,0.5\n")  # written by an older version
+    for path in (fresh, resumed):
+        sup = Supervisor(Keys("curve"), f"tcp/127.0.0.1:{free_port()}", [], progress=False, curve_path=path,
+                         curve_every_s=0.0)
+        try:
+            sup.view.outcomes.extend([1, 1, 2, 3, 1])  # success, success, collision, timeout, success
+            sup._log_curve()
+        finally:
+            sup.shutdown()
+    rows = list(csv.DictReader(fresh.open()))
+    assert len(rows) == 1 and tuple(rows[0]) == Supervisor.CURVE_COLUMNS
+    assert [float(rows[0][k]) for k in ("success_rate", "collision_rate", "timeout_rate")] == [0.6, 0.2, 0.2]
+    lines = resumed.read_text().splitlines()
+    assert lines[0] == "wall_time_s,env_steps,success_rate" and len(lines) == 3
+    assert lines[2].split(",")[1:] == ["0", "0.6"]
