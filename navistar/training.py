@@ -150,7 +150,7 @@ TRAIN_PRESETS: dict[str, dict[str, Any]] = {
         # bench/reward_learning.py), and keeps the reward-model process from starving the learner.
         # PEBBLE pre-training for the first 10k steps: queries drawn from ORCA warm-up segments alone
         # taught r̂ that moving at all is bad (it scored standing still above driving to the goal).
-        # 60 queries every 2,500 steps spend the 1,400 labels by ~68k steps (about 20 of 30 min): early
+        # 60 queries every 2,500 steps spend the 1,400 labels by ~68k steps (18 of 30 min in a run): early
         # labels shape the first r̂, late ones label what the policy does by then, which is where it
         # exploits r̂ (docs/reward_model.md, "Measured").
         "reward": {"hidden": [128, 128, 128], "train_epochs": 20, "unsupervised_steps": 10_000,

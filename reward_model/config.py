@@ -81,8 +81,7 @@ class RewardModelConfig(Config):
                      "(only with unsupervised_steps > 0)"),
     )
     output_scale: float = field(
-        default=10.0, metadata=doc("r̂ of a step that does not end the episode = output_scale x tanh(MLP) "
-                                   "outweigh a segment")
+        default=10.0, metadata=doc("r̂ of a step that does not end the episode = output_scale x tanh(MLP)")
     )
     lr: float = field(default=3e-4, metadata=doc("Adam learning rate of the reward model"))
     outcome_lr: float = field(
