@@ -184,7 +184,8 @@ class RewardEnsemble(nn.Module):
         """``steps`` with terminal steps replaced by the arrival or the collision value (``outcome`` (..., 2)).
 
         Reads the last two features: ``terminated`` and the goal distance in robot radii (< 1 = arrived),
-        the environment's own outcome rule (a terminal step that did not arrive collided).
+        the scripted teacher's rule (a terminal step that did not arrive collided; the environment
+        checks collision first, so a collision inside the goal radius counts as an arrival here).
         """
         terminal = features[..., -1:] > 0.5
         arrived = features[..., -2:-1] < 1.0

@@ -131,7 +131,8 @@ def test_terminal_steps_get_the_learned_arrival_and_collision_values():
         assert model(arrival).flatten().tolist() == [5.0, 3.0]
         assert model(collision).flatten().tolist() == [-7.0, -9.0]
         assert model.member(1, collision).item() == -9.0
-        assert torch.equal(model(ordinary), model(_one_step(0.4, 0.25)))
+        mlp_out = torch.stack([m(ordinary[..., :-2]) for m in model.members]) * model.output_scale
+        assert torch.equal(model(ordinary), mlp_out)  # a step that does not end the episode is the MLP's
         assert abs(model(ordinary)).max() <= model.output_scale
 
 
