@@ -150,6 +150,74 @@ def masked_attention(
     return weights @ v, weights
 
 
+# Additive bias of a masked key. exp(-1e9 - max) underflows to exactly 0 in float32/bf16/fp16-as-float
+# softmax, and unlike -inf a row whose keys are all masked stays finite (its output is zeroed anyway).
+_MASKED_KEY_BIAS = -1e9
+
+
+class AttentionMask:
+    """The key and query masks of one attention stage, prepared once per batch for all its layers.
+
+    ``key`` (S, Lk) and ``query`` (S, Lq) bool. ``fast`` selects the explicit
+    attention path (:func:`attend`), whose additive key bias (S, 1, 1, Lk) is
+    built here once instead of per layer and head; ``fast=False`` keeps the
+    reference path (:func:`masked_attention`, fused ``scaled_dot_product_attention``).
+    Measured (bench/learner_speed.py): on a CPU with these short sequences
+    (6-48 tokens) the explicit path is several times faster than the fused
+    kernel, forward and backward.
+    """
+
+    __slots__ = ("fast", "key", "key_bias", "query")
+
+    def __init__(self, key: torch.Tensor, query: torch.Tensor, dtype: torch.dtype, fast: bool = True) -> None:
+        self.key, self.query, self.fast = key, query, fast
+        self.key_bias = None
+        if fast:
+            bias = torch.zeros(key.shape, dtype=dtype, device=key.device).masked_fill_(~key, _MASKED_KEY_BIAS)
+            self.key_bias = bias[:, None, None, :]
+
+    def attend(
+        self, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, need_weights: bool
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        if need_weights or not self.fast or (k.shape[-2] >= _EXPLICIT_MAX_KEYS and q.device.type == "cpu"):
+            return masked_attention(q, k, v, self.key, self.query, need_weights)
+        if q.device.type != "cpu":  # the fused kernels (flash / memory-efficient) win on an accelerator
+            return scaled_dot_product_attention(q, k, v, attn_mask=self.key_bias.to(q.dtype)), None  # bf16 autocast
+        return attend(q, k, v, self.key_bias), None
+
+
+def attend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, key_bias: torch.Tensor) -> torch.Tensor:
+    """softmax(q kᵀ/√dh + key_bias) v: the explicit attention path, without weights or query mask.
+
+    Same output as :func:`masked_attention` on every *valid* query (masked
+    keys get weight exactly 0). Invalid queries are not zeroed here: every
+    block that calls this zeroes its invalid tokens afterwards, so their values
+    never reach the output or the gradient, and one multiply per layer is saved.
+
+    Layout, chosen by measurement (1 CPU thread): torch's softmax over a last
+    dimension shorter than 16 is ~10x slower per element than over a longer
+    one, so with fewer than 16 keys the scores are built transposed (keys ×
+    queries) and normalised over dim -2. With a single key (the temporal stage
+    at T = 1) the softmax is exactly 1 for every valid query: the output is v.
+    """
+    num_keys = k.shape[-2]
+    if num_keys == 1:
+        return v.expand(*v.shape[:-2], q.shape[-2], v.shape[-1])
+    q = q * (q.shape[-1] ** -0.5)
+    if num_keys >= _SOFTMAX_FAST_LENGTH:
+        scores = torch.matmul(q, k.transpose(-1, -2)) + key_bias
+        return torch.matmul(torch.softmax(scores, dim=-1), v)
+    scores_t = torch.matmul(k, q.transpose(-1, -2)) + key_bias.transpose(-1, -2)  # (S, H, Lk, Lq)
+    return torch.matmul(torch.softmax(scores_t, dim=-2).transpose(-1, -2), v)
+
+
+# From this many keys on, the fused CPU kernel beats the explicit path (measured fwd+bwd, 1 thread:
+# 6 keys 1.9x faster explicit, 12 keys 2.2x, 48 keys 0.87x, 88 keys 0.91x).
+_EXPLICIT_MAX_KEYS = 32
+# Shortest last dimension for which torch's CPU softmax kernel is vectorised (measured: 15 -> 16 keys is 9x).
+_SOFTMAX_FAST_LENGTH = 16
+
+
 # --------------------------------------------------------------------------- blocks
 class MultiHeadAttention(nn.Module):
     """Multi-head attention (eqs. 3-4) with masks; returns per-head weights.
@@ -171,15 +239,13 @@ class MultiHeadAttention(nn.Module):
         return x.view(S, L, self.num_heads, d // self.num_heads).transpose(1, 2)
 
     def forward(
-        self,
-        x_q: torch.Tensor,
-        x_kv: torch.Tensor,
-        key_mask: torch.Tensor,
-        query_mask: torch.Tensor,
-        need_weights: bool = False,
+        self, x_q: torch.Tensor, x_kv: torch.Tensor, mask: AttentionMask, need_weights: bool = False
     ) -> tuple[torch.Tensor, torch.Tensor | None]:
-        q, k, v = self._split(self.q(x_q)), self._split(self.k(x_kv)), self._split(self.v(x_kv))
-        out, weights = masked_attention(q, k, v, key_mask, query_mask, need_weights)
+        v = self._split(self.v(x_kv))
+        if x_kv.shape[1] == 1 and mask.fast and not need_weights:
+            out, weights = v.expand(-1, -1, x_q.shape[1], -1), None  # one key: softmax = 1, q and k unused
+        else:
+            out, weights = mask.attend(self._split(self.q(x_q)), self._split(self.k(x_kv)), v, need_weights)
         S, H, L, dh = out.shape
         return self.out(out.transpose(1, 2).reshape(S, L, H * dh)), weights
 
@@ -225,13 +291,13 @@ class SelfAttentionLayer(nn.Module):
         self.drop = nn.Dropout(dropout)
 
     def forward(
-        self, x: torch.Tensor, mask: torch.Tensor, need_weights: bool = False
+        self, x: torch.Tensor, mask: AttentionMask, need_weights: bool = False
     ) -> tuple[torch.Tensor, torch.Tensor | None]:
         h = self.norm_attn(x)
-        a, weights = self.attn(h, h, mask, mask, need_weights)
+        a, weights = self.attn(h, h, mask, need_weights)
         x = x + self.drop(a)  # h^SR / h^TR
         x = x + self.drop(self.ff(self.norm_ff(x)))  # h^SA / h^TT
-        return x * mask[..., None].to(x.dtype), weights
+        return x * mask.query[..., None].to(x.dtype), weights
 
 
 class SpatialLayer(nn.Module):
@@ -247,13 +313,13 @@ class SpatialLayer(nn.Module):
         self.drop = nn.Dropout(dropout)
 
     def forward(
-        self, x: torch.Tensor, mask: torch.Tensor, lap_hat: torch.Tensor, need_weights: bool = False
+        self, x: torch.Tensor, mask: AttentionMask, lap_hat: torch.Tensor, need_weights: bool = False
     ) -> tuple[torch.Tensor, torch.Tensor | None]:
         h_sa, weights = self.attn_block(x, mask, need_weights)
         h_g = self.drop(self.graph(self.norm_graph(x), lap_hat))
         gate = torch.sigmoid(self.gate_attn(h_sa) + self.gate_graph(h_g))
         h_st = gate * h_sa + (1.0 - gate) * h_g
-        return h_st * mask[..., None].to(h_st.dtype), weights
+        return h_st * mask.query[..., None].to(h_st.dtype), weights
 
 
 class CrossModalLayer(nn.Module):
@@ -269,17 +335,13 @@ class CrossModalLayer(nn.Module):
         self.drop = nn.Dropout(dropout)
 
     def forward(
-        self,
-        y: torch.Tensor,
-        x_f: torch.Tensor,
-        mask_q: torch.Tensor,
-        mask_f: torch.Tensor,
-        need_weights: bool = False,
+        self, y: torch.Tensor, x_f: torch.Tensor, mask: AttentionMask, need_weights: bool = False
     ) -> tuple[torch.Tensor, torch.Tensor | None]:
-        a, weights = self.attn(self.norm_q(y), self.norm_kv(x_f), mask_f, mask_q, need_weights)
+        """``mask``: queries = the modality's tokens (L), keys = the fused tokens (2L)."""
+        a, weights = self.attn(self.norm_q(y), self.norm_kv(x_f), mask, need_weights)
         y = y + self.drop(a)
         y = y + self.drop(self.ff(self.norm_ff(y)))
-        return y * mask_q[..., None].to(y.dtype), weights
+        return y * mask.query[..., None].to(y.dtype), weights
 
 
 # --------------------------------------------------------------------------- encoder
@@ -298,9 +360,13 @@ class StarEncoder(ObservationEncoder):
         num_agents: int,
         agent_features: int = 5,
         robot_features: int = 8,
+        reference: bool = False,
     ):
         super().__init__()
         d = cfg.d_model
+        # reference=True: today's code path before the speed work (fused SDPA kernel, masks per layer);
+        # kept for the equivalence tests and bench/learner_speed.py. Same parameters, same maths.
+        self.reference = reference
         self.cfg = cfg
         self.history_length = history_length
         self.num_agents = num_agents
@@ -367,14 +433,16 @@ class StarEncoder(ObservationEncoder):
             return return_attention and i == len(stack) - 1
 
         # ---- spatial transformer: sequences (B*T) of M agents
+        fast = not self.reference
         s_mask = mask.reshape(B * T, M)
+        s_attn = AttentionMask(s_mask, s_mask, dtype, fast)
         lap_hat = scaled_laplacian(
             x_in[..., :2].reshape(B * T, M, 2), s_mask, self.cfg.kernel_sigma, self.cfg.cheb_lambda_max
         )
         hs = (self.spatial_embed(x_in) + self.spatial_type(types)) * maskf
         hs = hs.reshape(B * T, M, d)
         for i, layer in enumerate(self.spatial):
-            hs, w_spatial = layer(hs, s_mask, lap_hat, want(self.spatial, i))
+            hs, w_spatial = layer(hs, s_attn, lap_hat, want(self.spatial, i))
         h_spatial = hs.view(B, T, M, d)
 
         # ---- temporal transformer: sequences (B*M) of T steps
@@ -382,8 +450,9 @@ class StarEncoder(ObservationEncoder):
         ht = self.temporal_embed(x_in) + self.temporal_type(types) + steps[:, None, :]
         ht = (ht * maskf).transpose(1, 2).reshape(B * M, T, d)
         t_mask = mask.transpose(1, 2).reshape(B * M, T)
+        t_attn = AttentionMask(t_mask, t_mask, dtype, fast)
         for i, layer in enumerate(self.temporal):
-            ht, w_temporal = layer(ht, t_mask, want(self.temporal, i))
+            ht, w_temporal = layer(ht, t_attn, want(self.temporal, i))
         h_temporal = ht.view(B, M, T, d).transpose(1, 2)  # (B, T, M, d)
 
         # ---- multi-modal transformer: token (t, i) -> index t*M + i
@@ -395,14 +464,16 @@ class StarEncoder(ObservationEncoder):
         x_t = (h_temporal + pos + self.modality.weight[1]).reshape(B, L, d) * tok_maskf
         x_f = torch.cat([x_s, x_t], dim=1)  # (B, 2L, d)
         f_mask = torch.cat([tok_mask, tok_mask], dim=1)
+        cross_attn = AttentionMask(f_mask, tok_mask, dtype, fast)  # both modalities: L queries, 2L keys
         y_s, y_t = x_s, x_t
         for i, layer in enumerate(self.cross_spatial):
-            y_s, w_cross_s = layer(y_s, x_f, tok_mask, f_mask, want(self.cross_spatial, i))
+            y_s, w_cross_s = layer(y_s, x_f, cross_attn, want(self.cross_spatial, i))
         for i, layer in enumerate(self.cross_temporal):
-            y_t, w_cross_t = layer(y_t, x_f, tok_mask, f_mask, want(self.cross_temporal, i))
+            y_t, w_cross_t = layer(y_t, x_f, cross_attn, want(self.cross_temporal, i))
         z = torch.cat([y_s, y_t], dim=1)
+        self_attn = AttentionMask(f_mask, f_mask, dtype, fast)
         for i, layer in enumerate(self.self_attn):
-            z, w_self = layer(z, f_mask, want(self.self_attn, i))
+            z, w_self = layer(z, self_attn, want(self.self_attn, i))
         f_maskf = f_mask.to(dtype)[..., None]
         z = self.final_norm(z) * f_maskf
 

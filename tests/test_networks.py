@@ -311,3 +311,59 @@ def test_config_round_trip_and_presets():
     assert cfg.with_overrides(["num_heads=4"]).num_heads == 4
     with pytest.raises(ConfigError, match="num_heads"):
         cfg.with_overrides(["num_heads=3"])
+
+
+# --------------------------------------------------------------------------- fast path vs reference
+def _features_and_grads(enc: StarEncoder, batch, weights: torch.Tensor):
+    enc.zero_grad(set_to_none=True)
+    out = enc(*batch)
+    (out * weights).sum().backward()
+    # A parameter the fast path never uses (q/k of a one-key attention) has exactly zero gradient
+    # in the reference: compare it as zeros.
+    grads = {n: torch.zeros_like(p) if p.grad is None else p.grad.clone() for n, p in enc.named_parameters()}
+    return out.detach(), grads
+
+
+@pytest.mark.parametrize(
+    ("preset", "changes", "history", "agents"),
+    [
+        ("small", {}, 4, 6),  # every stage explicit (at most 24 keys)
+        ("small", {"num_heads": 2, "d_model": 32, "ff_dim": 64}, 1, 6),  # T = 1: one-key temporal shortcut
+        ("paper", {"dropout": 0.0}, 4, 11),  # 3 layers per stage; 88 fused keys take the fused kernel
+        ("small", {"cheb_lambda_max": "exact"}, 2, 21),  # 20 humans: 42 / 84 keys, mixed paths
+    ],
+)
+def test_fast_path_matches_reference(preset, changes, history, agents):
+    """The optimised encoder computes today's maths: features and every gradient agree."""
+    torch.manual_seed(0)
+    cfg = EncoderConfig.preset(preset, **changes)
+    reference = StarEncoder(cfg, history, agents, reference=True).train()
+    fast = StarEncoder(cfg, history, agents).train()
+    fast.load_state_dict(reference.state_dict())
+    batch = make_batch(B=16, T=history, M=agents)
+    weights = torch.randn(16, cfg.d_model, generator=torch.Generator().manual_seed(3))
+    out_ref, grads_ref = _features_and_grads(reference, batch, weights)
+    out_fast, grads_fast = _features_and_grads(fast, batch, weights)
+    feature_diff = (out_ref - out_fast).abs().max().item()
+    assert feature_diff < 1e-5, f"features differ by {feature_diff}"
+    for name, grad in grads_ref.items():
+        scale = max(1.0, grad.abs().max().item())
+        diff = (grad - grads_fast[name]).abs().max().item()
+        assert diff < 1e-4 * scale, f"{name}: gradient differs by {diff} (scale {scale})"
+    # The attention maps (reference path for the last layer of each stack) leave the features unchanged.
+    with torch.no_grad():
+        with_maps, _ = fast.eval()(*batch, return_attention=True)
+        assert (with_maps - fast(*batch)).abs().max().item() < 1e-5
+
+
+def test_fast_path_invalid_rows_stay_finite():
+    """Only the robot visible (no valid key for any human query): fast-path output and gradients finite."""
+    enc = StarEncoder(EncoderConfig.small(), 3, 6).train()
+    agents, visible, robot = make_batch(B=4, T=3, M=6)
+    visible[:] = 0
+    visible[:, -1, 0] = 1
+    agents = agents.masked_fill(~visible[..., None].bool(), float("nan"))
+    out = enc(agents, visible, robot)
+    out.sum().backward()
+    assert torch.isfinite(out).all()
+    assert all(torch.isfinite(p.grad).all() for p in enc.parameters() if p.grad is not None)
