@@ -1,13 +1,21 @@
-"""Learning benchmark: the ``quick`` training preset for a wall-clock budget, against ORCA.
+"""Learning benchmark: a quick training preset for a wall-clock budget, against ORCA on the same test cases.
 
-Usage: python bench/learning_quick.py [--minutes 30] [--run-dir DIR] [--seed 0] [--set key=value ...]
+Usage: python bench/learning_quick.py [--encoder mlp|star] [--minutes 30] [--seed 0 ...] [--serial]
+                                      [--out DIR] [--set key=value ...]
 
-Trains ``TrainConfig.quick()`` (CrowdNav default scenario: 5 humans, circle
-radius 4 m, FOV 360 deg) serially for ``--minutes`` of wall time, validating on
-held-out "val" cases along the way, then evaluates the final policy on the
-"test" cases and the ORCA robot on the same cases. Writes into the run folder:
-``learning_curve.csv`` (time, env steps, updates, val success), ``learning_curve.png``
-and ``learning_quick.json``, besides everything ``navistar.training.train`` writes.
+``--encoder star`` trains the ``quick-star`` preset (the STAR encoder at CPU sizes), ``--encoder mlp``
+the ``quick`` preset (MLP encoder, the ablation); both on the CrowdNav default scenario (5 humans,
+circle radius 4 m, FOV 360 deg). By default each run goes through the local cluster (``navistar
+train``: replay, learner and 2 actor processes over Zenoh), which ends with the 500-case test
+evaluation; ``--serial`` trains in one process instead (``navistar.training.train``). The ORCA
+robot is evaluated on the same test cases.
+
+Before training, the bench times a fixed one-thread workload (``reference_gflops``: a 256x256 matmul
+chain) so that runs on a faster or busier machine can be compared. Every run appends one row to
+``docs/results/learning_quick.csv`` (seed, encoder, placement, budget, updates, env steps, test
+success / collision / timeout, social score, ORCA's) so seeds accumulate across sessions; the run
+folder receives ``learning_curve.png`` (training success of the newest episodes vs time, and the
+test results) and ``learning_quick.json``.
 """
 
 from __future__ import annotations
@@ -15,58 +23,111 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import subprocess
 import sys
 import time
 import warnings
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without reinstalling
-
-from crowd_env.orca_policy import OrcaPolicy
-from navistar.evaluation import evaluate_policy
-from navistar.training import TrainConfig, train
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))  # run from a checkout without reinstalling
 
 KEYS = ("success_rate", "collision_rate", "timeout_rate", "nav_time", "discomfort_frequency", "social_score")
+PRESET_OF = {"mlp": "quick", "star": "quick-star"}
+RESULTS = ROOT / "docs" / "results" / "learning_quick.csv"
+RESULT_COLUMNS = ("date", "encoder", "preset", "placement", "seed", "minutes", "overrides", "reference_gflops",
+                  "updates", "env_steps", "updates_per_s", "success_rate", "collision_rate", "timeout_rate",
+                  "nav_time", "social_score", "orca_success_rate", "orca_social_score")
 
 
-def read_curve(path: Path) -> list[dict[str, float]]:
+def reference_gflops(seconds: float = 3.0) -> float:
+    """GFLOP/s of one thread on a fixed 256x256 matmul chain: the machine's speed beside the run's."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        a, b = torch.randn(256, 256), torch.randn(256, 256)
+        n, start = 0, time.perf_counter()
+        while time.perf_counter() - start < seconds:
+            for _ in range(10):
+                a = torch.tanh(a @ b)
+            n += 10
+        return n * 2 * 256**3 / (time.perf_counter() - start) / 1e9
+    finally:
+        torch.set_num_threads(threads)
+
+
+def read_csv(path: Path) -> list[dict[str, float]]:
     with open(path) as fh:
-        return [{k: float(v) if v != "" else float("nan") for k, v in row.items()} for row in csv.DictReader(fh)]
+        return [{k: float(v) if v not in ("", "nan") else float("nan") for k, v in row.items()}
+                for row in csv.DictReader(fh)]
 
 
-def write_curve(
-    rows: list[dict[str, float]], csv_path: Path, png_path: Path, title: str, orca_success: float | None = None
-) -> None:
-    with open(csv_path, "w") as fh:
-        fh.write("time_s,env_steps,updates,val_success_rate\n")
-        for r in rows:
-            fh.write(f"{r['wall_time_s']:.1f},{int(r['env_steps'])},{int(r['updates'])},{r['val_success_rate']:.3f}\n")
+def train_cluster(preset: str, args: argparse.Namespace, seed: int, run_dir: Path) -> dict:
+    """``navistar train`` through the local cluster; its curve and test.json."""
+    cmd = [sys.executable, "-m", "navistar.cli", "train", "--preset", preset, "--minutes", str(args.minutes),
+           "--run-dir", str(run_dir), "--no-progress", "--set", f"seed={seed}",
+           "--set", f"test_episodes={args.test_episodes}"]
+    for override in args.overrides:
+        cmd += ["--set", override]
+    print(f"[{time.strftime('%H:%M:%S')}] {' '.join(cmd[2:])}", flush=True)
+    code = subprocess.call(cmd, cwd=ROOT)
+    if code != 0:
+        raise SystemExit(f"learning_quick: navistar train exited with code {code}; see {run_dir / 'logs'}")
+    test = json.loads((run_dir / "test.json").read_text())
+    curve = [r for r in read_csv(run_dir / "cluster_curve.csv") if r["env_steps"] > 0]
+    last = curve[-1] if curve else {}
+    return {"test": {k: test[k] for k in KEYS}, "updates": last.get("updates", 0.0),
+            "env_steps": last.get("env_steps", 0.0), "wall_s": last.get("wall_time_s", 0.0),
+            "curve": [{"minutes": r["wall_time_s"] / 60, "success": r["success_rate"], "env_steps": r["env_steps"],
+                       "updates": r["updates"]} for r in curve], "curve_kind": "training episodes (newest 200)"}
+
+
+def train_serial(preset: str, args: argparse.Namespace, seed: int, run_dir: Path) -> dict:
+    from navistar.training import TrainConfig, train
+
+    config = TrainConfig.preset(preset, time_budget_s=args.minutes * 60, seed=seed, test_episodes=args.test_episodes,
+                                total_env_steps=10_000_000).with_overrides(args.overrides)
+    summary = train(config, run_dir, progress=not args.no_progress)
+    rows = read_csv(run_dir / "curve.csv")
+    return {"test": {k: summary["test"][k] for k in KEYS}, "updates": summary["updates"],
+            "env_steps": summary["env_steps"], "wall_s": summary["wall_time_s"],
+            "curve": [{"minutes": r["wall_time_s"] / 60, "success": r["val_success_rate"],
+                       "env_steps": r["env_steps"], "updates": r["updates"]} for r in rows],
+            "curve_kind": "validation (val cases)"}
+
+
+def plot(result: dict, orca: dict, png: Path, title: str) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6, 4))
-    ax.plot([r["wall_time_s"] / 60 for r in rows], [r["val_success_rate"] for r in rows], marker="o", ms=3,
-            label="SAC quick preset (val)")
-    if orca_success is not None:
-        ax.axhline(orca_success, color="gray", ls="--", lw=1, label="ORCA (test)")
-    ax.legend(loc="lower right", fontsize=8)
-    ax.set_xlim(left=0)
-    ax.set_xlabel("wall time (min)")
-    ax.set_ylabel("validation success rate")
-    ax.set_ylim(-0.02, 1.02)
+    fig, ax = plt.subplots(figsize=(6.5, 4))
+    curve = result["curve"]
+    ax.plot([r["minutes"] for r in curve], [r["success"] for r in curve], lw=1.2,
+            label=f"{result['encoder']}: {result['curve_kind']}")
+    ax.axhline(result["test"]["success_rate"], color="C0", ls="--", lw=1,
+               label=f"{result['encoder']}: test {result['test']['success_rate']:.3f}")
+    ax.axhline(orca["success_rate"], color="gray", ls=":", lw=1, label=f"ORCA: test {orca['success_rate']:.3f}")
+    ax.set(xlabel="wall time (min)", ylabel="success rate", ylim=(-0.02, 1.02), title=title)
+    ax.title.set_fontsize(9)
     ax.grid(alpha=0.3)
-    ax.set_title(title, fontsize=9)
-    if rows:
-        top = ax.secondary_xaxis("top", functions=(lambda m: m, lambda m: m))
-        top.set_xticks([r["wall_time_s"] / 60 for r in rows[:: max(1, len(rows) // 5)]])
-        top.set_xticklabels([f"{int(r['env_steps']) // 1000}k" for r in rows[:: max(1, len(rows) // 5)]],
-                            fontsize=7)
-        top.set_xlabel("env steps", fontsize=8)
+    ax.legend(fontsize=8, loc="lower right")
     fig.tight_layout()
-    fig.savefig(png_path, dpi=120)
+    fig.savefig(png, dpi=120)
     plt.close(fig)
+
+
+def append_result(row: dict) -> None:
+    RESULTS.parent.mkdir(parents=True, exist_ok=True)
+    new = not RESULTS.exists()
+    with open(RESULTS, "a", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=RESULT_COLUMNS)
+        if new:
+            writer.writeheader()
+        writer.writerow({k: (f"{v:.4g}" if isinstance(v, float) else v) for k, v in row.items()})
 
 
 def fmt(value) -> str:
@@ -74,50 +135,59 @@ def fmt(value) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--minutes", type=float, default=30.0, help="training wall-clock budget (default 30)")
-    parser.add_argument("--run-dir", help="run folder (default runs/learning_quick-<time>)")
-    parser.add_argument("--seed", type=int, default=0)
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0],
+                                     formatter_class=argparse.RawDescriptionHelpFormatter,
+                                     epilog="\n".join(__doc__.splitlines()[4:]))
+    parser.add_argument("--encoder", choices=sorted(PRESET_OF), default="star",
+                        help="star: the quick-star preset (default); mlp: the quick preset (ablation)")
+    parser.add_argument("--minutes", type=float, default=30.0, help="training wall-clock budget per run (default 30)")
+    parser.add_argument("--seed", type=int, nargs="+", default=[0], help="run seeds, one run each (default 0)")
+    parser.add_argument("--serial", action="store_true", help="train in one process instead of the local cluster")
+    parser.add_argument("--out", help="parent folder of the run folders (default runs/learning_quick-<time>)")
     parser.add_argument("--test-episodes", type=int, default=500, help="test cases for SAC and ORCA (default 500)")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                        help="override a TrainConfig field, e.g. --set learner.batch_size=128 (repeatable)")
+                        help="override a TrainConfig field, e.g. --set learner.batch_size=256 (repeatable)")
+    parser.add_argument("--no-results", action="store_true", help=f"do not append to {RESULTS.relative_to(ROOT)}")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     args = parser.parse_args(argv)
     warnings.filterwarnings("ignore")
 
-    config = TrainConfig.quick(time_budget_s=args.minutes * 60, seed=args.seed, test_episodes=args.test_episodes,
-                               total_env_steps=10_000_000).with_overrides(args.overrides)
-    run_dir = Path(args.run_dir or f"runs/learning_quick-{time.strftime('%Y%m%d-%H%M%S')}")
-    print(f"training the quick preset for {args.minutes:g} min into {run_dir}", flush=True)
-    summary = train(config, run_dir, progress=not args.no_progress)
-    orca = evaluate_policy(OrcaPolicy(config.env), config.env, episodes=args.test_episodes, stream="test",
-                           num_envs=config.eval_num_envs, progress=not args.no_progress, name="ORCA")
+    from crowd_env.orca_policy import OrcaPolicy
+    from navistar.evaluation import evaluate_policy
+    from navistar.training import TrainConfig
 
-    rows = read_curve(run_dir / "curve.csv")
-    speed = summary["updates"] / max(summary["wall_time_s"], 1e-9)
-    title = (f"quick preset: {summary['env_steps']:,} env steps, {summary['updates']:,} updates "
-             f"in {summary['wall_time_s'] / 60:.1f} min ({speed:.0f} updates/s)")
-    write_curve(rows, run_dir / "learning_curve.csv", run_dir / "learning_curve.png", title,
-                orca_success=orca.metrics["success_rate"])
-
-    print("\nlearning curve (validation, 100 val cases unless configured otherwise):")
-    print(f"  {'min':>6} {'env steps':>10} {'updates':>9} {'val success':>11}")
-    for r in rows:
-        print(f"  {r['wall_time_s'] / 60:>6.1f} {int(r['env_steps']):>10,} {int(r['updates']):>9,} "
-              f"{r['val_success_rate']:>11.3f}")
-    print(f"\n{title}\n")
-    print(summary["test_table"])
-    print()
-    print(orca.table())
-    sac = summary["test"]
-    print(f"\n  {'metric':<22} {'SAC (quick)':>12} {'ORCA':>8}")
-    for key in KEYS:
-        print(f"  {key:<22} {fmt(sac[key]):>12} {fmt(orca.metrics[key]):>8}")
-    result = {"config": config.to_dict(), "summary": {k: v for k, v in summary.items() if k != "test_table"},
-              "orca": orca.metrics, "curve": rows}
-    (run_dir / "learning_quick.json").write_text(json.dumps(result, indent=2) + "\n")
-    print(f"\nwrote {run_dir / 'learning_curve.png'}, {run_dir / 'learning_curve.csv'}, "
-          f"{run_dir / 'learning_quick.json'}")
+    preset = PRESET_OF[args.encoder]
+    placement = "serial" if args.serial else "cluster"
+    out = Path(args.out or f"runs/learning_quick-{time.strftime('%Y%m%d-%H%M%S')}")
+    env_cfg = TrainConfig.preset(preset).with_overrides(args.overrides).env
+    orca = evaluate_policy(OrcaPolicy(env_cfg), env_cfg, episodes=args.test_episodes, stream="test",
+                           progress=not args.no_progress, name="ORCA").metrics
+    for seed in args.seed:
+        gflops = reference_gflops()
+        run_dir = out / f"{args.encoder}-seed{seed}"
+        print(f"[{time.strftime('%H:%M:%S')}] {preset} ({placement}) seed {seed}, {args.minutes:g} min -> {run_dir}; "
+              f"machine reference {gflops:.1f} GFLOP/s (1 thread)", flush=True)
+        train = train_serial if args.serial else train_cluster
+        result = {"encoder": args.encoder, **train(preset, args, seed, run_dir)}
+        ups = result["updates"] / max(result["wall_s"], 1e-9)
+        title = (f"{preset} ({placement}), seed {seed}: {int(result['env_steps']):,} env steps, "
+                 f"{int(result['updates']):,} updates in {args.minutes:g} min ({ups:.1f} updates/s)")
+        plot(result, orca, run_dir / "learning_curve.png", title)
+        print(f"\n{title}\n  {'metric':<22} {args.encoder:>12} {'ORCA':>8}")
+        for key in KEYS:
+            print(f"  {key:<22} {fmt(result['test'][key]):>12} {fmt(orca[key]):>8}")
+        (run_dir / "learning_quick.json").write_text(json.dumps(
+            {"preset": preset, "placement": placement, "seed": seed, "minutes": args.minutes,
+             "overrides": args.overrides, "reference_gflops": gflops, **result, "orca": orca}, indent=2) + "\n")
+        if not args.no_results:
+            append_result({"date": time.strftime("%Y-%m-%d %H:%M"), "encoder": args.encoder, "preset": preset,
+                           "placement": placement, "seed": seed, "minutes": args.minutes,
+                           "overrides": " ".join(args.overrides), "reference_gflops": gflops,
+                           "updates": result["updates"], "env_steps": result["env_steps"], "updates_per_s": ups,
+                           **{k: result["test"][k] for k in ("success_rate", "collision_rate", "timeout_rate",
+                                                            "nav_time", "social_score")},
+                           "orca_success_rate": orca["success_rate"], "orca_social_score": orca["social_score"]})
+        print(f"wrote {run_dir / 'learning_curve.png'} and {run_dir / 'learning_quick.json'}", flush=True)
     return 0
 
 

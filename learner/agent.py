@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import copy
 from collections.abc import Callable
 from pathlib import Path
@@ -43,12 +44,20 @@ class SacAgent:
         self.env_config = env_config
         self.encoder_config = encoder_config or EncoderConfig()
         self.config = cfg = learner_config or LearnerConfig()
+        self.device = cfg.resolved_device()
+        if self.device.type == "cuda" and cfg.precision != "fp32":
+            torch.backends.cuda.matmul.allow_tf32 = True  # tf32 and bf16: fp32 matmuls outside autocast too
+            torch.backends.cudnn.allow_tf32 = True
         v_pref = env_config.robot_v_pref
         self.encoder = build_encoder(self.encoder_config, env_config.history_length, env_config.num_humans + 1)
+        self.encoder.to(self.device)
         self.target_encoder = copy.deepcopy(self.encoder).requires_grad_(False).eval()
         feature_dim = self.encoder.feature_dim
         self.actor = build_actor(feature_dim, cfg.actor_hidden, v_pref)
-        self.loss = build_loss(self.actor, build_qvalue(feature_dim, cfg.critic_hidden), cfg, v_pref)
+        self.loss = build_loss(self.actor, build_qvalue(feature_dim, cfg.critic_hidden), cfg, v_pref).to(self.device)
+        # The passes the update and acting run (compiled if the config says so; same modules, same weights).
+        self._encode_online = self._maybe_compile(self.encoder)
+        self._encode_target = self._maybe_compile(self.target_encoder)
         self.target_updater = SoftUpdate(self.loss, tau=cfg.tau)
         self.actor_params = list(self.loss.actor_network_params.values(True, True))
         self.critic_params = [
@@ -70,9 +79,22 @@ class SacAgent:
         self.reward_fn = reward_fn
 
     # ------------------------------------------------------------------ acting
+    def _maybe_compile(self, encoder: torch.nn.Module) -> Callable[..., torch.Tensor]:
+        if self.config.compile == "off":
+            return encoder
+        return torch.compile(encoder, mode=self.config.compile, dynamic=False)
+
+    def _autocast(self) -> contextlib.AbstractContextManager:
+        if self.config.precision != "bf16":
+            return contextlib.nullcontext()
+        return torch.autocast(self.device.type, dtype=torch.bfloat16)
+
     def encode(self, td: TensorDictBase, target: bool = False) -> torch.Tensor:
-        encoder = self.target_encoder if target else self.encoder
-        return encoder(td.get("agents"), td.get("visible"), td.get("robot"))
+        """Features (float32) of the observations in ``td`` (on this agent's device)."""
+        encoder = self._encode_target if target else self._encode_online
+        with self._autocast():
+            features = encoder(td.get("agents"), td.get("visible"), td.get("robot"))
+        return features.float()
 
     @torch.no_grad()
     def act(self, obs: dict[str, np.ndarray], deterministic: bool = False) -> np.ndarray:
@@ -80,17 +102,17 @@ class SacAgent:
         single = np.ndim(obs["robot"]) == 1
         if single:
             obs = {k: np.asarray(obs[k])[None] for k in OBS_KEYS}
-        tensors = obs_to_tensors(obs)
+        tensors = TensorDict(obs_to_tensors(obs), batch_size=[np.shape(obs["robot"])[0]]).to(self.device)
         was_training = self.encoder.training
         self.encoder.eval()
         try:
-            features = self.encoder(tensors["agents"], tensors["visible"], tensors["robot"])
+            features = self.encode(tensors)
         finally:
             self.encoder.train(was_training)
         td = TensorDict({ACTOR_FEATURES: features}, batch_size=[features.shape[0]])
         mode = ExplorationType.DETERMINISTIC if deterministic else ExplorationType.RANDOM
         with set_exploration_type(mode):
-            action = self.actor(td).get("action").numpy()
+            action = self.actor(td).get("action").cpu().numpy()
         return action[0] if single else action
 
     def policy(self, deterministic: bool = True) -> Policy:
@@ -99,7 +121,8 @@ class SacAgent:
 
     @torch.no_grad()
     def q_values(self, batch: TensorDictBase) -> torch.Tensor:
-        """Q of every head for the batch's (obs, action): (num_qvalue_nets, B); eval mode."""
+        """Q of every head for the batch's (obs, action): (num_qvalue_nets, B); eval mode, on the CPU."""
+        batch = batch.to(self.device)
         was_training = self.encoder.training
         self.encoder.eval()
         try:
@@ -112,7 +135,7 @@ class SacAgent:
             td = TensorDict({FEATURES: features, "action": batch.get("action")}, batch_size=batch.batch_size)
             with self.loss.qvalue_network_params[i].to_module(qnet):
                 out.append(qnet(td).get("state_action_value").squeeze(-1))
-        return torch.stack(out)
+        return torch.stack(out).cpu()
 
     @property
     def alpha(self) -> float:
@@ -137,9 +160,15 @@ class SacAgent:
 
     # ------------------------------------------------------------------ update
     def update(self, batch: TensorDictBase) -> dict[str, float]:
-        """One SAC gradient step on ``batch`` (transitions, see learner.buffer); returns stats."""
+        """One SAC gradient step on ``batch`` (transitions, see learner.buffer); returns stats.
+
+        The reward function reads the batch where it arrived (the reward model runs on the CPU); then the
+        batch moves to the learner's device. All statistics are read back in one transfer at the end, so
+        a GPU update synchronises once.
+        """
         cfg = self.config
-        reward = relabel(self.reward_fn, batch, cfg.reward_scale)
+        reward = relabel(self.reward_fn, batch, cfg.reward_scale).to(self.device, non_blocking=True)
+        batch = batch.to(self.device, non_blocking=True)
         self.encoder.train()
         features = self.encode(batch)
         nxt = batch.get("next")
@@ -162,42 +191,47 @@ class SacAgent:
             batch_size=batch.batch_size,
         )
         # Critic (Q heads + encoder).
-        loss_q, meta = self.loss.qvalue_v2_loss(td)
+        with self._autocast():
+            loss_q, meta = self.loss.qvalue_v2_loss(td)
         self.critic_optim.zero_grad(set_to_none=True)
         loss_q.backward()
-        stats = {"loss_qvalue": float(loss_q.detach()), "td_error": float(meta["td_error"].mean())}
+        stats = {"loss_qvalue": loss_q.detach(), "td_error": meta["td_error"].detach().mean()}
         stats["grad_norm_critic"] = self._clip(self.critic_params)
         self.critic_optim.step()
 
         # Actor and temperature, on detached features (no gradient into the encoder).
         if self.num_updates % cfg.actor_update_interval == 0:
             td_actor = td.select(FEATURES, ACTOR_FEATURES).detach()
-            loss_actor, meta_actor = self.loss.actor_loss(td_actor)
+            with self._autocast():
+                loss_actor, meta_actor = self.loss.actor_loss(td_actor)
             self.actor_optim.zero_grad(set_to_none=True)
             loss_actor.backward()
             stats["grad_norm_actor"] = self._clip(self.actor_params)
             self.actor_optim.step()
-            log_prob = meta_actor["log_prob"]
+            log_prob = meta_actor["log_prob"].float()
             loss_alpha = self.loss.alpha_loss(log_prob).mean()
             self.alpha_optim.zero_grad(set_to_none=True)
             loss_alpha.backward()
             self.alpha_optim.step()
-            stats.update(loss_actor=float(loss_actor.detach()), loss_alpha=float(loss_alpha.detach()),
-                         entropy=float(-log_prob.mean()))
+            stats.update(loss_actor=loss_actor.detach(), loss_alpha=loss_alpha.detach(),
+                         entropy=-log_prob.detach().mean())
 
         self.num_updates += 1
         if self.num_updates % cfg.target_update_interval == 0:
             self.target_updater.step()
             self._update_target_encoder()
-        stats.update(alpha=self.alpha, reward_mean=float(reward.mean()),
-                     reward_version=float(self.reward_fn.version))
-        return stats
+        stats.update(alpha=self.loss.log_alpha.detach().exp(), reward_mean=reward.mean())
+        values = torch.stack([v.float().reshape(()) for v in stats.values()]).tolist()  # one device sync
+        return {**dict(zip(stats, values, strict=True)), "reward_version": float(self.reward_fn.version)}
 
-    def _clip(self, params: list[torch.Tensor]) -> float:
+    def _clip(self, params: list[torch.Tensor]) -> torch.Tensor:
+        """Clip (if configured) and return the gradient norm, as a tensor (read back with the stats)."""
         if self.config.max_grad_norm > 0:
-            return float(torch.nn.utils.clip_grad_norm_(params, self.config.max_grad_norm))
+            return torch.nn.utils.clip_grad_norm_(params, self.config.max_grad_norm)
         grads = [p.grad for p in params if p.grad is not None]
-        return float(torch.linalg.vector_norm(torch.stack([g.norm() for g in grads]))) if grads else 0.0
+        if not grads:
+            return torch.zeros((), device=self.device)
+        return torch.linalg.vector_norm(torch.stack([g.norm() for g in grads]))
 
     @torch.no_grad()
     def _update_target_encoder(self) -> None:
@@ -250,9 +284,13 @@ class SacAgent:
         Returns the ``extra`` dict, with ``reward_version``: the reward version it was trained with last.
         """
         payload = _read_checkpoint(path)
-        for key, mine in (("env_config", self.env_config), ("encoder_config", self.encoder_config),
-                          ("learner_config", self.config)):
-            if payload[key] != mine.to_dict():
+        placement = LearnerConfig.PLACEMENT_FIELDS  # another device or precision resumes the same run
+        theirs_learner = {k: v for k, v in payload["learner_config"].items() if k not in placement}
+        mine_learner = {k: v for k, v in self.config.to_dict().items() if k not in placement}
+        for key, theirs, mine in (("env_config", payload["env_config"], self.env_config.to_dict()),
+                                  ("encoder_config", payload["encoder_config"], self.encoder_config.to_dict()),
+                                  ("learner_config", theirs_learner, mine_learner)):
+            if theirs != mine:
                 raise ValueError(f"checkpoint {str(path)!r}: {key} differs from this agent's")
         self.load_state_dict(payload["agent"])
         self.loaded_reward_version = int(payload.get("reward_version", 0))
@@ -260,14 +298,21 @@ class SacAgent:
 
     @classmethod
     def from_checkpoint(
-        cls, path: str | Path, reward_fn: RewardFunction | None = None
+        cls, path: str | Path, reward_fn: RewardFunction | None = None, device: str | None = None
     ) -> tuple[SacAgent, dict[str, Any]]:
-        """Rebuild the agent a checkpoint describes; returns ``(agent, extra)``."""
+        """Rebuild the agent a checkpoint describes; returns ``(agent, extra)``.
+
+        ``device`` places it elsewhere than the checkpoint's ``learner.device`` (e.g. a GPU-trained
+        policy evaluated on a laptop).
+        """
         payload = _read_checkpoint(path)
+        learner_config = LearnerConfig.from_dict(payload["learner_config"])
+        if device is not None:
+            learner_config = learner_config.replace(device=device)
         agent = cls(
             EnvConfig.from_dict(payload["env_config"]),
             EncoderConfig.from_dict(payload["encoder_config"]),
-            LearnerConfig.from_dict(payload["learner_config"]),
+            learner_config,
             reward_fn=reward_fn,
         )
         agent.load_state_dict(payload["agent"])
@@ -276,5 +321,5 @@ class SacAgent:
 
 def load_policy(checkpoint: str | Path, deterministic: bool = True) -> tuple[Policy, EnvConfig]:
     """``(policy, env_config)`` from a checkpoint: a batched obs -> actions callable, CPU, eval mode."""
-    agent, _ = SacAgent.from_checkpoint(checkpoint)
+    agent, _ = SacAgent.from_checkpoint(checkpoint, device="cpu")
     return agent.policy(deterministic=deterministic), agent.env_config

@@ -4,10 +4,13 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 from dataclasses import field
-from typing import Literal
+from typing import ClassVar, Literal
 
-from navistar.config import Config, doc
+import torch
+
+from navistar.config import Config, ConfigError, doc
 
 
 @dataclasses.dataclass(frozen=True)
@@ -51,6 +54,24 @@ class LearnerConfig(Config):
         default=1.0, metadata=doc("multiplies the reward function's output in the TD target")
     )
     replay_capacity: int = field(default=200_000, metadata=doc("replay buffer size (transitions)"))
+    device: str = field(
+        default="auto",
+        metadata=doc("where the learner's networks and batches live: auto (cuda if present, else cpu), cpu, "
+                     "cuda or cuda:N; actors always act on the CPU"),
+    )
+    precision: Literal["fp32", "tf32", "bf16"] = field(
+        default="tf32",
+        metadata=doc("update arithmetic: fp32; tf32 (TF32 matmuls on CUDA, fp32 on a CPU); bf16 (autocast of "
+                     "the forward passes; on this CPU measured 4x slower than fp32)"),
+    )
+    compile: Literal["off", "default", "reduce-overhead"] = field(
+        default="off",
+        metadata=doc("torch.compile the encoder passes: off; default; reduce-overhead (CUDA graphs). On a 2-core "
+                     "CPU: 77 s to compile for 1.17x (bench/gpu_learner.py measures it on a GPU)"),
+    )
+
+    # Fields that say where and how the same maths runs: a checkpoint resumes under other values.
+    PLACEMENT_FIELDS: ClassVar[tuple[str, ...]] = ("device", "precision", "compile")
 
     def validate(self) -> None:
         for name in ("actor_hidden", "critic_hidden"):
@@ -78,3 +99,21 @@ class LearnerConfig(Config):
         self._require(
             self.replay_capacity >= self.batch_size, "replay_capacity", "must be >= batch_size"
         )
+        self._require(
+            self.device in ("auto", "cpu", "cuda") or re.fullmatch(r"cuda:\d+", self.device) is not None,
+            "device", "must be auto, cpu, cuda or cuda:N",
+        )
+
+    def resolved_device(self) -> torch.device:
+        """The torch device ``device`` names; ConfigError if it names a GPU this machine does not have."""
+        if self.device == "auto":
+            return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+        device = torch.device(self.device)
+        if device.type == "cuda":
+            if not torch.cuda.is_available():
+                raise ConfigError(f"device: {self.device!r} requested but torch sees no CUDA device "
+                                  "(CPU-only torch build or no GPU); use device=cpu or auto")
+            if device.index is not None and device.index >= torch.cuda.device_count():
+                raise ConfigError(f"device: {self.device!r} requested but only {torch.cuda.device_count()} "
+                                  "CUDA device(s) are visible")
+        return device

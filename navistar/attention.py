@@ -23,7 +23,7 @@ def render_attention(checkpoint: str | Path, case_index: int = 0, step: int = 10
 
     if step < 0:
         raise ConfigError(f"--step: must be >= 0, got {step}")
-    agent, _ = SacAgent.from_checkpoint(checkpoint)
+    agent, _ = SacAgent.from_checkpoint(checkpoint, device="cpu")
     if not isinstance(agent.encoder, StarEncoder):
         raise ConfigError(f"{checkpoint}: encoder kind is {agent.encoder_config.kind!r}; attention maps need 'star'")
     sim = CrowdSimBatch(agent.env_config, 1, autoreset=False)

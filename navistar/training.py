@@ -117,7 +117,7 @@ class TrainConfig(Config):
         """A named preset (see :data:`TRAIN_PRESETS`) with top-level field changes."""
         if name not in TRAIN_PRESETS:
             raise ConfigError(f"preset: unknown training preset {name!r} (known: {', '.join(TRAIN_PRESETS)})")
-        return cls.from_dict(_merge(cls().to_dict(), TRAIN_PRESETS[name])).replace(**changes)
+        return cls.from_dict(_merge(cls().to_dict(), _preset_dict(name))).replace(**changes)
 
     @classmethod
     def quick(cls, **changes: Any) -> TrainConfig:
@@ -159,6 +159,15 @@ TRAIN_PRESETS: dict[str, dict[str, Any]] = {
         # process holds a core (measured: 0.9 vs 48 updates/s while a neighbour ran).
         "torch_threads": 1,
     },
+    # The quick scenario with the STAR encoder (the paper's architecture: spatial MHA + Chebyshev GCN + gate,
+    # temporal, cross-modal and self-attention stages, one layer each) at sizes a 2-core CPU can learn with
+    # in 30 min. Measured side by side (bench/learner_speed.py, 1 thread): d_model 32 with 2 heads and
+    # batch 128 runs 19 updates/s where 4 heads / batch 256 run 11 and T = 2 runs 13; the MLP quick
+    # preset runs 40. 0.5 updates per env step as in quick.
+    "quick-star": {
+        "encoder": {"kind": "star", "d_model": 32, "num_heads": 2, "ff_dim": 64},
+        "learner": {"batch_size": 128},
+    },
     # NaviSTAR as the paper trains it: STAR encoder at the official sizes, SAC on the learned
     # (preference) reward with the scripted teacher, the paper's open space (10 humans, 8 m circle,
     # 18 m goal, 4-step history). Sized for many cores: STAR-paper runs ~0.1 updates/s on one CPU core
@@ -174,6 +183,15 @@ TRAIN_PRESETS: dict[str, dict[str, Any]] = {
         "test_episodes": 500,
     },
 }
+
+
+# Presets that refine another one (applied over it).
+PRESET_BASES: dict[str, str] = {"quick-star": "quick"}
+
+
+def _preset_dict(name: str) -> dict[str, Any]:
+    base = PRESET_BASES.get(name)
+    return _merge(_preset_dict(base), TRAIN_PRESETS[name]) if base else TRAIN_PRESETS[name]
 
 
 def _merge(base: dict[str, Any], changes: dict[str, Any]) -> dict[str, Any]:

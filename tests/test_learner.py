@@ -200,3 +200,29 @@ def test_learner_config_roundtrip():
     cfg = LearnerConfig(actor_hidden=(64, 64), target_entropy=-1.0)
     assert LearnerConfig.from_dict(cfg.to_dict()) == cfg
     assert cfg.with_overrides(["gamma=0.9"]).gamma == 0.9
+
+
+# --------------------------------------------------------------------------- placement (device, precision)
+def test_device_config_is_validated_and_resolved():
+    with pytest.raises(ConfigError, match="^device: must be auto, cpu, cuda or cuda:N"):
+        LearnerConfig(device="gpu")
+    assert LearnerConfig(device="cpu").resolved_device() == torch.device("cpu")
+    expected = "cuda" if torch.cuda.is_available() else "cpu"
+    assert LearnerConfig().resolved_device().type == expected
+    if not torch.cuda.is_available():
+        with pytest.raises(ConfigError, match="^device: 'cuda:0' requested but torch sees no CUDA device"):
+            make_agent(device="cuda:0")
+
+
+def test_bf16_autocast_update_runs_and_a_placement_change_resumes(batch, tmp_path):
+    """precision only changes the arithmetic: a bf16 agent resumes an fp32 checkpoint and updates finitely."""
+    fp32 = make_agent(precision="fp32", device="cpu")
+    fp32.update(batch)
+    path = fp32.save_checkpoint(tmp_path / "ckpt.pt")
+    bf16 = make_agent(precision="bf16", device="cpu")
+    bf16.load_checkpoint(path)
+    stats = bf16.update(batch)
+    assert all(np.isfinite(v) for v in stats.values()), stats
+    assert bf16.num_updates == 2
+    features = bf16.encode(batch)
+    assert features.dtype == torch.float32  # heads and losses read fp32 features under any precision
