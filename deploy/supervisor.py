@@ -210,6 +210,13 @@ class Supervisor:
             "actors_alive": float(sum(1 for name in self.view.alive if name.startswith("actor/"))),
             "actor_policy_version": max((a.get("policy_version", 0.0) for a in actors), default=0.0),
             "rejected": sum(s.get("rejected", 0.0) for key, s in self._all_status()),
+            # Cores each role used over its last status period (Node.report); the learner's share is what
+            # training speed follows on a shared machine.
+            "learner_cpu": learner.get("cpu_share", 0.0),
+            "replay_cpu": replay.get("cpu_share", 0.0),
+            "actors_cpu": sum(a.get("cpu_share", 0.0) for a in actors),
+            "reward_model_cpu": sum(s.get("cpu_share", 0.0) for s in self.view.role_stats("reward")),
+            "sources_cpu": sum(s.get("cpu_share", 0.0) for s in self.view.role_stats("source")),
         }
 
     def _all_status(self) -> list[tuple[str, dict[str, float]]]:
@@ -217,7 +224,8 @@ class Supervisor:
             return list(self.view.status.items())
 
     CURVE_COLUMNS = ("wall_time_s", "env_steps", "updates", "updates_per_s", "env_steps_per_s", "replay_size",
-                     "policy_lag", "learner_wait", "success_rate", "actors_alive", "collision_rate", "timeout_rate")
+                     "policy_lag", "learner_wait", "success_rate", "actors_alive", "collision_rate", "timeout_rate",
+                     "learner_cpu", "replay_cpu", "actors_cpu", "reward_model_cpu", "sources_cpu")
 
     def _log_curve(self) -> None:
         """Append the cluster summary to ``curve_path`` (CSV) every ``curve_every_s`` seconds."""
@@ -243,8 +251,8 @@ class Supervisor:
         bar.set_postfix_str(
             f"env {int(s['env_steps'])} ({s['env_steps_per_s']:.0f}/s) upd/s {s['updates_per_s']:.1f} "
             f"replay {int(s['replay_size'])} lag {s['policy_lag']:.1f} succ {s['success_rate']:.2f} "
-            f"coll {s['collision_rate']:.2f} "
-            f"actors {int(s['actors_alive'])}", refresh=False)
+            f"coll {s['collision_rate']:.2f} actors {int(s['actors_alive'])} "
+            f"learner cpu {s['learner_cpu']:.2f}", refresh=False)
         bar.refresh()
 
     def shutdown(self) -> None:

@@ -32,6 +32,7 @@ class Node:
         self._subscribers = [self.session.declare_subscriber(keys.control, self._on_control)]
         self._queryables: list = []
         self._last_status = 0.0
+        self._cpu_mark = (time.monotonic(), time.process_time())
         if threading.current_thread() is threading.main_thread():
             # SIGTERM (the supervisor's second resort) and Ctrl-C also mean "stop cleanly".
             for sig in (signal.SIGTERM, signal.SIGINT):
@@ -89,10 +90,17 @@ class Node:
         if not force and now - self._last_status < every_s:
             return
         self._last_status = now
-        stats = {**stats, "rejected": float(self.rejections.rejected)}
+        stats = {**stats, "rejected": float(self.rejections.rejected), "cpu_share": self._cpu_share(now)}
         clean = {k[:64]: float(v) for k, v in stats.items() if v == v and abs(v) != float("inf")}
         self._status_pub.put(encode(Message("status", {"role": self.role, "id": self.id, "state": state,
                                                        "stats": clean})))
+
+    def _cpu_share(self, now: float) -> float:
+        """Cores this process used since the previous report (CPU seconds of all its threads per wall second)."""
+        cpu = time.process_time()
+        wall_before, cpu_before = self._cpu_mark
+        self._cpu_mark = (now, cpu)
+        return (cpu - cpu_before) / max(now - wall_before, 1e-6)
 
     def close(self) -> None:
         self.stop_serving()

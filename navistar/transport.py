@@ -153,14 +153,17 @@ class ZenohBatchSource:
         self._timeout = query_timeout_s
         self.wait_s = 0.0
         self.refusals = 0
+        self.unanswered = 0  # consecutive queries nobody answered (no replay service reachable)
         self.last_refusal = ""
         self._closed = threading.Event()
         self._thread = threading.Thread(target=self._fetch_loop, name="replay-prefetch", daemon=True)
         self._thread.start()
 
     def _fetch_once(self) -> Message | None:
+        replied = False
         for reply in self._node.session.get(self._node.keys.replay_sample, payload=self._request,
                                             timeout=self._timeout):
+            replied = True
             if reply.ok is None:
                 reason = reply.err.payload.to_bytes().decode(errors="replace") if reply.err else "no reply"
                 self.refusals += 1
@@ -176,6 +179,11 @@ class ZenohBatchSource:
                 self.refusals += 1
                 self.last_refusal = message.meta["reason"]
                 self._closed.wait(message.meta["retry_after"])
+        if not replied:  # no replay service on the network (yet): back off instead of re-asking at once
+            self.unanswered += 1
+            self._closed.wait(min(0.05 * 2 ** min(self.unanswered, 5), 1.0))
+        else:
+            self.unanswered = 0
         return None
 
     def _fetch_loop(self) -> None:

@@ -24,7 +24,7 @@ from navistar.cluster import actor_config, launch, replay_config
 from navistar.node import Node
 from navistar.training import TrainConfig
 from navistar.transport import InProcessHub, ZenohReplayPace, ZenohWeightsSource, poll
-from protocol import Keys, Message, encode, open_session
+from protocol import Keys, Message, decode, encode, open_session
 from protocol.messages import weights_message
 from replay.store import ReplayStore
 from tests.conftest import free_port
@@ -113,6 +113,7 @@ def test_local_cluster_trains_survives_sigkill_and_leaves_nothing_behind(tmp_pat
     assert "killed" in seen and seen.get("restart_s", 99) < 10, seen
     assert summary["restarts"] >= 1
     assert summary["updates"] > 0 and summary["actor_policy_version"] > 0
+    assert 0.0 < summary["learner_cpu"] <= 2.5 and summary["actors_cpu"] > 0.0  # cores, from status reports
     assert (run_dir / "checkpoints" / "last.pt").is_file()
     assert (run_dir / "replay" / "state.json").is_file()
     assert list((run_dir / "tb").glob("events.*"))
@@ -240,3 +241,46 @@ def test_supervisor_curve_reports_outcome_rates_and_keeps_a_resumed_files_column
     lines = resumed.read_text().splitlines()
     assert lines[0] == "wall_time_s,env_steps,success_rate" and len(lines) == 3
     assert lines[2].split(",")[1:] == ["0", "0.6"]
+
+
+def test_status_reports_the_process_cpu_share(zenoh_pair):
+    """Node.report adds the cores the process used since its previous report: busy ~1, idle ~0."""
+    listen, connect = zenoh_pair
+    keys = Keys("cpu")
+    heard: list[float] = []
+    with open_session(listen) as session:
+        session.declare_subscriber(
+            keys.status(), lambda sample: heard.append(decode(sample.payload.to_bytes()).meta["stats"]["cpu_share"]))
+        node = Node("learner", "l0", keys, connect)
+        try:
+            time.sleep(0.5)
+            node.report("idle", {}, force=True)  # since the node opened: mostly asleep
+            end = time.monotonic() + 0.5
+            while time.monotonic() < end:
+                pass
+            node.report("busy", {}, force=True)
+            assert poll(lambda: len(heard) >= 2, 5, 0.05), heard
+        finally:
+            node.close()
+    idle, busy = heard[:2]
+    assert idle < 0.5 and busy > 0.6, heard
+
+
+def test_learner_without_a_replay_service_backs_off(zenoh_pair):
+    """Nobody answers the sample queries: the prefetch thread waits between them instead of spinning."""
+    from navistar.transport import ZenohBatchSource
+
+    listen, connect = zenoh_pair
+    with open_session(listen):
+        node = Node("learner", "l0", Keys("idle"), connect)
+        source = ZenohBatchSource(node, "l0", batch_size=8)
+        try:
+            time.sleep(0.5)  # let it reach its back-off
+            cpu, wall = time.process_time(), time.monotonic()
+            assert source.sample(8, timeout=1.5) is None
+            share = (time.process_time() - cpu) / (time.monotonic() - wall)
+        finally:
+            source.close()
+            node.close()
+    assert source.unanswered >= 2
+    assert share < 0.2, f"an idle learner used {share:.2f} of a core"
