@@ -24,6 +24,9 @@ from navistar.core import ExperienceSink, WeightsSource
 from protocol.codec import Message
 from protocol.messages import episodes_message, transitions_message
 
+# Environments one actor steps together (protocol/schemas.py DIM_LIMITS['E'] bounds its episode messages).
+MAX_NUM_ENVS = 4096
+
 
 @dataclasses.dataclass(frozen=True)
 class ActorConfig(Config):
@@ -37,7 +40,7 @@ class ActorConfig(Config):
     torch_threads: int = field(default=1, metadata=doc("torch CPU threads for policy inference"))
 
     def validate(self) -> None:
-        self._require(1 <= self.num_envs <= 4096, "num_envs", "must be in [1, 4096]")
+        self._require(1 <= self.num_envs <= MAX_NUM_ENVS, "num_envs", f"must be in [1, {MAX_NUM_ENVS}]")
         self._require(1 <= self.send_every <= 1024, "send_every", "must be in [1, 1024]")
         self._require(self.torch_threads >= 1, "torch_threads", "must be >= 1")
 

@@ -7,9 +7,9 @@
    Both use the same environments and the same (warm-up ORCA) policy.
 2. Full cluster (replay + learner + k actors, the chosen training preset) for a fixed time:
    learner updates/s, the fraction of learner wall time spent waiting for a batch,
-   env steps/s and policy lag.
+   env steps/s, policy lag, and the cores each role uses in steady state (its status reports).
 
-    python bench/cluster_e2e.py [--seconds 30] [--preset quick]
+    python bench/cluster_e2e.py [--seconds 30] [--preset quick] [--set reward.kind=learned] [--skip-collection]
 """
 
 from __future__ import annotations
@@ -92,11 +92,22 @@ def collection_into_replay(cfg: TrainConfig, run_dir: Path, k: int, seconds: flo
     return measured[0] if measured else float("nan")
 
 
+CPU_COLUMNS = ("learner_cpu", "replay_cpu", "actors_cpu", "reward_model_cpu", "sources_cpu")
+
+
 def full_cluster(cfg: TrainConfig, run_dir: Path, k: int, seconds: float) -> dict[str, float]:
+    """The supervisor's last summary, with each role's cores averaged over the second half of the run."""
+    import csv
+
     from navistar.cluster import launch
 
     cfg = cfg.replace(time_budget_s=seconds, test_episodes=0).with_overrides([f"cluster.num_actors={k}"])
     _, summary = launch(cfg, run_dir, run_id=f"e2e{k}", progress=False)
+    with open(run_dir / "cluster_curve.csv") as fh:
+        rows = [r for r in csv.DictReader(fh) if float(r["wall_time_s"]) >= seconds / 2]  # steady state
+    for column in CPU_COLUMNS:
+        values = [float(r[column]) for r in rows if r.get(column) not in (None, "", "nan")]
+        summary[column] = sum(values) / len(values) if values else float("nan")
     return summary
 
 
@@ -105,13 +116,16 @@ def main() -> None:
     parser.add_argument("--seconds", type=float, default=30.0, help="measurement window per case (default 30)")
     parser.add_argument("--preset", default="quick", help="training preset (default quick)")
     parser.add_argument("--actors", type=int, nargs="+", default=[1, 2], help="actor counts (default 1 2)")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                        help="config override, e.g. --set reward.kind=learned (repeatable)")
+    parser.add_argument("--skip-collection", action="store_true", help="only the full-cluster table")
     parser.add_argument("--null-actor", nargs=3, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.null_actor:
         null_actor(args.null_actor[0], float(args.null_actor[1]), int(args.null_actor[2]))
         return
 
-    base = TrainConfig.preset(args.preset)
+    base = TrainConfig.preset(args.preset).with_overrides(args.overrides)
     # Collection only: no learner, so lift the replay's insert pacing.
     collect_cfg = base.with_overrides(["cluster.error_buffer_batches=1e12"])
     root = Path(tempfile.mkdtemp(prefix="navistar-e2e-"))
@@ -119,15 +133,17 @@ def main() -> None:
     print(f"preset {args.preset}: {base.num_envs} envs per actor, {base.env.num_humans} humans; "
           f"{args.seconds:.0f} s windows; folders under {root}")
     print(f"{'actors':>6} {'no transport':>14} {'into replay':>12} {'ratio':>6}   (env steps/s)")
-    for k in args.actors:
+    for k in [] if args.skip_collection else args.actors:
         plain = collection_without_transport(root / "collect.json", k, args.seconds)
         streamed = collection_into_replay(collect_cfg, root / f"collect{k}", k, args.seconds)
         print(f"{k:>6} {plain:>14.0f} {streamed:>12.0f} {streamed / plain:>6.2f}", flush=True)
-    print(f"\n{'actors':>6} {'updates/s':>10} {'learner wait':>13} {'env steps/s':>12} {'policy lag':>11}")
+    print(f"\nfull cluster, reward {base.reward.kind}; cores per role (mean over the second half of the window)")
+    print(f"{'actors':>6} {'updates/s':>10} {'learner wait':>13} {'env steps/s':>12} {'policy lag':>11}  "
+          + " ".join(f"{c.removesuffix('_cpu'):>12}" for c in CPU_COLUMNS))
     for k in args.actors:
         s = full_cluster(base, root / f"full{k}", k, args.seconds)
         print(f"{k:>6} {s['updates_per_s']:>10.1f} {s['learner_wait']:>12.1%} {s['env_steps_per_s']:>12.0f} "
-              f"{s['policy_lag']:>11.1f}", flush=True)
+              f"{s['policy_lag']:>11.1f}  " + " ".join(f"{s[c]:>12.2f}" for c in CPU_COLUMNS), flush=True)
 
 
 if __name__ == "__main__":

@@ -152,6 +152,11 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     run_dir = Path(args.run_dir) if args.run_dir else Path("runs") / time.strftime("navistar-%Y%m%d-%H%M%S")
     if args.resume:
+        if not (run_dir / "config.json").is_file():
+            raise ConfigError(f"--resume: {str(run_dir)!r} holds no run (no config.json); drop --resume to start one")
+        if not (run_dir / "checkpoints" / "last.pt").is_file():
+            raise ConfigError(f"--resume: {str(run_dir)!r} has no checkpoint yet (checkpoints/last.pt), so there is "
+                              "nothing to continue; start a new run in another --run-dir")
         cfg = TrainConfig.load(run_dir / "config.json")
         if args.overrides or args.config:
             raise ConfigError("--resume: the run's saved config.json is used; --set/--config are not allowed")

@@ -111,6 +111,25 @@ class TrainConfig(Config):
             self._require(getattr(self, name) >= 1, name, "must be >= 1")
         self._require(self.torch_threads >= 0, "torch_threads", "must be >= 0")
         self._require(self.seed >= 0, "seed", "must be >= 0")
+        self._check_protocol_limits()
+
+    def _check_protocol_limits(self) -> None:
+        """Message sizes this run needs must fit the wire format (else a role would fail mid-run)."""
+        from actors.worker import MAX_NUM_ENVS
+        from protocol.schemas import max_transitions
+
+        T, A = self.env.history_length, self.env.num_humans + 1
+        self._require(1 <= self.num_envs <= MAX_NUM_ENVS, "num_envs", f"must be in [1, {MAX_NUM_ENVS}]")
+        per_sample = max_transitions("sample", T, A)
+        if self.learner.batch_size > per_sample:
+            raise ConfigError(f"learner.batch_size: must be <= {per_sample:,} (the most transitions one sample "
+                              f"message carries with T={T} and {A} agents; protocol/README.md), "
+                              f"got {self.learner.batch_size:,}")
+        per_message = max_transitions("transitions", T, A)
+        sent = self.num_envs * self.cluster.send_every
+        if sent > per_message:
+            raise ConfigError(f"num_envs: num_envs x cluster.send_every = {sent:,} transitions per message exceeds "
+                              f"the protocol's {per_message:,} with T={T} and {A} agents; lower either")
 
     @classmethod
     def preset(cls, name: str, **changes: Any) -> TrainConfig:

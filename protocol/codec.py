@@ -21,6 +21,7 @@ decoding is ``json.loads`` plus ``numpy.frombuffer`` on validated offsets.
 from __future__ import annotations
 
 import json
+import math
 import struct
 from dataclasses import dataclass, field
 from typing import Any
@@ -140,8 +141,10 @@ def _read_array(buf: memoryview, data_start: int, data_len: int, entry: Any) -> 
     if not isinstance(offset, int) or isinstance(offset, bool) or offset < 0 or offset % ALIGN:
         raise ProtocolError("header", f"array {name!r}: offset must be a non-negative multiple of 8, got {offset!r}")
     dtype = DTYPES[dtype_name]
-    count = int(np.prod(shape, dtype=np.int64)) if shape else 1
+    count = math.prod(shape)  # Python integers: a shape whose product overflows int64 is just "too big"
     nbytes = count * dtype.itemsize
+    if nbytes >= 2**63:
+        raise ProtocolError("shape", f"array {name!r}: shape {shape} holds more bytes than int64 can count")
     if offset + nbytes > data_len:
         raise ProtocolError("size", f"array {name!r}: {nbytes} bytes at offset {offset} overrun the data section")
     arr = np.frombuffer(buf, dtype=dtype, count=count, offset=data_start + offset).reshape(shape)

@@ -107,6 +107,16 @@ TRANSITION_ARRAYS: dict[str, ArraySpec] = {
     "policy_version": ArraySpec(("int64",), ("B",), 0),
 }
 
+def transition_bytes(history_length: int, num_agents: int) -> int:
+    """Array bytes of one transition (T = ``history_length``, A = ``num_agents``) in a transitions/sample frame."""
+    dims = {"B": 1, "T": history_length, "A": num_agents}
+    total = 0
+    for spec in TRANSITION_ARRAYS.values():
+        count = math.prod(dims[d] if isinstance(d, str) else d for d in spec.shape)
+        total += count * max(np.dtype(t).itemsize for t in spec.dtypes)
+    return total
+
+
 SCHEMAS: dict[str, Schema] = {
     s.type: s
     for s in [
@@ -195,6 +205,14 @@ def validate(message) -> None:
         _validate_free_arrays(message.arrays)
     else:
         _validate_arrays(schema, message.arrays)
+
+
+def max_transitions(kind: str, history_length: int, num_agents: int) -> int:
+    """The most transitions one ``kind`` frame ("transitions" or "sample") may carry for these shapes."""
+    schema = SCHEMAS[kind]
+    header_slack = 64 * 1024  # header (JSON metadata, array table) and alignment padding, generously
+    by_size = (schema.max_bytes - header_slack) // transition_bytes(history_length, num_agents)
+    return int(min(DIM_LIMITS["B"], by_size))
 
 
 def _validate_meta(schema: Schema, meta: dict) -> None:

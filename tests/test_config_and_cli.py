@@ -75,3 +75,35 @@ def test_render_writes_gif(tmp_path, capsys):
     assert main(["render", "--cases", "0", "--humans", "2", "--out", str(tmp_path)]) == 0
     gifs = list(tmp_path.glob("*.gif"))
     assert len(gifs) == 1 and gifs[0].stat().st_size > 1000
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["--set", "learner.batch_size=100000"], "learner.batch_size: must be <= 65,536 (the most transitions one "
+                                                 "sample message carries"),
+        (["--set", "num_envs=100000"], "num_envs: must be in [1, 4096], got 100000"),
+        (["--set", "num_envs=4000", "--set", "cluster.send_every=40"],
+         "num_envs: num_envs x cluster.send_every = 160,000 transitions per message exceeds"),
+        (["--set", "env.history_length=64", "--set", "env.num_humans=100", "--set", "env.circle_radius=12",
+          "--set", "learner.batch_size=256"], "learner.batch_size: must be <= 246 (the most transitions one sample "
+                                              "message carries with T=64 and 101 agents"),
+    ],
+)
+def test_train_refuses_configs_beyond_the_protocols_limits(argv, message, tmp_path, capsys):
+    """Checked before anything starts (was: a learner that hung or actors that idled for the whole budget)."""
+    assert main(["train", "--run-dir", str(tmp_path / "run"), "--no-progress", *argv]) == 2
+    err = capsys.readouterr().err
+    assert message in err and err.count("\n") == 1, err
+    assert not (tmp_path / "run").exists()
+
+
+def test_resume_needs_a_run_with_a_checkpoint(tmp_path, capsys):
+    from navistar.training import TrainConfig
+
+    assert main(["train", "--resume", "--run-dir", str(tmp_path)]) == 2
+    assert "holds no run (no config.json)" in capsys.readouterr().err
+    TrainConfig.quick().save(tmp_path / "config.json")
+    assert main(["train", "--resume", "--run-dir", str(tmp_path)]) == 2
+    assert "has no checkpoint yet (checkpoints/last.pt)" in capsys.readouterr().err
+    assert not (tmp_path / "checkpoints").exists() and not (tmp_path / "logs").exists()

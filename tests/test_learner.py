@@ -204,13 +204,13 @@ def test_learner_config_roundtrip():
 
 # --------------------------------------------------------------------------- placement (device, precision)
 def test_device_config_is_validated_and_resolved():
-    with pytest.raises(ConfigError, match="^device: must be auto, cpu, cuda or cuda:N"):
+    with pytest.raises(ConfigError, match=r"^device: must be auto, cpu, cuda or cuda:N"):
         LearnerConfig(device="gpu")
     assert LearnerConfig(device="cpu").resolved_device() == torch.device("cpu")
     expected = "cuda" if torch.cuda.is_available() else "cpu"
     assert LearnerConfig().resolved_device().type == expected
     if not torch.cuda.is_available():
-        with pytest.raises(ConfigError, match="^device: 'cuda:0' requested but torch sees no CUDA device"):
+        with pytest.raises(ConfigError, match=r"^device: 'cuda:0' requested but torch sees no CUDA device"):
             make_agent(device="cuda:0")
 
 

@@ -83,6 +83,9 @@ def _reencode_header(raw: bytes, mutate) -> bytes:
         (lambda: _reencode_header(encode(transitions()), lambda h: h["meta"].update(actor_id="../../etc")), "schema"),
         (lambda: _reencode_header(encode(transitions()), lambda h: h["meta"].update(extra=1)), "schema"),
         (lambda: _reencode_header(encode(transitions()), lambda h: h["arrays"][0].update(offset=3)), "header"),
+        # A shape whose element count overflows int64 (was a ValueError traceback in every role).
+        (lambda: _reencode_header(encode(transitions()), lambda h: h["arrays"][0].update(shape=[2**31 - 1] * 8)),
+         "shape"),
     ],
 )
 def test_bad_frames_rejected_with_reason(build, reason):
