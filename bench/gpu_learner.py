@@ -14,7 +14,8 @@ Usage (on a machine with a CUDA GPU, from the repository root):
    100-case test at the end; prints updates, env steps and the test table.
 
 Everything is written to ``--out`` (default ``$OUT`` if set, else runs/gpu_learner): ``speed.json``,
-``speed.txt`` and ``burst/`` (the run folder). ``--device cpu --seconds 1 --burst-minutes 0.5
+``speed.txt``, ``burst_curve.csv``, ``burst_test.json`` and ``burst_learner.log`` (the burst's run
+folder itself stays in a temporary folder). ``--device cpu --seconds 1 --burst-minutes 0.5
 --burst-preset quick-star`` is a smoke test of the script on a CPU-only machine.
 """
 
@@ -23,8 +24,10 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import subprocess
 import sys
+import tempfile
 import time
 import warnings
 from pathlib import Path
@@ -88,7 +91,9 @@ def speed(args: argparse.Namespace) -> list[dict]:
 
 
 def burst(args: argparse.Namespace, out: Path) -> dict:
-    run_dir = out / "burst"
+    # The run folder (checkpoints, logs, TensorBoard) stays out of --out: the device tool returns at most
+    # 8 files. Its curve, test table and learner log are copied beside speed.json.
+    run_dir = Path(tempfile.mkdtemp(prefix="navistar-burst-")) / "burst"
     cmd = [sys.executable, "-m", "navistar.cli", "train", "--preset", args.burst_preset, "--minutes",
            str(args.burst_minutes), "--run-dir", str(run_dir), "--no-progress", "--actors", str(args.actors),
            "--set", f"learner.device={args.device}", "--set", f"test_episodes={args.burst_test_episodes}",
@@ -102,6 +107,11 @@ def burst(args: argparse.Namespace, out: Path) -> dict:
         result["curve_last"] = dict(zip(lines[0].split(","), lines[-1].split(","), strict=False))
     if (run_dir / "test.json").exists():
         result["test"] = json.loads((run_dir / "test.json").read_text())
+    for name, target in (("cluster_curve.csv", "burst_curve.csv"), ("test.json", "burst_test.json"),
+                         ("logs/learner.log", "burst_learner.log")):
+        if (run_dir / name).exists():
+            shutil.copy(run_dir / name, out / target)
+    result["run_dir"] = str(run_dir)
     return result
 
 
@@ -127,7 +137,8 @@ def main(argv: list[str] | None = None) -> int:
         device_name = torch.cuda.get_device_name()
     else:
         device_name = "cpu"
-    torch.set_num_threads(min(4, os.cpu_count() or 1))
+    # A GPU learner needs a few CPU threads for its host work; on a shared CPU more than one thread stalls.
+    torch.set_num_threads(min(4, os.cpu_count() or 1) if args.device.startswith("cuda") else 1)
     print(f"gpu_learner on {device_name}, torch {torch.__version__}", flush=True)
     rows = speed(args)
     report = {"device": device_name, "torch": torch.__version__, "speed": rows}
@@ -150,7 +161,12 @@ def main(argv: list[str] | None = None) -> int:
     if args.burst_minutes > 0:
         report["burst"] = burst(args, out)
         (out / "speed.json").write_text(json.dumps(report, indent=2) + "\n")
-        print(json.dumps({k: v for k, v in report["burst"].items() if k != "command"}, indent=2)[:4000])
+        b = report["burst"]
+        last, test = b.get("curve_last", {}), b.get("test", {})
+        print(f"burst ({args.burst_preset}, {args.burst_minutes:g} min, {args.actors} actors): exit {b['exit_code']}, "
+              f"{last.get('updates', '?')} updates ({last.get('updates_per_s', '?')}/s), "
+              f"{last.get('env_steps', '?')} env steps; test success {test.get('success_rate', float('nan')):.3f} "
+              f"on {test.get('episodes', 0)} cases")
     return 0
 
 
