@@ -43,7 +43,8 @@ def observation_space(cfg: EnvConfig) -> gym.spaces.Dict:
     return gym.spaces.Dict(
         {
             "agents": gym.spaces.Box(-_BOUND, _BOUND, (T, n, len(AGENT_FEATURES)), np.float32),
-            "visible": gym.spaces.MultiBinary((T, n)),
+            # A 0/1 int8 Box rather than MultiBinary: TorchRL's GymWrapper cannot convert a 2-D MultiBinary.
+            "visible": gym.spaces.Box(0, 1, (T, n), np.int8),
             "robot": gym.spaces.Box(-_BOUND, _BOUND, (len(ROBOT_FEATURES),), np.float32),
         }
     )

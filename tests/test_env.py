@@ -7,9 +7,11 @@ import math
 import gymnasium as gym
 import numpy as np
 import pytest
+import torch
 from gymnasium.utils.env_checker import check_env
 
 from crowd_env import ENV_ID, Case, CrowdSimBatch, EnvConfig
+from crowd_env.env import CrowdNavEnv
 from crowd_env.scenarios import Layout, generate_layout
 from crowd_env.sim import COLLISION, RUNNING, SUCCESS, TIMEOUT
 from navistar.config import ConfigError
@@ -261,3 +263,15 @@ def test_fov_boundary_uses_half_angle():
     sim = placed(cfg, layout([0, 0], [0, 8], [[3 * math.cos(a + math.pi / 2), 3 * math.sin(a + math.pi / 2)],
                                                [0, -3]]))
     assert sim.obs["visible"][0, -1, 1:].tolist() == [1, 0]
+
+
+def test_torchrl_gym_wrapper_takes_the_env_as_it_is():
+    """A TorchRL user wraps CrowdNavEnv directly: its specs convert and pass check_env_specs."""
+    from torchrl.envs import GymWrapper
+    from torchrl.envs.utils import check_env_specs
+
+    env = GymWrapper(CrowdNavEnv(EnvConfig(num_humans=3)))
+    check_env_specs(env, seed=0)
+    rollout = env.rollout(4)
+    assert rollout["visible"].shape == (4, 4, 4) and rollout["visible"].dtype == torch.int8
+    assert rollout["next", "agents"].shape == (4, 4, 4, 5)
