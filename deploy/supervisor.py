@@ -95,6 +95,9 @@ class Supervisor:
         self.view = ClusterView()
         self.curve_path, self.curve_every_s = curve_path, curve_every_s
         self._last_curve = 0.0
+        self._run_started = time.monotonic()
+        self._last_starved_warning = 0.0
+        self._curve_failing = False
         self._curve_columns: tuple[str, ...] | None = None
         self._started = time.monotonic()
         self.rejections = RejectionCounter("supervisor")
@@ -142,6 +145,7 @@ class Supervisor:
 
         previous = signal.signal(signal.SIGINT, interrupt)
         signal.signal(signal.SIGTERM, interrupt)
+        self._run_started = time.monotonic()
         for proc in self.processes:
             proc.start()
             log.info("started %s/%s (pid %d)", proc.role, proc.id, proc.process.pid)
@@ -155,6 +159,7 @@ class Supervisor:
                     break
                 self._update_bar(bar)
                 self._log_curve()
+                self._warn_if_starved()
                 self.stop_requested.wait(0.5)
             else:
                 log.info("stop requested: shutting the cluster down")
@@ -227,6 +232,18 @@ class Supervisor:
                      "policy_lag", "learner_wait", "success_rate", "actors_alive", "collision_rate", "timeout_rate",
                      "learner_cpu", "replay_cpu", "actors_cpu", "reward_model_cpu", "sources_cpu")
 
+    def _warn_if_starved(self, after_s: float = 30.0, every_s: float = 60.0) -> None:
+        """Say so, every minute, while no actor is connected and nothing was collected."""
+        now = time.monotonic()
+        if now - self._run_started < after_s or now - self._last_starved_warning < every_s:
+            return
+        s = self.summary()
+        if s["actors_alive"] == 0 and s["env_steps"] == 0 and s["replay_size"] == 0:
+            self._last_starved_warning = now
+            tqdm.write(f"[supervisor] warning: no actor has connected in {now - self._run_started:.0f} s, so there "
+                       f"is nothing to train on; start some with `navistar actor --connect {self.listen} --run-dir "
+                       "RUN_DIR --id actor-remote-1` (or set cluster.num_actors)")
+
     def _log_curve(self) -> None:
         """Append the cluster summary to ``curve_path`` (CSV) every ``curve_every_s`` seconds."""
         now = time.monotonic()
@@ -234,16 +251,24 @@ class Supervisor:
             return
         self._last_curve = now
         s = {**self.summary(), "wall_time_s": now - self._started}
-        if self._curve_columns is None:  # a resumed run keeps the columns its file started with
-            if self.curve_path.exists():
-                with open(self.curve_path) as fh:
-                    header = fh.readline().strip().split(",")
-                self._curve_columns = tuple(header)
-            else:
-                self._curve_columns = self.CURVE_COLUMNS
-                self.curve_path.write_text(",".join(self.CURVE_COLUMNS) + "\n")
-        with open(self.curve_path, "a") as fh:
-            fh.write(",".join(f"{s.get(c, float('nan')):.6g}" for c in self._curve_columns) + "\n")
+        try:
+            if self._curve_columns is None:  # a resumed run keeps the columns its file started with
+                if self.curve_path.exists():
+                    with open(self.curve_path) as fh:
+                        header = fh.readline().strip().split(",")
+                    self._curve_columns = tuple(header)
+                else:
+                    self.curve_path.write_text(",".join(self.CURVE_COLUMNS) + "\n")
+                    self._curve_columns = self.CURVE_COLUMNS
+            with open(self.curve_path, "a") as fh:
+                fh.write(",".join(f"{s.get(c, float('nan')):.6g}" for c in self._curve_columns) + "\n")
+            self._curve_failing = False
+        except OSError as err:  # disk full or read-only: training goes on, the curve has a gap; say it once
+            if not self._curve_failing:
+                log.warning("cannot write %s (%s); training continues without curve rows", self.curve_path, err)
+                tqdm.write(f"[supervisor] warning: cannot write {self.curve_path} ({err.strerror or err}); "
+                           "training continues, the curve will have a gap")
+            self._curve_failing = True
 
     def _update_bar(self, bar: tqdm) -> None:
         s = self.summary()

@@ -9,30 +9,23 @@ leaves the previous checkpoint intact.
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import Any
 
 import torch
 
+from navistar.files import atomic_write
+
 FORMAT = "navistar.sac/1"
 
 
 def save_checkpoint(payload: dict[str, Any], path: str | Path) -> Path:
-    """Write ``payload`` to ``path`` atomically (tmp file + fsync + os.replace)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        with open(tmp, "wb") as fh:
-            torch.save({"format": FORMAT, **payload}, fh)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    return path
+    """Write ``payload`` to ``path`` atomically (tmp file + fsync + os.replace).
+
+    A failed write (disk full, read-only) raises :class:`navistar.files.WriteError` naming the file and
+    leaves the previous checkpoint as it was.
+    """
+    return atomic_write(path, lambda fh: torch.save({"format": FORMAT, **payload}, fh))
 
 
 def load_checkpoint(path: str | Path) -> dict[str, Any]:

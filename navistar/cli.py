@@ -9,6 +9,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from navistar.config import ConfigError, describe
+from navistar.files import WriteError
 
 DESCRIPTION = """\
 navistar: socially aware robot navigation with a spatio-temporal graph transformer,
@@ -148,9 +149,30 @@ def train_config_from_args(args: argparse.Namespace):
 def cmd_train(args: argparse.Namespace) -> int:
     import time
 
+    run_dir = Path(args.run_dir) if args.run_dir else Path("runs") / time.strftime("navistar-%Y%m%d-%H%M%S")
+    fresh = not run_dir.exists()
+    try:
+        return _train(args, run_dir)
+    except WriteError:
+        if fresh:  # a run that could not even write its config leaves no folder behind
+            _remove_empty_tree(run_dir)
+        raise
+
+
+def _remove_empty_tree(folder: Path) -> None:
+    """Remove ``folder`` if it holds nothing but empty folders."""
+    if not folder.is_dir():
+        return
+    if any(p.is_file() or p.is_symlink() for p in folder.rglob("*")):
+        return
+    for sub in sorted(folder.rglob("*"), key=lambda p: len(p.parts), reverse=True):
+        sub.rmdir()
+    folder.rmdir()
+
+
+def _train(args: argparse.Namespace, run_dir: Path) -> int:
     from navistar.training import TrainConfig
 
-    run_dir = Path(args.run_dir) if args.run_dir else Path("runs") / time.strftime("navistar-%Y%m%d-%H%M%S")
     if args.resume:
         if not (run_dir / "config.json").is_file():
             raise ConfigError(f"--resume: {str(run_dir)!r} holds no run (no config.json); drop --resume to start one")
@@ -180,14 +202,21 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     code, summary = launch(cfg, run_dir, run_id=args.run_id or run_dir.name.replace(" ", "-")[:64],
                            resume=args.resume, progress=not args.no_progress)
+    last = run_dir / "checkpoints" / "last.pt"
     if summary["interrupted"]:
-        print(f"interrupted: final checkpoint {run_dir / 'checkpoints' / 'last.pt'}; continue with "
-              f"`navistar train --resume --run-dir {run_dir}`, or evaluate it with `navistar evaluate "
-              f"{run_dir / 'checkpoints' / 'last.pt'}`")
+        if last.is_file():
+            print(f"interrupted: final checkpoint {last}; continue with `navistar train --resume --run-dir {run_dir}`, "
+                  f"or evaluate it with `navistar evaluate {last}`")
+        else:  # never name a file that was not written
+            print(f"interrupted before the learner wrote a checkpoint; nothing to resume in {run_dir}")
         return 130
     if code != 0:
         print(f"navistar train: the learner exited with code {code}; see {run_dir / 'logs'}", file=sys.stderr)
         return code
+    if summary["updates"] <= 0 and not args.resume:
+        print(f"navistar train: error: the run trained nothing (0 updates, {int(summary['env_steps'])} env steps): "
+              f"no actor delivered experience; see {run_dir / 'logs'}", file=sys.stderr)
+        return 1
     return _final_test(cfg, run_dir, progress=not args.no_progress)
 
 
@@ -380,6 +409,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (FileNotFoundError, FileExistsError, json.JSONDecodeError) as err:
         print(f"navistar {args.command}: error: {err}", file=sys.stderr)
         return 2
+    except WriteError as err:  # disk full, read-only: one line, and what could not be written is named
+        print(f"navistar {args.command}: error: {err}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130

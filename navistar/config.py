@@ -161,7 +161,10 @@ class Config:
         return json.dumps(self.to_dict(), indent=2, sort_keys=True)
 
     def save(self, path: str | Path) -> None:
-        Path(path).write_text(self.to_json() + "\n")
+        """Write the JSON atomically (never a torn or empty file); WriteError names disk-full / read-only."""
+        from navistar.files import atomic_write_text
+
+        atomic_write_text(path, self.to_json() + "\n")
 
     @classmethod
     def load(cls: type[C], path: str | Path) -> C:

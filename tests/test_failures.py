@@ -1,0 +1,110 @@
+"""Failures are loud: full or read-only disks, a run that trains nothing (tmpfs mounts made by the test)."""
+
+from __future__ import annotations
+
+import errno
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from deploy.supervisor import Supervisor
+from navistar.cli import main
+from navistar.files import WriteError
+from protocol import Keys
+from tests.conftest import free_port
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A 2 MiB tmpfs at tmp_path/disk (skipped where this machine does not let the test mount one)."""
+    mount = tmp_path / "disk"
+    mount.mkdir()
+    done = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=2m", "tmpfs", str(mount)], capture_output=True,
+                          text=True)
+    if done.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {done.stderr.strip() or done.returncode}")
+    try:
+        yield mount
+    finally:
+        subprocess.run(["umount", "-l", str(mount)], check=False)
+
+
+def fill(disk: Path, leave: int = 0) -> None:
+    """Fill ``disk`` until no more than about ``leave`` bytes are free."""
+    fd = os.open(disk / "filler", os.O_WRONLY | os.O_CREAT | os.O_APPEND)
+    try:
+        while True:
+            os.write(fd, b"\0" * 4096)
+    except OSError as err:
+        assert err.errno == errno.ENOSPC
+    finally:
+        os.close(fd)
+    if leave:
+        size = (disk / "filler").stat().st_size
+        os.truncate(disk / "filler", max(0, size - leave))
+
+
+def remount_read_only(disk: Path) -> None:
+    subprocess.run(["mount", "-o", "remount,ro", str(disk)], check=True)
+
+
+def test_train_on_a_full_disk_is_one_line_and_leaves_nothing(small_disk, capsys):
+    fill(small_disk)
+    run_dir = small_disk / "run"
+    assert main(["train", "--run-dir", str(run_dir), "--no-progress"]) == 1
+    err = capsys.readouterr().err
+    assert err == f"navistar train: error: disk full writing {run_dir / 'config.json'}\n"
+    assert not run_dir.exists()
+
+
+def test_checkpoint_on_a_full_disk_keeps_the_previous_one(small_disk):
+    from crowd_env import EnvConfig
+    from learner import LearnerConfig, SacAgent, load_checkpoint
+    from networks.config import EncoderConfig
+
+    agent = SacAgent(EnvConfig(), EncoderConfig(kind="mlp", mlp_width=8),
+                     LearnerConfig(actor_hidden=(8,), critic_hidden=(8,), batch_size=8, replay_capacity=8))
+    path = agent.save_checkpoint(small_disk / "last.pt")
+    before = path.read_bytes()
+    fill(small_disk, leave=2048)
+    agent.num_updates = 7
+    with pytest.raises(WriteError, match=f"^disk full writing {path}$"):
+        agent.save_checkpoint(path)
+    assert path.read_bytes() == before and load_checkpoint(path)["agent"]["num_updates"] == 0
+    assert sorted(p.name for p in small_disk.iterdir()) == ["filler", "last.pt"]  # no temporary file left
+
+
+def test_read_only_config_write_names_the_cause(small_disk):
+    from navistar.training import TrainConfig
+
+    remount_read_only(small_disk)
+    with pytest.raises(WriteError, match="^read-only file system: cannot write .*config.json$"):
+        TrainConfig.quick().save(small_disk / "config.json")
+
+
+def test_supervisor_survives_a_curve_it_cannot_write(small_disk, caplog):
+    curve = small_disk / "cluster_curve.csv"
+    sup = Supervisor(Keys("ro"), f"tcp/127.0.0.1:{free_port()}", [], progress=False, curve_path=curve,
+                     curve_every_s=0.0)
+    try:
+        sup._log_curve()
+        assert len(curve.read_text().splitlines()) == 2
+        remount_read_only(small_disk)
+        sup._log_curve()  # no exception: a warning, and training would go on
+        sup._log_curve()
+    finally:
+        sup.shutdown()
+    warnings = [r for r in caplog.records if "cannot write" in r.getMessage()]
+    assert len(warnings) == 1, [r.getMessage() for r in caplog.records]
+
+
+def test_a_run_without_actors_that_trains_nothing_fails(tmp_path):
+    run_dir = tmp_path / "run"
+    cmd = [sys.executable, "-m", "navistar.cli", "train", "--actors", "0", "--minutes", "0.15", "--run-dir",
+           str(run_dir), "--no-progress", "--set", "encoder.kind=mlp", "--set", "test_episodes=0"]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 1, done.stdout + done.stderr
+    assert "the run trained nothing (0 updates, 0 env steps)" in done.stderr
