@@ -48,6 +48,21 @@ class RoleProcess:
     process: subprocess.Popen | None = None
     restarts: int = 0
     started_at: float = 0.0
+    quick_failures: int = 0  # consecutive non-zero exits soon after starting (a crash loop)
+
+    def last_error(self, max_chars: int = 300) -> str:
+        """The last line of the role's log that reads like an error (for a one-line report)."""
+        try:
+            with open(self.log_path, "rb") as fh:
+                fh.seek(max(0, self.log_path.stat().st_size - 16384))
+                lines = fh.read().decode(errors="replace").splitlines()
+        except OSError:
+            return ""
+        lines = [line.strip() for line in lines if line.strip()]
+        for line in reversed(lines):
+            if "rror" in line or "Exception" in line or "failed" in line or "fatal" in line.lower():
+                return line[:max_chars]
+        return lines[-1][:max_chars] if lines else ""
 
     def start(self) -> None:
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
@@ -84,9 +99,14 @@ class Supervisor:
 
     def __init__(self, keys: Keys, listen: str, processes: list[RoleProcess], restart_delay_s: float = 1.0,
                  max_restarts: int = 20, shutdown_timeout_s: float = 30.0, progress: bool = True,
+                 crash_loop_exits: int = 3, crash_loop_s: float = 10.0,
                  curve_path: Path | None = None, curve_every_s: float = 10.0) -> None:
         self.keys = keys
         self.listen = listen
+        # A role that exits non-zero this many times in a row, each within crash_loop_s of its start, is broken
+        # (bad config, disk full), not unlucky: restarting it again only hides why.
+        self.crash_loop_exits, self.crash_loop_s = crash_loop_exits, crash_loop_s
+        self.failure = ""  # one line: which role ended the run, and its last error
         self.processes = processes
         self.restart_delay_s = restart_delay_s
         self.max_restarts = max_restarts
@@ -178,17 +198,30 @@ class Supervisor:
                 log.info("%s/%s exited with %d", proc.role, proc.id, code)
                 return code
             if not proc.restart or proc.restarts >= self.max_restarts:
-                log.error("%s/%s exited with %d and will not be restarted; see %s", proc.role, proc.id, code,
-                          proc.log_path)
-                return code if code != 0 else 1
+                return self._give_up(proc, code, f"exited with {code}")
             if time.monotonic() - proc.started_at < self.restart_delay_s:
                 continue
+            # Counted once per exit (here, right before the restart): how long did this run of it last?
+            lived = time.monotonic() - proc.started_at
+            proc.quick_failures = proc.quick_failures + 1 if (code != 0 and lived < self.crash_loop_s) else 0
+            if proc.quick_failures >= self.crash_loop_exits:
+                return self._give_up(proc, code, f"crash-loops ({proc.quick_failures} exits within "
+                                                 f"{self.crash_loop_s:.0f} s of starting)")
             proc.restarts += 1
             log.warning("%s/%s exited with %d; restart %d", proc.role, proc.id, code, proc.restarts)
             tqdm.write(f"[supervisor] {proc.role}/{proc.id} died (exit {code}); restarting "
                        f"({proc.restarts}/{self.max_restarts})")
             proc.start()
         return None
+
+    def _give_up(self, proc: RoleProcess, code: int, why: str) -> int:
+        """End the run because ``proc`` cannot go on; one line says which role and its last error."""
+        reason = proc.last_error()
+        log.error("%s/%s %s and will not be restarted: %s (see %s)", proc.role, proc.id, why, reason, proc.log_path)
+        tqdm.write(f"[supervisor] {proc.role}/{proc.id} {why}; not restarting it. Last error: "
+                   f"{reason or '(none logged)'} — see {proc.log_path}")
+        self.failure = f"{proc.role}/{proc.id} {why}: {reason or 'no error logged'}"
+        return code if code != 0 else 1
 
     def summary(self) -> dict[str, float]:
         learner = (self.view.role_stats("learner") or [{}])[0]

@@ -211,7 +211,7 @@ def _train(args: argparse.Namespace, run_dir: Path) -> int:
             print(f"interrupted before the learner wrote a checkpoint; nothing to resume in {run_dir}")
         return 130
     if code != 0:
-        print(f"navistar train: the learner exited with code {code}; see {run_dir / 'logs'}", file=sys.stderr)
+        print(f"navistar train: the run failed (exit code {code}); see {run_dir / 'logs'}", file=sys.stderr)
         return code
     if summary["updates"] <= 0 and not args.resume:
         print(f"navistar train: error: the run trained nothing (0 updates, {int(summary['env_steps'])} env steps): "

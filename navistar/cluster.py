@@ -17,6 +17,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import socket
+import sys
 import time
 from dataclasses import field
 from pathlib import Path
@@ -134,6 +135,8 @@ def launch(cfg: TrainConfig, run_dir: Path, run_id: str, resume: bool = False,
     started = time.monotonic()
     print(f"cluster {run_id}: router on {endpoint}; logs in {logs}", flush=True)
     code = supervisor.run(done_role="learner")
+    if supervisor.failure:
+        print(f"cluster {run_id}: stopped because {supervisor.failure}", file=sys.stderr, flush=True)
     summary = supervisor.summary()
     summary["restarts"] = float(sum(p.restarts for p in processes))
     summary["interrupted"] = float(supervisor.interrupted)

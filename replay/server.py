@@ -11,6 +11,7 @@ import zenoh
 from navistar.node import Node
 from protocol import Keys, ZenohConfig
 from protocol.codec import Message
+from protocol.schemas import transition_bytes
 from replay.store import ReplayConfig, ReplayStore
 
 log = logging.getLogger("navistar.replay")
@@ -28,7 +29,8 @@ class ReplayServer:
 
     def __init__(self, config: ReplayConfig, keys: Keys, zenoh_config: ZenohConfig, directory: str | Path | None,
                  expected_dims: tuple[int, int] | None = None, node_id: str = "replay-0") -> None:
-        self.store = ReplayStore(config, directory)
+        self.store = ReplayStore(config, directory,
+                                 transition_bytes=transition_bytes(*expected_dims) if expected_dims else None)
         self.expected_dims = expected_dims
         self.node = Node("replay", node_id, keys, zenoh_config)
         self.node.subscribe(keys.transitions(), self._on_transitions)

@@ -18,6 +18,7 @@ and a new store on the same directory reloads the transitions.
 
 from __future__ import annotations
 
+import errno
 import json
 import logging
 import os
@@ -69,9 +70,15 @@ class ReplayConfig(Config):
 class ReplayStore:
     """Thread-safe insert/sample over a TorchRL ReplayBuffer; see module docstring."""
 
-    def __init__(self, config: ReplayConfig, directory: str | Path | None = None, seed: int = 0) -> None:
+    def __init__(self, config: ReplayConfig, directory: str | Path | None = None, seed: int = 0,
+                 transition_bytes: int | None = None) -> None:
+        """``transition_bytes`` (protocol.schemas.transition_bytes of the run's shapes): with memory-mapped
+        storage, the free space for the whole capacity is checked now and reserved at the first insert, so a
+        full disk is an error naming the numbers instead of a SIGBUS when a page cannot be backed."""
         self.config = config
         self.directory = Path(directory) if directory is not None else None
+        self.transition_bytes = transition_bytes
+        self._reserved = False
         self.inserts = 0
         self.samples = 0
         self.refusals = 0
@@ -93,8 +100,39 @@ class ReplayStore:
         if self.config.memory_mapped and self.directory is not None:
             path = self._generation_dir(self._generation)
             shutil.rmtree(path, ignore_errors=True)
+            self._check_free_space()
             return LazyMemmapStorage(self.config.capacity, scratch_dir=str(path))
         return LazyTensorStorage(self.config.capacity)
+
+    def _needed_bytes(self) -> int:
+        return self.config.capacity * (self.transition_bytes or 0)
+
+    def _check_free_space(self) -> None:
+        if not self.transition_bytes or self.directory is None:
+            return
+        self.directory.mkdir(parents=True, exist_ok=True)
+        free = shutil.disk_usage(self.directory).free
+        if self._needed_bytes() > free:
+            raise OSError(errno.ENOSPC, f"replay: {self.config.capacity:,} transitions need "
+                                        f"{self._needed_bytes() / 2**20:,.0f} MiB of memory-mapped storage in "
+                                        f"{self.directory} but only {free / 2**20:,.0f} MiB are free; lower "
+                                        "learner.replay_capacity or free space")
+
+    def _reserve_storage(self) -> None:
+        """Allocate the memory-mapped files' blocks now (posix_fallocate): later writes cannot hit a full disk."""
+        self._reserved = True
+        if not self.transition_bytes or not self.config.memory_mapped or self.directory is None:
+            return
+        for file in self._generation_dir(self._generation).rglob("*.memmap"):
+            fd = os.open(file, os.O_RDWR)
+            try:
+                os.posix_fallocate(fd, 0, file.stat().st_size)
+            except OSError as err:
+                raise OSError(err.errno, f"replay: cannot reserve {file.stat().st_size / 2**20:,.1f} MiB for "
+                                         f"{file} ({err.strerror}); lower learner.replay_capacity or free space"
+                              ) from err
+            finally:
+                os.close(fd)
 
     def _previous_state(self) -> dict | None:
         if self.directory is None or not (self.directory / STATE_FILE).exists():
@@ -145,6 +183,8 @@ class ReplayStore:
         with self._lock:
             self.buffer.extend(td)
             self.inserts += td.batch_size[0]
+            if not self._reserved:  # the lazy storage's files exist from the first extend on
+                self._reserve_storage()
         return td.batch_size[0]
 
     def refusal(self, batch_size: int) -> tuple[str, float] | None:

@@ -6,6 +6,7 @@ import errno
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -81,7 +82,7 @@ def test_read_only_config_write_names_the_cause(small_disk):
     from navistar.training import TrainConfig
 
     remount_read_only(small_disk)
-    with pytest.raises(WriteError, match="^read-only file system: cannot write .*config.json$"):
+    with pytest.raises(WriteError, match=r"^read-only file system: cannot write .*config\.json$"):
         TrainConfig.quick().save(small_disk / "config.json")
 
 
@@ -108,3 +109,28 @@ def test_a_run_without_actors_that_trains_nothing_fails(tmp_path):
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     assert done.returncode == 1, done.stdout + done.stderr
     assert "the run trained nothing (0 updates, 0 env steps)" in done.stderr
+
+
+def test_replay_refuses_a_buffer_the_disk_cannot_hold(small_disk):
+    from protocol.schemas import transition_bytes
+    from replay.store import ReplayConfig, ReplayStore
+
+    with pytest.raises(OSError, match=r"replay: 100,000 transitions need 35 MiB of memory-mapped storage in .* but "
+                                      r"only 2 MiB are free; lower learner.replay_capacity"):
+        ReplayStore(ReplayConfig(capacity=100_000, min_size_to_sample=1), small_disk / "replay",
+                    transition_bytes=transition_bytes(1, 6))
+
+
+def test_a_crash_looping_role_ends_the_run_with_its_reason(small_disk):
+    """The replay cannot get its storage on a 2 MiB disk: after 3 quick exits the supervisor stops, says why."""
+    run_dir = small_disk / "run"
+    cmd = [sys.executable, "-m", "navistar.cli", "train", "--minutes", "1", "--run-dir", str(run_dir),
+           "--no-progress", "--set", "encoder.kind=mlp", "--set", "test_episodes=0",
+           "--set", "cluster.restart_delay_s=0.2", "--set", "learner.replay_capacity=100000"]
+    started = time.monotonic()
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert done.returncode != 0
+    assert time.monotonic() - started < 50  # not the whole 1-minute budget
+    out = done.stdout + done.stderr
+    assert "replay/replay-0 crash-loops (3 exits within 10 s of starting); not restarting it" in out, out
+    assert "only 2 MiB are free; lower learner.replay_capacity" in out, out
