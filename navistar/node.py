@@ -10,9 +10,14 @@ from collections.abc import Callable
 
 import zenoh
 
+from navistar.config import ConfigError
 from protocol import Keys, Message, ProtocolError, RejectionCounter, ZenohConfig, encode, open_session
 
 log = logging.getLogger("navistar.node")
+
+
+class RoleIdTakenError(ConfigError):
+    """Another live process of this run already holds this role id (a bad ``--id``: exit 2, one line)."""
 
 
 class Node:
@@ -25,6 +30,11 @@ class Node:
     def __init__(self, role: str, node_id: str, keys: Keys, zenoh_config: ZenohConfig) -> None:
         self.role, self.id, self.keys = role, node_id, keys
         self.session = open_session(zenoh_config)
+        try:
+            self._refuse_a_taken_id()
+        except BaseException:
+            self.session.close()
+            raise
         self.stop = threading.Event()
         self.rejections = RejectionCounter(f"{role}/{node_id}")
         self._token = self.session.liveliness().declare_token(keys.alive(role, node_id))
@@ -37,6 +47,23 @@ class Node:
             # SIGTERM (the supervisor's second resort) and Ctrl-C also mean "stop cleanly".
             for sig in (signal.SIGTERM, signal.SIGINT):
                 signal.signal(sig, lambda *_: self.stop.set())
+
+    def _refuse_a_taken_id(self, grace_s: float = 3.0) -> None:
+        """RoleIdTakenError if another live process holds ``alive/<role>/<id>`` in this run.
+
+        A predecessor that just died (a restart after SIGKILL) loses its token as soon as the router sees its
+        link close, so a holder is only believed after ``grace_s`` of seeing it.
+        """
+        key = self.keys.alive(self.role, self.id)
+        deadline = time.monotonic() + grace_s
+        while True:
+            held = list(self.session.liveliness().get(key, timeout=1.0))
+            if not held or time.monotonic() >= deadline:
+                break
+            time.sleep(0.25)
+        if held:
+            raise RoleIdTakenError(f"{self.role} id {self.id!r} is already held by a running process in run "
+                              f"{self.keys.run!r}; give every {self.role} its own --id")
 
     def _on_control(self, sample: zenoh.Sample) -> None:
         message = self.rejections.decode(sample.payload.to_bytes(), "control")

@@ -24,7 +24,7 @@ from navistar.cluster import actor_config, launch, replay_config
 from navistar.node import Node
 from navistar.training import TrainConfig
 from navistar.transport import InProcessHub, ZenohReplayPace, ZenohWeightsSource, poll
-from protocol import Keys, Message, decode, encode, open_session
+from protocol import Keys, Message, ZenohConfig, decode, encode, open_session
 from protocol.messages import weights_message
 from replay.store import ReplayStore
 from tests.conftest import free_port
@@ -284,3 +284,24 @@ def test_learner_without_a_replay_service_backs_off(zenoh_pair):
             node.close()
     assert source.unanswered >= 2
     assert share < 0.2, f"an idle learner used {share:.2f} of a core"
+
+
+def test_a_second_holder_of_a_role_id_is_refused():
+    """Two processes with one actor id would interleave sequence numbers and episode ids: the second is refused."""
+    from navistar.config import ConfigError
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = ZenohConfig(mode="router", listen=(endpoint,))
+    client = ZenohConfig(mode="client", connect=(endpoint,))
+    with open_session(router):
+        first = Node("actor", "actor-0", Keys("dup"), client)
+        try:
+            started = time.monotonic()
+            with pytest.raises(ConfigError, match="actor id 'actor-0' is already held by a running process in run "
+                                                  "'dup'; give every actor its own --id"):
+                Node("actor", "actor-0", Keys("dup"), client).close()  # (closed if it were wrongly accepted)
+            assert time.monotonic() - started < 6
+            Node("actor", "actor-1", Keys("dup"), client).close()  # another id is fine
+        finally:
+            first.close()
+        Node("actor", "actor-0", Keys("dup"), client).close()  # the id is free once its holder is gone
