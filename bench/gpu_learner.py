@@ -16,7 +16,7 @@ Usage (on a machine with a CUDA GPU, from the repository root):
 Everything is written to ``--out`` (default ``$OUT`` if set, else runs/gpu_learner): ``speed.json``,
 ``speed.txt``, ``burst_curve.csv``, ``burst_test.json`` and ``burst_learner.log`` (the burst's run
 folder itself stays in a temporary folder). ``--device cpu --seconds 1 --burst-minutes 0.5
---burst-preset quick-star`` is a smoke test of the script on a CPU-only machine.
+--burst-preset quick`` is a smoke test of the script on a CPU-only machine.
 """
 
 from __future__ import annotations

@@ -5,11 +5,11 @@ Usage: python bench/learner_speed.py [--batch 256] [--seconds 8] [--threads 1] [
 Fills a replay buffer from the environment (random actions), then times ``SacAgent.update`` on
 uniformly sampled batches (sampling included) for each configuration, in one run and side by side:
 
-* STAR small (T=4, the CrowdNav scenario), STAR paper (the official sizes), the ``quick-star``
+* STAR small (T=4, the CrowdNav scenario), STAR paper (the official sizes), the ``quick``
   preset's STAR (T=1, d_model 32, 2 heads, batch 128): each once with the reference path
   (``StarEncoder(reference=True)``: the fused SDPA kernel and per-layer masks, the encoder as it was
   before the speed work) and once with the optimised path, same weights;
-* the MLP encoder (width 128) and the ``quick`` preset's MLP (width 64, T=1) for reference.
+* the MLP encoder (width 128) and the ``quick-mlp`` preset's MLP (width 64, T=1) for reference.
 
 For every STAR configuration it also prints the largest absolute difference between the two paths
 in the features and in the gradients of every encoder parameter on one batch (same maths: ~1e-6).
@@ -35,15 +35,15 @@ from navistar.training import TrainConfig
 from networks.config import EncoderConfig
 from networks.star import StarEncoder
 
-QUICK_STAR = TrainConfig.preset("quick-star")
-QUICK_MLP = TrainConfig.preset("quick")
+QUICK_STAR = TrainConfig.preset("quick")
+QUICK_MLP = TrainConfig.preset("quick-mlp")
 # name -> (encoder, observation window T or None for the scenario's own, batch or None for --batch)
 CONFIGS: dict[str, tuple[EncoderConfig, int | None, int | None]] = {
     "STAR small": (EncoderConfig.small(), None, None),
     "STAR paper": (EncoderConfig.paper(), None, None),
-    "STAR quick-star": (QUICK_STAR.encoder, QUICK_STAR.env.history_length, QUICK_STAR.learner.batch_size),
+    "STAR quick": (QUICK_STAR.encoder, QUICK_STAR.env.history_length, QUICK_STAR.learner.batch_size),
     "MLP (width 128)": (EncoderConfig(kind="mlp"), None, None),
-    "MLP quick": (QUICK_MLP.encoder, QUICK_MLP.env.history_length, QUICK_MLP.learner.batch_size),
+    "MLP quick-mlp": (QUICK_MLP.encoder, QUICK_MLP.env.history_length, QUICK_MLP.learner.batch_size),
 }
 
 

@@ -3,8 +3,8 @@
 Usage: python bench/learning_quick.py [--encoder mlp|star] [--minutes 30] [--seed 0 ...] [--serial]
                                       [--out DIR] [--set key=value ...]
 
-``--encoder star`` trains the ``quick-star`` preset (the STAR encoder at CPU sizes), ``--encoder mlp``
-the ``quick`` preset (MLP encoder, the ablation); both on the CrowdNav default scenario (5 humans,
+``--encoder star`` trains the ``quick`` preset (the STAR encoder at CPU sizes), ``--encoder mlp``
+the ``quick-mlp`` preset (MLP encoder, the ablation); both on the CrowdNav default scenario (5 humans,
 circle radius 4 m, FOV 360 deg). By default each run goes through the local cluster (``navistar
 train``: replay, learner and 2 actor processes over Zenoh), which ends with the 500-case test
 evaluation; ``--serial`` trains in one process instead (``navistar.training.train``). The ORCA
@@ -33,7 +33,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # run from a checkout without reinstalling
 
 KEYS = ("success_rate", "collision_rate", "timeout_rate", "nav_time", "discomfort_frequency", "social_score")
-PRESET_OF = {"mlp": "quick", "star": "quick-star"}
+PRESET_OF = {"mlp": "quick-mlp", "star": "quick"}
 RESULTS = ROOT / "docs" / "results" / "learning_quick.csv"
 RESULT_COLUMNS = ("date", "encoder", "preset", "placement", "seed", "minutes", "overrides", "reference_gflops",
                   "updates", "env_steps", "updates_per_s", "success_rate", "collision_rate", "timeout_rate",
@@ -139,7 +139,7 @@ def main(argv: list[str] | None = None) -> int:
                                      formatter_class=argparse.RawDescriptionHelpFormatter,
                                      epilog="\n".join(__doc__.splitlines()[4:]))
     parser.add_argument("--encoder", choices=sorted(PRESET_OF), default="star",
-                        help="star: the quick-star preset (default); mlp: the quick preset (ablation)")
+                        help="star: the quick preset (default); mlp: the quick-mlp preset (ablation)")
     parser.add_argument("--minutes", type=float, default=30.0, help="training wall-clock budget per run (default 30)")
     parser.add_argument("--seed", type=int, nargs="+", default=[0], help="run seeds, one run each (default 0)")
     parser.add_argument("--serial", action="store_true", help="train in one process instead of the local cluster")

@@ -306,8 +306,9 @@ def build_parser() -> argparse.ArgumentParser:
                     "environment's reward; the ablation). See all fields: navistar config --section train.")
     tr.add_argument("--serial", action="store_true", help="one process: no Zenoh, no child processes")
     tr.add_argument("--preset", default="quick",
-                    help="training preset: quick (default; MLP encoder, CrowdNav scenario, ~30 min on 2 CPU cores), "
-                         "navistar (the paper: STAR encoder, learned reward, paper scenario; needs many cores) "
+                    help="training preset: quick (default; STAR encoder at CPU sizes, CrowdNav scenario, ~30 min on "
+                         "2 CPU cores), quick-mlp (the same with the MLP encoder: the paper's ablation), navistar "
+                         "(the paper: STAR at official sizes, learned reward, paper scenario; wants a GPU learner) "
                          "or default (every field's default)")
     tr.add_argument("--config", metavar="FILE", help="training config JSON (e.g. a run's config.json)")
     tr.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",

@@ -140,20 +140,25 @@ class TrainConfig(Config):
 
     @classmethod
     def quick(cls, **changes: Any) -> TrainConfig:
-        """The ``quick`` preset: learns the CrowdNav default scenario on a 2-core CPU in ~30 min."""
+        """The ``quick`` preset: SAC + STAR learns the CrowdNav default scenario on a 2-core CPU in ~30 min."""
         return cls.preset("quick", **changes)
 
 
 # Presets are partial dicts merged over the defaults (nested sections merge field by field).
 TRAIN_PRESETS: dict[str, dict[str, Any]] = {
     "default": {},
-    # CrowdNav default scenario (5 humans, circle radius 4, FOV 360): small networks, one process.
+    # NaviSTAR's encoder on a 2-core CPU: the CrowdNav default scenario (5 humans, circle radius 4, FOV 360)
+    # with the STAR encoder (the paper's architecture: spatial MHA + Chebyshev GCN + gate, temporal,
+    # cross-modal and self-attention stages, one layer each) at sizes that learn in 30 min. Measured side by
+    # side (bench/learner_speed.py, 1 thread): d_model 32 with 2 heads and batch 128 runs 19 updates/s where
+    # 4 heads / batch 256 run 11 and T = 2 runs 13 (the MLP ablation: 40). Through the cluster in 30 min:
+    # 0.984 test success on seed 0 (docs/results/learning_quick.csv).
     # history_length 1: the observation still holds every agent's velocity; a 4-step window would
     # quadruple the encoder's work for little gain with ORCA humans.
     "quick": {
         "env": {"history_length": 1},
-        "encoder": {"kind": "mlp", "mlp_width": 64},
-        "learner": {"actor_hidden": [256, 256], "critic_hidden": [256, 256], "batch_size": 256,
+        "encoder": {"kind": "star", "d_model": 32, "num_heads": 2, "ff_dim": 64},
+        "learner": {"actor_hidden": [256, 256], "critic_hidden": [256, 256], "batch_size": 128,
                     "replay_capacity": 300_000},
         "num_envs": 8,
         "warmup_steps": 2000,
@@ -171,21 +176,18 @@ TRAIN_PRESETS: dict[str, dict[str, Any]] = {
         # taught r̂ that moving at all is bad (it scored standing still above driving to the goal).
         # 60 queries every 2,500 steps spend the 1,400 labels by ~68k steps (18 of 30 min in a run): early
         # labels shape the first r̂, late ones label what the policy does by then, which is where it
-        # exploits r̂ (docs/reward_model.md, "Measured").
+        # exploits r̂ (docs/reward_model.md, "Measured"; measured with the MLP encoder, quick-mlp).
         "reward": {"hidden": [128, 128, 128], "train_epochs": 20, "unsupervised_steps": 10_000,
                    "round_every_steps": 2500, "queries_per_round": 60},
         # One intra-op thread: on a shared 2-core machine two threads stall whenever another
         # process holds a core (measured: 0.9 vs 48 updates/s while a neighbour ran).
         "torch_threads": 1,
     },
-    # The quick scenario with the STAR encoder (the paper's architecture: spatial MHA + Chebyshev GCN + gate,
-    # temporal, cross-modal and self-attention stages, one layer each) at sizes a 2-core CPU can learn with
-    # in 30 min. Measured side by side (bench/learner_speed.py, 1 thread): d_model 32 with 2 heads and
-    # batch 128 runs 19 updates/s where 4 heads / batch 256 run 11 and T = 2 runs 13; the MLP quick
-    # preset runs 40. 0.5 updates per env step as in quick.
-    "quick-star": {
-        "encoder": {"kind": "star", "d_model": 32, "num_heads": 2, "ff_dim": 64},
-        "learner": {"batch_size": 128},
+    # The paper's MLP-encoder ablation of quick (what quick was before STAR learned on a CPU): MLP width 64,
+    # batch 256; every other setting as in quick.
+    "quick-mlp": {
+        "encoder": EncoderConfig(kind="mlp", mlp_width=64).to_dict(),
+        "learner": {"batch_size": 256},
     },
     # NaviSTAR as the paper trains it: STAR encoder at the official sizes, SAC on the learned
     # (preference) reward with the scripted teacher, the paper's open space (10 humans, 8 m circle,
@@ -205,7 +207,7 @@ TRAIN_PRESETS: dict[str, dict[str, Any]] = {
 
 
 # Presets that refine another one (applied over it).
-PRESET_BASES: dict[str, str] = {"quick-star": "quick"}
+PRESET_BASES: dict[str, str] = {"quick-mlp": "quick"}
 
 
 def _preset_dict(name: str) -> dict[str, Any]:

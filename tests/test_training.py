@@ -89,7 +89,12 @@ def test_presets_and_validation():
     quick = TrainConfig.quick()
     assert quick.env.num_humans == 5 and quick.env.circle_radius == 4.0 and quick.env.fov_deg == 360.0
     assert TrainConfig.preset("quick", seed=3).seed == 3
-    assert set(TRAIN_PRESETS) >= {"default", "quick"}
+    assert set(TRAIN_PRESETS) >= {"default", "quick", "quick-mlp"}
+    # The default training is STAR (the method); the MLP encoder is the named ablation on the same settings.
+    assert quick.encoder.kind == "star" and quick.encoder.spatial_layers == 1 and quick.encoder.cross_layers == 1
+    ablation = TrainConfig.preset("quick-mlp")
+    assert ablation.encoder.kind == "mlp" and ablation.env == quick.env and ablation.reward == quick.reward
+    assert ablation.updates_per_step == quick.updates_per_step and ablation.time_budget_s == quick.time_budget_s
     with pytest.raises(ConfigError, match=r"^preset:"):
         TrainConfig.preset("nope")
     with pytest.raises(ConfigError, match=r"^updates_per_step:"):
