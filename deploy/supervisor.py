@@ -196,6 +196,8 @@ class Supervisor:
                 continue
             if proc.role == done_role:
                 log.info("%s/%s exited with %d", proc.role, proc.id, code)
+                if code != 0:
+                    self.failure = f"{proc.role}/{proc.id} exited with {code}: {proc.last_error() or 'no error logged'}"
                 return code
             if not proc.restart or proc.restarts >= self.max_restarts:
                 return self._give_up(proc, code, f"exited with {code}")

@@ -8,6 +8,7 @@ the replay service its state, the actor flushes what it holds.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import time
@@ -16,6 +17,7 @@ from pathlib import Path
 import torch
 
 from navistar.cluster import actor_config, replay_config
+from navistar.files import WriteError
 from navistar.training import TrainConfig
 from protocol import Keys, ZenohConfig
 
@@ -105,6 +107,8 @@ def run_learner(cfg: TrainConfig, run_dir: Path, keys: Keys, zenoh_cfg: ZenohCon
         agent.save_checkpoint(last, extra={"wall_time_s": elapsed_before + time.monotonic() - started,
                                            "env_steps": worker.env_steps, "policy_version": worker.policy_version})
 
+    failed: WriteError | None = None
+
     def finished() -> bool:
         over_time = cfg.time_budget_s is not None and elapsed_before + time.monotonic() - started >= cfg.time_budget_s
         return worker.env_steps >= cfg.total_env_steps or over_time
@@ -129,9 +133,13 @@ def run_learner(cfg: TrainConfig, run_dir: Path, keys: Keys, zenoh_cfg: ZenohCon
         worker.publish()
         checkpoint()
         log.info("learner done: %d updates, %d env steps", agent.num_updates, worker.env_steps)
+    except WriteError as err:  # disk full / read-only: the previous checkpoint is intact; stop cleanly, say why
+        failed = err
+        log.error("learner stopped: %s (the previous checkpoint, if any, is intact)", err)
     finally:
         source.close()
-        writer.close()
+        with contextlib.suppress(Exception):
+            writer.close()
         node.report("stopped", worker.stats(), force=True)
         node.close()
-    return 0
+    return 1 if failed else 0

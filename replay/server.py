@@ -63,8 +63,11 @@ class ReplayServer:
                 # Frequent: actors pace themselves on the "ahead" figure.
                 self.node.report("running", self.store.stats(), every_s=0.05)
                 if interval and time.monotonic() - self._last_snapshot > interval:
-                    self.store.snapshot()
                     self._last_snapshot = time.monotonic()
+                    try:
+                        self.store.snapshot()
+                    except OSError as err:  # keep serving from memory; the snapshot is retried next period
+                        log.error("replay: snapshot failed (%s); serving on, will retry", err)
                 self.node.stop.wait(0.05)
         finally:
             self.close()
@@ -72,5 +75,9 @@ class ReplayServer:
     def close(self) -> None:
         self.node.report("stopped", self.store.stats(), force=True)
         self.node.stop_serving()  # no sampling while the snapshot is written
-        self.store.snapshot()
-        self.node.close()
+        try:
+            self.store.snapshot()
+        except OSError as err:  # disk full / read-only: say so and still leave (a hung replay blocks shutdown)
+            log.error("replay: could not write its final snapshot: %s", err)
+        finally:
+            self.node.close()

@@ -34,6 +34,7 @@ from tensordict import TensorDict
 from torchrl.data import LazyMemmapStorage, LazyTensorStorage, ReplayBuffer
 
 from navistar.config import Config, doc
+from navistar.files import atomic_write_text
 from protocol.codec import Message
 from protocol.schemas import TRANSITION_ARRAYS
 
@@ -170,10 +171,7 @@ class ReplayStore:
                 "cursor": int(self.buffer.writer.state_dict()["_cursor"]) if len(self.buffer) else 0,
                 "inserts": self.inserts, "samples": self.samples,
             }
-        self.directory.mkdir(parents=True, exist_ok=True)
-        tmp = self.directory / (STATE_FILE + ".tmp")
-        tmp.write_text(json.dumps(state))
-        os.replace(tmp, self.directory / STATE_FILE)
+        atomic_write_text(self.directory / STATE_FILE, json.dumps(state))
 
     # ------------------------------------------------------------ insert/sample
     def insert(self, message: Message) -> int:

@@ -134,3 +134,34 @@ def test_a_crash_looping_role_ends_the_run_with_its_reason(small_disk):
     out = done.stdout + done.stderr
     assert "replay/replay-0 crash-loops (3 exits within 10 s of starting); not restarting it" in out, out
     assert "only 2 MiB are free; lower learner.replay_capacity" in out, out
+
+
+def test_learner_stops_cleanly_when_its_checkpoint_no_longer_fits(small_disk):
+    """Disk fills mid-run: the learner says 'disk full writing …last.pt', keeps the previous checkpoint, exits 1."""
+    from learner import load_checkpoint
+
+    run_dir = small_disk / "run"
+    cmd = [sys.executable, "-m", "navistar.cli", "train", "--minutes", "2", "--run-dir", str(run_dir), "--no-progress",
+           "--set", "encoder.kind=mlp", "--set", "encoder.mlp_width=16", "--set", "learner.actor_hidden=[64]",
+           "--set", "learner.critic_hidden=[64]", "--set", "learner.batch_size=32", "--set", "warmup_steps=200",
+           "--set", "learner.replay_capacity=1000", "--set", "cluster.checkpoint_every_updates=20",
+           "--set", "test_episodes=0", "--set", "cluster.num_actors=1"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    last = run_dir / "checkpoints" / "last.pt"
+    try:
+        deadline = time.monotonic() + 60
+        while not last.exists() and time.monotonic() < deadline and proc.poll() is None:
+            time.sleep(0.2)
+        assert last.exists(), "no first checkpoint"
+        time.sleep(0.5)
+        before = load_checkpoint(last)["agent"]["num_updates"]
+        size = last.stat().st_size
+        fill(small_disk, leave=min(size // 2, 48 * 1024))  # room for log lines, not for a checkpoint
+        out, _ = proc.communicate(timeout=90)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 1, out
+    assert f"disk full writing {last}" in out, out
+    assert load_checkpoint(last)["agent"]["num_updates"] >= before  # still a whole, loadable checkpoint
+    assert not [p for p in last.parent.iterdir() if p.name != "last.pt"]  # no temporary file left
