@@ -169,9 +169,15 @@ class Config:
     @classmethod
     def load(cls: type[C], path: str | Path) -> C:
         try:
-            data = json.loads(Path(path).read_text())
+            data = json.loads(Path(path).read_text(encoding="utf-8"))
         except json.JSONDecodeError as err:
             raise ConfigError(f"{path}: not valid JSON ({err})") from err
+        except UnicodeDecodeError:
+            raise ConfigError(f"{path}: not a JSON config (the file is not UTF-8 text)") from None
+        except IsADirectoryError:
+            raise ConfigError(f"{path}: is a folder, not a JSON config file") from None
+        if not isinstance(data, dict):
+            raise ConfigError(f"{path}: a config must be a JSON object, got {type(data).__name__}")
         return cls.from_dict(data)
 
     def replace(self: C, **changes: Any) -> C:

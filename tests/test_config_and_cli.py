@@ -107,3 +107,18 @@ def test_resume_needs_a_run_with_a_checkpoint(tmp_path, capsys):
     assert main(["train", "--resume", "--run-dir", str(tmp_path)]) == 2
     assert "has no checkpoint yet (checkpoints/last.pt)" in capsys.readouterr().err
     assert not (tmp_path / "checkpoints").exists() and not (tmp_path / "logs").exists()
+
+
+@pytest.mark.parametrize(
+    ("content", "message"),
+    [(b"\xff\xfe\x00binary\x89PNG", "not a JSON config (the file is not UTF-8 text)"),
+     (b"[1, 2, 3]", "a config must be a JSON object, got list"),
+     (b"{nope", "not valid JSON")],
+)
+def test_a_garbage_config_file_is_one_line(content, message, tmp_path, capsys):
+    path = tmp_path / "garbage.json"
+    path.write_bytes(content)
+    assert main(["train", "--config", str(path), "--run-dir", str(tmp_path / "run")]) == 2
+    assert main(["evaluate", "--env-config", str(path), "--episodes", "1", "--no-progress"]) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert len(err) == 2 and all(message in line for line in err), err

@@ -226,3 +226,51 @@ def test_bf16_autocast_update_runs_and_a_placement_change_resumes(batch, tmp_pat
     assert bf16.num_updates == 2
     features = bf16.encode(batch)
     assert features.dtype == torch.float32  # heads and losses read fp32 features under any precision
+
+
+# --------------------------------------------------------------------------- damaged checkpoint files
+@pytest.mark.parametrize(
+    ("damage", "message"),
+    [
+        ("bitflip", "not a readable checkpoint|do not match its sha256 digest"),
+        ("tensorflip", "do not match its sha256 digest"),
+        ("truncate", "not a readable checkpoint"),
+        ("empty", "the file is empty"),
+        ("garbage", "not a readable checkpoint"),
+        ("pickle", "never unpickled"),
+    ],
+)
+def test_a_damaged_checkpoint_is_refused_in_one_line(damage, message, batch, tmp_path, capsys):
+    import pickle
+
+    from learner.checkpoint import CheckpointError
+
+    agent = make_agent()
+    agent.update(batch)
+    path = agent.save_checkpoint(tmp_path / "last.pt")
+    raw = bytearray(path.read_bytes())
+    if damage == "bitflip":  # 4 KiB XOR'd in the middle of the file
+        mid = len(raw) // 2
+        raw[mid:mid + 4096] = bytes(b ^ 0x5A for b in raw[mid:mid + 4096])
+    elif damage == "tensorflip":  # one byte inside a tensor's storage: still unpickles, values differ
+        state = torch.load(path, weights_only=True)
+        largest = max(state["agent"]["encoder"].values(), key=lambda t: t.numel())
+        needle = largest.numpy().tobytes()[:64]
+        at = bytes(raw).index(needle)
+        raw[at + 3] ^= 0x01
+    elif damage == "truncate":
+        raw = raw[: len(raw) // 3]
+    elif damage == "empty":
+        raw = bytearray()
+    elif damage == "garbage":
+        raw = bytearray(np.random.default_rng(0).integers(0, 256, 5000, dtype=np.uint8).tobytes())
+    elif damage == "pickle":  # a plain pickle with an object: must never be unpickled
+        raw = bytearray(pickle.dumps({"format": "navistar.sac/1", "x": complex(1, 2)}))
+    path.write_bytes(bytes(raw))
+    with pytest.raises(CheckpointError, match=message):
+        load_checkpoint(path)
+    from navistar.cli import main
+
+    assert main(["evaluate", str(path), "--episodes", "1", "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and str(path) in err, err
