@@ -49,6 +49,8 @@ class RoleProcess:
     restarts: int = 0
     started_at: float = 0.0
     quick_failures: int = 0  # consecutive non-zero exits soon after starting (a crash loop)
+    # The command line of a restart, where it differs (the learner resumes from its newest checkpoint).
+    restart_argv: list[str] | None = None
 
     def last_error(self, max_chars: int = 300) -> str:
         """The last line of the role's log that reads like an error (for a one-line report)."""
@@ -68,7 +70,8 @@ class RoleProcess:
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
         log_file = open(self.log_path, "ab")  # noqa: SIM115 - handed to the child, closed below
         try:
-            self.process = subprocess.Popen(self.argv, stdout=log_file, stderr=subprocess.STDOUT,
+            argv = self.restart_argv if (self.restarts and self.restart_argv) else self.argv
+            self.process = subprocess.Popen(argv, stdout=log_file, stderr=subprocess.STDOUT,
                                             stdin=subprocess.DEVNULL, start_new_session=True,
                                             preexec_fn=_die_with_parent,
                                             env={**os.environ, "NAVISTAR_RESTARTS": str(self.restarts)})
@@ -136,9 +139,20 @@ class Supervisor:
     def _on_status(self, sample: zenoh.Sample) -> None:
         message = self.rejections.decode(sample.payload.to_bytes(), "status")
         if message is not None:
+            key = f"{message.meta['role']}/{message.meta['id']}"
+            stats = dict(message.meta.get("stats", {}))
             with self.view.lock:
-                self.view.status[f"{message.meta['role']}/{message.meta['id']}"] = {
-                    **message.meta.get("stats", {}), "_at": time.monotonic(),
+                if message.meta["role"] == "actor" and "env_steps" in stats:
+                    # A restarted actor counts from 0 again: keep what its predecessors collected, so the run's
+                    # env-step counter never goes backwards.
+                    before = self.view.status.get(key, {})
+                    offset = before.get("_env_steps_offset", 0.0)
+                    if stats["env_steps"] + offset < before.get("env_steps", 0.0):
+                        offset = before["env_steps"]
+                    stats["env_steps"] += offset
+                    stats["_env_steps_offset"] = offset
+                self.view.status[key] = {
+                    **stats, "_at": time.monotonic(),
                     "_stopped": float(message.meta["state"] == "stopped"),
                 }
 
@@ -196,6 +210,16 @@ class Supervisor:
                 continue
             if proc.role == done_role:
                 log.info("%s/%s exited with %d", proc.role, proc.id, code)
+                if code < 0 and proc.restart_argv is not None and proc.restarts < self.max_restarts:
+                    # Killed by a signal (SIGKILL, the OOM killer): not its own decision, so it goes on from its
+                    # newest checkpoint. An exit with an error code is a real failure and ends the run.
+                    proc.restarts += 1
+                    log.warning("%s/%s killed by signal %d; restarting from its newest checkpoint (%d/%d)",
+                                proc.role, proc.id, -code, proc.restarts, self.max_restarts)
+                    tqdm.write(f"[supervisor] {proc.role}/{proc.id} killed (signal {-code}); restarting it from its "
+                               f"newest checkpoint ({proc.restarts}/{self.max_restarts})")
+                    proc.start()
+                    continue
                 if code != 0:
                     self.failure = f"{proc.role}/{proc.id} exited with {code}: {proc.last_error() or 'no error logged'}"
                 return code

@@ -121,7 +121,8 @@ def launch(cfg: TrainConfig, run_dir: Path, run_id: str, resume: bool = False,
     processes = [
         RoleProcess("replay", "replay-0", role_argv("replay", *common), restart=True, log_path=logs / "replay.log"),
         RoleProcess("learner", "learner-0", role_argv("learner", *common, *(["--resume"] if resume else [])),
-                    restart=False, log_path=logs / "learner.log"),
+                    restart=False, log_path=logs / "learner.log",
+                    restart_argv=role_argv("learner", *common, "--resume")),  # after a kill: from its checkpoint
     ]
     for i in range(cfg.cluster.num_actors):
         processes.append(RoleProcess("actor", f"actor-{i}", role_argv("actor", *common, "--id", f"actor-{i}"),

@@ -119,6 +119,33 @@ def test_local_cluster_trains_survives_sigkill_and_leaves_nothing_behind(tmp_pat
     assert list((run_dir / "tb").glob("events.*"))
     assert "learner done" in (run_dir / "logs" / "learner.log").read_text()
     assert processes_mentioning(str(run_dir)) == []
+    steps = [float(r["env_steps"]) for r in csv.DictReader((run_dir / "cluster_curve.csv").open())]
+    assert steps == sorted(steps), steps  # the killed actor's steps are kept: the counter never goes backwards
+
+
+def test_a_killed_learner_is_restarted_from_its_checkpoint_and_the_run_finishes(tmp_path):
+    run_dir = tmp_path / "run"
+    cfg = tiny(total_env_steps=3000, updates_per_step=0.25).with_overrides(["cluster.checkpoint_every_updates=20"])
+    seen: dict[str, object] = {}
+
+    def killer():
+        learner = "learner --connect"
+        if not poll(lambda: (run_dir / "checkpoints" / "last.pt").exists(), 90, 0.2):
+            return
+        victims = [p for p in processes_mentioning(f"{run_dir} --run-id kl") if p in processes_mentioning(learner)]
+        seen["killed"] = victims
+        for pid in victims:
+            os.kill(pid, signal.SIGKILL)
+
+    thread = threading.Thread(target=killer, daemon=True)
+    thread.start()
+    code, summary = launch(cfg, run_dir, run_id="kl", progress=False)
+    thread.join(timeout=5)
+    assert seen.get("killed"), "the learner was not found to kill"
+    assert code == 0 and summary["restarts"] >= 1
+    log = (run_dir / "logs" / "learner.log").read_text()
+    assert "learner resumed from" in log and "learner done" in log
+    assert processes_mentioning(str(run_dir)) == []
 
 
 def test_ctrl_c_stops_the_cluster_cleanly(tmp_path):
