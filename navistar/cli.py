@@ -170,6 +170,21 @@ def _remove_empty_tree(folder: Path) -> None:
     folder.rmdir()
 
 
+def _resume_changes(cfg, args: argparse.Namespace, run_dir: Path):
+    """--minutes / --actors given with --resume: honoured (said so, and saved in the run's config.json)."""
+    changed = cfg
+    if args.minutes is not None:
+        changed = changed.replace(time_budget_s=60.0 * args.minutes)
+        print(f"--resume: the run's total budget is now {args.minutes:g} min (wall time summed over resumes; "
+              f"it was {'none' if cfg.time_budget_s is None else f'{cfg.time_budget_s / 60:g} min'})")
+    if args.actors is not None:
+        changed = changed.with_overrides([f"cluster.num_actors={args.actors}"])
+        print(f"--resume: {args.actors} local actor processes (was {cfg.cluster.num_actors})")
+    if changed != cfg:
+        changed.save(run_dir / "config.json")  # every role of the resumed run reads it there
+    return changed
+
+
 def _train(args: argparse.Namespace, run_dir: Path) -> int:
     from navistar.training import TrainConfig
 
@@ -182,6 +197,7 @@ def _train(args: argparse.Namespace, run_dir: Path) -> int:
         cfg = TrainConfig.load(run_dir / "config.json")
         if args.overrides or args.config:
             raise ConfigError("--resume: the run's saved config.json is used; --set/--config are not allowed")
+        cfg = _resume_changes(cfg, args, run_dir)
     else:
         cfg = train_config_from_args(args)
         if (run_dir / "config.json").exists():

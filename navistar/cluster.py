@@ -46,7 +46,11 @@ class ClusterConfig(Config):
     error_buffer_batches: float = field(
         default=100.0, metadata=doc("samples-per-insert slack, in learner batches (replay rate limiter)")
     )
-    snapshot_interval_s: float = field(default=60.0, metadata=doc("replay state snapshot period (s)"))
+    snapshot_interval_s: float = field(
+        default=1.0,
+        metadata=doc("replay state snapshot period (s): the transitions live in memory-mapped files, the snapshot "
+                     "is their size/cursor (a few hundred bytes), so a killed cluster loses at most this much"),
+    )
     checkpoint_every_updates: int = field(default=5_000, metadata=doc("learner checkpoint period (updates)"))
     actor_torch_threads: int = field(default=1, metadata=doc("torch threads per actor process"))
     learner_torch_threads: int = field(

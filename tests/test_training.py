@@ -131,3 +131,17 @@ def test_serial_learned_reward_with_pebble_pre_training(tmp_path, caplog):
     assert resumed["env_steps"] == 560
     assert not [r for r in caplog.records if "Q heads re-initialised" in r.getMessage()]
     assert load_checkpoint(tmp_path / "checkpoints" / "last.pt")["reward_version"] >= 1
+
+
+def test_resume_honours_a_new_budget_and_says_so(tmp_path, capsys):
+    from navistar.cli import main
+
+    config_path = tmp_path / "tiny.json"
+    TrainConfig.from_dict(TINY).save(config_path)
+    run_dir = tmp_path / "run"
+    assert main(["train", "--serial", "--no-progress", "--config", str(config_path), "--run-dir", str(run_dir)]) == 0
+    capsys.readouterr()
+    assert main(["train", "--serial", "--no-progress", "--resume", "--minutes", "0.01", "--run-dir", str(run_dir)]) == 0
+    out = capsys.readouterr().out
+    assert "--resume: the run's total budget is now 0.01 min (wall time summed over resumes; it was none)" in out
+    assert TrainConfig.load(run_dir / "config.json").time_budget_s == pytest.approx(0.6)
