@@ -103,7 +103,7 @@ class Supervisor:
     def __init__(self, keys: Keys, listen: str, processes: list[RoleProcess], restart_delay_s: float = 1.0,
                  max_restarts: int = 20, shutdown_timeout_s: float = 30.0, progress: bool = True,
                  crash_loop_exits: int = 3, crash_loop_s: float = 10.0,
-                 curve_path: Path | None = None, curve_every_s: float = 10.0) -> None:
+                 curve_path: Path | None = None, curve_every_s: float = 10.0, tb_dir: Path | None = None) -> None:
         self.keys = keys
         self.listen = listen
         # A role that exits non-zero this many times in a row, each within crash_loop_s of its start, is broken
@@ -121,6 +121,9 @@ class Supervisor:
         self._run_started = time.monotonic()
         self._last_starved_warning = 0.0
         self._curve_failing = False
+        self._sign_checked_version = 0.0
+        self.tb_dir = tb_dir  # the curve's columns also go to TensorBoard (cluster/<column>, step = updates)
+        self._tb = None
         self._curve_columns: tuple[str, ...] | None = None
         self._started = time.monotonic()
         self.rejections = RejectionCounter("supervisor")
@@ -194,6 +197,7 @@ class Supervisor:
                 self._update_bar(bar)
                 self._log_curve()
                 self._warn_if_starved()
+                self._check_reward_signs()
                 self.stop_requested.wait(0.5)
             else:
                 log.info("stop requested: shutting the cluster down")
@@ -252,6 +256,7 @@ class Supervisor:
     def summary(self) -> dict[str, float]:
         learner = (self.view.role_stats("learner") or [{}])[0]
         replay = (self.view.role_stats("replay") or [{}])[0]
+        reward = (self.view.role_stats("reward") or [{}])[0]
         actors = self.view.role_stats("actor")
         with self.view.lock:
             outcomes = list(self.view.outcomes)
@@ -281,6 +286,13 @@ class Supervisor:
             "actors_cpu": sum(a.get("cpu_share", 0.0) for a in actors),
             "reward_model_cpu": sum(s.get("cpu_share", 0.0) for s in self.view.role_stats("reward")),
             "sources_cpu": sum(s.get("cpu_share", 0.0) for s in self.view.role_stats("source")),
+            # The learned reward (reward-model status; NaN in a handcrafted-reward run): version, held-out
+            # preference accuracy, and what it pays for arriving / colliding, in std of an ordinary step.
+            "reward_version": reward.get("reward_version", float("nan")),
+            "reward_holdout_accuracy": reward.get("holdout_accuracy", float("nan")),
+            "reward_labels": reward.get("labels", float("nan")),
+            "arrival_value": reward.get("arrival_value", float("nan")),
+            "collision_value": reward.get("collision_value", float("nan")),
         }
 
     def _all_status(self) -> list[tuple[str, dict[str, float]]]:
@@ -289,7 +301,33 @@ class Supervisor:
 
     CURVE_COLUMNS = ("wall_time_s", "env_steps", "updates", "updates_per_s", "env_steps_per_s", "replay_size",
                      "policy_lag", "learner_wait", "success_rate", "actors_alive", "collision_rate", "timeout_rate",
-                     "learner_cpu", "replay_cpu", "actors_cpu", "reward_model_cpu", "sources_cpu")
+                     "learner_cpu", "replay_cpu", "actors_cpu", "reward_model_cpu", "sources_cpu",
+                     "reward_version", "reward_holdout_accuracy", "reward_labels", "arrival_value", "collision_value")
+
+    @staticmethod
+    def _reward_text(s: dict[str, float]) -> str:
+        if s["reward_version"] != s["reward_version"]:  # NaN: no reward model in this run
+            return ""
+        acc = s["reward_holdout_accuracy"]
+        return (f" r̂ v{int(s['reward_version'])} acc {'-' if acc != acc else f'{acc:.2f}'} "
+                f"arr {s['arrival_value']:+.1f} col {s['collision_value']:+.1f}")
+
+    def _check_reward_signs(self) -> None:
+        """Warn once per reward version whose terminal values contradict the teacher (arrival good, collision bad)."""
+        s = self.summary()
+        version, arrival, collision = s["reward_version"], s["arrival_value"], s["collision_value"]
+        if version != version or version < 1 or version == self._sign_checked_version:
+            return
+        if arrival != arrival or collision != collision:
+            return
+        self._sign_checked_version = version
+        wrong = [text for text, bad in ((f"arriving {arrival:+.1f}", arrival <= 0),
+                                        (f"colliding {collision:+.1f}", collision >= 0)) if bad]
+        if wrong:
+            text = (f"[supervisor] warning: learned reward v{int(version)} pays {' and '.join(wrong)} std of a step: "
+                    "its sign disagrees with the teacher on terminal outcomes (SAC is being paid for the wrong thing)")
+            log.warning(text)
+            tqdm.write(text)
 
     def _warn_if_starved(self, after_s: float = 30.0, every_s: float = 60.0) -> None:
         """Say so, every minute, while no actor is connected and nothing was collected."""
@@ -322,6 +360,7 @@ class Supervisor:
             with open(self.curve_path, "a") as fh:
                 fh.write(",".join(f"{s.get(c, float('nan')):.6g}" for c in self._curve_columns) + "\n")
             self._curve_failing = False
+            self._log_tensorboard(s)
         except OSError as err:  # disk full or read-only: training goes on, the curve has a gap; say it once
             if not self._curve_failing:
                 log.warning("cannot write %s (%s); training continues without curve rows", self.curve_path, err)
@@ -336,8 +375,21 @@ class Supervisor:
             f"env {int(s['env_steps'])} ({s['env_steps_per_s']:.0f}/s) upd/s {s['updates_per_s']:.1f} "
             f"replay {int(s['replay_size'])} lag {s['policy_lag']:.1f} succ {s['success_rate']:.2f} "
             f"coll {s['collision_rate']:.2f} actors {int(s['actors_alive'])} "
-            f"learner cpu {s['learner_cpu']:.2f}", refresh=False)
+            f"learner cpu {s['learner_cpu']:.2f}" + self._reward_text(s), refresh=False)
         bar.refresh()
+
+    def _log_tensorboard(self, s: dict[str, float]) -> None:
+        if self.tb_dir is None:
+            return
+        if self._tb is None:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self._tb = SummaryWriter(str(self.tb_dir))
+        step = int(s["updates"])
+        for column in self.CURVE_COLUMNS:
+            value = s.get(column, float("nan"))
+            if column != "updates" and value == value:
+                self._tb.add_scalar(f"cluster/{column}", value, step)
 
     def shutdown(self) -> None:
         """Ask every role to stop (learner writes its final checkpoint), then terminate stragglers.
@@ -366,6 +418,9 @@ class Supervisor:
         for sub in self._subs:
             sub.undeclare()
         self.session.close()
+        if self._tb is not None:
+            with contextlib.suppress(Exception):  # a full or read-only disk must not turn a clean stop into a crash
+                self._tb.close()
 
 
 def role_argv(role: str, *args: str) -> list[str]:

@@ -136,7 +136,7 @@ def launch(cfg: TrainConfig, run_dir: Path, run_id: str, resume: bool = False,
     processes += cluster_processes(cfg, common, logs)  # reward model + scripted teacher when reward.kind=learned
     supervisor = Supervisor(Keys(run_id), endpoint, processes, restart_delay_s=cfg.cluster.restart_delay_s,
                             max_restarts=cfg.cluster.max_restarts, progress=progress,
-                            curve_path=run_dir / "cluster_curve.csv")
+                            curve_path=run_dir / "cluster_curve.csv", tb_dir=run_dir / "tb" / "cluster")
     started = time.monotonic()
     print(f"cluster {run_id}: router on {endpoint}; logs in {logs}", flush=True)
     code = supervisor.run(done_role="learner")

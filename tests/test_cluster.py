@@ -332,3 +332,28 @@ def test_a_second_holder_of_a_role_id_is_refused():
         finally:
             first.close()
         Node("actor", "actor-0", Keys("dup"), client).close()  # the id is free once its holder is gone
+
+
+def test_supervisor_shows_the_learned_reward_and_warns_on_a_wrong_sign(tmp_path, caplog):
+    sup = Supervisor(Keys("rw"), f"tcp/127.0.0.1:{free_port()}", [], progress=False,
+                     curve_path=tmp_path / "curve.csv", curve_every_s=0.0, tb_dir=tmp_path / "tb")
+    try:
+        assert sup._reward_text(sup.summary()) == ""  # handcrafted reward: nothing to show
+        with sup.view.lock:  # what a reward model's status carries (reward_model/service.py stats)
+            sup.view.status["reward/rm-0"] = {"reward_version": 2.0, "holdout_accuracy": 0.8, "labels": 180.0,
+                                              "arrival_value": 2.5, "collision_value": 0.9}
+        assert sup._reward_text(sup.summary()) == " r̂ v2 acc 0.80 arr +2.5 col +0.9"
+        sup._check_reward_signs()
+        sup._check_reward_signs()  # once per version
+        with sup.view.lock:
+            sup.view.status["reward/rm-0"].update(reward_version=3.0, collision_value=-1.5)
+        sup._check_reward_signs()  # right signs: quiet
+        sup._log_curve()
+    finally:
+        sup.shutdown()
+    warnings = [r.getMessage() for r in caplog.records if "disagrees with the teacher" in r.getMessage()]
+    assert warnings == ["[supervisor] warning: learned reward v2 pays colliding +0.9 std of a step: its sign "
+                        "disagrees with the teacher on terminal outcomes (SAC is being paid for the wrong thing)"]
+    row = next(csv.DictReader((tmp_path / "curve.csv").open()))
+    assert float(row["reward_version"]) == 3 and float(row["collision_value"]) == -1.5
+    assert list((tmp_path / "tb").glob("events.*"))  # the same columns in TensorBoard
