@@ -33,7 +33,7 @@ def small_disk(tmp_path):
     try:
         yield mount
     finally:
-        subprocess.run(["umount", "-l", str(mount)], check=False)
+        subprocess.run(["umount", "-R", "-l", str(mount)], check=False)
 
 
 def fill(disk: Path, leave: int = 0) -> None:
@@ -137,11 +137,17 @@ def test_a_crash_looping_role_ends_the_run_with_its_reason(small_disk):
     out = done.stdout + done.stderr
     assert "replay/replay-0 crash-loops (3 exits within 10 s of starting); not restarting it" in out, out
     assert "only 2 MiB are free; lower learner.replay_capacity" in out, out
+    from tests.test_cluster import processes_mentioning
+
+    assert processes_mentioning(str(run_dir)) == []
 
 
-def test_learner_stops_cleanly_when_its_checkpoint_no_longer_fits(small_disk):
-    """Disk fills mid-run: the learner says 'disk full writing …last.pt', keeps the previous checkpoint, exits 1."""
+@pytest.mark.parametrize("failure", ["full", "read-only"])
+def test_learner_stops_cleanly_when_its_checkpoint_can_no_longer_be_written(small_disk, failure):
+    """Disk fills (or turns read-only) mid-run: the learner names the cause and the file, the previous checkpoint
+    stays, the run exits 1 and no process outlives it (the supervisor survives its own failing curve writes)."""
     from learner import load_checkpoint
+    from tests.test_cluster import processes_mentioning
 
     run_dir = small_disk / "run"
     cmd = [sys.executable, "-m", "navistar.cli", "train", "--minutes", "2", "--run-dir", str(run_dir), "--no-progress",
@@ -159,12 +165,19 @@ def test_learner_stops_cleanly_when_its_checkpoint_no_longer_fits(small_disk):
         time.sleep(0.5)
         before = load_checkpoint(last)["agent"]["num_updates"]
         size = last.stat().st_size
-        fill(small_disk, leave=min(size // 2, 48 * 1024))  # room for log lines, not for a checkpoint
+        if failure == "full":
+            fill(small_disk, leave=min(size // 2, 48 * 1024))  # room for log lines, not for a checkpoint
+        else:  # the run's files are open, so the disk cannot be remounted: make checkpoints/ a read-only bind mount
+            folder = str(last.parent)
+            subprocess.run(["mount", "--bind", folder, folder], check=True)
+            subprocess.run(["mount", "-o", "remount,bind,ro", folder], check=True)
         out, _ = proc.communicate(timeout=90)
     finally:
         if proc.poll() is None:
             proc.kill()
     assert proc.returncode == 1, out
-    assert f"disk full writing {last}" in out, out
+    expected = f"disk full writing {last}" if failure == "full" else f"read-only file system: cannot write {last}"
+    assert expected in out, out
     assert load_checkpoint(last)["agent"]["num_updates"] >= before  # still a whole, loadable checkpoint
     assert not [p for p in last.parent.iterdir() if p.name != "last.pt"]  # no temporary file left
+    assert processes_mentioning(str(run_dir)) == []
