@@ -264,10 +264,31 @@ def _role_common(args: argparse.Namespace):
 
 def cmd_role(args: argparse.Namespace) -> int:
     import logging
-
-    from navistar import roles
+    import os
+    import traceback
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    try:
+        return _run_role(args)
+    except KeyboardInterrupt:
+        raise
+    except (ConfigError, FileNotFoundError, WriteError) as err:  # one line, as main() would print it, then leave
+        print(f"navistar {args.command}: error: {err}", file=sys.stderr, flush=True)
+        logging.shutdown()
+        os._exit(1 if isinstance(err, WriteError) else 2)
+    except Exception as err:
+        # An unexpected error must end the process: a Zenoh session left open would keep its threads, and the
+        # role, alive (half-alive: no work, no exit). Print it, then leave without waiting for them.
+        traceback.print_exc()
+        print(f"navistar {args.command}: fatal: {type(err).__name__}: {err}", file=sys.stderr, flush=True)
+        logging.shutdown()
+        sys.stdout.flush()
+        os._exit(1)
+
+
+def _run_role(args: argparse.Namespace) -> int:
+    from navistar import roles
+
     cfg, run_dir, keys, zcfg = _role_common(args)
     if args.command == "replay":
         return roles.run_replay(cfg, run_dir, keys, zcfg)

@@ -181,3 +181,20 @@ def test_learner_stops_cleanly_when_its_checkpoint_can_no_longer_be_written(smal
     assert load_checkpoint(last)["agent"]["num_updates"] >= before  # still a whole, loadable checkpoint
     assert not [p for p in last.parent.iterdir() if p.name != "last.pt"]  # no temporary file left
     assert processes_mentioning(str(run_dir)) == []
+
+
+def test_a_role_that_cannot_start_exits_at_once_with_one_line(tmp_path):
+    """A learner asked for a GPU this machine lacks exits 2 with the field named (no half-alive process)."""
+    import torch
+
+    from navistar.training import TrainConfig
+
+    if torch.cuda.is_available():
+        pytest.skip("this machine has a GPU")
+    run_dir = tmp_path / "run"
+    TrainConfig.quick().with_overrides(["learner.device=cuda"]).save(run_dir / "config.json")
+    cmd = [sys.executable, "-m", "navistar.cli", "learner", "--run-dir", str(run_dir), "--connect",
+           f"tcp/127.0.0.1:{free_port()}"]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2, done.stderr
+    assert done.stderr.strip().splitlines()[-1].startswith("navistar learner: error: device: 'cuda' requested but")
