@@ -461,7 +461,9 @@ def test_pebble_exploration_reward_until_the_first_weights_then_critic_reset():
     assert all(torch.equal(a, b) for a, b in zip(actor_before, agent.actor_params, strict=True))
     state = agent.critic_optim.state  # the heads' Adam moments are gone, the encoder's kept
     assert not any(p in state for p in agent.loss.qvalue_network_params.values(True, True))
-    assert all(p in state for p in agent.encoder.parameters())
+    # (every encoder parameter the update reached; at T = 1 the temporal q/k projections have no gradient)
+    trained = [p for p in agent.encoder.parameters() if p.grad is not None]
+    assert trained and all(p in state for p in trained)
     agent.set_reward_function(reward)
     q_reset = q_after.detach().clone()
     assert math.isfinite(agent.update(batch)["loss_qvalue"])
