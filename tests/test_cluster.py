@@ -290,7 +290,7 @@ def test_status_reports_the_process_cpu_share(zenoh_pair):
         finally:
             node.close()
     idle, busy = heard[:2]
-    assert idle < 0.5 and busy > 0.6, heard
+    assert idle < 0.2 and busy > 0.3, heard  # (busy is ~1 on an idle machine; leave room for a loaded one)
 
 
 def test_learner_without_a_replay_service_backs_off(zenoh_pair):
