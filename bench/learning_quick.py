@@ -127,7 +127,9 @@ def append_result(row: dict) -> None:
         writer = csv.DictWriter(fh, fieldnames=RESULT_COLUMNS)
         if new:
             writer.writeheader()
-        writer.writerow({k: (f"{v:.4g}" if isinstance(v, float) else v) for k, v in row.items()})
+        counts = ("updates", "env_steps")
+        writer.writerow({k: (int(v) if k in counts else f"{v:.4g}" if isinstance(v, float) else v)
+                         for k, v in row.items()})
 
 
 def fmt(value) -> str:
