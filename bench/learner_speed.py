@@ -83,6 +83,7 @@ def path_difference(agent: SacAgent, batch) -> tuple[float, float]:
     for reference in (True, False):
         set_reference(agent, reference)
         agent.encoder.zero_grad(set_to_none=True)
+        torch.manual_seed(1)  # the same dropout masks for both paths (STAR paper has dropout 0.1)
         features = agent.encode(batch)
         (features * weights).sum().backward()
         grads = [torch.zeros_like(p) if p.grad is None else p.grad.clone() for p in agent.encoder.parameters()]
