@@ -130,7 +130,9 @@ class Supervisor:
         self.stop_requested = threading.Event()
         self.interrupted = False  # stopped by a signal (Ctrl-C / SIGTERM) rather than by the learner finishing
         self.session = open_session(ZenohConfig(mode="router", listen=(listen,)))
+        self._sent_stop = False
         self._subs = [
+            self.session.declare_subscriber(keys.control, self._on_control),
             self.session.declare_subscriber(keys.status(), self._on_status),
             self.session.declare_subscriber(keys.episodes(), self._on_episodes),
             self.session.liveliness().declare_subscriber(keys.alive(), self._on_alive, history=True),
@@ -139,6 +141,18 @@ class Supervisor:
                                                        congestion_control=zenoh.CongestionControl.BLOCK)
 
     # ------------------------------------------------------------ callbacks
+    def _on_control(self, sample: zenoh.Sample) -> None:
+        """A stop this supervisor did not send (another peer's): the roles obey it, so end the run cleanly
+        instead of restarting them as if they had crashed, and say where the stop came from."""
+        message = self.rejections.decode(sample.payload.to_bytes(), "control")
+        if message is None or self._sent_stop or message.meta["command"] != "stop":
+            return
+        if not self.stop_requested.is_set():
+            self.failure = "a stop message arrived that this supervisor did not send (another peer on the router)"
+            log.warning(self.failure)
+            tqdm.write(f"[supervisor] warning: {self.failure}; the roles are stopping, ending the run")
+            self.stop_requested.set()
+
     def _on_status(self, sample: zenoh.Sample) -> None:
         message = self.rejections.decode(sample.payload.to_bytes(), "status")
         if message is not None:
@@ -201,6 +215,8 @@ class Supervisor:
                 self.stop_requested.wait(0.5)
             else:
                 log.info("stop requested: shutting the cluster down")
+                if self.failure:  # a foreign stop ended the run: not a success
+                    code = 1
         finally:
             bar.close()
             self.shutdown()
@@ -226,7 +242,11 @@ class Supervisor:
                     continue
                 if code != 0:
                     self.failure = f"{proc.role}/{proc.id} exited with {code}: {proc.last_error() or 'no error logged'}"
+                elif self.failure:  # it stopped on a foreign stop message: the run did not finish
+                    return 1
                 return code
+            if code == 0 and self.stop_requested.is_set():
+                continue  # it obeyed a stop (ours or a foreign one): not a crash, nothing to restart
             if not proc.restart or proc.restarts >= self.max_restarts:
                 return self._give_up(proc, code, f"exited with {code}")
             if time.monotonic() - proc.started_at < self.restart_delay_s:
@@ -398,6 +418,7 @@ class Supervisor:
         starting up when the first one went out hears a later one.
         """
         stop = encode(Message("control", {"command": "stop"}))
+        self._sent_stop = True
         deadline = time.monotonic() + self.shutdown_timeout_s
         running = [p for p in self.processes if p.process is not None]
         while running and time.monotonic() < deadline:

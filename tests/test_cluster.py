@@ -357,3 +357,33 @@ def test_supervisor_shows_the_learned_reward_and_warns_on_a_wrong_sign(tmp_path,
     row = next(csv.DictReader((tmp_path / "curve.csv").open()))
     assert float(row["reward_version"]) == 3 and float(row["collision_value"]) == -1.5
     assert list((tmp_path / "tb").glob("events.*"))  # the same columns in TensorBoard
+
+
+def test_a_stop_the_supervisor_did_not_send_ends_the_run_without_restarts(tmp_path):
+    """A peer's stop message: the roles obey it; the supervisor must not restart them as crashed ones."""
+    run_dir = tmp_path / "run"
+    cfg = tiny(total_env_steps=100_000)
+    listen_port = free_port()
+    cfg = cfg.with_overrides([f"cluster.listen=tcp/127.0.0.1:{listen_port}"])
+    sent: dict[str, float] = {}
+
+    def forge():
+        if not poll(lambda: (run_dir / "checkpoints").exists() or len(processes_mentioning(str(run_dir))) >= 4,
+                    60, 0.2):
+            return
+        time.sleep(6.0)  # training under way
+        client = ZenohConfig(mode="client", connect=(f"tcp/127.0.0.1:{listen_port}",))
+        with open_session(client) as session:
+            session.put(Keys("fs").control, encode(Message("control", {"command": "stop"})))
+            sent["at"] = time.monotonic()
+            time.sleep(0.5)
+
+    thread = threading.Thread(target=forge, daemon=True)
+    thread.start()
+    code, summary = launch(cfg, run_dir, run_id="fs", progress=False)
+    thread.join(timeout=5)
+    assert "at" in sent
+    assert code == 1 and summary["restarts"] == 0, summary
+    assert time.monotonic() - sent["at"] < 30
+    assert summary["env_steps"] > 0  # what was collected is counted
+    assert processes_mentioning(str(run_dir)) == []
