@@ -150,8 +150,9 @@ def masked_attention(
     return weights @ v, weights
 
 
-# Additive bias of a masked key. exp(-1e9 - max) underflows to exactly 0 in float32/bf16/fp16-as-float
-# softmax, and unlike -inf a row whose keys are all masked stays finite (its output is zeroed anyway).
+# Additive bias of a masked key. exp(-1e9 - max) underflows to exactly 0 in a float32 or bfloat16 softmax
+# (float16 would overflow it to -inf: not used), and unlike -inf a row whose keys are all masked stays finite
+# (such a row is always an invalid query, zeroed by its block).
 _MASKED_KEY_BIAS = -1e9
 
 
@@ -162,9 +163,9 @@ class AttentionMask:
     attention path (:func:`attend`), whose additive key bias (S, 1, 1, Lk) is
     built here once instead of per layer and head; ``fast=False`` keeps the
     reference path (:func:`masked_attention`, fused ``scaled_dot_product_attention``).
-    Measured (bench/learner_speed.py): on a CPU with these short sequences
-    (6-48 tokens) the explicit path is several times faster than the fused
-    kernel, forward and backward.
+    Measured forward + backward on a CPU (1 thread): the explicit path is 1.9-2.2x
+    faster than the fused kernel with 6-12 keys and 0.87-0.91x with 48-88, so it
+    is used below 32 keys; on an accelerator the fused kernel is always used.
     """
 
     __slots__ = ("fast", "key", "key_bias", "query")
