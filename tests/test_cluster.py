@@ -387,3 +387,17 @@ def test_a_stop_the_supervisor_did_not_send_ends_the_run_without_restarts(tmp_pa
     assert time.monotonic() - sent["at"] < 30
     assert summary["env_steps"] > 0  # what was collected is counted
     assert processes_mentioning(str(run_dir)) == []
+
+
+def test_supervisor_warns_while_no_actor_is_connected(capsys):
+    sup = Supervisor(Keys("starve"), f"tcp/127.0.0.1:{free_port()}", [], progress=False)
+    try:
+        sup._warn_if_starved(after_s=0.0, every_s=0.0)
+        with sup.view.lock:
+            sup.view.alive.add("actor/actor-0")
+        sup._warn_if_starved(after_s=0.0, every_s=0.0)  # an actor is there: quiet
+    finally:
+        sup.shutdown()
+    out = capsys.readouterr()
+    text = out.out + out.err
+    assert text.count("no actor has connected") == 1 and "navistar actor --connect tcp/127.0.0.1:" in text
