@@ -63,7 +63,7 @@ class Node:
             time.sleep(0.25)
         if held:
             raise RoleIdTakenError(f"{self.role} id {self.id!r} is already held by a running process in run "
-                              f"{self.keys.run!r}; give every {self.role} its own --id")
+                                   f"{self.keys.run!r}; give every {self.role} its own --id")
 
     def _on_control(self, sample: zenoh.Sample) -> None:
         message = self.rejections.decode(sample.payload.to_bytes(), "control")
