@@ -333,9 +333,10 @@ def build_parser() -> argparse.ArgumentParser:
     tr = sub.add_parser(
         "train", help="train NaviSTAR (SAC + STAR encoder) on a local cluster or in one process",
         formatter_class=argparse.RawDescriptionHelpFormatter,
-        description="Train SAC over the observation encoder. By default this starts a local cluster: a\n"
-                    "Zenoh router in this process, one replay service, one learner and --actors actor\n"
-                    "processes; Ctrl-C stops it cleanly with a final checkpoint. --serial runs collection,\n"
+        description="Train SAC over the observation encoder (STAR in every preset but quick-mlp).\n"
+                    "By default this starts a local cluster: a Zenoh router in this process, one replay\n"
+                    "service, one learner and --actors actor processes; Ctrl-C stops it cleanly with a\n"
+                    "final checkpoint. --serial runs collection,\n"
                     "replay and updates in this one process. The run folder receives config.json,\n"
                     "checkpoints/, tb/ (TensorBoard), logs/ and test.json (final test evaluation).\n"
                     "The reward: --set reward.kind=learned (NaviSTAR: a preference reward model trained on\n"
