@@ -152,7 +152,7 @@ TRAIN_PRESETS: dict[str, dict[str, Any]] = {
     # cross-modal and self-attention stages, one layer each) at sizes that learn in 30 min. Measured side by
     # side (bench/learner_speed.py, 1 thread): d_model 32 with 2 heads and batch 128 runs 19 updates/s where
     # 4 heads / batch 256 run 11 and T = 2 runs 13 (the MLP ablation: 40). Through the cluster in 30 min:
-    # 0.984 / 0.990 / 0.998 test success on seeds 0 / 1 / 2 (docs/results/learning_quick.csv).
+    # 0.984 / 0.990 / 0.998 / 0.974 test success on seeds 0-3 (docs/results/learning_quick.csv).
     # history_length 1: the observation still holds every agent's velocity; a 4-step window would
     # quadruple the encoder's work for little gain with ORCA humans.
     "quick": {
