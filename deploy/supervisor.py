@@ -208,10 +208,11 @@ class Supervisor:
                 if finished is not None:
                     code = finished
                     break
-                self._update_bar(bar)
-                self._log_curve()
-                self._warn_if_starved()
-                self._check_reward_signs()
+                summary = self.summary()  # once per tick, for the bar, the curve and the warnings
+                self._update_bar(bar, summary)
+                self._log_curve(summary)
+                self._warn_if_starved(summary)
+                self._check_reward_signs(summary)
                 self.stop_requested.wait(0.5)
             else:
                 log.info("stop requested: shutting the cluster down")
@@ -332,9 +333,9 @@ class Supervisor:
         return (f" r̂ v{int(s['reward_version'])} acc {'-' if acc != acc else f'{acc:.2f}'} "
                 f"arr {s['arrival_value']:+.1f} col {s['collision_value']:+.1f}")
 
-    def _check_reward_signs(self) -> None:
+    def _check_reward_signs(self, s: dict[str, float] | None = None) -> None:
         """Warn once per reward version whose terminal values contradict the teacher (arrival good, collision bad)."""
-        s = self.summary()
+        s = s or self.summary()
         version, arrival, collision = s["reward_version"], s["arrival_value"], s["collision_value"]
         if version != version or version < 1 or version == self._sign_checked_version:
             return
@@ -349,25 +350,26 @@ class Supervisor:
             log.warning(text)
             tqdm.write(text)
 
-    def _warn_if_starved(self, after_s: float = 30.0, every_s: float = 60.0) -> None:
+    def _warn_if_starved(self, s: dict[str, float] | None = None, after_s: float = 30.0,
+                         every_s: float = 60.0) -> None:
         """Say so, every minute, while no actor is connected and nothing was collected."""
         now = time.monotonic()
         if now - self._run_started < after_s or now - self._last_starved_warning < every_s:
             return
-        s = self.summary()
+        s = s or self.summary()
         if s["actors_alive"] == 0 and s["env_steps"] == 0 and s["replay_size"] == 0:
             self._last_starved_warning = now
             tqdm.write(f"[supervisor] warning: no actor has connected in {now - self._run_started:.0f} s, so there "
                        f"is nothing to train on; start some with `navistar actor --connect {self.listen} --run-dir "
                        "RUN_DIR --id actor-remote-1` (or set cluster.num_actors)")
 
-    def _log_curve(self) -> None:
+    def _log_curve(self, s: dict[str, float] | None = None) -> None:
         """Append the cluster summary to ``curve_path`` (CSV) every ``curve_every_s`` seconds."""
         now = time.monotonic()
         if self.curve_path is None or now - self._last_curve < self.curve_every_s:
             return
         self._last_curve = now
-        s = {**self.summary(), "wall_time_s": now - self._started}
+        s = {**(s or self.summary()), "wall_time_s": now - self._started}
         try:
             if self._curve_columns is None:  # a resumed run keeps the columns its file started with
                 if self.curve_path.exists():
@@ -388,8 +390,7 @@ class Supervisor:
                            "training continues, the curve will have a gap")
             self._curve_failing = True
 
-    def _update_bar(self, bar: tqdm) -> None:
-        s = self.summary()
+    def _update_bar(self, bar: tqdm, s: dict[str, float]) -> None:
         bar.n = int(s["updates"])
         bar.set_postfix_str(
             f"env {int(s['env_steps'])} ({s['env_steps_per_s']:.0f}/s) upd/s {s['updates_per_s']:.1f} "

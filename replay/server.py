@@ -58,6 +58,7 @@ class ReplayServer:
     def serve(self, until: float | None = None) -> None:
         """Block, reporting status every second and snapshotting, until stopped or ``until`` (monotonic)."""
         interval = self.store.config.snapshot_interval_s
+        snapshot_failing = False
         try:
             while not self.node.stop.is_set() and (until is None or time.monotonic() < until):
                 # Frequent: actors pace themselves on the "ahead" figure.
@@ -66,8 +67,11 @@ class ReplayServer:
                     self._last_snapshot = time.monotonic()
                     try:
                         self.store.snapshot()
-                    except OSError as err:  # keep serving from memory; the snapshot is retried next period
-                        log.error("replay: snapshot failed (%s); serving on, will retry", err)
+                        snapshot_failing = False
+                    except OSError as err:  # keep serving from memory; retried every period, logged once
+                        if not snapshot_failing:
+                            log.error("replay: snapshot failed (%s); serving on, will retry", err)
+                        snapshot_failing = True
                 self.node.stop.wait(0.05)
         finally:
             self.close()
