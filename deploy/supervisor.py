@@ -120,6 +120,8 @@ class Supervisor:
         self._last_curve = 0.0
         self._run_started = time.monotonic()
         self._last_starved_warning = 0.0
+        self._waiting_since: float | None = None
+        self._last_waiting_warning = 0.0
         self._curve_failing = False
         self._sign_checked_version = 0.0
         self.tb_dir = tb_dir  # the curve's columns also go to TensorBoard (cluster/<column>, step = updates)
@@ -171,6 +173,7 @@ class Supervisor:
                 self.view.status[key] = {
                     **stats, "_at": time.monotonic(),
                     "_stopped": float(message.meta["state"] == "stopped"),
+                    "_waiting_for_reward": float(message.meta["state"] == "waiting for reward"),
                 }
 
     def _on_episodes(self, sample: zenoh.Sample) -> None:
@@ -212,6 +215,7 @@ class Supervisor:
                 self._update_bar(bar, summary)
                 self._log_curve(summary)
                 self._warn_if_starved(summary)
+                self._warn_if_waiting_for_reward(summary)
                 self._check_reward_signs(summary)
                 self.stop_requested.wait(0.5)
             else:
@@ -284,6 +288,7 @@ class Supervisor:
         return {
             "updates": learner.get("updates", 0.0),
             "updates_per_s": learner.get("updates_per_s", 0.0),
+            "learner_waiting_for_reward": learner.get("_waiting_for_reward", 0.0),
             "learner_wait": learner.get("wait_fraction", 0.0),
             # Updates between the newest published policy and the ones actors act with.
             "policy_lag": (learner.get("policy_version", 0.0) - sum(a.get("policy_version", 0.0) for a in actors)
@@ -310,6 +315,7 @@ class Supervisor:
             # The learned reward (reward-model status; NaN in a handcrafted-reward run): version, held-out
             # preference accuracy, and what it pays for arriving / colliding, in std of an ordinary step.
             "reward_version": reward.get("reward_version", float("nan")),
+            "learner_reward_version": learner.get("reward_version", 0.0),
             "reward_holdout_accuracy": reward.get("holdout_accuracy", float("nan")),
             "reward_labels": reward.get("labels", float("nan")),
             "arrival_value": reward.get("arrival_value", float("nan")),
@@ -323,7 +329,8 @@ class Supervisor:
     CURVE_COLUMNS = ("wall_time_s", "env_steps", "updates", "updates_per_s", "env_steps_per_s", "replay_size",
                      "policy_lag", "learner_wait", "success_rate", "actors_alive", "collision_rate", "timeout_rate",
                      "learner_cpu", "replay_cpu", "actors_cpu", "reward_model_cpu", "sources_cpu",
-                     "reward_version", "reward_holdout_accuracy", "reward_labels", "arrival_value", "collision_value")
+                     "reward_version", "reward_holdout_accuracy", "reward_labels", "arrival_value", "collision_value",
+                     "learner_reward_version", "learner_waiting_for_reward")
 
     @staticmethod
     def _reward_text(s: dict[str, float]) -> str:
@@ -349,6 +356,23 @@ class Supervisor:
                     "its sign disagrees with the teacher on terminal outcomes (SAC is being paid for the wrong thing)")
             log.warning(text)
             tqdm.write(text)
+
+    def _warn_if_waiting_for_reward(self, s: dict[str, float], after_s: float = 30.0, every_s: float = 60.0) -> None:
+        """Say so, every minute, while the learner has waited for the first learned reward (no labels come)."""
+        now = time.monotonic()
+        if not s["learner_waiting_for_reward"]:
+            self._waiting_since = None
+            return
+        self._waiting_since = self._waiting_since or now
+        if now - self._waiting_since < after_s or now - self._last_waiting_warning < every_s:
+            return
+        self._last_waiting_warning = now
+        labels = s["reward_labels"]
+        tqdm.write(f"[supervisor] warning: the learner has waited {now - self._waiting_since:.0f} s for the first "
+                   f"learned reward ({'no reward model status' if labels != labels else f'{labels:.0f} labels'}); "
+                   "training and the actors are paused until a preference source answers the reward model's "
+                   f"queries (`navistar teacher --connect {self.listen} --run-dir RUN_DIR` or "
+                   f"`navistar label --connect {self.listen} --run-id {self.keys.run}`)")
 
     def _warn_if_starved(self, s: dict[str, float] | None = None, after_s: float = 30.0,
                          every_s: float = 60.0) -> None:

@@ -103,4 +103,6 @@ class LearnerWorker:
             "policy_version": float(self.policy_version),
             "sample_age": float(np.mean(self._age)) if self._age else 0.0,
             "env_steps": float(self.env_steps),
+            # The reward-model version the learner relabels batches with (0: none yet / handcrafted reward).
+            "reward_version": float(getattr(self.agent.reward_fn, "version", 0)),
         }

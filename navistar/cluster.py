@@ -148,4 +148,7 @@ def launch(cfg: TrainConfig, run_dir: Path, run_id: str, resume: bool = False,
     print(f"cluster {run_id}: finished in {time.monotonic() - started:.0f} s with exit code {code}; "
           f"{int(summary['updates'])} updates, {int(summary['env_steps'])} env steps, "
           f"{int(summary['restarts'])} restarts", flush=True)
+    if cfg.reward.kind == "learned" and code == 0 and summary["learner_reward_version"] == 0:
+        print(f"cluster {run_id}: warning: the learner never received a learned reward (no labels came in time); "
+              "this policy was trained on the exploration reward only", file=sys.stderr, flush=True)
     return code, summary

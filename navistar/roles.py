@@ -53,7 +53,8 @@ def run_actor(cfg: TrainConfig, keys: Keys, zenoh_cfg: ZenohConfig, actor_id: st
     policy = NetworkPolicy(cfg.env, cfg.encoder, cfg.learner.actor_hidden)
     worker = ActorWorker(actor_id, cfg.env, actor_config(cfg), policy, ZenohExperienceSink(node, actor_id),
                          ZenohWeightsSource(node), seed=seed)
-    pace = ZenohReplayPace(node)
+    # In a learned-reward run the reward model cuts its segments from the same stream: wait for it too.
+    pace = ZenohReplayPace(node, consumers=("reward",) if cfg.reward.kind == "learned" else ())
     try:
         while not node.stop.is_set():
             if pace.ahead() > 0:  # the learner is behind: keep the replay ratio, don't flood the buffer
@@ -113,12 +114,20 @@ def run_learner(cfg: TrainConfig, run_dir: Path, keys: Keys, zenoh_cfg: ZenohCon
         over_time = cfg.time_budget_s is not None and elapsed_before + time.monotonic() - started >= cfg.time_budget_s
         return worker.env_steps >= cfg.total_env_steps or over_time
 
+    first_reward_due, waiting_logged = cfg.reward.first_round_due, False
     try:
         while not node.stop.is_set() and not finished():
             if refresh_reward is not None:
                 refresh_reward()
-                if resumed_reward and agent.reward_fn.version == 0:
-                    # A resumed learner waits for the (restarting) reward model rather than learn a zero reward.
+                if agent.reward_fn.version == 0 and (resumed_reward or worker.env_steps >= first_reward_due):
+                    # A resumed learner waits for the (restarting) reward model rather than learn a zero reward;
+                    # a fresh one explores (PEBBLE) only until the first feedback round, then waits for r̂, which
+                    # also pauses the actors (the replay's ratio): a slow teacher must not stretch the
+                    # exploration phase or let the run end before the method's reward was ever used.
+                    if not waiting_logged:
+                        log.info("learner waits for the first learned reward (%d env steps; the first feedback "
+                                 "round is due at %d)", worker.env_steps, first_reward_due)
+                        waiting_logged = True
                     node.report("waiting for reward", worker.stats())
                     node.stop.wait(0.05)
                     continue

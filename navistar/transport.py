@@ -119,14 +119,19 @@ class ZenohWeightsSource:
 class ZenohReplayPace:
     """Follows the replay service's ``ahead`` figure (from its status) so actors can pause.
 
-    Until the first status arrives the replay service may not even be listening, so
-    :meth:`ahead` is infinite: actors wait instead of streaming into the void.
+    Until the first status of the replay service (and of every other role in
+    ``consumers``, e.g. the reward model, which builds its segments from the same
+    stream) arrives, that role may not even be listening, so :meth:`ahead` is
+    infinite: actors wait instead of streaming into the void.
     """
 
-    def __init__(self, node: Node) -> None:
+    def __init__(self, node: Node, consumers: tuple[str, ...] = ()) -> None:
         self._node = node
         self._ahead = float("inf")
+        self._waiting_for = set(consumers)
         node.subscribe(node.keys.status("replay", "*"), self._on_status)
+        for role in consumers:
+            node.subscribe(node.keys.status(role, "*"), lambda _sample, role=role: self._waiting_for.discard(role))
 
     def _on_status(self, sample: zenoh.Sample) -> None:
         message = self._node.rejections.decode(sample.payload.to_bytes(), "status")
@@ -134,7 +139,7 @@ class ZenohReplayPace:
             self._ahead = float(message.meta.get("stats", {}).get("ahead", 0.0))
 
     def ahead(self) -> float:
-        return self._ahead
+        return float("inf") if self._waiting_for else self._ahead
 
 
 class ZenohBatchSource:

@@ -137,6 +137,11 @@ class RewardModelConfig(Config):
         self._require(0 <= self.holdout_fraction < 1, "holdout_fraction", "must be in [0, 1)")
         self._require(self.seed >= 0, "seed", "must be >= 0")
 
+    @property
+    def first_round_due(self) -> int:
+        """Env steps before the first feedback round: PEBBLE's exploration phase, at least ``first_round_steps``."""
+        return max(self.first_round_steps, self.unsupervised_steps)
+
     def learned_reward(self, num_agents: int, resumed_version: int = 0):
         """The learner's :class:`networks.reward.LearnedReward` for this config.
 

@@ -37,6 +37,9 @@ class RewardModelServer:
         self.num_agents = num_agents
         self.node = Node("reward", node_id, keys, zenoh_config)
         self.node.subscribe(keys.transitions(), self._on_transitions)
+        # The run's env steps are the replay's inserts: a reward model that joined late or restarted must not
+        # wait for steps it never saw (the learner waits for its first reward, which pauses the actors).
+        self.node.subscribe(keys.status("replay", "*"), self._on_replay_status)
         self._weights = ZenohWeightsSink(self.node, "reward")
         self.node.serve(keys.prefs_query, self._answer_query_request)
         self.node.serve(keys.prefs_label, self._answer_label)
@@ -52,6 +55,11 @@ class RewardModelServer:
                                                  f"this run has {self.num_agents}")
             return
         self.model.add_transitions(message.arrays, message.meta["actor_id"])
+
+    def _on_replay_status(self, sample: zenoh.Sample) -> None:
+        message = self.node.rejections.decode(sample.payload.to_bytes(), "status")
+        if message is not None:
+            self.model.observe_run_steps(int(message.meta.get("stats", {}).get("inserts", 0)))
 
     def _answer_query_request(self, payload: bytes) -> Message:
         request = self.node.rejections.decode(payload, "query_request")

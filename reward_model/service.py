@@ -89,9 +89,9 @@ class RewardModel:
         self.env_steps = 0
         self.rounds = 0
         # PEBBLE: explore first; a restarted service with labels goes on at the usual pace.
-        self._next_round_at = cfg.round_every_steps if self.labels else max(cfg.first_round_steps,
-                                                                            cfg.unsupervised_steps)
+        self._next_round_at = cfg.round_every_steps if self.labels else cfg.first_round_due
         self._labels_at_train = 0
+        self._run_steps_seen = False
         self.rejected: dict[str, int] = {}
         self.holdout_accuracy = float("nan")
         self.train_accuracy = float("nan")
@@ -109,6 +109,15 @@ class RewardModel:
             made = self.segments.add(arrays, actor_id)
             self.env_steps += len(np.asarray(arrays["step"]))
             return len(made)
+
+    def observe_run_steps(self, env_steps: int) -> None:
+        """The run's env-step count from elsewhere (the replay's inserts): rounds follow the run, not only
+        the part of the stream this service happened to receive."""
+        with self._lock:
+            if not self._run_steps_seen and self.labels:  # restarted with labels: the usual pace from here on
+                self._next_round_at += max(int(env_steps) - self.env_steps, 0)
+            self._run_steps_seen = True
+            self.env_steps = max(self.env_steps, int(env_steps))
 
     # ---------------------------------------------------------------- queries
     @property

@@ -37,7 +37,7 @@ TINY = [
 
 
 def tiny(**changes) -> TrainConfig:
-    return TrainConfig.quick().with_overrides(TINY).replace(time_budget_s=None, **changes)
+    return TrainConfig.quick().with_overrides(TINY).replace(**{"time_budget_s": None, **changes})
 
 
 def processes_mentioning(text: str) -> list[int]:
@@ -401,3 +401,20 @@ def test_supervisor_warns_while_no_actor_is_connected(capsys):
     out = capsys.readouterr()
     text = out.out + out.err
     assert text.count("no actor has connected") == 1 and "navistar actor --connect tcp/127.0.0.1:" in text
+
+
+def test_supervisor_warns_while_the_learner_waits_for_its_first_reward(capsys):
+    sup = Supervisor(Keys("wait"), f"tcp/127.0.0.1:{free_port()}", [], progress=False)
+    try:
+        with sup.view.lock:
+            sup.view.status["learner/learner-0"] = {"updates": 10.0, "_waiting_for_reward": 1.0}
+            sup.view.status["reward/reward-0"] = {"reward_version": 0.0, "labels": 0.0}
+        sup._warn_if_waiting_for_reward(sup.summary(), after_s=0.0, every_s=0.0)
+        with sup.view.lock:
+            sup.view.status["learner/learner-0"]["_waiting_for_reward"] = 0.0
+        sup._warn_if_waiting_for_reward(sup.summary(), after_s=0.0, every_s=0.0)  # training again: quiet
+    finally:
+        sup.shutdown()
+    out = capsys.readouterr()
+    text = out.out + out.err
+    assert text.count("waited") == 1 and "0 labels" in text and "navistar label --connect tcp/127.0.0.1:" in text
