@@ -103,7 +103,8 @@ class Supervisor:
     def __init__(self, keys: Keys, listen: str, processes: list[RoleProcess], restart_delay_s: float = 1.0,
                  max_restarts: int = 20, shutdown_timeout_s: float = 30.0, progress: bool = True,
                  crash_loop_exits: int = 3, crash_loop_s: float = 10.0,
-                 curve_path: Path | None = None, curve_every_s: float = 10.0, tb_dir: Path | None = None) -> None:
+                 curve_path: Path | None = None, curve_every_s: float = 10.0, tb_dir: Path | None = None,
+                 router_config: ZenohConfig | None = None) -> None:
         self.keys = keys
         self.listen = listen
         # A role that exits non-zero this many times in a row, each within crash_loop_s of its start, is broken
@@ -131,7 +132,8 @@ class Supervisor:
         self.rejections = RejectionCounter("supervisor")
         self.stop_requested = threading.Event()
         self.interrupted = False  # stopped by a signal (Ctrl-C / SIGTERM) rather than by the learner finishing
-        self.session = open_session(ZenohConfig(mode="router", listen=(listen,)))
+        # The router of the run; a secured run's config carries the user dictionary and the ACL.
+        self.session = open_session(router_config or ZenohConfig(mode="router", listen=(listen,)))
         self._sent_stop = False
         self._subs = [
             self.session.declare_subscriber(keys.control, self._on_control),

@@ -252,6 +252,11 @@ def _final_test(cfg, run_dir: Path, progress: bool) -> int:
     return 0
 
 
+# The protocol role (protocol/access.py) and the fixed id of each role command.
+CLI_ROLES = {"replay": "replay", "learner": "learner", "actor": "actor", "reward-model": "reward", "teacher": "source"}
+ROLE_IDS = {"replay": "replay-0", "learner": "learner-0", "reward-model": "reward-0"}
+
+
 def _role_common(args: argparse.Namespace):
     from navistar.roles import zenoh_client
     from navistar.training import TrainConfig
@@ -259,7 +264,17 @@ def _role_common(args: argparse.Namespace):
 
     run_dir = Path(args.run_dir)
     cfg = TrainConfig.load(args.config or run_dir / "config.json")
-    return cfg, run_dir, Keys(args.run_id or run_dir.name), zenoh_client(args.connect)
+    zcfg = zenoh_client(args.connect)
+    credentials = args.credentials
+    if credentials is None:  # a role started beside its run folder finds its own file there
+        from deploy.credentials import credentials_path
+
+        node_id = getattr(args, "id", None) or ROLE_IDS[args.command]
+        default = credentials_path(run_dir, CLI_ROLES[args.command], node_id)
+        credentials = default if default.exists() else None
+    if credentials is not None:
+        zcfg = zcfg.with_credentials(credentials)
+    return cfg, run_dir, Keys(args.run_id or run_dir.name), zcfg
 
 
 def cmd_role(args: argparse.Namespace) -> int:
@@ -311,7 +326,10 @@ def cmd_label(args: argparse.Namespace) -> int:
     from protocol import Keys
     from reward_model.labeller import run_labeller
 
-    accepted = run_labeller(Keys(args.run_id), zenoh_client(args.connect), args.id, args.out, gif=args.gif)
+    zcfg = zenoh_client(args.connect)
+    if args.credentials:
+        zcfg = zcfg.with_credentials(args.credentials)
+    accepted = run_labeller(Keys(args.run_id), zcfg, args.id, args.out, gif=args.gif)
     print(f"{accepted} labels stored")
     return 0
 
@@ -372,6 +390,9 @@ def build_parser() -> argparse.ArgumentParser:
         rp.add_argument("--run-dir", required=True, help="the run folder (shared or copied config.json)")
         rp.add_argument("--config", help="config JSON if not RUN_DIR/config.json")
         rp.add_argument("--run-id", help="Zenoh run id (default: the run folder's name)")
+        rp.add_argument("--credentials", metavar="FILE",
+                        help="this role's user/password file from the run's secrets/ folder (secured runs, the "
+                             "default); default: RUN_DIR/secrets/<role>.<id>.json when it exists")
         if role == "actor":
             rp.add_argument("--id", default="actor-0", help="actor id, unique within the run (default actor-0)")
         if role == "teacher":
@@ -388,6 +409,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="Zenoh router endpoint of the run, e.g. tcp/10.0.0.5:7447 (repeatable)")
     lb.add_argument("--run-id", required=True, help="the run's Zenoh id (its run folder's name)")
     lb.add_argument("--id", default="human-0", help="source id recorded with your labels (default human-0)")
+    lb.add_argument("--credentials", metavar="FILE",
+                    help="your user/password file, RUN_DIR/secrets/source.<id>.json of the run (secured runs)")
     lb.add_argument("--out", default="labels", help="folder for the pair images (default labels/)")
     lb.add_argument("--gif", action="store_true",
                     help="also write an animated GIF of each pair, both sides stepping in sync (~1 s per query)")

@@ -21,13 +21,15 @@ import sys
 import time
 from dataclasses import field
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Literal
 
 from navistar.config import Config, doc
 
 if TYPE_CHECKING:
     from actors.worker import ActorConfig
+    from deploy.supervisor import RoleProcess
     from navistar.training import TrainConfig
+    from protocol import Keys, ZenohConfig
     from replay.store import ReplayConfig
 
 log = logging.getLogger("navistar.cluster")
@@ -64,6 +66,18 @@ class ClusterConfig(Config):
     )
     restart_delay_s: float = field(default=1.0, metadata=doc("wait before restarting a dead actor (s)"))
     max_restarts: int = field(default=20, metadata=doc("restarts allowed per actor before giving up"))
+    security: Literal["on", "off"] = field(
+        default="on",
+        metadata=doc("on: the router admits only peers with this run's credentials (RUN_DIR/secrets/, Zenoh "
+                     "user/password) and each may send only its role's messages (Zenoh ACL, protocol/access.py); "
+                     "off: anyone who reaches the router can steer the run (loopback only)"),
+    )
+    remote_actors: int = field(
+        default=4, metadata=doc("credentials made for actors on other machines: ids actor-remote-0 ...")
+    )
+    remote_sources: int = field(
+        default=2, metadata=doc("credentials made for preference sources on other machines: ids human-0 ...")
+    )
 
     def validate(self) -> None:
         self._require(self.num_actors >= 0, "num_actors", "must be >= 0")
@@ -76,6 +90,11 @@ class ClusterConfig(Config):
         self._require(self.listen.startswith("tcp/"), "listen", "must be a tcp/HOST:PORT endpoint")
         self._require(self.restart_delay_s >= 0, "restart_delay_s", "must be >= 0")
         self._require(self.max_restarts >= 0, "max_restarts", "must be >= 0")
+        self._require(self.remote_actors >= 0, "remote_actors", "must be >= 0")
+        self._require(self.remote_sources >= 0, "remote_sources", "must be >= 0")
+        host = self.listen.removeprefix("tcp/").rpartition(":")[0].strip("[]")
+        self._require(self.security == "on" or host in ("127.0.0.1", "localhost", "::1"), "security",
+                      f"off would open the run to anyone who reaches {self.listen}; keep it on beyond loopback")
 
 
 def actor_config(cfg: TrainConfig) -> ActorConfig:
@@ -108,6 +127,27 @@ def resolve_listen(endpoint: str) -> str:
         return f"tcp/{host}:{s.getsockname()[1]}"
 
 
+def secure_router(router: ZenohConfig, cfg: TrainConfig, run_dir: Path, keys: Keys,
+                  processes: list[RoleProcess]) -> ZenohConfig:
+    """Provision credentials for the local roles and the remote slots; pass each local role its file; return
+    the router's config with the user dictionary and the run's ACL (protocol/access.py)."""
+    import json
+
+    from deploy.credentials import credentials_path, provision
+    from protocol.access import access_control
+
+    members = [(proc.role, proc.id) for proc in processes]
+    members += [("actor", f"actor-remote-{i}") for i in range(cfg.cluster.remote_actors)]
+    members += [("source", f"human-{i}") for i in range(cfg.cluster.remote_sources)]
+    users = provision(run_dir, members)
+    for proc in processes:
+        credentials = ["--credentials", str(credentials_path(run_dir, proc.role, proc.id))]
+        proc.argv = [*proc.argv, *credentials]
+        if proc.restart_argv is not None:
+            proc.restart_argv = [*proc.restart_argv, *credentials]
+    return router.replace(users_file=str(users), access_control=json.dumps(access_control(keys, members)))
+
+
 def launch(cfg: TrainConfig, run_dir: Path, run_id: str, resume: bool = False,
            progress: bool = True) -> tuple[int, dict[str, float]]:
     """Start the local cluster for ``cfg`` and supervise it to the end.
@@ -115,7 +155,7 @@ def launch(cfg: TrainConfig, run_dir: Path, run_id: str, resume: bool = False,
     Returns the learner's exit code and the supervisor's last summary of the cluster.
     """
     from deploy.supervisor import RoleProcess, Supervisor, role_argv
-    from protocol import Keys
+    from protocol import Keys, ZenohConfig
 
     run_dir.mkdir(parents=True, exist_ok=True)
     cfg.save(run_dir / "config.json")
@@ -134,11 +174,20 @@ def launch(cfg: TrainConfig, run_dir: Path, run_id: str, resume: bool = False,
     from reward_model.roles import cluster_processes
 
     processes += cluster_processes(cfg, common, logs)  # reward model + scripted teacher when reward.kind=learned
-    supervisor = Supervisor(Keys(run_id), endpoint, processes, restart_delay_s=cfg.cluster.restart_delay_s,
+    keys = Keys(run_id)
+    router = ZenohConfig(mode="router", listen=(endpoint,))
+    if cfg.cluster.security == "on":
+        router = secure_router(router, cfg, run_dir, keys, processes)
+    supervisor = Supervisor(keys, endpoint, processes, restart_delay_s=cfg.cluster.restart_delay_s,
                             max_restarts=cfg.cluster.max_restarts, progress=progress,
-                            curve_path=run_dir / "cluster_curve.csv", tb_dir=run_dir / "tb" / "cluster")
+                            curve_path=run_dir / "cluster_curve.csv", tb_dir=run_dir / "tb" / "cluster",
+                            router_config=router)
     started = time.monotonic()
     print(f"cluster {run_id}: router on {endpoint}; logs in {logs}", flush=True)
+    if cfg.cluster.security == "on":
+        print(f"cluster {run_id}: secured (Zenoh user/password + ACL); a peer on another machine needs its "
+              f"credentials file from {run_dir / 'secrets'} (e.g. actor.actor-remote-0.json, source.human-0.json)",
+              flush=True)
     code = supervisor.run(done_role="learner")
     if supervisor.failure:
         print(f"cluster {run_id}: stopped because {supervisor.failure}", file=sys.stderr, flush=True)

@@ -39,13 +39,19 @@ class WriteError(OSError):
         return self.text
 
 
-def atomic_write(path: str | Path, write: Callable[[BinaryIO], None]) -> Path:
-    """Call ``write(fh)`` on a temporary file, fsync it and move it to ``path``; :class:`WriteError` on failure."""
+def atomic_write(path: str | Path, write: Callable[[BinaryIO], None], mode: int | None = None) -> Path:
+    """Call ``write(fh)`` on a temporary file, fsync it and move it to ``path``; :class:`WriteError` on failure.
+
+    ``mode``: the file's permissions from its creation on (e.g. 0o600 for secrets), not after the fact.
+    """
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        with open(tmp, "wb") as fh:
+        flags = os.O_WRONLY | os.O_CREAT | os.O_TRUNC
+        with os.fdopen(os.open(tmp, flags, 0o666 if mode is None else mode), "wb") as fh:
+            if mode is not None:
+                os.fchmod(fh.fileno(), mode)  # the umask may have narrowed it; never widened
             write(fh)
             fh.flush()
             os.fsync(fh.fileno())
@@ -66,8 +72,8 @@ def atomic_write(path: str | Path, write: Callable[[BinaryIO], None]) -> Path:
     return path
 
 
-def atomic_write_text(path: str | Path, text: str) -> Path:
-    return atomic_write(path, lambda fh: fh.write(text.encode("utf-8")))
+def atomic_write_text(path: str | Path, text: str, mode: int | None = None) -> Path:
+    return atomic_write(path, lambda fh: fh.write(text.encode("utf-8")), mode)
 
 
 def _nearly_full(folder: Path, margin: int = 16 << 20) -> bool:

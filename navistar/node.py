@@ -71,6 +71,15 @@ class Node:
             log.info("%s/%s: stop requested", self.role, self.id)
             self.stop.set()
 
+    def sender_matches_key(self, sample: zenoh.Sample, name: str) -> bool:
+        """True if the message's own id (actor id, model) is the last part of the key it came on; else the
+        message is rejected (reason ``key``): with the ACL, a key is what a sender is allowed to write."""
+        last = str(sample.key_expr).rpartition("/")[2]
+        if last == name:
+            return True
+        self.rejections.reject("key", f"a message naming {name!r} arrived on {sample.key_expr} (key says {last!r})")
+        return False
+
     def subscribe(self, key: str, callback: Callable[[zenoh.Sample], None]) -> None:
         self._subscribers.append(self.session.declare_subscriber(key, callback))
 

@@ -100,7 +100,7 @@ class ZenohWeightsSource:
 
     def _on_weights(self, sample: zenoh.Sample) -> None:
         message = self._node.rejections.decode(sample.payload.to_bytes(), "weights")
-        if message is None or message.meta["model"] != self._model:
+        if message is None or not self._node.sender_matches_key(sample, message.meta["model"]):
             return
         with self._lock:
             if message.meta["version"] > self._seen and (

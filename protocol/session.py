@@ -5,9 +5,10 @@ from __future__ import annotations
 import dataclasses
 import json
 from dataclasses import field
+from pathlib import Path
 from typing import Literal
 
-from navistar.config import Config, doc
+from navistar.config import Config, ConfigError, doc
 
 
 @dataclasses.dataclass(frozen=True)
@@ -22,6 +23,14 @@ class ZenohConfig(Config):
     multicast_scouting: bool = field(default=False, metadata=doc("enable UDP multicast discovery (off: explicit)"))
     gossip_scouting: bool = field(default=False, metadata=doc("enable gossip discovery through peers"))
     shared_memory: bool = field(default=True, metadata=doc("use shared memory for large local payloads"))
+    user: str = field(default="", metadata=doc("usrpwd authentication: this peer's user name (secured runs)"))
+    password: str = field(default="", repr=False, metadata=doc("usrpwd authentication: this peer's password"))
+    users_file: str = field(
+        default="", metadata=doc("router only: file of 'user:password' lines; peers must authenticate as one")
+    )
+    access_control: str = field(
+        default="", repr=False, metadata=doc("router only: Zenoh access_control section as JSON (protocol.access)")
+    )
 
     def validate(self) -> None:
         for name in ("connect", "listen"):
@@ -31,6 +40,25 @@ class ZenohConfig(Config):
                     raise ValueError(f"{name}: {endpoint!r} is not an endpoint like tcp/127.0.0.1:7447")
         if self.mode == "client" and not self.connect:
             raise ValueError("connect: client mode needs at least one router endpoint to connect to")
+        if bool(self.user) != bool(self.password):
+            raise ValueError("user/password: give both (usrpwd authentication) or neither")
+        if (self.users_file or self.access_control) and self.mode != "router":
+            raise ValueError("users_file/access_control: only a router checks credentials and access rules")
+
+    def with_credentials(self, path: str | Path) -> ZenohConfig:
+        """This config authenticating as the user in ``path`` (JSON ``{"user": ..., "password": ...}``)."""
+        path = Path(path)
+        try:
+            data = json.loads(path.read_text())
+            user, password = data["user"], data["password"]
+            if not (isinstance(user, str) and isinstance(password, str) and user and password):
+                raise ValueError("user and password must be non-empty strings")
+        except FileNotFoundError:
+            raise ConfigError(f"credentials file {path} does not exist") from None
+        except (OSError, UnicodeDecodeError, ValueError, KeyError, TypeError) as err:
+            raise ConfigError(f"credentials file {path} is not a JSON object with a user and a password "
+                              f"({type(err).__name__}: {err})") from None
+        return self.replace(user=user, password=password)
 
     def to_zenoh(self):
         import zenoh
@@ -42,10 +70,29 @@ class ZenohConfig(Config):
         conf.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast_scouting))
         conf.insert_json5("scouting/gossip/enabled", json.dumps(self.gossip_scouting))
         conf.insert_json5("transport/shared_memory/enabled", json.dumps(self.shared_memory))
+        if self.user:
+            conf.insert_json5("transport/auth/usrpwd", json.dumps({"user": self.user, "password": self.password}))
+        if self.users_file:
+            conf.insert_json5("transport/auth/usrpwd", json.dumps({"dictionary_file": self.users_file}))
+        if self.access_control:
+            conf.insert_json5("access_control", self.access_control)
         return conf
+
+
+class ConnectError(ConfigError):
+    """This process could not join the run's Zenoh router (unreachable, or it refused our credentials)."""
 
 
 def open_session(cfg: ZenohConfig):
     import zenoh
 
-    return zenoh.open(cfg.to_zenoh())
+    try:
+        return zenoh.open(cfg.to_zenoh())
+    except zenoh.ZError as err:
+        if cfg.mode != "client" or "Unable to connect" not in str(err):
+            raise
+        who = f"as user {cfg.user!r}" if cfg.user else "without credentials"
+        raise ConnectError(
+            f"cannot join the Zenoh router at {', '.join(cfg.connect)} ({who}): it is not reachable there, or it "
+            "refused this peer; a secured run (cluster.security=on) accepts only the credentials in its "
+            "RUN_DIR/secrets/ (pass --credentials FILE)") from None

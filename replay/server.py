@@ -39,7 +39,7 @@ class ReplayServer:
 
     def _on_transitions(self, sample: zenoh.Sample) -> None:
         message = self.node.rejections.decode(sample.payload.to_bytes(), "transitions")
-        if message is None:
+        if message is None or not self.node.sender_matches_key(sample, message.meta["actor_id"]):
             return
         if self.expected_dims is not None:
             dims = message.arrays["agents"].shape[1:3]

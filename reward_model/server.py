@@ -48,7 +48,7 @@ class RewardModelServer:
 
     def _on_transitions(self, sample: zenoh.Sample) -> None:
         message = self.node.rejections.decode(sample.payload.to_bytes(), "transitions")
-        if message is None:
+        if message is None or not self.node.sender_matches_key(sample, message.meta["actor_id"]):
             return
         if message.arrays["agents"].shape[2] != self.num_agents:
             self.node.rejections.reject("shape", f"transitions with {message.arrays['agents'].shape[2]} agents, "

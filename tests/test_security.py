@@ -1,0 +1,140 @@
+"""A secured run (cluster.security=on, the default): Zenoh user/password authentication and the run's ACL.
+
+Real router (the supervisor's), real role processes, real forged messages from real Zenoh clients on loopback.
+"""
+
+from __future__ import annotations
+
+import json
+import stat
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from deploy.credentials import credentials_path, provision
+from navistar.cluster import launch
+from navistar.config import ConfigError
+from navistar.node import Node
+from navistar.transport import ZenohWeightsSource, poll
+from protocol import Keys, Message, ZenohConfig, decode, encode, open_session
+from protocol.access import access_control, username
+from protocol.messages import transitions_message, weights_message
+from protocol.session import ConnectError
+from tests.conftest import free_port
+from tests.test_cluster import processes_mentioning, tiny
+from tests.test_reward_model import rollout
+
+
+def test_every_role_gets_only_its_own_writes():
+    keys = Keys("acl")
+    acl = access_control(keys, [("actor", "actor-0"), ("learner", "learner-0"), ("source", "human-0")])
+    assert acl["default_permission"] == "deny"
+    rules = {r["id"]: r for r in acl["rules"]}
+    policy = {p["subjects"][0]: set(p["rules"]) for p in acl["policies"]}
+
+    def writes(user: str) -> set[tuple[str, str]]:
+        return {(kind, key) for rid in policy[user] for kind in rules[rid]["messages"]
+                for key in rules[rid]["key_exprs"] if rules[rid]["flows"] == ["ingress"] and rid != "read"}
+
+    actor = writes("actor.actor-0")
+    assert ("put", keys.transitions("actor-0")) in actor and ("put", keys.episodes("actor-0")) in actor
+    assert not any(key in (keys.control, keys.weights("policy"), keys.transitions()) for _, key in actor)
+    assert ("put", keys.weights("policy")) in writes("learner.learner-0")
+    assert ("put", keys.weights("policy")) not in writes("source.human-0")
+    assert ("query", keys.prefs_label) in writes("source.human-0")
+    assert not any(keys.control in rule["key_exprs"] for rule in acl["rules"] if rule["id"] != "receive")
+    with pytest.raises(ValueError, match="role"):
+        username("supervisor", "x")
+
+
+def test_credentials_are_private_files_kept_across_restarts(tmp_path):
+    users = provision(tmp_path, [("actor", "actor-0"), ("replay", "replay-0")])
+    first = json.loads(credentials_path(tmp_path, "actor", "actor-0").read_text())
+    assert stat.S_IMODE((tmp_path / "secrets").stat().st_mode) == 0o700
+    for path in (users, credentials_path(tmp_path, "actor", "actor-0")):
+        assert stat.S_IMODE(path.stat().st_mode) == 0o600
+    provision(tmp_path, [("actor", "actor-0"), ("replay", "replay-0"), ("actor", "actor-1")])  # a resume
+    assert json.loads(credentials_path(tmp_path, "actor", "actor-0").read_text()) == first
+    assert users.read_text().count("\n") == 3 and f"actor.actor-0:{first['password']}" in users.read_text()
+    bad = tmp_path / "bad.json"
+    bad.write_text("{not json")
+    with pytest.raises(ConfigError, match=r"bad\.json is not a JSON object"):
+        ZenohConfig(mode="client", connect=("tcp/127.0.0.1:1",)).with_credentials(bad)
+    with pytest.raises(ConfigError, match="does not exist"):
+        ZenohConfig().with_credentials(tmp_path / "missing.json")
+
+
+def test_off_is_refused_beyond_loopback():
+    with pytest.raises(ConfigError, match="security"):
+        tiny().with_overrides(["cluster.listen=tcp/0.0.0.0:7447"])
+    tiny().with_overrides(["cluster.listen=tcp/0.0.0.0:7447"])  # secured: fine
+
+
+def test_a_message_on_another_senders_key_is_rejected(zenoh_pair):
+    listen, connect = zenoh_pair
+    node = Node("learner", "learner-0", Keys("kc"), listen)
+    source = ZenohWeightsSource(node, "policy")
+    with open_session(connect) as session:
+        time.sleep(0.5)
+        reward_weights = weights_message("reward", 5, {"w": np.zeros(3, np.float32)})
+        session.put(Keys("kc").weights("policy"), encode(reward_weights))  # a reward model's weights, wrong key
+        assert poll(lambda: node.rejections.counts.get("key", 0) == 1, 5)
+    assert source.latest() is None
+    node.close()
+
+
+def test_a_secured_run_admits_only_its_members_and_each_only_for_its_role(tmp_path):
+    run_dir, port = tmp_path / "run", free_port()
+    keys = Keys("sec")
+    cfg = tiny(total_env_steps=10**6, time_budget_s=25.0).with_overrides([f"cluster.listen=tcp/127.0.0.1:{port}"])
+    client = ZenohConfig(mode="client", connect=(f"tcp/127.0.0.1:{port}",))
+    seen: dict[str, list] = {"transitions": [], "weights": [], "control": []}
+    outcome: dict[str, object] = {}
+    arrays = rollout(1)[0]
+
+    def attack() -> None:
+        mine = credentials_path(run_dir, "actor", "actor-remote-0")
+        if not poll(lambda: len(processes_mentioning(str(run_dir))) >= 4 and mine.exists(), 60, 0.2):
+            return
+        time.sleep(3.0)  # roles connected, training under way
+        for name, cfg_ in (("anonymous", client), ("wrong password", client.replace(user=username(
+                "actor", "actor-remote-0"), password="guess"))):
+            try:
+                open_session(cfg_).close()
+                outcome[name] = "admitted"
+            except ConnectError as err:
+                outcome[name] = str(err)
+        spy = open_session(client.with_credentials(credentials_path(run_dir, "source", "human-0")))
+        record = lambda kind: lambda s: seen[kind].append((str(s.key_expr), decode(s.payload.to_bytes()).meta))  # noqa: E731
+        subs = [spy.declare_subscriber(keys.transitions(), record("transitions")),
+                spy.declare_subscriber(keys.weights("policy"), record("weights")),
+                spy.declare_subscriber(keys.control, record("control"))]
+        with open_session(client.with_credentials(mine)) as member:
+            time.sleep(1.0)
+            member.put(keys.control, encode(Message("control", {"command": "stop"})))
+            member.put(keys.weights("policy"), encode(weights_message("policy", 10**9, {"w": np.zeros(3, np.float32)})))
+            member.put(keys.transitions("actor-0"), encode(transitions_message("actor-0", 999_999, arrays)))
+            member.put(keys.transitions("actor-remote-0"), encode(transitions_message("actor-remote-0", 7, arrays)))
+            time.sleep(2.0)
+        outcome["attacked"] = True
+        for sub in subs:
+            sub.undeclare()
+        spy.close()
+
+    thread = threading.Thread(target=attack, daemon=True)
+    thread.start()
+    code, summary = launch(cfg, run_dir, run_id="sec", progress=False)
+    thread.join(timeout=10)
+    assert outcome.get("attacked"), outcome
+    assert "refused this peer" in outcome["anonymous"] and "refused this peer" in outcome["wrong password"]
+    # The forged stop, the forged policy and the transitions on actor-0's key never reached anyone ...
+    assert code == 0 and summary["restarts"] == 0, summary
+    assert all(meta["version"] < 10**9 for _, meta in seen["weights"]) and seen["weights"]
+    assert seen["control"] == []  # (the supervisor's own stop comes at the end, after the spy left)
+    assert [meta["seq"] for key, meta in seen["transitions"] if meta["seq"] == 999_999] == []
+    # ... while what this member may write did (its own transitions key), and real actors streamed as usual.
+    assert ("navistar/sec/transitions/actor-remote-0", 7) in [(k, m["seq"]) for k, m in seen["transitions"]]
+    assert {k.rpartition("/")[2] for k, _ in seen["transitions"]} >= {"actor-0", "actor-1"}
+    assert processes_mentioning(str(run_dir)) == []
