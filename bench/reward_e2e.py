@@ -1,6 +1,7 @@
 """End to end: SAC on the learned (preference) reward vs on the handcrafted reward, same budget, one run.
 
-    python bench/reward_e2e.py [--minutes 30] [--preset quick] [--out runs/reward_e2e] [--set key=value ...]
+    python bench/reward_e2e.py [--minutes 30] [--preset quick] [--seeds 0 1 2] [--out runs/reward_e2e]
+                               [--set key=value ...]
 
 Runs ``navistar train`` through the local cluster twice with the same preset,
 seed and wall-clock budget: once with ``reward.kind=handcrafted`` (the
@@ -14,6 +15,12 @@ time for both) and the two run folders ``handcrafted/`` and ``learned/``.
 
 The learned run carries two extra processes on the same cores, so it gets
 fewer env steps and updates in the same wall time; the table shows both.
+
+With several ``--seeds`` the pair runs once per seed (``OUT/seed<k>/``). Every
+finished run appends one row to ``docs/results/reward_e2e.csv`` (seed, reward,
+budget, updates, updates/s, env steps, labels, test success / collision /
+timeout, F_SC, and the machine's reference GFLOP/s measured before the run), so
+seeds accumulate across invocations and sessions.
 """
 
 from __future__ import annotations
@@ -29,13 +36,18 @@ import time
 from contextlib import closing
 from pathlib import Path
 
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "docs" / "results" / "reward_e2e.csv"
+RESULT_COLUMNS = ("date", "commit", "preset", "reward", "seed", "minutes", "overrides", "reference_gflops",
+                  "updates", "updates_per_s", "env_steps", "labels", "success_rate", "collision_rate",
+                  "timeout_rate", "nav_time", "social_score")
 KEYS = ("success_rate", "collision_rate", "timeout_rate", "nav_time", "discomfort_frequency", "social_score")
 TARGET_RATIO = 0.90
 
 
-def train(kind: str, args: argparse.Namespace, run_dir: Path) -> dict:
+def train(kind: str, args: argparse.Namespace, run_dir: Path, seed: int) -> dict:
     cmd = [sys.executable, "-m", "navistar.cli", "train", "--preset", args.preset, "--minutes", str(args.minutes),
-           "--run-dir", str(run_dir), "--no-progress", "--set", f"reward.kind={kind}", "--set", f"seed={args.seed}"]
+           "--run-dir", str(run_dir), "--no-progress", "--set", f"reward.kind={kind}", "--set", f"seed={seed}"]
     for override in args.overrides:
         cmd += ["--set", override]
     print(f"[{time.strftime('%H:%M:%S')}] {kind}: {' '.join(cmd[2:])}", flush=True)
@@ -49,6 +61,23 @@ def train(kind: str, args: argparse.Namespace, run_dir: Path) -> dict:
               "env_steps": curve[-1]["env_steps"] if curve else 0.0, "updates": curve[-1]["updates"] if curve else 0.0,
               "curve": curve}
     return {**result, **label_count(run_dir)}
+
+
+def append_result(row: dict) -> None:
+    RESULTS.parent.mkdir(parents=True, exist_ok=True)
+    new = not RESULTS.exists()
+    with open(RESULTS, "a", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=RESULT_COLUMNS)
+        if new:
+            writer.writeheader()
+        writer.writerow({k: row.get(k, "") for k in RESULT_COLUMNS})
+
+
+def commit() -> str:
+    try:
+        return subprocess.check_output(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, text=True).strip()
+    except (OSError, subprocess.CalledProcessError):
+        return ""
 
 
 def label_count(run_dir: Path) -> dict[str, int]:
@@ -88,17 +117,10 @@ def plot(results: dict[str, dict], png: Path, title: str) -> None:
     plt.close(fig)
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--minutes", type=float, default=30.0, help="wall-clock budget of each run (default 30)")
-    parser.add_argument("--preset", default="quick", help="training preset (default quick)")
-    parser.add_argument("--seed", type=int, default=0, help="run seed, the same for both runs")
-    parser.add_argument("--out", default=None, help="output folder (default runs/reward_e2e-<time>)")
-    parser.add_argument("--only", choices=("handcrafted", "learned"), help="run one of the two (for reruns)")
-    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                        help="config override applied to both runs")
-    args = parser.parse_args(argv)
-    out = Path(args.out or time.strftime("runs/reward_e2e-%Y%m%d-%H%M%S"))
+def run_pair(args: argparse.Namespace, seed: int, out: Path) -> dict:
+    """Both runs (or ``--only`` one) for one seed; prints the table; returns the summary."""
+    from learning_quick import reference_gflops  # the same machine figure as the other learning benches
+
     out.mkdir(parents=True, exist_ok=True)
     kinds = [args.only] if args.only else ["handcrafted", "learned"]
     results: dict[str, dict] = {}
@@ -111,29 +133,60 @@ def main(argv: list[str] | None = None) -> int:
             results[kind] = {"test": {k: test[k] for k in KEYS}, "curve": curve,
                              "env_steps": curve[-1]["env_steps"], "updates": curve[-1]["updates"],
                              **label_count(run_dir)}
-        else:
-            if run_dir.exists():  # an unfinished run: training starts over, it is not resumed
-                print(f"{kind}: {run_dir} holds an unfinished run; removing it and training again")
-                shutil.rmtree(run_dir)
-            results[kind] = train(kind, args, run_dir)
+            continue
+        if run_dir.exists():  # an unfinished run: training starts over, it is not resumed
+            print(f"{kind}: {run_dir} holds an unfinished run; removing it and training again")
+            shutil.rmtree(run_dir)
+        gflops = reference_gflops()
+        print(f"machine reference before the {kind} run: {gflops:.1f} GFLOP/s (1 thread, 256x256 matmuls)")
+        results[kind] = train(kind, args, run_dir, seed)
+        res = results[kind]
+        if not args.no_results:
+            append_result({"date": time.strftime("%Y-%m-%d %H:%M"), "commit": commit(), "preset": args.preset,
+                           "reward": kind, "seed": seed, "minutes": args.minutes, "overrides": " ".join(args.overrides),
+                           "reference_gflops": f"{gflops:.1f}", "updates": int(res["updates"]),
+                           "updates_per_s": f"{res['updates'] / (args.minutes * 60):.2f}",
+                           "env_steps": int(res["env_steps"]), "labels": res.get("labels", 0),
+                           **{k: round(res["test"][k], 4) for k in KEYS}})
 
-    print(f"\n{'':22s}" + "".join(f"{k:>14s}" for k in results))
+    print(f"\nseed {seed}{'':15s}" + "".join(f"{k:>14s}" for k in results))
     for key in (*KEYS, "env_steps", "updates", "labels"):
         cells = [results[k]["test"].get(key) if key in KEYS else results[k].get(key) for k in results]
         print(f"{key:22s}" + "".join(f"{'-' if c is None else f'{c:.3f}' if abs(c) < 100 else f'{c:.0f}':>14s}"
                                      for c in cells))
-    summary = {"minutes": args.minutes, "preset": args.preset, "seed": args.seed, "overrides": args.overrides,
+    summary = {"minutes": args.minutes, "preset": args.preset, "seed": seed, "overrides": args.overrides,
                **{k: {kk: v for kk, v in r.items() if kk != "curve"} for k, r in results.items()}}
     if len(results) == 2:
         ratio = results["learned"]["test"]["success_rate"] / max(results["handcrafted"]["test"]["success_rate"], 1e-9)
         summary["success_ratio"] = ratio
         verdict = "meets" if ratio >= TARGET_RATIO else "misses"
-        print(f"\nsuccess ratio learned / handcrafted: {ratio:.3f} ({verdict} the {TARGET_RATIO:.2f} target); "
-              f"social score {results['learned']['test']['social_score']:.1f} vs "
+        print(f"\nseed {seed}: success ratio learned / handcrafted: {ratio:.3f} ({verdict} the {TARGET_RATIO:.2f} "
+              f"target); social score {results['learned']['test']['social_score']:.1f} vs "
               f"{results['handcrafted']['test']['social_score']:.1f}")
     (out / "reward_e2e.json").write_text(json.dumps(summary, indent=2))
-    plot(results, out / "reward_e2e.png", f"{args.preset} preset, {args.minutes:g} min each")
+    plot(results, out / "reward_e2e.png", f"{args.preset} preset, seed {seed}, {args.minutes:g} min each")
     print(f"wrote {out / 'reward_e2e.json'} and {out / 'reward_e2e.png'}")
+    return summary
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--minutes", type=float, default=30.0, help="wall-clock budget of each run (default 30)")
+    parser.add_argument("--preset", default="quick", help="training preset (default quick)")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0], help="run seeds (default 0); a pair per seed")
+    parser.add_argument("--out", default=None, help="output folder (default runs/reward_e2e-<time>)")
+    parser.add_argument("--only", choices=("handcrafted", "learned"), help="run one of the two (for reruns)")
+    parser.add_argument("--no-results", action="store_true", help=f"do not append to {RESULTS.relative_to(ROOT)}")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                        help="config override applied to both runs")
+    args = parser.parse_args(argv)
+    out = Path(args.out or time.strftime("runs/reward_e2e-%Y%m%d-%H%M%S"))
+    summaries = [run_pair(args, seed, out / f"seed{seed}" if len(args.seeds) > 1 else out) for seed in args.seeds]
+    ratios = [s["success_ratio"] for s in summaries if "success_ratio" in s]
+    if len(ratios) > 1:
+        worst = min(ratios)
+        print(f"\nseeds {args.seeds}: success ratios {', '.join(f'{r:.3f}' for r in ratios)}; worst {worst:.3f} "
+              f"({'meets' if worst >= TARGET_RATIO else 'misses'} the {TARGET_RATIO:.2f} target on every seed)")
     return 0
 
 
