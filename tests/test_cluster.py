@@ -187,7 +187,7 @@ def test_every_key_survives_fuzzing(zenoh_pair, tmp_path):
     try:
         time.sleep(0.5)
         valid = {
-            keys.transitions("x"): encode(transitions(b=2, t=2, a=3)),
+            keys.transitions("actor-0"): encode(transitions(b=2, t=2, a=3)),
             keys.weights("policy"): encode(weights_message("policy", 3, {"w": np.ones(4, np.float32)})),
             keys.status("replay", "evil"): encode(Message("status", {"role": "replay", "id": "evil",
                                                                       "state": "ok", "stats": {"ahead": 1.0}})),
@@ -210,7 +210,7 @@ def test_every_key_survives_fuzzing(zenoh_pair, tmp_path):
         assert poll(lambda: (m := weights.latest()) is not None and m.meta["version"] == 3, 5)
         attacker.put(keys.status("replay", "evil"), valid[keys.status("replay", "evil")])
         assert poll(lambda: pace.ahead() == 1.0, 5)
-        attacker.put(keys.transitions("x"), valid[keys.transitions("x")])
+        attacker.put(keys.transitions("actor-0"), valid[keys.transitions("actor-0")])
         assert poll(lambda: server.store.inserts >= 2, 5)
         attacker.put(keys.control, valid[keys.control])
         assert poll(lambda: actor_node.stop.is_set() and server.node.stop.is_set(), 5)
@@ -364,7 +364,8 @@ def test_a_stop_the_supervisor_did_not_send_ends_the_run_without_restarts(tmp_pa
     run_dir = tmp_path / "run"
     cfg = tiny(total_env_steps=100_000)
     listen_port = free_port()
-    cfg = cfg.with_overrides([f"cluster.listen=tcp/127.0.0.1:{listen_port}"])
+    # Unsecured: in a secured run (the default) only the supervisor may send control (tests/test_security.py).
+    cfg = cfg.with_overrides([f"cluster.listen=tcp/127.0.0.1:{listen_port}", "cluster.security=off"])
     sent: dict[str, float] = {}
 
     def forge():
