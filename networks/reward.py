@@ -209,10 +209,33 @@ class RewardEnsemble(nn.Module):
         collision has to be told apart by the reward of its own step, not by the length of the
         segment it ends (which SAC, bootstrapping nothing after a terminal step, would not see).
         """
+        return self._centred(m, features, mask)[0]
+
+    def _centred(self, m: int, features: torch.Tensor, mask: torch.Tensor):
         r = self.member(m, features).squeeze(-1)  # (N, L)
         ordinary = ordinary_steps(features, mask)
         centre = (r * ordinary).sum() / ordinary.sum().clamp(min=1.0)
-        return ((r - centre) * mask.to(r.dtype)).sum(-1)
+        return ((r - centre) * mask.to(r.dtype)).sum(-1), r, ordinary, centre
+
+    def centred_returns_with_outcome_prior(self, m: int, features: torch.Tensor, mask: torch.Tensor,
+                                           margin: float) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`centred_member_returns` and the outcome-sign prior's penalty for member ``m``.
+
+        The prior: an arrival is worth at least ``margin`` std of an ordinary step more than the average
+        ordinary step, a collision at least that much less (both measured on this batch, held fixed). The
+        penalty is the hinge of each violation in those std units; it moves only the outcome values. Labels
+        that contain few terminal steps (an early round) leave the outcome values barely constrained, and a
+        wrong sign then pays SAC for colliding (docs/reward_model.md, "Outcome prior").
+        """
+        returns, r, ordinary, centre = self._centred(m, features, mask)
+        with torch.no_grad():
+            picked = r[ordinary.bool()]
+            spread = picked.std().clamp(min=1e-3) if picked.numel() > 1 else torch.ones((), dtype=r.dtype)
+            centre_fixed = centre.detach()
+        arrival, collision = self.outcome[m, 0], self.outcome[m, 1]
+        penalty = (torch.relu(centre_fixed + margin * spread - arrival)
+                   + torch.relu(collision - centre_fixed + margin * spread)) / spread
+        return returns, penalty
 
     @torch.no_grad()
     def fit_statistics(self, features: torch.Tensor, mask: torch.Tensor) -> None:
@@ -224,6 +247,14 @@ class RewardEnsemble(nn.Module):
         self.baseline.copy_(r.mean(-1))
         centred = (r - self.baseline[:, None]).mean(0)
         self.scale.fill_(max(float(centred.std()) if centred.numel() > 1 else 1.0, 1e-4))
+
+    @torch.no_grad()
+    def project_outcomes(self, margin: float) -> None:
+        """Move each member's outcome values just far enough to hold the outcome-sign prior on the statistics
+        of :meth:`fit_statistics`: arrival >= baseline + margin x scale >= ... >= collision + 2 margin x scale."""
+        bound = margin * self.scale
+        self.outcome[:, 0].copy_(torch.maximum(self.outcome[:, 0], self.baseline + bound))
+        self.outcome[:, 1].copy_(torch.minimum(self.outcome[:, 1], self.baseline - bound))
 
     def standardised(self, features: torch.Tensor) -> torch.Tensor:
         """(r̂ - mean baseline) / scale (..., 1): an average ordinary step is 0, their spread 1."""

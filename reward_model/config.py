@@ -103,6 +103,14 @@ class RewardModelConfig(Config):
     max_offers: int = field(default=3, metadata=doc("offers per query before it expires"))
     reward_batch: int = field(default=128, metadata=doc("labelled pairs per reward-model gradient step"))
     train_epochs: int = field(default=50, metadata=doc("max epochs over the labels per training round"))
+    outcome_prior: bool = field(
+        default=True,
+        metadata=doc("prior on the outcome values' signs while training: arrival above, collision below an "
+                     "ordinary step by outcome_prior_margin std (off: the paper's plain eq. 19)"),
+    )
+    outcome_prior_margin: float = field(
+        default=1.0, metadata=doc("the prior's margin, in std of an ordinary step's r̂ on the batch")
+    )
     early_stop_accuracy: float = field(
         default=0.97, metadata=doc("stop a training round when training accuracy exceeds this")
     )
@@ -123,6 +131,8 @@ class RewardModelConfig(Config):
         self._require(math.isfinite(self.lr) and self.lr > 0, "lr", "must be > 0")
         self._require(math.isfinite(self.outcome_lr) and self.outcome_lr > 0, "outcome_lr", "must be > 0")
         self._require(math.isfinite(self.output_scale) and self.output_scale > 0, "output_scale", "must be > 0")
+        self._require(math.isfinite(self.outcome_prior_margin) and self.outcome_prior_margin >= 0,
+                      "outcome_prior_margin", "must be >= 0")
         self._require(self.step_cost is None or (math.isfinite(self.step_cost) and self.step_cost >= 0),
                       "step_cost", "must be >= 0 or null")
         for name in ("large_batch", "queries_per_round", "round_every_steps", "max_segments", "max_offers",

@@ -262,12 +262,19 @@ class RewardModel:
         decided = w[:, 0] != w[:, 1]
         for _ in range(cfg.train_epochs):
             perms = [torch.from_numpy(self.rng.permutation(n)) for _ in range(self.model.num_members)]
-            losses, correct, counted = [], 0.0, 0
+            losses, correct, counted, prior_penalty = [], 0.0, 0, 0.0
             for start in range(0, n, cfg.reward_batch):
                 loss = 0.0
                 for m in range(self.model.num_members):
                     idx = perms[m][start:start + cfg.reward_batch]
-                    r = self.model.centred_member_returns(m, f[idx].flatten(0, 1), v[idx].flatten(0, 1)).reshape(-1, 2)
+                    if cfg.outcome_prior:
+                        r, prior = self.model.centred_returns_with_outcome_prior(
+                            m, f[idx].flatten(0, 1), v[idx].flatten(0, 1), cfg.outcome_prior_margin)
+                        loss = loss + prior
+                        prior_penalty += float(prior.detach())
+                    else:
+                        r = self.model.centred_member_returns(m, f[idx].flatten(0, 1), v[idx].flatten(0, 1))
+                    r = r.reshape(-1, 2)
                     loss = loss + bradley_terry_loss(r[:, 0], r[:, 1], w[idx])
                     with torch.no_grad():  # B-Pref: training accuracy from the batches themselves
                         d = decided[idx]
@@ -279,12 +286,14 @@ class RewardModel:
                 losses.append(loss.item() / self.model.num_members)
             self.last_loss = float(np.mean(losses))
             self.train_accuracy = correct / counted if counted else float("nan")
-            if self.train_accuracy > cfg.early_stop_accuracy:
+            if self.train_accuracy > cfg.early_stop_accuracy and prior_penalty == 0.0:
                 break
         self.model.eval()
         segments = [f] if held is None else [f, held[0]]
         masks = [v] if held is None else [v, held[1]]
         self.model.fit_statistics(torch.cat(segments).flatten(0, 1), torch.cat(masks).flatten(0, 1))
+        if cfg.outcome_prior:  # the guarantee, on all labelled steps (the hinge above saw batches)
+            self.model.project_outcomes(cfg.outcome_prior_margin)
         self.holdout_accuracy = self.accuracy(*held) if held is not None else float("nan")
         with torch.no_grad():  # what SAC will get for an arrival / a collision, in std of an ordinary step
             values = (self.model.outcome.mean(0) - self.model.baseline.mean()) / self.model.scale

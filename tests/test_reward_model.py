@@ -553,3 +553,50 @@ def test_first_reward_model_waits_for_its_round_to_be_answered():
         weights = model.maybe_train()
         assert (weights is None) == (n < 3), n  # not on 1, 2 or 3 labels: on the whole round
     assert model.version == 1
+
+
+def _first_round(cfg: RewardModelConfig, steps: int = 200) -> RewardModel:
+    """A reward model after its first round: rollout segments, one uniform round, scripted-teacher labels."""
+    model = RewardModel(cfg, 4, ENV.time_step)
+    for arrays in rollout(steps, seed=3):
+        model.add_transitions(arrays, "a0")
+    assert model.maybe_start_round() == cfg.queries_per_round
+    teacher = ScriptedTeacher(TeacherConfig())
+    for _ in range(cfg.queries_per_round):
+        query = model.next_query("t")
+        label = teacher.label(query.arrays)
+        model.submit_label(encode(preference_label_message(query.meta["query_id"], "t", label)))
+    assert model.maybe_train() is not None and model.version == 1
+    return model
+
+
+def test_after_the_first_round_arrival_pays_and_collision_costs():
+    """Labels that prefer arriving and punish colliding give arrival > 0 > collision (in std of an ordinary
+    step) after the very first round, with the outcome prior (the default)."""
+    cfg = RewardModelConfig(kind="learned", segment_length=10, first_round_steps=0, queries_per_round=30,
+                            train_every_labels=30, hidden=(32, 32), train_epochs=5)
+    model = _first_round(cfg)
+    margin = cfg.outcome_prior_margin
+    assert model.arrival_value >= margin - 1e-4 and model.collision_value <= -margin + 1e-4, (
+        model.arrival_value, model.collision_value)
+    assert model.stats()["arrival_value"] == model.arrival_value  # what status / the supervisor shows
+
+
+def test_the_outcome_prior_is_what_sets_unseen_outcomes():
+    """Segments without a single terminal step say nothing about arrivals and collisions: eq. 19 alone leaves
+    both values where they started (the learner would pay an arrival like an average step); the prior
+    places them on the right side of an ordinary step."""
+    cfg = RewardModelConfig(kind="learned", segment_length=5, first_round_steps=0, queries_per_round=8,
+                            train_every_labels=8, hidden=(16,), train_epochs=3)
+    ordinary = [torch.cat([_one_step(4.0 - 0.2 * t, p) for t in range(5)]) for p in (0.25, 0.1, 0.0, -0.1)]
+    f = torch.stack([torch.stack([ordinary[i], ordinary[(i + 1) % 4]]) for i in range(4)])  # (4 pairs, 2, 5, F)
+    valid = torch.ones(4, 2, 5)
+    for prior in (False, True):
+        model = RewardModel(cfg.replace(outcome_prior=prior), 4, ENV.time_step)
+        model._dataset = lambda holdout, f=f, valid=valid: None if holdout else (f, valid, label_targets(["left"] * 4))
+        model.train()
+        if prior:
+            assert model.arrival_value >= cfg.outcome_prior_margin - 1e-4
+            assert model.collision_value <= -cfg.outcome_prior_margin + 1e-4
+        else:
+            assert torch.equal(model.model.outcome.detach(), torch.zeros(cfg.members, 2))
