@@ -177,8 +177,11 @@ TRAIN_PRESETS: dict[str, dict[str, Any]] = {
         # 60 queries every 2,500 steps spend the 1,400 labels by ~68k steps (18 of 30 min in a run): early
         # labels shape the first r̂, late ones label what the policy does by then, which is where it
         # exploits r̂ (docs/reward_model.md, "Measured"; measured with the MLP encoder, quick-mlp).
+        # A new r̂ after every round (train_every_labels = queries_per_round): with the default 100, a wrong
+        # first r̂ (v1 paid colliding +0.6 std, seed 0) stayed for two rounds while training collisions
+        # rose to 0.95.
         "reward": {"hidden": [128, 128, 128], "train_epochs": 20, "unsupervised_steps": 10_000,
-                   "round_every_steps": 2500, "queries_per_round": 60},
+                   "round_every_steps": 2500, "queries_per_round": 60, "train_every_labels": 60},
         # One intra-op thread: on a shared 2-core machine two threads stall whenever another
         # process holds a core (measured: 0.9 vs 48 updates/s while a neighbour ran).
         "torch_threads": 1,
