@@ -282,15 +282,17 @@ def test_status_reports_the_process_cpu_share(zenoh_pair):
         try:
             time.sleep(0.5)
             node.report("idle", {}, force=True)  # since the node opened: mostly asleep
-            end = time.monotonic() + 0.5
-            while time.monotonic() < end:
-                pass
+            wall0, cpu0 = time.monotonic(), time.process_time()
+            while time.process_time() - cpu0 < 0.3 and time.monotonic() - wall0 < 20:
+                pass  # 0.3 s of CPU, however long a loaded machine takes to give it
             node.report("busy", {}, force=True)
+            expected = (time.process_time() - cpu0) / (time.monotonic() - wall0)
             assert poll(lambda: len(heard) >= 2, 5, 0.05), heard
         finally:
             node.close()
     idle, busy = heard[:2]
-    assert idle < 0.2 and busy > 0.3, heard  # (busy is ~1 on an idle machine; leave room for a loaded one)
+    # busy is ~1 on an idle machine and whatever share the spin got on a loaded one: it must say that share.
+    assert idle < 0.2 and abs(busy - expected) < 0.2 * expected + 0.05, (heard, expected)
 
 
 def test_learner_without_a_replay_service_backs_off(zenoh_pair):
