@@ -265,6 +265,8 @@ def _role_common(args: argparse.Namespace):
     run_dir = Path(args.run_dir)
     cfg = TrainConfig.load(args.config or run_dir / "config.json")
     zcfg = zenoh_client(args.connect)
+    if zcfg.mode == "client":
+        zcfg = zcfg.replace(connect_timeout_s=args.connect_timeout)
     credentials = args.credentials
     if credentials is None:  # a role started beside its run folder finds its own file there
         from deploy.credentials import credentials_path
@@ -327,6 +329,8 @@ def cmd_label(args: argparse.Namespace) -> int:
     from reward_model.labeller import run_labeller
 
     zcfg = zenoh_client(args.connect)
+    if zcfg.mode == "client":
+        zcfg = zcfg.replace(connect_timeout_s=args.connect_timeout)
     if args.credentials:
         zcfg = zcfg.with_credentials(args.credentials)
     accepted = run_labeller(Keys(args.run_id), zcfg, args.id, args.out, gif=args.gif)
@@ -390,6 +394,9 @@ def build_parser() -> argparse.ArgumentParser:
         rp.add_argument("--run-dir", required=True, help="the run folder (shared or copied config.json)")
         rp.add_argument("--config", help="config JSON if not RUN_DIR/config.json")
         rp.add_argument("--run-id", help="Zenoh run id (default: the run folder's name)")
+        rp.add_argument("--connect-timeout", type=float, default=60.0, metavar="S",
+                        help="keep retrying to reach the router this long before giving up (default 60 s: a "
+                             "worker may start before its router)")
         rp.add_argument("--credentials", metavar="FILE",
                         help="this role's user/password file from the run's secrets/ folder (secured runs, the "
                              "default); default: RUN_DIR/secrets/<role>.<id>.json when it exists")
@@ -409,6 +416,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="Zenoh router endpoint of the run, e.g. tcp/10.0.0.5:7447 (repeatable)")
     lb.add_argument("--run-id", required=True, help="the run's Zenoh id (its run folder's name)")
     lb.add_argument("--id", default="human-0", help="source id recorded with your labels (default human-0)")
+    lb.add_argument("--connect-timeout", type=float, default=60.0, metavar="S",
+                    help="keep retrying to reach the run's router this long (default 60 s)")
     lb.add_argument("--credentials", metavar="FILE",
                     help="your user/password file, RUN_DIR/secrets/source.<id>.json of the run (secured runs)")
     lb.add_argument("--out", default="labels", help="folder for the pair images (default labels/)")

@@ -54,6 +54,9 @@ class ClusterConfig(Config):
                      "is their size/cursor (a few hundred bytes), so a killed cluster loses at most this much"),
     )
     checkpoint_every_updates: int = field(default=5_000, metadata=doc("learner checkpoint period (updates)"))
+    checkpoint_every_s: float = field(
+        default=60.0, metadata=doc("... and at least this often (s): a killed learner loses at most this much")
+    )
     actor_torch_threads: int = field(default=1, metadata=doc("torch threads per actor process"))
     learner_torch_threads: int = field(
         default=1,
@@ -85,6 +88,7 @@ class ClusterConfig(Config):
             self._require(getattr(self, name) >= 1, name, "must be >= 1")
         self._require(self.error_buffer_batches >= 0, "error_buffer_batches", "must be >= 0")
         self._require(self.snapshot_interval_s >= 0, "snapshot_interval_s", "must be >= 0")
+        self._require(self.checkpoint_every_s > 0, "checkpoint_every_s", "must be > 0")
         self._require(self.actor_torch_threads >= 1, "actor_torch_threads", "must be >= 1")
         self._require(self.learner_torch_threads >= 0, "learner_torch_threads", "must be >= 0")
         self._require(self.listen.startswith("tcp/"), "listen", "must be a tcp/HOST:PORT endpoint")
@@ -160,7 +164,9 @@ def launch(cfg: TrainConfig, run_dir: Path, run_id: str, resume: bool = False,
     run_dir.mkdir(parents=True, exist_ok=True)
     cfg.save(run_dir / "config.json")
     endpoint = resolve_listen(cfg.cluster.listen)
-    common = ["--connect", endpoint, "--run-dir", str(run_dir), "--run-id", run_id]
+    # The router is up before its roles start: a role that cannot join within 5 s is refused (e.g. a wrong
+    # credentials file) and exits, so the supervisor's crash-loop check sees it.
+    common = ["--connect", endpoint, "--run-dir", str(run_dir), "--run-id", run_id, "--connect-timeout", "5"]
     logs = run_dir / "logs"
     processes = [
         RoleProcess("replay", "replay-0", role_argv("replay", *common), restart=True, log_path=logs / "replay.log"),

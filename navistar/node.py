@@ -29,7 +29,7 @@ class Node:
 
     def __init__(self, role: str, node_id: str, keys: Keys, zenoh_config: ZenohConfig) -> None:
         self.role, self.id, self.keys = role, node_id, keys
-        self.session = open_session(zenoh_config)
+        self.session = open_session(zenoh_config, say=lambda text: log.warning("%s/%s: %s", role, node_id, text))
         try:
             self._refuse_a_taken_id()
         except BaseException:

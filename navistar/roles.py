@@ -104,9 +104,12 @@ def run_learner(cfg: TrainConfig, run_dir: Path, keys: Keys, zenoh_cfg: ZenohCon
     writer = SummaryWriter(str(run_dir / "tb"))
     started = time.monotonic()
 
+    last_checkpoint = [time.monotonic()]
+
     def checkpoint() -> None:
         agent.save_checkpoint(last, extra={"wall_time_s": elapsed_before + time.monotonic() - started,
                                            "env_steps": worker.env_steps, "policy_version": worker.policy_version})
+        last_checkpoint[0] = time.monotonic()
 
     failed: WriteError | None = None
 
@@ -136,7 +139,8 @@ def run_learner(cfg: TrainConfig, run_dir: Path, keys: Keys, zenoh_cfg: ZenohCon
                 if updates % 100 == 0:
                     for key, value in worker.stats().items():
                         writer.add_scalar(f"learner/{key}", value, updates)
-                if updates % cfg.cluster.checkpoint_every_updates == 0:
+                if (updates % cfg.cluster.checkpoint_every_updates == 0
+                        or time.monotonic() - last_checkpoint[0] >= cfg.cluster.checkpoint_every_s):
                     checkpoint()
             node.report("running", worker.stats())
         worker.publish()

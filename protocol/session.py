@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import time
+from collections.abc import Callable
 from dataclasses import field
 from pathlib import Path
 from typing import Literal
@@ -23,6 +25,9 @@ class ZenohConfig(Config):
     multicast_scouting: bool = field(default=False, metadata=doc("enable UDP multicast discovery (off: explicit)"))
     gossip_scouting: bool = field(default=False, metadata=doc("enable gossip discovery through peers"))
     shared_memory: bool = field(default=True, metadata=doc("use shared memory for large local payloads"))
+    connect_timeout_s: float = field(
+        default=0.0, metadata=doc("client: keep retrying to reach the router this long (s); 0 = one try")
+    )
     user: str = field(default="", metadata=doc("usrpwd authentication: this peer's user name (secured runs)"))
     password: str = field(default="", repr=False, metadata=doc("usrpwd authentication: this peer's password"))
     users_file: str = field(
@@ -40,6 +45,7 @@ class ZenohConfig(Config):
                     raise ValueError(f"{name}: {endpoint!r} is not an endpoint like tcp/127.0.0.1:7447")
         if self.mode == "client" and not self.connect:
             raise ValueError("connect: client mode needs at least one router endpoint to connect to")
+        self._require(self.connect_timeout_s >= 0, "connect_timeout_s", "must be >= 0 (seconds)")
         if bool(self.user) != bool(self.password):
             raise ValueError("user/password: give both (usrpwd authentication) or neither")
         if (self.users_file or self.access_control) and self.mode != "router":
@@ -83,16 +89,30 @@ class ConnectError(ConfigError):
     """This process could not join the run's Zenoh router (unreachable, or it refused our credentials)."""
 
 
-def open_session(cfg: ZenohConfig):
+def open_session(cfg: ZenohConfig, say: Callable[[str], None] | None = None):
+    """A Zenoh session for ``cfg``. A client that cannot reach its router retries for ``connect_timeout_s``
+    (saying so through ``say`` every 10 s: a worker may start before its router), then raises ConnectError."""
     import zenoh
 
-    try:
-        return zenoh.open(cfg.to_zenoh())
-    except zenoh.ZError as err:
-        if cfg.mode != "client" or "Unable to connect" not in str(err):
-            raise
-        who = f"as user {cfg.user!r}" if cfg.user else "without credentials"
-        raise ConnectError(
-            f"cannot join the Zenoh router at {', '.join(cfg.connect)} ({who}): it is not reachable there, or it "
-            "refused this peer; a secured run (cluster.security=on) accepts only the credentials in its "
-            "RUN_DIR/secrets/ (pass --credentials FILE)") from None
+    deadline = time.monotonic() + cfg.connect_timeout_s
+    said = 0.0
+    while True:
+        try:
+            return zenoh.open(cfg.to_zenoh())
+        except zenoh.ZError as err:
+            if cfg.mode != "client" or "Unable to connect" not in str(err):
+                raise
+        now = time.monotonic()
+        if now >= deadline:
+            break
+        if say is not None and now - said >= 10.0:
+            say(f"waiting for the Zenoh router at {', '.join(cfg.connect)} (retrying for another "
+                f"{deadline - now:.0f} s)")
+            said = now
+        time.sleep(min(1.0, max(deadline - now, 0.0)))
+    who = f"as user {cfg.user!r}" if cfg.user else "without credentials"
+    waited = f" for {cfg.connect_timeout_s:g} s" if cfg.connect_timeout_s else ""
+    raise ConnectError(
+        f"cannot join the Zenoh router at {', '.join(cfg.connect)} ({who}){waited}: it is not reachable there, or "
+        "it refused this peer; a secured run (cluster.security=on) accepts only the credentials in its "
+        "RUN_DIR/secrets/ (pass --credentials FILE)")

@@ -75,15 +75,20 @@ class RewardModelServer:
 
     def step(self) -> bool:
         """One pass of the service loop: round, training, publication, status. True if it trained."""
+        self._republish_if_due()  # first: a restarted service serves its stored version before it trains
         self.model.maybe_start_round()
         weights = self.model.maybe_train()
-        now = time.monotonic()
-        if weights is not None or (self.model.latest_weights is not None
-                                   and now - self._last_publish >= self.republish_every_s):
-            self._weights.publish(self.model.latest_weights)
-            self._last_publish = now
+        if weights is not None:
+            self._weights.publish(weights)
+            self._last_publish = time.monotonic()
         self.node.report("running", self.model.stats())
         return weights is not None
+
+    def _republish_if_due(self) -> None:
+        now = time.monotonic()
+        if self.model.latest_weights is not None and now - self._last_publish >= self.republish_every_s:
+            self._weights.publish(self.model.latest_weights)
+            self._last_publish = now
 
     def serve(self, until: float | None = None) -> None:
         """Run until the supervisor's stop (or ``until``, monotonic seconds)."""

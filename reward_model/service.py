@@ -19,6 +19,7 @@ reward version produced as a ``weights`` message.
 
 from __future__ import annotations
 
+import json
 import logging
 import secrets
 import threading
@@ -32,7 +33,7 @@ import numpy as np
 import torch
 
 from networks.reward import LABEL_TARGETS, RewardEnsemble, bradley_terry_loss, feature_dim
-from protocol.codec import Message, ProtocolError, decode
+from protocol.codec import Message, ProtocolError, decode, encode
 from protocol.messages import label_ack_message, preference_query_message, weights_message
 from reward_model.config import RewardModelConfig
 from reward_model.segments import Segment, SegmentBuilder
@@ -99,8 +100,32 @@ class RewardModel:
         self.arrival_value = self.collision_value = float("nan")
         self.latest_weights: Message | None = None
         self.offered = 0
+        self._restore_published()
         if self.labels:
             log.info("reward model: reloaded %d labels, version %d", len(self.labels), self.version)
+
+    def _restore_published(self) -> None:
+        """A restarted service serves its last published version at once (decoded and checked like any frame
+        from the network); the next training round comes with the next labels."""
+        stored = self.store.published()
+        if stored is None:
+            return
+        version, frame, stats = stored
+        try:
+            message = decode(frame, "weights")
+            self.model.load_numpy_parameters(message.arrays)
+            values = json.loads(stats)
+        except (ProtocolError, ValueError) as err:  # another navistar's layout, a damaged row: retrain instead
+            log.warning("reward model: cannot reuse the stored version %d (%s); retraining from the labels",
+                        version, err)
+            return
+        self.latest_weights, self.version = message, version
+        self._labels_at_train = int(values.get("labels", 0))
+        self.holdout_accuracy = float(values.get("holdout_accuracy", float("nan")))
+        self.arrival_value = float(values.get("arrival_value", float("nan")))
+        self.collision_value = float(values.get("collision_value", float("nan")))
+        log.info("reward model: serving the stored version %d at once (trained on %d labels)", version,
+                 self._labels_at_train)
 
     # ------------------------------------------------------------- experience
     def add_transitions(self, arrays: Mapping[str, np.ndarray], actor_id: str) -> int:
@@ -300,8 +325,10 @@ class RewardModel:
         self.arrival_value, self.collision_value = (float(v) for v in values)
         with self._lock:
             self.version += 1
-            self.store.set_meta("version", str(self.version))
             self.latest_weights = weights_message("reward", self.version, self.model.numpy_parameters())
+            stats = {"labels": self._labels_at_train, "holdout_accuracy": self.holdout_accuracy,
+                     "arrival_value": self.arrival_value, "collision_value": self.collision_value}
+            self.store.save_published(self.version, encode(self.latest_weights), json.dumps(stats))
         log.info("reward model v%d: %d labels, loss %.3f, train acc %.3f, held-out acc %.3f, arrival %+.1f, "
                  "collision %+.1f (std of a step)", self.version, len(self.labels), self.last_loss,
                  self.train_accuracy, self.holdout_accuracy, self.arrival_value, self.collision_value)

@@ -31,6 +31,12 @@ CREATE TABLE IF NOT EXISTS labels (
     valid1 BLOB NOT NULL
 );
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+CREATE TABLE IF NOT EXISTS published (
+    id INTEGER PRIMARY KEY CHECK (id = 1),
+    version INTEGER NOT NULL,
+    frame BLOB NOT NULL,
+    stats TEXT NOT NULL
+);
 """
 
 
@@ -107,6 +113,21 @@ class LabelStore:
     def set_meta(self, key: str, value: str) -> None:
         with self._lock:
             self._db.execute("INSERT OR REPLACE INTO meta VALUES (?, ?)", (key, value))
+
+    def save_published(self, version: int, frame: bytes, stats: str) -> None:
+        """Durably keep the newest published reward version: its encoded ``weights`` frame and stats (JSON),
+        with the version counter, in one transaction (a restarted service publishes it at once)."""
+        with self._lock:
+            self._db.execute("BEGIN IMMEDIATE")
+            self._db.execute("INSERT OR REPLACE INTO published VALUES (1, ?, ?, ?)", (version, frame, stats))
+            self._db.execute("INSERT OR REPLACE INTO meta VALUES ('version', ?)", (str(version),))
+            self._db.execute("COMMIT")
+
+    def published(self) -> tuple[int, bytes, str] | None:
+        """(version, frame, stats JSON) of the newest published reward version, or None."""
+        with self._lock:
+            row = self._db.execute("SELECT version, frame, stats FROM published WHERE id = 1").fetchone()
+        return (int(row[0]), bytes(row[1]), str(row[2])) if row else None
 
     def close(self) -> None:
         with self._lock:

@@ -113,7 +113,8 @@ def test_remote_actors_train_across_namespaces_survive_a_link_cut_and_strangers_
         forged = tmp_path / "forged.json"
         forged.write_text(json.dumps({"user": "actor.actor-remote-3", "password": "guess"}))
         stranger = in_ns(NS["C"], "actor", "--connect", endpoint, "--run-dir", str(run_dir), "--id",
-                         "actor-remote-3", "--credentials", str(forged), log=tmp_path / "stranger.log")
+                         "actor-remote-3", "--credentials", str(forged), "--connect-timeout", "2",
+                         log=tmp_path / "stranger.log")
         assert stranger.wait(timeout=60) == 2
         assert "refused this peer" in (tmp_path / "stranger.log").read_text()
 

@@ -600,3 +600,31 @@ def test_the_outcome_prior_is_what_sets_unseen_outcomes():
             assert model.collision_value <= -cfg.outcome_prior_margin + 1e-4
         else:
             assert torch.equal(model.model.outcome.detach(), torch.zeros(cfg.members, 2))
+
+
+def test_a_restarted_reward_model_serves_its_last_version_at_once(tmp_path):
+    """The published weights live in the label store: a restart serves them before any retraining."""
+    from reward_model.store import LabelStore
+
+    cfg = RewardModelConfig(kind="learned", segment_length=10, first_round_steps=0, queries_per_round=30,
+                            train_every_labels=30, hidden=(32, 32), train_epochs=5)
+    model = RewardModel(cfg, 4, ENV.time_step, LabelStore(tmp_path / "labels.sqlite"))
+    for arrays in rollout(200, seed=3):
+        model.add_transitions(arrays, "a0")
+    model.maybe_start_round()
+    teacher = ScriptedTeacher(TeacherConfig())
+    for _ in range(30):
+        query = model.next_query("t")
+        model.submit_label(encode(preference_label_message(query.meta["query_id"], "t", teacher.label(query.arrays))))
+    published = model.maybe_train()
+    model.store.close()
+
+    restarted = RewardModel(cfg, 4, ENV.time_step, LabelStore(tmp_path / "labels.sqlite"))
+    assert restarted.version == 1 and restarted.latest_weights is not None
+    assert restarted.latest_weights.meta == published.meta
+    for name, value in published.arrays.items():
+        assert np.array_equal(restarted.latest_weights.arrays[name], value)
+        assert np.array_equal(restarted.model.state_dict()[name].numpy(), value)
+    assert restarted.arrival_value == model.arrival_value
+    assert restarted.maybe_train() is None  # nothing new to learn from: no retraining round
+    restarted.store.close()

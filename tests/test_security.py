@@ -138,3 +138,37 @@ def test_a_secured_run_admits_only_its_members_and_each_only_for_its_role(tmp_pa
     assert ("navistar/sec/transitions/actor-remote-0", 7) in [(k, m["seq"]) for k, m in seen["transitions"]]
     assert {k.rpartition("/")[2] for k, _ in seen["transitions"]} >= {"actor-0", "actor-1"}
     assert processes_mentioning(str(run_dir)) == []
+
+
+def test_a_remote_role_waits_for_its_router_then_joins_or_gives_up_in_one_line(tmp_path):
+    import subprocess
+    import sys
+
+    run_dir, port = tmp_path / "early", free_port()
+    tiny().save(run_dir / "config.json")
+    argv = [sys.executable, "-m", "navistar.cli", "actor", "--connect", f"tcp/127.0.0.1:{port}", "--run-dir",
+            str(run_dir), "--id", "actor-remote-0"]
+    gave_up = subprocess.run([*argv, "--connect-timeout", "1"], capture_output=True, text=True, timeout=60)
+    assert gave_up.returncode == 2
+    assert gave_up.stderr.strip().splitlines()[-1].startswith("navistar actor: error: cannot join the Zenoh "
+                                                              f"router at tcp/127.0.0.1:{port} (without "
+                                                              "credentials) for 1 s")
+    assert "Traceback" not in gave_up.stderr
+
+    log = tmp_path / "early.log"
+    with open(log, "w") as out:
+        early = subprocess.Popen([*argv, "--connect-timeout", "60"], stdout=out, stderr=subprocess.STDOUT)
+    try:  # the worker is up before its router, and says so
+        assert poll(lambda: "waiting for the Zenoh router" in log.read_text(), 60, 0.2), log.read_text()
+        assert early.poll() is None
+        router = open_session(ZenohConfig(mode="router", listen=(f"tcp/127.0.0.1:{port}",)))
+        joined: list[str] = []
+        router.liveliness().declare_subscriber(Keys("early").alive(), lambda s: joined.append(str(s.key_expr)),
+                                               history=True)
+        assert poll(lambda: "navistar/early/alive/actor/actor-remote-0" in joined, 30), joined
+        router.put(Keys("early").control, encode(Message("control", {"command": "stop"})))
+        assert early.wait(timeout=30) == 0
+        router.close()
+    finally:
+        if early.poll() is None:
+            early.kill()
