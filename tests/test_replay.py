@@ -85,7 +85,7 @@ def replay_service(zenoh_pair, tmp_path):
 def test_transitions_reach_replay_and_batches_come_back(replay_service):
     server, client = replay_service
     time.sleep(0.3)
-    sink = ZenohExperienceSink(client, "a0")
+    sink = ZenohExperienceSink(client, "actor-0")  # the messages name actor-0: the key must too
     for i in range(4):
         sink.add(batch(4, 4 * i))
     assert poll(lambda: len(server.store.buffer) == 16, 5.0)
@@ -102,7 +102,7 @@ def test_fuzzed_payloads_are_counted_and_service_survives(replay_service):
     server, client = replay_service
     time.sleep(0.3)
     rng = np.random.default_rng(7)
-    pub = client.session.declare_publisher(client.keys.transitions("fuzzer"),
+    pub = client.session.declare_publisher(client.keys.transitions("actor-0"),
                                            congestion_control=zenoh.CongestionControl.BLOCK)
     valid = encode(batch(2))
     sent = 0

@@ -68,7 +68,7 @@ def test_credentials_are_private_files_kept_across_restarts(tmp_path):
 
 def test_off_is_refused_beyond_loopback():
     with pytest.raises(ConfigError, match="security"):
-        tiny().with_overrides(["cluster.listen=tcp/0.0.0.0:7447"])
+        tiny().with_overrides(["cluster.listen=tcp/0.0.0.0:7447", "cluster.security=off"])
     tiny().with_overrides(["cluster.listen=tcp/0.0.0.0:7447"])  # secured: fine
 
 
