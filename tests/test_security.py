@@ -88,7 +88,7 @@ def test_a_message_on_another_senders_key_is_rejected(zenoh_pair):
 def test_a_secured_run_admits_only_its_members_and_each_only_for_its_role(tmp_path):
     run_dir, port = tmp_path / "run", free_port()
     keys = Keys("sec")
-    cfg = tiny(total_env_steps=10**6, time_budget_s=25.0).with_overrides([f"cluster.listen=tcp/127.0.0.1:{port}"])
+    cfg = tiny(total_env_steps=10**6, time_budget_s=40.0).with_overrides([f"cluster.listen=tcp/127.0.0.1:{port}"])
     client = ZenohConfig(mode="client", connect=(f"tcp/127.0.0.1:{port}",))
     seen: dict[str, list] = {"transitions": [], "weights": [], "control": []}
     outcome: dict[str, object] = {}
@@ -111,6 +111,7 @@ def test_a_secured_run_admits_only_its_members_and_each_only_for_its_role(tmp_pa
         subs = [spy.declare_subscriber(keys.transitions(), record("transitions")),
                 spy.declare_subscriber(keys.weights("policy"), record("weights")),
                 spy.declare_subscriber(keys.control, record("control"))]
+        poll(lambda: seen["weights"], 60, 0.2)  # the learner publishes: the spy hears the run
         with open_session(client.with_credentials(mine)) as member:
             time.sleep(1.0)
             member.put(keys.control, encode(Message("control", {"command": "stop"})))
