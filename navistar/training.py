@@ -95,6 +95,14 @@ class TrainConfig(Config):
                      "trained on scripted-teacher labels; docs/reward_model.md)"),
     )
 
+    @property
+    def discounted_horizon(self) -> float:
+        """Sum of gamma^t over the steps of a whole episode (time limit / time step): the most that a
+        continuation can add up to, per unit of step reward."""
+        steps = round(self.env.time_limit / self.env.time_step)
+        gamma = self.learner.gamma
+        return (1.0 - gamma**steps) / (1.0 - gamma)
+
     def validate(self) -> None:
         self._require(self.total_env_steps > 0, "total_env_steps", "must be > 0")
         self._require(
@@ -291,7 +299,7 @@ def train(
         from reward_model.serial import SerialPreferences
 
         prefs = SerialPreferences(config.reward, config.env.num_humans + 1, config.env.time_step, config.num_envs,
-                                  run_dir / "reward_model")
+                                  run_dir / "reward_model", discounted_horizon=config.discounted_horizon)
         agent.set_reward_function(prefs.reward_fn)
     state = _LoopState()
     if resume:

@@ -299,7 +299,8 @@ class LearnedReward:
     """
 
     def __init__(self, num_agents: int, members: int = 3, hidden: Sequence[int] = (256, 256, 256),
-                 step_cost: float | None = None, exploration=None) -> None:
+                 step_cost: float | None = None, exploration=None, step_clip: float | None = None,
+                 outcome_bound: float | None = None) -> None:
         self.model = RewardEnsemble(feature_dim(num_agents), members, hidden).eval()
         # PEBBLE pre-training: until the first weights, SAC gets this reward (e.g. a
         # networks.exploration.StateEntropyReward) instead of zero.
@@ -310,6 +311,13 @@ class LearnedReward:
         # the statistics the reward model shipped (an ordinary step 0 +- 1, the value the model was
         # trained to give a step after the end), minus step_cost; docs/reward_model.md, "What SAC gets".
         self.step_cost = step_cost
+        # Outcome dominance (docs/reward_model.md): r̂ is defined by eq. 19 only up to a constant per step, and
+        # that constant decides whether ending an episode pays. SAC gets ordinary steps clipped to
+        # +-step_clip and outcomes beyond +-outcome_bound (> any discounted sum of clipped steps), divided by
+        # the bound: a collision is worse than any continuation, an arrival better.
+        if (step_clip is None) != (outcome_bound is None):
+            raise ValueError("step_clip and outcome_bound go together")
+        self.step_clip, self.outcome_bound = step_clip, outcome_bound
 
     @property
     def fingerprint(self) -> str:
@@ -344,7 +352,15 @@ class LearnedReward:
             features = batch_features(batch)
             if self.step_cost is None:
                 return self.model.reward(features)
-            return self.model.standardised(features) - self.step_cost
+            r = self.model.standardised(features) - self.step_cost
+            if self.outcome_bound is None:
+                return r
+            terminal = features[..., -1:] > 0.5
+            arrived = terminal & (features[..., -2:-1] < 1.0)
+            bound = self.outcome_bound
+            r = torch.where(terminal, torch.where(arrived, r.clamp(min=bound), r.clamp(max=-bound)),
+                            r.clamp(-self.step_clip, self.step_clip))
+            return r / bound
 
     def __repr__(self) -> str:
         return f"LearnedReward(version={self.version})"

@@ -68,6 +68,14 @@ class RewardModelConfig(Config):
                      "std) minus this, in units of that std (an ordinary step is worth 0, so not arriving does not "
                      "pay; keep it << (1 - gamma) x the collision penalty); null = raw r̂"),
     )
+    outcome_dominance: bool = field(
+        default=True,
+        metadata=doc("learner side: SAC's ordinary steps get r̂ (standardised) clipped to +-step_clip, an arrival "
+                     "at least and a collision at most +-(step_clip x the discounted horizon + 1), all divided by "
+                     "that bound: ending an episode early never pays more than any continuation, arriving always "
+                     "does (off: r̂ as it is; docs/reward_model.md, 'Outcome dominance')"),
+    )
+    step_clip: float = field(default=3.0, metadata=doc("outcome_dominance: clip of an ordinary step's r̂ (std)"))
     unsupervised_steps: int = field(
         default=0,
         metadata=doc("PEBBLE pre-training: SAC maximises state entropy (k-NN intrinsic reward) until the first "
@@ -131,6 +139,7 @@ class RewardModelConfig(Config):
         self._require(math.isfinite(self.lr) and self.lr > 0, "lr", "must be > 0")
         self._require(math.isfinite(self.outcome_lr) and self.outcome_lr > 0, "outcome_lr", "must be > 0")
         self._require(math.isfinite(self.output_scale) and self.output_scale > 0, "output_scale", "must be > 0")
+        self._require(math.isfinite(self.step_clip) and self.step_clip > 0, "step_clip", "must be > 0")
         self._require(math.isfinite(self.outcome_prior_margin) and self.outcome_prior_margin >= 0,
                       "outcome_prior_margin", "must be >= 0")
         self._require(self.step_cost is None or (math.isfinite(self.step_cost) and self.step_cost >= 0),
@@ -152,19 +161,23 @@ class RewardModelConfig(Config):
         """Env steps before the first feedback round: PEBBLE's exploration phase, at least ``first_round_steps``."""
         return max(self.first_round_steps, self.unsupervised_steps)
 
-    def learned_reward(self, num_agents: int, resumed_version: int = 0):
+    def learned_reward(self, num_agents: int, resumed_version: int = 0, discounted_horizon: float | None = None):
         """The learner's :class:`networks.reward.LearnedReward` for this config.
 
         With PEBBLE pre-training, it explores until the first weights, unless the learner resumes a
-        checkpoint already trained on a learned reward (``resumed_version`` > 0).
+        checkpoint already trained on a learned reward (``resumed_version`` > 0). ``discounted_horizon``
+        (sum of gamma^t over an episode's steps) sets the outcome-dominance bound; None: no dominance.
         """
         from networks.exploration import StateEntropyReward
         from networks.reward import LearnedReward
 
         explore = self.unsupervised_steps > 0 and resumed_version == 0
         exploration = StateEntropyReward(self.entropy_k) if explore else None
+        dominant = self.outcome_dominance and discounted_horizon is not None and self.step_cost is not None
         return LearnedReward(num_agents, self.members, self.hidden, step_cost=self.step_cost,
-                             exploration=exploration)
+                             exploration=exploration,
+                             step_clip=self.step_clip if dominant else None,
+                             outcome_bound=self.step_clip * discounted_horizon + 1.0 if dominant else None)
 
     def resets_critic_on(self, previous_version: int, version: int) -> bool:
         """Whether the learner re-initialises its Q heads when the reward goes from one version to the next."""

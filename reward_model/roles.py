@@ -51,7 +51,7 @@ def learner_reward_hook(cfg: TrainConfig, agent, node, resumed_version: int = 0)
     """
     from navistar.transport import ZenohWeightsSource
 
-    reward = cfg.reward.learned_reward(cfg.env.num_humans + 1, resumed_version)
+    reward = cfg.reward.learned_reward(cfg.env.num_humans + 1, resumed_version, cfg.discounted_horizon)
     agent.set_reward_function(reward)
     source = ZenohWeightsSource(node, "reward")
 

@@ -54,12 +54,12 @@ class SerialPreferences:
     """Reward model + in-process scripted teacher, driven by the serial training loop."""
 
     def __init__(self, cfg: RewardModelConfig, num_agents: int, time_step: float, num_envs: int,
-                 directory: str | Path | None = None) -> None:
+                 directory: str | Path | None = None, discounted_horizon: float | None = None) -> None:
         store = LabelStore(Path(directory) / "labels.sqlite" if directory is not None else None)
         self.model = RewardModel(cfg, num_agents, time_step, store)
         self.teacher = ScriptedTeacher(cfg.teacher)
         self.tracker = EpisodeTracker(num_envs)
-        self.reward_fn = cfg.learned_reward(num_agents)
+        self.reward_fn = cfg.learned_reward(num_agents, discounted_horizon=discounted_horizon)
         self.resumed_version = 0  # the reward version of a resumed checkpoint (set by the training loop)
         self.source_id = "teacher-serial"
 

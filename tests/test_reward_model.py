@@ -628,3 +628,42 @@ def test_a_restarted_reward_model_serves_its_last_version_at_once(tmp_path):
     assert restarted.arrival_value == model.arrival_value
     assert restarted.maybe_train() is None  # nothing new to learn from: no retraining round
     restarted.store.close()
+
+
+def test_outcome_dominance_makes_colliding_worse_and_arriving_better_than_any_continuation():
+    """SAC's learned reward with outcome dominance: whatever r̂ says about ordinary steps, no discounted
+    sum of them over an episode reaches a collision's or an arrival's value."""
+    from navistar.training import TrainConfig
+
+    cfg = TrainConfig.quick().with_overrides(["env.num_humans=3", "reward.kind=learned", "reward.hidden=[16]"])
+    horizon = cfg.discounted_horizon
+    reward = cfg.reward.learned_reward(4, discounted_horizon=horizon)
+    source = RewardEnsemble(feature_dim(4), 3, (16,), output_scale=10.0)
+    with torch.no_grad():
+        source.outcome.copy_(torch.tensor([[0.5, 0.2]] * 3))  # a weak r̂: arrival and collision barely apart
+        source.scale.fill_(0.05)  # ... and ordinary steps spread wide in std units (|r̂| up to 200 std)
+    assert reward.load(decode(encode(weights_message("reward", 1, source.numpy_parameters()))))
+    data = rollout(8)[0]
+    steps = {"arrival": _one_step(0.4, 0.25, terminated=1.0), "collision": _one_step(2.0, 0.25, terminated=1.0)}
+    with torch.no_grad():
+        r = {k: float(reward.model.standardised(f)) for k, f in steps.items()}
+        assert r["arrival"] < 20 and r["collision"] > -20  # r̂ alone: a collision is no worse than a bad step
+    B = len(data["action"])
+    batch = TensorDict({
+        "agents": torch.from_numpy(data["agents"]), "visible": torch.from_numpy(data["visible"] != 0),
+        "robot": torch.from_numpy(data["robot"]), "action": torch.from_numpy(data["action"]),
+        "next": {"agents": torch.from_numpy(data["next_agents"]),
+                 "visible": torch.from_numpy(data["next_visible"] != 0),
+                 "robot": torch.from_numpy(data["next_robot"]), "reward": torch.zeros(B, 1),
+                 "terminated": torch.zeros(B, 1, dtype=torch.bool)},
+    }, batch_size=[B])
+    ordinary = reward(batch)
+    bound = cfg.reward.step_clip / (cfg.reward.step_clip * horizon + 1.0)
+    assert float(ordinary.abs().max()) <= bound + 1e-6  # clipped, then scaled
+    assert float(ordinary.abs().max()) * horizon < 1.0  # no continuation adds up to an outcome
+    # Terminal steps of the same batch: relabelled as arrival (goal reached) or collision.
+    batch.set(("next", "terminated"), torch.ones(B, 1, dtype=torch.bool))
+    feats = batch_features(batch)
+    arrived = feats[..., -2:-1] < 1.0
+    terminal = reward(batch)
+    assert (terminal[arrived] >= 1.0).all() and (terminal[~arrived] <= -1.0).all()
