@@ -52,6 +52,7 @@ class EpisodeSummary:
     discomfort_separation_sum: float  # sum of separations (m) over those steps
     time_step: float
     goal_distance: float
+    separation_sum: float = 0.0  # sum over every step of the nearest separation (m, clipped at 0)
 
 
 @dataclass
@@ -138,6 +139,7 @@ class CrowdSimBatch:
         self._min_sep = np.full(B, np.inf)
         self._disc_steps = np.zeros(B, dtype=np.int64)
         self._disc_sum = np.zeros(B)
+        self._sep_sum = np.zeros(B)
         self.trajectories: list[list[dict]] = [[] for _ in range(B)]
         self.obs: dict[str, np.ndarray] = {}
 
@@ -176,7 +178,7 @@ class CrowdSimBatch:
         to_goal = layout.robot_goal - layout.robot_pos
         self.robot_heading[b] = math.atan2(to_goal[1], to_goal[0])
         self.steps[b] = 0
-        self._return[b] = self._path[b] = self._disc_sum[b] = 0.0
+        self._return[b] = self._path[b] = self._disc_sum[b] = self._sep_sum[b] = 0.0
         self._disc_steps[b] = 0
         self._min_sep[b] = np.inf
         self._sims[b] = self._make_rvo(b)
@@ -255,6 +257,7 @@ class CrowdSimBatch:
         self._min_sep = np.minimum(self._min_sep, separation)
         self._disc_steps += discomfort
         self._disc_sum += np.where(discomfort, np.maximum(separation, 0.0), 0.0)
+        self._sep_sum += np.maximum(separation, 0.0)
 
         self._push_history(np.arange(self.num_envs))
         if self.record:
@@ -351,7 +354,7 @@ class CrowdSimBatch:
             nav_time=float(self.steps[b] * dt), episode_return=float(self._return[b]),
             path_length=float(self._path[b]), min_separation=float(self._min_sep[b]),
             discomfort_steps=int(self._disc_steps[b]), discomfort_separation_sum=float(self._disc_sum[b]),
-            time_step=dt, goal_distance=self.config.robot_goal_distance,
+            time_step=dt, goal_distance=self.config.robot_goal_distance, separation_sum=float(self._sep_sum[b]),
         )
 
     def _snapshot(self, b: int) -> dict:

@@ -100,7 +100,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     env_cfg = _checkpoint_env(args) if args.checkpoint else env_config_from_args(args)
     policy, name = _policy_from_args(args, env_cfg)
     result = evaluate_policy(policy, env_cfg, episodes=args.episodes, stream=args.stream,
-                             num_envs=args.num_envs, progress=not args.no_progress, name=name)
+                             num_envs=args.num_envs, progress=not args.no_progress, name=name,
+                             fsc_reading=args.fsc_reading)
     print(result.table())
     if args.json:
         result.save_json(args.json)
@@ -348,6 +349,8 @@ def cmd_attention(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from navistar.metrics import DEFAULT_FSC_READING, FSC_READINGS
+
     parser = argparse.ArgumentParser(prog="navistar", description=DESCRIPTION,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
@@ -430,6 +433,10 @@ def build_parser() -> argparse.ArgumentParser:
                                     "for every run) and print the paper's metrics.")
     ev.add_argument("checkpoint", nargs="?", help="a training checkpoint (.pt) to evaluate instead of --policy")
     ev.add_argument("--policy", default="orca", help="policy to evaluate: orca (the ORCA baseline)")
+    ev.add_argument("--fsc-reading", default=DEFAULT_FSC_READING, choices=FSC_READINGS,
+                    help=f"reading of the paper's F_SC formula for social_score (default {DEFAULT_FSC_READING}: "
+                         "the one that reproduces the paper's ORCA row; every reading is also reported as "
+                         "social_score_<reading>; docs/metrics.md)")
     ev.add_argument("--episodes", type=int, default=500, help="number of cases (default 500)")
     ev.add_argument("--stream", default="test", choices=["test", "val"], help="case stream (default test)")
     ev.add_argument("--num-envs", type=int, default=16, help="environments stepped together (default 16)")

@@ -13,7 +13,7 @@ from tqdm import tqdm
 from crowd_env.cases import Case, CaseCounter, Stream
 from crowd_env.config import EnvConfig
 from crowd_env.sim import CrowdSimBatch, EpisodeSummary
-from navistar.metrics import summarize
+from navistar.metrics import DEFAULT_FSC_READING, summarize
 
 Policy = Callable[[dict[str, np.ndarray]], np.ndarray]
 
@@ -84,11 +84,11 @@ def run_episodes(
 
 def evaluate_policy(
     policy: Policy, env_config: EnvConfig, episodes: int = 500, stream: Stream = "test", num_envs: int = 16,
-    progress: bool = True, name: str = "policy",
+    progress: bool = True, name: str = "policy", fsc_reading: str = DEFAULT_FSC_READING,
 ) -> EvaluationResult:
     """Evaluate ``policy`` (batched obs -> actions) on the first ``episodes`` cases of ``stream``."""
     summaries = run_episodes(policy, env_config, episodes, stream, num_envs=num_envs, progress=progress)
-    metrics = summarize(summaries, d_u=env_config.discomfort_dist)
+    metrics = summarize(summaries, d_u=env_config.discomfort_dist, reading=fsc_reading)
     return EvaluationResult(name, env_config, stream, metrics, summaries)
 
 

@@ -13,11 +13,13 @@ from navistar.metrics import discomfort_intensity, social_compliance_score, soci
 SIG1 = 1 / (1 + math.exp(-1))  # sigmoid(1) = 0.7310585786
 
 
-def episode(outcome="success", nav_time=10.0, disc_steps=0, disc_sum=0.0, length=None, min_sep=0.5):
+def episode(outcome="success", nav_time=10.0, disc_steps=0, disc_sum=0.0, length=None, min_sep=0.5, sep_sum=None):
+    length = length or int(nav_time / 0.25)
     return EpisodeSummary(
-        case=Case("test", 0), outcome=outcome, length=length or int(nav_time / 0.25), nav_time=nav_time,
+        case=Case("test", 0), outcome=outcome, length=length, nav_time=nav_time,
         episode_return=1.0, path_length=nav_time, min_separation=min_sep, discomfort_steps=disc_steps,
         discomfort_separation_sum=disc_sum, time_step=0.25, goal_distance=8.0,
+        separation_sum=length * 1.0 if sep_sum is None else sep_sum,
     )
 
 
@@ -41,7 +43,7 @@ def test_discomfort_intensity():
 
 def test_social_compliance_score():
     eps = [episode(), episode(disc_steps=2, disc_sum=0.45), episode(), episode()]
-    assert social_compliance_score(eps, 0.45) == pytest.approx(1 - 0.5 * (SIG1 + 0.25))
+    assert social_compliance_score(eps, 0.45, "uncomfortable") == pytest.approx(1 - 0.5 * (SIG1 + 0.25))
     assert social_compliance_score([episode(), episode()], 0.45) == 1.0
 
 
@@ -56,12 +58,12 @@ def test_social_score_mixed_case_by_hand():
     f_scc = 1 - 0.5 * ((SIG1 + 1.0) / 2 + 2 / 4)
     expected = 100 * (0.35 * f_time + 0.65 * f_scc - 0.25 * 0.5)
     assert expected == pytest.approx(25.6203, abs=1e-4)
-    assert social_score(eps) == pytest.approx(expected)
+    assert social_score(eps, reading="uncomfortable") == pytest.approx(expected)
 
 
 def test_social_score_extremes():
     assert social_score([episode(nav_time=9.0)] * 5) == pytest.approx(100.0)
-    worst = [episode("collision", 2.0, disc_steps=3, disc_sum=0.0)] * 4
+    worst = [episode("collision", 2.0, disc_steps=3, disc_sum=0.0, sep_sum=0.0)] * 4
     assert social_score(worst) == pytest.approx(-25.0)
     with pytest.raises(ValueError):
         social_score([])
@@ -79,3 +81,29 @@ def test_summarize_keys_and_values():
     assert m["discomfort_separation"] == pytest.approx(0.1)
     assert m["min_separation"] == pytest.approx(0.2)
     assert summarize([episode("timeout", 25.0)])["nav_time"] is None
+
+
+def test_every_social_score_reading_by_hand():
+    """The four readings of F_scc (docs/metrics.md) on one hand-computed set."""
+    from navistar.metrics import FSC_READINGS
+
+    eps = [
+        episode("success", 10.0, disc_steps=2, disc_sum=0.45, sep_sum=40 * 0.9),  # 40 steps, mean 0.9 m = 2 d_u
+        episode("success", 10.0),  # comfortable
+        episode("collision", 5.0, disc_steps=4, disc_sum=0.0, sep_sum=0.0),  # 20 steps, contact
+        episode("timeout", 10.0, disc_steps=1, disc_sum=0.45, sep_sum=40 * 0.45),  # mean separation = d_u
+    ]
+    sig = lambda x: 1 / (1 + math.exp(-x))  # noqa: E731
+    steps = (SIG1 + 1.0 + sig(0.0)) / 3  # uncomfortable steps: d_u/2, contact, d_u
+    whole = (sig(0.5 - 1) + 1.0 + sig(0.0)) / 3  # whole episodes: 2 d_u, contact, d_u
+    k2_over_k, k1_over_k2 = 3 / 4, 2 / 3
+    expected_scc = {"uncomfortable": 1 - 0.5 * (steps + k2_over_k), "episode": 1 - 0.5 * (whole + k2_over_k),
+                    "literal": 1 - 0.5 * (steps + k1_over_k2), "episode-literal": 1 - 0.5 * (whole + k1_over_k2)}
+    assert set(expected_scc) == set(FSC_READINGS)
+    for reading, f_scc in expected_scc.items():
+        assert social_compliance_score(eps, 0.45, reading) == pytest.approx(f_scc), reading
+        # F_time = 1 (both successes 10 s), FF = 2 / 4
+        assert social_score(eps, reading=reading) == pytest.approx(100 * (0.35 + 0.65 * f_scc - 0.25 * 0.5))
+        assert summarize(eps)[f"social_score_{reading}"] == pytest.approx(social_score(eps, reading=reading))
+    with pytest.raises(ValueError, match="reading"):
+        social_compliance_score(eps, 0.45, "integral")
