@@ -11,6 +11,9 @@ Frame layout (all integers little-endian)::
     12+H    pad   zero bytes up to the next multiple of 8
     D       ...   data section: each array's bytes, C order, at its 8-aligned offset from D
 
+The padding is always there, also in a frame without arrays (a frame shorter than D is ``truncated``);
+bytes of the data section outside every array (e.g. a tail) are ignored but count toward the size limit.
+
 Each entry of ``header.arrays`` is ``{"name": str, "dtype": str, "shape": [int, ...],
 "offset": int}``; dtype is one of :data:`DTYPES`. Nothing is ever unpickled:
 decoding is ``json.loads`` plus ``numpy.frombuffer`` on validated offsets.
@@ -96,8 +99,10 @@ def decode(payload: bytes | bytearray | memoryview, expected_type: str | None = 
         raise ProtocolError("version", f"schema version {version}, this build speaks {SCHEMA_VERSION}")
     if reserved != 0:
         raise ProtocolError("header", f"reserved field must be 0, got {reserved}")
-    if header_len > MAX_HEADER_BYTES or PREFIX.size + header_len > len(buf):
-        raise ProtocolError("header", f"header length {header_len} exceeds the frame or {MAX_HEADER_BYTES}")
+    if header_len > MAX_HEADER_BYTES:
+        raise ProtocolError("header", f"header length {header_len} exceeds the {MAX_HEADER_BYTES}-byte limit")
+    if PREFIX.size + header_len > len(buf):
+        raise ProtocolError("header", f"header length {header_len} runs past the end of the {len(buf)}-byte frame")
     try:
         header = json.loads(bytes(buf[PREFIX.size:PREFIX.size + header_len]).decode("utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as err:
@@ -113,9 +118,12 @@ def decode(payload: bytes | bytearray | memoryview, expected_type: str | None = 
         raise ProtocolError("header", "meta must be an object and arrays a list")
     schema = SCHEMAS[kind]
     data_start = PREFIX.size + header_len + _pad(PREFIX.size + header_len)
-    data_len = len(buf) - data_start
-    if data_len < 0 or len(buf) > schema.max_bytes:
+    if data_start > len(buf):  # the padding is part of every frame, also of one without arrays
+        raise ProtocolError("truncated", f"the {len(buf)}-byte frame ends inside the zero padding after the header: "
+                                         f"the data section starts at byte {data_start} (a multiple of 8)")
+    if len(buf) > schema.max_bytes:
         raise ProtocolError("size", f"{len(buf)} bytes exceeds the {schema.max_bytes}-byte limit of {kind!r}")
+    data_len = len(buf) - data_start
     arrays = {}
     for entry in entries:
         name, arr = _read_array(buf, data_start, data_len, entry)

@@ -180,3 +180,64 @@ def test_zenoh_config_validation():
     with pytest.raises(ConfigError, match="connect"):
         ZenohConfig(mode="client")
     assert ZenohConfig(connect=("tcp/127.0.0.1:7447",)).to_zenoh() is not None
+
+
+def _frame(header: dict, data: bytes = b"", pad: bool = True, reserved: int = 0,
+           header_len: int | None = None) -> bytes:
+    """A frame built by hand, as a client in another language would write it."""
+    raw = json.dumps(header).encode()
+    prefix = struct.pack("<4sHHI", b"NVST", SCHEMA_VERSION, reserved, len(raw) if header_len is None else header_len)
+    return prefix + raw + (b"\0" * ((-(PREFIX.size + len(raw))) % 8) if pad else b"") + data
+
+
+STOP = {"type": "control", "meta": {"command": "stop"}, "arrays": []}
+
+
+def test_padding_is_required_even_without_arrays():
+    assert (PREFIX.size + len(json.dumps(STOP))) % 8  # this header needs padding
+    assert decode(_frame(STOP)).meta == {"command": "stop"}
+    with pytest.raises(ProtocolError) as info:
+        decode(_frame(STOP, pad=False))
+    # Was reason "size" with "... exceeds the 4096-byte limit", for a frame far below it.
+    assert info.value.reason == "truncated"
+    assert "padding" in info.value.detail and "limit" not in info.value.detail
+
+
+def test_trailing_bytes_after_the_data_section_are_ignored_within_the_size_limit():
+    assert decode(_frame(STOP, b"\0" * 64)).meta == {"command": "stop"}
+    w = weights()
+    assert np.array_equal(decode(encode(w) + b"tail").arrays["encoder.w"], w.arrays["encoder.w"])
+    with pytest.raises(ProtocolError) as info:
+        decode(_frame(STOP, b"\0" * 4096))  # control frames are limited to 4 KiB, tail included
+    assert info.value.reason == "size"
+
+
+@pytest.mark.parametrize(
+    ("frame", "reason", "detail"),
+    [
+        (lambda: _frame(STOP, reserved=1), "header", "reserved"),
+        # A header length pointing past the end of the frame is a bad header, not a truncated frame.
+        (lambda: _frame(STOP, header_len=len(json.dumps(STOP)) + 100), "header", "past the end"),
+        (lambda: _frame(STOP, header_len=(1 << 20) + 1), "header", "limit"),
+        (lambda: _frame(STOP)[:PREFIX.size - 1], "truncated", "prefix"),
+    ],
+)
+def test_prefix_checks_reason_codes(frame, reason, detail):
+    with pytest.raises(ProtocolError) as info:
+        decode(frame())
+    assert info.value.reason == reason and detail in info.value.detail
+    assert str(info.value) == f"{reason}: {info.value.detail}"
+
+
+def test_documented_example_frame_and_fingerprint():
+    """protocol/README.md spells out a control frame byte by byte and the fingerprint recipe."""
+    import hashlib
+
+    from protocol.messages import fingerprint
+
+    raw = encode(Message("control", {"command": "stop"}))
+    header = b'{"type":"control","meta":{"command":"stop"},"arrays":[]}'
+    assert raw == bytes.fromhex("4e5653540100000038000000") + header + b"\0" * 4 and len(raw) == 72
+    text = "encoder.w:3x4;head.b:2"
+    assert fingerprint({"head.b": (2,), "encoder.w": (3, 4)}) == hashlib.sha256(text.encode()).hexdigest()[:32]
+    assert fingerprint({"s": ()}) == hashlib.sha256(b"s:").hexdigest()[:32]
