@@ -151,7 +151,10 @@ class RewardModelConfig(Config):
         self._require(self.unsupervised_steps >= 0, "unsupervised_steps", "must be >= 0")
         self._require(self.entropy_k >= 1, "entropy_k", "must be >= 1")
         self._require(self.max_feedback >= 0, "max_feedback", "must be >= 0")
-        self._require(self.query_timeout_s > 0, "query_timeout_s", "must be > 0")
+        # The wire format's limits (protocol/schemas.py, preference_query): beyond them every query would fail
+        # to encode and each source would get an internal error instead of work.
+        self._require(0 < self.query_timeout_s <= 86400, "query_timeout_s", "must be in (0, 86400] s")
+        self._require(self.max_offers <= 1000, "max_offers", "must be <= 1000")
         self._require(0 < self.early_stop_accuracy <= 1, "early_stop_accuracy", "must be in (0, 1]")
         self._require(0 <= self.holdout_fraction < 1, "holdout_fraction", "must be in [0, 1)")
         self._require(self.seed >= 0, "seed", "must be >= 0")

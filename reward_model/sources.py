@@ -64,6 +64,13 @@ def label_with_retry(client: PreferenceClient, query_id: str, label: str, attemp
     return None
 
 
+def _counts_stats(counts: dict[str, int]) -> dict[str, float]:
+    """A source's status stats; its refused labels as ``labels_refused`` (``rejected`` is the node's count of
+    messages it could not decode, which Node.report adds)."""
+    return {"accepted": float(counts["accepted"]), "labels_refused": float(counts["rejected"]),
+            "queries": float(counts["queries"])}
+
+
 def run_scripted_teacher(keys: Keys, zenoh_config: ZenohConfig, cfg: TeacherConfig | None = None,
                          source_id: str = "teacher-0", max_labels: int | None = None,
                          stop: threading.Event | None = None) -> dict[str, int]:
@@ -82,7 +89,7 @@ def run_scripted_teacher(keys: Keys, zenoh_config: ZenohConfig, cfg: TeacherConf
                 node.stop.wait(0.5)
                 continue
             if message.type == "no_query":
-                node.report("idle", {k: float(v) for k, v in counts.items()})
+                node.report("idle", _counts_stats(counts))
                 node.stop.wait(min(message.meta["retry_after"], 1.0))
                 continue
             counts["queries"] += 1
@@ -91,9 +98,9 @@ def run_scripted_teacher(keys: Keys, zenoh_config: ZenohConfig, cfg: TeacherConf
                 counts["accepted"] += 1
             else:
                 counts["rejected"] += 1
-            node.report("running", {k: float(v) for k, v in counts.items()})
+            node.report("running", _counts_stats(counts))
     finally:
-        node.report("stopped", {k: float(v) for k, v in counts.items()}, force=True)
+        node.report("stopped", _counts_stats(counts), force=True)
         node.close()
     return counts
 
