@@ -37,9 +37,10 @@ class Node:
             raise
         self.stop = threading.Event()
         self.rejections = RejectionCounter(f"{role}/{node_id}")
+        # Listening for stop before announcing itself: whoever sees the token can stop this node.
+        self._subscribers = [self.session.declare_subscriber(keys.control, self._on_control)]
         self._token = self.session.liveliness().declare_token(keys.alive(role, node_id))
         self._status_pub = self.session.declare_publisher(keys.status(role, node_id))
-        self._subscribers = [self.session.declare_subscriber(keys.control, self._on_control)]
         self._queryables: list = []
         self._last_status = 0.0
         self._cpu_mark = (time.monotonic(), time.process_time())

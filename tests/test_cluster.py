@@ -92,17 +92,18 @@ def test_local_cluster_trains_survives_sigkill_and_leaves_nothing_behind(tmp_pat
     cfg = tiny(total_env_steps=4000, updates_per_step=0.25)
     seen: dict[str, object] = {}
 
+    actor0 = f"{run_dir} --run-id cl --connect-timeout 5 --id actor-0"  # launch's command line of actor-0
+
     def killer():
-        if not poll(lambda: len(processes_mentioning(f"{run_dir} --run-id cl --id actor-0")) == 1, 60, 0.2):
+        if not poll(lambda: len(processes_mentioning(actor0)) == 1, 60, 0.2):
             return
         # Wait until the actor is really working, then kill it hard.
         time.sleep(4.0)
-        victims = processes_mentioning(f"{run_dir} --run-id cl --id actor-0")
+        victims = processes_mentioning(actor0)
         seen["killed"] = victims[0]
         os.kill(victims[0], signal.SIGKILL)
         killed_at = time.monotonic()
-        if poll(lambda: any(p != victims[0] for p in processes_mentioning(f"{run_dir} --run-id cl --id actor-0")),
-                15, 0.1):
+        if poll(lambda: any(p != victims[0] for p in processes_mentioning(actor0)), 15, 0.1):
             seen["restart_s"] = time.monotonic() - killed_at
 
     thread = threading.Thread(target=killer, daemon=True)

@@ -167,7 +167,8 @@ def test_a_remote_role_waits_for_its_router_then_joins_or_gives_up_in_one_line(t
         router.liveliness().declare_subscriber(Keys("early").alive(), lambda s: joined.append(str(s.key_expr)),
                                                history=True)
         assert poll(lambda: "navistar/early/alive/actor/actor-remote-0" in joined, 30), joined
-        router.put(Keys("early").control, encode(Message("control", {"command": "stop"})))
+        stop = encode(Message("control", {"command": "stop"}))
+        assert poll(lambda: router.put(Keys("early").control, stop) or early.poll() is not None, 30, 0.5)
         assert early.wait(timeout=30) == 0
         router.close()
     finally:
