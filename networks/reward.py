@@ -300,7 +300,7 @@ class LearnedReward:
 
     def __init__(self, num_agents: int, members: int = 3, hidden: Sequence[int] = (256, 256, 256),
                  step_cost: float | None = None, exploration=None, step_clip: float | None = None,
-                 outcome_bound: float | None = None) -> None:
+                 outcome_bound: float | None = None, sac_scale: float = 1.0) -> None:
         self.model = RewardEnsemble(feature_dim(num_agents), members, hidden).eval()
         # PEBBLE pre-training: until the first weights, SAC gets this reward (e.g. a
         # networks.exploration.StateEntropyReward) instead of zero.
@@ -313,11 +313,12 @@ class LearnedReward:
         self.step_cost = step_cost
         # Outcome dominance (docs/reward_model.md): r̂ is defined by eq. 19 only up to a constant per step, and
         # that constant decides whether ending an episode pays. SAC gets ordinary steps clipped to
-        # +-step_clip and outcomes beyond +-outcome_bound (> any discounted sum of clipped steps), divided by
-        # the bound: a collision is worse than any continuation, an arrival better.
+        # +-step_clip and outcomes beyond +-outcome_bound (> any discounted sum of clipped steps): a collision
+        # is worse than any continuation, an arrival better. Then all of it times sac_scale (the scale the
+        # presets' SAC settings were tuned on; standardised r̂ is in std units).
         if (step_clip is None) != (outcome_bound is None):
             raise ValueError("step_clip and outcome_bound go together")
-        self.step_clip, self.outcome_bound = step_clip, outcome_bound
+        self.step_clip, self.outcome_bound, self.sac_scale = step_clip, outcome_bound, sac_scale
 
     @property
     def fingerprint(self) -> str:
@@ -353,14 +354,13 @@ class LearnedReward:
             if self.step_cost is None:
                 return self.model.reward(features)
             r = self.model.standardised(features) - self.step_cost
-            if self.outcome_bound is None:
-                return r
-            terminal = features[..., -1:] > 0.5
-            arrived = terminal & (features[..., -2:-1] < 1.0)
-            bound = self.outcome_bound
-            r = torch.where(terminal, torch.where(arrived, r.clamp(min=bound), r.clamp(max=-bound)),
-                            r.clamp(-self.step_clip, self.step_clip))
-            return r / bound
+            if self.outcome_bound is not None:
+                terminal = features[..., -1:] > 0.5
+                arrived = terminal & (features[..., -2:-1] < 1.0)
+                bound = self.outcome_bound
+                r = torch.where(terminal, torch.where(arrived, r.clamp(min=bound), r.clamp(max=-bound)),
+                                r.clamp(-self.step_clip, self.step_clip))
+            return r * self.sac_scale
 
     def __repr__(self) -> str:
         return f"LearnedReward(version={self.version})"

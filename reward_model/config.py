@@ -71,11 +71,17 @@ class RewardModelConfig(Config):
     outcome_dominance: bool = field(
         default=True,
         metadata=doc("learner side: SAC's ordinary steps get r̂ (standardised) clipped to +-step_clip, an arrival "
-                     "at least and a collision at most +-(step_clip x the discounted horizon + 1), all divided by "
-                     "that bound: ending an episode early never pays more than any continuation, arriving always "
-                     "does (off: r̂ as it is; docs/reward_model.md, 'Outcome dominance')"),
+                     "at least and a collision at most +-(step_clip x the discounted horizon + 1): ending an "
+                     "episode early never pays more than any continuation, arriving always does (off: r̂ as it "
+                     "is; docs/reward_model.md, 'Outcome dominance')"),
     )
     step_clip: float = field(default=3.0, metadata=doc("outcome_dominance: clip of an ordinary step's r̂ (std)"))
+    sac_scale: float = field(
+        default=1.0 / 3.0,
+        metadata=doc("learner side: SAC gets this x the (standardised, dominance-bounded) r̂; 1/3 puts a step of "
+                     "r̂ on the handcrafted reward's scale (1.5 std of progress ~ its 0.5 per step), which the "
+                     "presets' SAC settings (entropy temperature) were tuned on"),
+    )
     unsupervised_steps: int = field(
         default=0,
         metadata=doc("PEBBLE pre-training: SAC maximises state entropy (k-NN intrinsic reward) until the first "
@@ -140,6 +146,7 @@ class RewardModelConfig(Config):
         self._require(math.isfinite(self.outcome_lr) and self.outcome_lr > 0, "outcome_lr", "must be > 0")
         self._require(math.isfinite(self.output_scale) and self.output_scale > 0, "output_scale", "must be > 0")
         self._require(math.isfinite(self.step_clip) and self.step_clip > 0, "step_clip", "must be > 0")
+        self._require(math.isfinite(self.sac_scale) and self.sac_scale > 0, "sac_scale", "must be > 0")
         self._require(math.isfinite(self.outcome_prior_margin) and self.outcome_prior_margin >= 0,
                       "outcome_prior_margin", "must be >= 0")
         self._require(self.step_cost is None or (math.isfinite(self.step_cost) and self.step_cost >= 0),
@@ -180,7 +187,8 @@ class RewardModelConfig(Config):
         return LearnedReward(num_agents, self.members, self.hidden, step_cost=self.step_cost,
                              exploration=exploration,
                              step_clip=self.step_clip if dominant else None,
-                             outcome_bound=self.step_clip * discounted_horizon + 1.0 if dominant else None)
+                             outcome_bound=self.step_clip * discounted_horizon + 1.0 if dominant else None,
+                             sac_scale=self.sac_scale)
 
     def resets_critic_on(self, previous_version: int, version: int) -> bool:
         """Whether the learner re-initialises its Q heads when the reward goes from one version to the next."""

@@ -442,7 +442,7 @@ def test_pebble_exploration_reward_until_the_first_weights_then_critic_reset():
                                                  *(batch.get(("next", k)) for k in ("agents", "visible", "robot")),
                                                  batch.get(("next", "terminated"))))
     after = reward(batch)  # a fresh ensemble ships baseline 0, scale 1
-    assert torch.allclose(after, expected - cfg.step_cost, atol=1e-5)
+    assert torch.allclose(after, (expected - cfg.step_cost) * cfg.sac_scale, atol=1e-5)
     assert cfg.resets_critic_on(0, 1) and not cfg.resets_critic_on(1, 2)
     assert not RewardModelConfig(kind="learned").resets_critic_on(0, 1)  # no pre-training, nothing to forget
     assert not RewardModelConfig(unsupervised_steps=10, reset_critic=False).resets_critic_on(0, 1)
@@ -658,12 +658,12 @@ def test_outcome_dominance_makes_colliding_worse_and_arriving_better_than_any_co
                  "terminated": torch.zeros(B, 1, dtype=torch.bool)},
     }, batch_size=[B])
     ordinary = reward(batch)
-    bound = cfg.reward.step_clip / (cfg.reward.step_clip * horizon + 1.0)
-    assert float(ordinary.abs().max()) <= bound + 1e-6  # clipped, then scaled
-    assert float(ordinary.abs().max()) * horizon < 1.0  # no continuation adds up to an outcome
+    scale, outcome = cfg.reward.sac_scale, (cfg.reward.step_clip * horizon + 1.0) * cfg.reward.sac_scale
+    assert float(ordinary.abs().max()) <= cfg.reward.step_clip * scale + 1e-6  # clipped, then scaled
+    assert float(ordinary.abs().max()) * horizon < outcome  # no continuation adds up to an outcome
     # Terminal steps of the same batch: relabelled as arrival (goal reached) or collision.
     batch.set(("next", "terminated"), torch.ones(B, 1, dtype=torch.bool))
     feats = batch_features(batch)
     arrived = feats[..., -2:-1] < 1.0
     terminal = reward(batch)
-    assert (terminal[arrived] >= 1.0).all() and (terminal[~arrived] <= -1.0).all()
+    assert (terminal[arrived] >= outcome - 1e-4).all() and (terminal[~arrived] <= -outcome + 1e-4).all()
