@@ -40,7 +40,7 @@ DTYPES: dict[str, np.dtype] = {
     "float32": np.dtype("<f4"), "float64": np.dtype("<f8"), "int8": np.dtype("i1"), "uint8": np.dtype("u1"),
     "int32": np.dtype("<i4"), "int64": np.dtype("<i8"),
 }
-_DTYPE_NAMES = {v: k for k, v in DTYPES.items()}
+_DTYPE_NAMES = {v: k for k, v in DTYPES.items()}  # also "=f4" etc.: equal dtypes
 
 
 class ProtocolError(ValueError):
@@ -65,34 +65,145 @@ def _pad(n: int) -> int:
     return (-n) % ALIGN
 
 
-def encode(message: Message) -> bytes:
-    """Serialise ``message`` (validated against its schema first, so we never send what we'd reject)."""
-    from protocol.schemas import validate
+_ZEROS = tuple(b"\0" * n for n in range(ALIGN))
+_JSON = json.JSONEncoder(separators=(",", ":"), allow_nan=False)
+_ARRAYS_KEY = b',"arrays":'
+_MAX_LAYOUTS = 64  # remembered layouts per direction (the cache is emptied when full)
+_MAX_LAYOUT_SUFFIX = 64 * 1024  # header bytes of the array table of a remembered decoding layout
 
+
+@dataclass(frozen=True)
+class _Layout:
+    """Where each array of a message lies, checked once: names, dtypes, shapes, offsets (checks 14-15, 21-23).
+
+    ``arrays``: (name, shape, dtype, offset in the data section) in header order; ``end``: the data section
+    must be at least this long; ``checks``: the value checks (24-25, protocol.schemas.value_plan); ``suffix``:
+    the header bytes from ``,"arrays":`` to its end; ``pads``: zero padding after each array (encoding).
+    """
+
+    kind: str
+    max_bytes: int
+    arrays: tuple[tuple[str, tuple[int, ...], np.dtype, int], ...]
+    end: int
+    checks: tuple
+    suffix: bytes
+    pads: tuple[bytes, ...]
+
+    @staticmethod
+    def make(kind: str, arrays: list[tuple[str, tuple[int, ...], np.dtype, int]], suffix: bytes) -> _Layout:
+        from protocol.schemas import SCHEMAS, value_plan
+
+        placed = [(name, dtype, offset, math.prod(shape)) for name, shape, dtype, offset in arrays]
+        end = max((offset + count * dtype.itemsize for _, dtype, offset, count in placed), default=0)
+        pads = tuple(_ZEROS[_pad(count * dtype.itemsize)] for _, dtype, _, count in placed)
+        return _Layout(kind, SCHEMAS[kind].max_bytes, tuple(arrays), end, value_plan(kind, placed), suffix, pads)
+
+
+_ENCODING: dict[tuple, _Layout] = {}  # (type, (name, dtype, shape) per array in message order) -> layout
+_DECODING: dict[bytes, _Layout] = {}  # header bytes from ',"arrays":' to the end -> layout
+
+
+def _remember(cache: dict, key: Any, layout: _Layout) -> None:
+    if len(cache) >= _MAX_LAYOUTS:
+        cache.clear()
+    cache[key] = layout
+
+
+def encode(message: Message) -> bytes:
+    """Serialise ``message`` (validated against its schema first, so we never send what we'd reject).
+
+    The reference encoder writes the arrays in header order: those with the same value checks (float32;
+    0/1 flags; int64 >= 0; ...) next to each other, so that receivers check each group at once.
+    """
+    from protocol.schemas import meta_ok, validate, values_ok
+
+    key = _encoding_key(message)
+    layout = _ENCODING.get(key) if key is not None else None
+    if layout is not None and meta_ok(message.type, message.meta):
+        frame, data_start = _build(layout, message.meta, message.arrays)
+        if not values_ok(frame, data_start, layout.checks):
+            validate(message)  # says which check failed
+        return frame
     validate(message)
-    entries, offset, chunks = [], 0, []
+    arrays = {}
     for name, array in message.arrays.items():
         arr = np.ascontiguousarray(array)
         dtype = arr.dtype.newbyteorder("<") if arr.dtype.byteorder == ">" else arr.dtype
-        arr = arr.astype(dtype, copy=False)
-        entries.append({"name": name, "dtype": _DTYPE_NAMES[dtype], "shape": list(arr.shape), "offset": offset})
-        raw = arr.tobytes()
-        chunks += [raw, b"\0" * _pad(len(raw))]
-        offset += len(raw) + _pad(len(raw))
-    header = json.dumps({"type": message.type, "meta": message.meta, "arrays": entries},
-                        separators=(",", ":"), allow_nan=False).encode()
-    prefix = PREFIX.pack(MAGIC, SCHEMA_VERSION, 0, len(header))
-    return b"".join([prefix, header, b"\0" * _pad(PREFIX.size + len(header)), *chunks])
+        arrays[name] = arr.astype(dtype, copy=False)
+    layout = _encoding_layout(message.type, arrays)
+    frame, _ = _build(layout, message.meta, arrays)
+    if key is not None and _layout_is_valid(layout):
+        _remember(_ENCODING, key, layout)
+    return frame
+
+
+def _encoding_key(message: Message) -> tuple | None:
+    if type(message.arrays) is not dict or type(message.meta) is not dict or type(message.type) is not str:
+        return None
+    key: list[Any] = [message.type]
+    for name, arr in message.arrays.items():
+        if not isinstance(arr, np.ndarray) or arr.dtype not in _DTYPE_NAMES:
+            return None
+        key.append((name, arr.dtype, arr.shape))
+    return tuple(key)
+
+
+def _encoding_layout(kind: str, arrays: dict[str, np.ndarray]) -> _Layout:
+    from protocol.schemas import value_class
+
+    classes: dict[Any, int] = {}  # value class -> rank, in order of first appearance
+    rank = {name: classes.setdefault(value_class(kind, name, arr.dtype), len(classes)) for name, arr in arrays.items()}
+    names = sorted(arrays, key=rank.__getitem__)  # stable: message order within a class
+    placed, entries, offset = [], [], 0
+    for name in names:
+        arr = arrays[name]
+        placed.append((name, arr.shape, arr.dtype, offset))
+        entries.append({"name": name, "dtype": _DTYPE_NAMES[arr.dtype], "shape": list(arr.shape), "offset": offset})
+        offset += arr.nbytes + _pad(arr.nbytes)
+    suffix = _ARRAYS_KEY + _JSON.encode(entries).encode() + b"}"
+    return _Layout.make(kind, placed, suffix)
+
+
+def _layout_is_valid(layout: _Layout) -> bool:
+    """The layout passes every check that does not look at values (protocol.schemas.check_layout)."""
+    from protocol.schemas import SCHEMAS, check_layout
+
+    if layout.kind not in SCHEMAS:
+        return False
+    try:
+        check_layout(layout.kind, [(name, _DTYPE_NAMES[dtype], shape) for name, shape, dtype, _ in layout.arrays])
+    except ProtocolError:
+        return False
+    return True
+
+
+def _build(layout: _Layout, meta: dict, arrays: dict[str, np.ndarray]) -> tuple[bytes, int]:
+    """The frame of a message laid out by ``layout``, and where its data section starts."""
+    header = b'{"type":' + _JSON.encode(layout.kind).encode() + b',"meta":' + _JSON.encode(meta).encode() \
+        + layout.suffix
+    data_start = PREFIX.size + len(header) + _pad(PREFIX.size + len(header))
+    parts: list[Any] = [PREFIX.pack(MAGIC, SCHEMA_VERSION, 0, len(header)), header, _ZEROS[_pad(PREFIX.size +
+                                                                                               len(header))]]
+    for (name, _, _, _), pad in zip(layout.arrays, layout.pads, strict=True):
+        arr = arrays[name]
+        parts.append(arr if arr.flags.c_contiguous else np.ascontiguousarray(arr))
+        if pad:
+            parts.append(pad)
+    return b"".join(parts), data_start
 
 
 def decode(payload: bytes | bytearray | memoryview, expected_type: str | None = None) -> Message:
-    """Parse and fully validate one frame; raise :class:`ProtocolError` on anything wrong."""
-    from protocol.schemas import SCHEMAS, validate
+    """Parse and fully validate one frame; raise :class:`ProtocolError` on anything wrong.
 
-    buf = memoryview(payload).cast("B")
-    if len(buf) < PREFIX.size:
-        raise ProtocolError("truncated", f"{len(buf)} bytes is shorter than the {PREFIX.size}-byte prefix")
-    magic, version, reserved, header_len = PREFIX.unpack_from(buf, 0)
+    The arrays are read-only views of the payload (a copy of it unless it is ``bytes``), never of a buffer the
+    caller may reuse.
+    """
+    if type(payload) is not bytes:
+        payload = bytes(memoryview(payload))
+    size = len(payload)
+    if size < PREFIX.size:
+        raise ProtocolError("truncated", f"{size} bytes is shorter than the {PREFIX.size}-byte prefix")
+    magic, version, reserved, header_len = PREFIX.unpack_from(payload, 0)
     if magic != MAGIC:
         raise ProtocolError("bad_magic", f"expected {MAGIC!r}, got {bytes(magic)!r}")
     if version != SCHEMA_VERSION:
@@ -101,12 +212,63 @@ def decode(payload: bytes | bytearray | memoryview, expected_type: str | None = 
         raise ProtocolError("header", f"reserved field must be 0, got {reserved}")
     if header_len > MAX_HEADER_BYTES:
         raise ProtocolError("header", f"header length {header_len} exceeds the {MAX_HEADER_BYTES}-byte limit")
-    if PREFIX.size + header_len > len(buf):
-        raise ProtocolError("header", f"header length {header_len} runs past the end of the {len(buf)}-byte frame")
+    if PREFIX.size + header_len > size:
+        raise ProtocolError("header", f"header length {header_len} runs past the end of the {size}-byte frame")
+    message = _decode_known_layout(payload, PREFIX.size + header_len, expected_type)
+    return message if message is not None else _decode_in_full(payload, PREFIX.size + header_len, expected_type)
+
+
+def _split_header(payload: bytes, header_end: int) -> tuple[int, dict] | None:
+    """Where ``,"arrays":`` starts and the header before it parsed, if the header is that plus an array table.
+
+    If the header up to (not including) that key, closed with ``}``, is a JSON object of exactly ``type`` and
+    ``meta``, and the rest is ``,"arrays":<JSON value>}``, the whole header is that object plus ``arrays``: the
+    key cannot lie inside a string (the quote after the comma would end it, and a letter cannot follow), so it
+    is a key of the outermost object, whose closing brace is the last byte.
+    """
+    at = payload.rfind(_ARRAYS_KEY, PREFIX.size, header_end)
+    if at < 0 or payload[header_end - 1] != 0x7D:  # "}"
+        return None
     try:
-        header = json.loads(bytes(buf[PREFIX.size:PREFIX.size + header_len]).decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as err:
-        raise ProtocolError("header", f"header is not UTF-8 JSON ({err})") from None
+        head = json.loads(payload[PREFIX.size:at].decode("utf-8") + "}")
+    except (ValueError, RecursionError):
+        return None
+    if type(head) is not dict or len(head) != 2 or "type" not in head or type(head.get("meta")) is not dict:
+        return None
+    return at, head
+
+
+def _decode_known_layout(payload: bytes, header_end: int, expected_type: str | None) -> Message | None:
+    """The message, if its array table is one already checked; None: decode it in full (also to say why not)."""
+    from protocol.schemas import meta_ok, values_ok
+
+    at = payload.rfind(_ARRAYS_KEY, PREFIX.size, header_end)
+    layout = _DECODING.get(payload[at:header_end]) if at >= 0 else None
+    if layout is None:
+        return None
+    split = _split_header(payload, header_end)
+    if split is None or split[0] != at:
+        return None
+    kind, meta = split[1]["type"], split[1]["meta"]
+    if type(kind) is not str or kind != layout.kind or (expected_type is not None and kind != expected_type):
+        return None
+    data_start = header_end + _pad(header_end)
+    if not data_start + layout.end <= len(payload) <= layout.max_bytes:
+        return None
+    if not meta_ok(kind, meta) or not values_ok(payload, data_start, layout.checks):
+        return None
+    arrays = {name: np.ndarray(shape, dtype, payload, data_start + offset) for name, shape, dtype, offset
+              in layout.arrays}
+    return Message(kind, meta, arrays)
+
+
+def _decode_in_full(payload: bytes, header_end: int, expected_type: str | None) -> Message:
+    from protocol.schemas import SCHEMAS, validate
+
+    try:
+        header = json.loads(payload[PREFIX.size:header_end].decode("utf-8"))
+    except (ValueError, RecursionError) as err:  # also a number of more than 4300 digits
+        raise ProtocolError("header", f"header is not UTF-8 JSON ({str(err)[:200]})") from None
     if not isinstance(header, dict) or set(header) != {"type", "meta", "arrays"}:
         raise ProtocolError("header", "header must be an object with exactly type, meta, arrays")
     kind, meta, entries = header["type"], header["meta"], header["arrays"]
@@ -117,25 +279,44 @@ def decode(payload: bytes | bytearray | memoryview, expected_type: str | None = 
     if not isinstance(meta, dict) or not isinstance(entries, list):
         raise ProtocolError("header", "meta must be an object and arrays a list")
     schema = SCHEMAS[kind]
-    data_start = PREFIX.size + header_len + _pad(PREFIX.size + header_len)
-    if data_start > len(buf):  # the padding is part of every frame, also of one without arrays
-        raise ProtocolError("truncated", f"the {len(buf)}-byte frame ends inside the zero padding after the header: "
-                                         f"the data section starts at byte {data_start} (a multiple of 8)")
-    if len(buf) > schema.max_bytes:
-        raise ProtocolError("size", f"{len(buf)} bytes exceeds the {schema.max_bytes}-byte limit of {kind!r}")
-    data_len = len(buf) - data_start
+    data_start = header_end + _pad(header_end)
+    if data_start > len(payload):  # the padding is part of every frame, also of one without arrays
+        raise ProtocolError("truncated", f"the {len(payload)}-byte frame ends inside the zero padding after the "
+                                         f"header: the data section starts at byte {data_start} (a multiple of 8)")
+    if len(payload) > schema.max_bytes:
+        raise ProtocolError("size", f"{len(payload)} bytes exceeds the {schema.max_bytes}-byte limit of {kind!r}")
+    data_len = len(payload) - data_start
     arrays = {}
     for entry in entries:
-        name, arr = _read_array(buf, data_start, data_len, entry)
+        name, arr = _read_array(payload, data_start, data_len, entry)
         if name in arrays:
             raise ProtocolError("schema", f"array {name!r} appears twice")
         arrays[name] = arr
     message = Message(kind, meta, arrays)
     validate(message)
+    _learn_layout(payload, header_end, kind, entries)
     return message
 
 
-def _read_array(buf: memoryview, data_start: int, data_len: int, entry: Any) -> tuple[str, np.ndarray]:
+def _learn_layout(payload: bytes, header_end: int, kind: str, entries: list[dict]) -> None:
+    """Remember the array table of a frame that passed every check, to check only meta and values next time."""
+    split = _split_header(payload, header_end)
+    if split is None or header_end - split[0] > _MAX_LAYOUT_SUFFIX or split[1]["type"] != kind:
+        return
+    suffix = payload[split[0]:header_end]
+    try:
+        table = json.loads(suffix[len(_ARRAYS_KEY):-1].decode("utf-8"))
+    except (ValueError, RecursionError):
+        return
+    if table != entries:  # cannot happen (see _split_header); a cheap guard
+        return
+    layout = _Layout.make(kind, [(e["name"], tuple(e["shape"]), DTYPES[e["dtype"]], e["offset"]) for e in entries],
+                          suffix)
+    if _layout_is_valid(layout):
+        _remember(_DECODING, suffix, layout)
+
+
+def _read_array(buf: bytes, data_start: int, data_len: int, entry: Any) -> tuple[str, np.ndarray]:
     if not isinstance(entry, dict) or set(entry) != {"name", "dtype", "shape", "offset"}:
         raise ProtocolError("header", f"array entry must have name, dtype, shape, offset: {str(entry)[:80]}")
     name, dtype_name, shape, offset = entry["name"], entry["dtype"], entry["shape"], entry["offset"]

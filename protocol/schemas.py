@@ -36,16 +36,18 @@ class Field:
     about: str = ""
 
     def validate(self, name: str, value: Any) -> None:
-        ok_type = ((isinstance(value, self.kind) and not (self.kind is int and isinstance(value, bool)))
-                   or (self.kind is float and isinstance(value, int) and not isinstance(value, bool)))
-        if not ok_type:
-            raise ProtocolError("schema", f"meta.{name}: expected {self.kind.__name__}, got {type(value).__name__}")
-        if self.kind in (int, float):
-            if not math.isfinite(value):
-                raise ProtocolError("non_finite", f"meta.{name}: {value!r}")
+        kind = self.kind
+        if type(value) is not kind:  # the exact type passes at once; otherwise subclasses, and ints for floats
+            ok_type = ((isinstance(value, kind) and not (kind is int and isinstance(value, bool)))
+                       or (kind is float and isinstance(value, int) and not isinstance(value, bool)))
+            if not ok_type:
+                raise ProtocolError("schema", f"meta.{name}: expected {kind.__name__}, got {type(value).__name__}")
+        if kind is int or kind is float:
+            if kind is float and not _finite_float(value):  # an int is finite, but as a float it may not be
+                raise ProtocolError("non_finite", f"meta.{name}: {str(value)[:80]}")
             if (self.min is not None and value < self.min) or (self.max is not None and value > self.max):
-                raise ProtocolError("range", f"meta.{name}: {value!r} outside [{self.min}, {self.max}]")
-        if self.kind is str and len(value) > 4096:
+                raise ProtocolError("range", f"meta.{name}: {str(value)[:80]} outside [{self.min}, {self.max}]")
+        elif kind is str and len(value) > 4096:
             raise ProtocolError("size", f"meta.{name}: string longer than 4096 characters")
         if self.check is not None and not self.check(value):
             raise ProtocolError("schema", f"meta.{name}: invalid value {str(value)[:80]!r} ({self.about})")
@@ -55,10 +57,18 @@ def _is_id(v: str) -> bool:
     return bool(ID_PATTERN.match(v))
 
 
+def _finite_float(x: int | float) -> bool:
+    """``x`` is finite as a float64: an integer beyond ~1.8e308 is not (``math.isfinite`` raises OverflowError)."""
+    try:
+        return math.isfinite(x)
+    except OverflowError:
+        return False
+
+
 def _is_float_map(v: dict) -> bool:
     return len(v) <= 128 and all(
         isinstance(k, str) and len(k) <= 64 and isinstance(x, (int, float)) and not isinstance(x, bool)
-        and math.isfinite(x) for k, x in v.items()
+        and _finite_float(x) for k, x in v.items()
     )
 
 
@@ -216,54 +226,81 @@ def max_transitions(kind: str, history_length: int, num_agents: int) -> int:
 
 
 def _validate_meta(schema: Schema, meta: dict) -> None:
-    unknown = sorted(set(meta) - set(schema.meta))
-    if unknown:
+    fields = schema.meta
+    if not meta.keys() <= fields.keys():
+        unknown = sorted(set(meta) - set(fields))
         raise ProtocolError("schema", f"{schema.type}: unknown meta field {unknown[0]!r}")
-    for name, spec in schema.meta.items():
-        if name not in meta:
+    for name, spec in fields.items():
+        value = meta.get(name, _MISSING)
+        if value is _MISSING:
             if spec.required:
                 raise ProtocolError("schema", f"{schema.type}: missing meta field {name!r}")
             continue
-        spec.validate(name, meta[name])
+        spec.validate(name, value)
+
+
+_MISSING = object()
+# dtype -> its name, as ``dtype.name`` gives it (a numpy property that costs microseconds each time)
+_DTYPE_NAMES = {np.dtype(t): np.dtype(t).name for t in ("<f4", "<f8", "i1", "u1", "<i4", "<i8", ">f4", ">f8", ">i4",
+                                                          ">i8")}
+
+
+def _dtype_name(dtype: np.dtype) -> str:
+    name = _DTYPE_NAMES.get(dtype)
+    return dtype.name if name is None else name
 
 
 def _validate_arrays(schema: Schema, arrays: dict[str, np.ndarray]) -> None:
-    missing = sorted(set(schema.arrays) - set(arrays))
-    extra = sorted(set(arrays) - set(schema.arrays))
-    if missing or extra:
+    if arrays.keys() != schema.arrays.keys():
+        missing = sorted(set(schema.arrays) - set(arrays))
+        extra = sorted(set(arrays) - set(schema.arrays))
         raise ProtocolError("schema", f"{schema.type}: missing arrays {missing}, unexpected arrays {extra}")
     dims: dict[str, int] = {}
     for name, spec in schema.arrays.items():
         arr = np.asarray(arrays[name])
-        if arr.dtype.name not in spec.dtypes:
-            raise ProtocolError("dtype", f"{schema.type}.{name}: dtype {arr.dtype.name}, expected {spec.dtypes}")
-        if arr.ndim != len(spec.shape):
-            raise ProtocolError("shape", f"{schema.type}.{name}: shape {arr.shape}, expected {spec.shape}")
-        for size, want in zip(arr.shape, spec.shape, strict=True):
-            if isinstance(want, int):
-                if size != want:
-                    raise ProtocolError("shape", f"{schema.type}.{name}: shape {arr.shape}, expected {spec.shape}")
-            elif dims.setdefault(want, size) != size:
-                raise ProtocolError("shape", f"{schema.type}.{name}: dimension {want}={size} disagrees with "
-                                             f"{dims[want]} in another array")
-            elif not 1 <= size <= DIM_LIMITS[want]:
-                raise ProtocolError("shape", f"{schema.type}.{name}: dimension {want}={size} outside "
-                                             f"[1, {DIM_LIMITS[want]}]")
+        _check_structure(schema.type, name, spec, _dtype_name(arr.dtype), arr.shape, dims)
         _check_values(f"{schema.type}.{name}", arr, spec.low, spec.high)
 
 
+def _check_structure(kind: str, name: str, spec: ArraySpec, dtype_name: str, shape: tuple[int, ...],
+                     dims: dict[str, int]) -> None:
+    """Checks 22 and 23 of one array (dtype; rank, fixed sizes, symbolic dimensions, recorded in ``dims``)."""
+    if dtype_name not in spec.dtypes:
+        raise ProtocolError("dtype", f"{kind}.{name}: dtype {dtype_name}, expected {spec.dtypes}")
+    if len(shape) != len(spec.shape):
+        raise ProtocolError("shape", f"{kind}.{name}: shape {shape}, expected {spec.shape}")
+    for size, want in zip(shape, spec.shape, strict=True):
+        if isinstance(want, int):
+            if size != want:
+                raise ProtocolError("shape", f"{kind}.{name}: shape {shape}, expected {spec.shape}")
+        elif dims.setdefault(want, size) != size:
+            raise ProtocolError("shape", f"{kind}.{name}: dimension {want}={size} disagrees with "
+                                         f"{dims[want]} in another array")
+        elif not 1 <= size <= DIM_LIMITS[want]:
+            raise ProtocolError("shape", f"{kind}.{name}: dimension {want}={size} outside "
+                                         f"[1, {DIM_LIMITS[want]}]")
+
+
 def _validate_free_arrays(arrays: dict[str, np.ndarray]) -> None:
+    _check_free_count(arrays)
+    for name, arr in arrays.items():
+        arr = np.asarray(arr)
+        _check_free_structure(name, _dtype_name(arr.dtype), arr.size)
+        _check_values(f"weights.{name}", arr, None, None)
+
+
+def _check_free_count(arrays: dict) -> None:
     if not arrays or len(arrays) > 4096:
         raise ProtocolError("schema", f"weights: expected 1..4096 named arrays, got {len(arrays)}")
-    for name, arr in arrays.items():
-        if not PARAM_NAME.match(name):
-            raise ProtocolError("schema", f"weights: bad parameter name {name[:80]!r}")
-        arr = np.asarray(arr)
-        if arr.dtype.name != "float32":
-            raise ProtocolError("dtype", f"weights.{name}: dtype {arr.dtype.name}, expected float32")
-        if arr.size > DIM_LIMITS["P"]:
-            raise ProtocolError("size", f"weights.{name}: {arr.size} values exceed {DIM_LIMITS['P']}")
-        _check_values(f"weights.{name}", arr, None, None)
+
+
+def _check_free_structure(name: str, dtype_name: str, size: int) -> None:
+    if not PARAM_NAME.match(name):
+        raise ProtocolError("schema", f"weights: bad parameter name {name[:80]!r}")
+    if dtype_name != "float32":
+        raise ProtocolError("dtype", f"weights.{name}: dtype {dtype_name}, expected float32")
+    if size > DIM_LIMITS["P"]:
+        raise ProtocolError("size", f"weights.{name}: {size} values exceed {DIM_LIMITS['P']}")
 
 
 def _check_values(where: str, arr: np.ndarray, low: float | None, high: float | None) -> None:
@@ -273,3 +310,101 @@ def _check_values(where: str, arr: np.ndarray, low: float | None, high: float | 
         raise ProtocolError("range", f"{where}: value {arr.min()} below {low}")
     if arr.size and high is not None and arr.max() > high:
         raise ProtocolError("range", f"{where}: value {arr.max()} above {high}")
+
+
+# ------------------------------------------------------- the same checks, split for protocol.codec's fast path
+# The codec validates a message's array layout (names, dtypes, shapes: everything but the values) once per layout
+# and remembers it; per message it then runs the meta checks and the value checks below. Each returns False
+# instead of raising: the codec then runs validate() (or its full decoder), which raises with the exact reason.
+ValueCheck = tuple[np.dtype, int, int, bool, "float | None", "float | None"]  # view dtype, offset, count, finite, lo, hi
+_CHECK_CHUNK = 1 << 20  # values per check: bounds the temporary of np.isfinite
+
+
+def meta_ok(kind: str, meta: dict) -> bool:
+    """Checks 16-20 of ``meta`` for message type ``kind`` pass (False: validate() would raise, or maybe not)."""
+    try:
+        _validate_meta(SCHEMAS[kind], meta)
+    except ProtocolError:
+        return False
+    return True
+
+
+def check_layout(kind: str, arrays: list[tuple[str, str, tuple[int, ...]]]) -> None:
+    """Checks 15 and 21-23 (``weights``: their count, name, dtype and size checks) of a layout.
+
+    ``arrays`` holds (name, dtype name, shape) per array, in message order. Raises ProtocolError (the
+    checks that also look at values come in another order in validate(): use this only to accept).
+    """
+    schema = SCHEMAS[kind]
+    names = [name for name, _, _ in arrays]
+    if len(set(names)) != len(names):
+        raise ProtocolError("schema", f"{kind}: an array name appears twice")
+    if schema.free_arrays:
+        _check_free_count(dict.fromkeys(names))
+        for name, dtype_name, shape in arrays:
+            _check_free_structure(name, dtype_name, math.prod(shape))
+        return
+    given = {name: (dtype_name, shape) for name, dtype_name, shape in arrays}
+    if given.keys() != schema.arrays.keys():
+        raise ProtocolError("schema", f"{kind}: not the schema's arrays")
+    dims: dict[str, int] = {}
+    for name, spec in schema.arrays.items():
+        _check_structure(kind, name, spec, *given[name], dims)
+
+
+def value_class(kind: str, name: str, dtype: np.dtype) -> tuple | None:
+    """What checks 24-25 do to array ``name`` of this dtype: arrays of one class can be checked as one run."""
+    schema = SCHEMAS.get(kind)
+    if schema is None or not (schema.free_arrays or name in schema.arrays):
+        return None  # not in a valid message: no checks to group it with
+    low, high = (None, None) if schema.free_arrays else (schema.arrays[name].low, schema.arrays[name].high)
+    if dtype.kind == "i" and dtype.itemsize == 1 and low is not None and low >= 0 and high is not None \
+            and high <= 127:
+        dtype = np.dtype("u1")  # int8 in [low, high] <=> its bytes as uint8 in [low, high] (negatives are >= 128)
+    if dtype.kind == "u" and low is not None and low <= 0:
+        low = None  # unsigned: always >= 0
+    finite = dtype.kind == "f"
+    if not finite and low is None and high is None:
+        return None
+    return dtype, finite, low, high
+
+
+def value_plan(kind: str, placed: list[tuple[str, np.dtype, int, int]]) -> tuple[ValueCheck, ...]:
+    """Checks 24-25 over a frame's data section, for arrays placed as (name, dtype, offset, count).
+
+    Arrays of one class that touch or overlap (or lie < 8 bytes apart where zero bytes would pass the check)
+    are checked as one run: a run passes only if each of its arrays would pass. A run may also cover padding
+    between arrays, so a frame can fail it and still be valid: the caller then runs the full checks.
+    """
+    groups: dict[tuple, list[tuple[int, int]]] = {}
+    for name, dtype, offset, count in placed:
+        cls = value_class(kind, name, dtype) if count else None
+        if cls is not None:
+            groups.setdefault(cls, []).append((offset, offset + count * dtype.itemsize))
+    plan: list[ValueCheck] = []
+    for (dtype, finite, low, high), spans in groups.items():
+        zero_ok = (low is None or low <= 0) and (high is None or high >= 0)
+        runs: list[list[int]] = []
+        for start, end in sorted(spans):
+            if runs and (start <= runs[-1][1] or (zero_ok and start - runs[-1][1] < 8)):
+                runs[-1][1] = max(runs[-1][1], end)
+            else:
+                runs.append([start, end])
+        step = _CHECK_CHUNK * dtype.itemsize
+        for start, end in runs:  # offsets are multiples of 8, so every run is whole values of dtype
+            for at in range(start, end, step):
+                plan.append((dtype, at, (min(end, at + step) - at) // dtype.itemsize, finite, low, high))
+    return tuple(plan)
+
+
+def values_ok(buf: bytes, base: int, plan: tuple[ValueCheck, ...]) -> bool:
+    """``plan`` (from value_plan) passes on the data section of ``buf`` that starts at ``base``."""
+    for dtype, offset, count, finite, low, high in plan:
+        values = np.frombuffer(buf, dtype, count, base + offset)
+        if finite and not np.isfinite(values).all():
+            return False
+        if low is not None and values.min() < low:
+            return False
+        if high is not None and values.max() > high:
+            return False
+    return True
