@@ -29,6 +29,8 @@ import time
 import warnings
 from pathlib import Path
 
+from results import append_row, reference_gflops
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # run from a checkout without reinstalling
 
@@ -38,24 +40,6 @@ RESULTS = ROOT / "docs" / "results" / "learning_quick.csv"
 RESULT_COLUMNS = ("date", "encoder", "preset", "placement", "seed", "minutes", "overrides", "reference_gflops",
                   "updates", "env_steps", "updates_per_s", "success_rate", "collision_rate", "timeout_rate",
                   "nav_time", "social_score", "orca_success_rate", "orca_social_score")
-
-
-def reference_gflops(seconds: float = 3.0) -> float:
-    """GFLOP/s of one thread on a fixed 256x256 matmul chain: the machine's speed beside the run's."""
-    import torch
-
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        a, b = torch.randn(256, 256), torch.randn(256, 256)
-        n, start = 0, time.perf_counter()
-        while time.perf_counter() - start < seconds:
-            for _ in range(10):
-                a = torch.tanh(a @ b)
-            n += 10
-        return n * 2 * 256**3 / (time.perf_counter() - start) / 1e9
-    finally:
-        torch.set_num_threads(threads)
 
 
 def read_csv(path: Path) -> list[dict[str, float]]:
@@ -121,15 +105,7 @@ def plot(result: dict, orca: dict, png: Path, title: str) -> None:
 
 
 def append_result(row: dict) -> None:
-    RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    new = not RESULTS.exists()
-    with open(RESULTS, "a", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=RESULT_COLUMNS)
-        if new:
-            writer.writeheader()
-        counts = ("updates", "env_steps")
-        writer.writerow({k: (int(v) if k in counts else f"{v:.4g}" if isinstance(v, float) else v)
-                         for k, v in row.items()})
+    append_row(RESULTS, RESULT_COLUMNS, row)
 
 
 def fmt(value) -> str:

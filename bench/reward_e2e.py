@@ -36,6 +36,8 @@ import time
 from contextlib import closing
 from pathlib import Path
 
+from results import append_row, reference_gflops
+
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "docs" / "results" / "reward_e2e.csv"
 RESULT_COLUMNS = ("date", "commit", "preset", "reward", "seed", "minutes", "overrides", "reference_gflops",
@@ -64,13 +66,7 @@ def train(kind: str, args: argparse.Namespace, run_dir: Path, seed: int) -> dict
 
 
 def append_result(row: dict) -> None:
-    RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    new = not RESULTS.exists()
-    with open(RESULTS, "a", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=RESULT_COLUMNS)
-        if new:
-            writer.writeheader()
-        writer.writerow({k: row.get(k, "") for k in RESULT_COLUMNS})
+    append_row(RESULTS, RESULT_COLUMNS, row)
 
 
 def commit() -> str:
@@ -119,8 +115,6 @@ def plot(results: dict[str, dict], png: Path, title: str) -> None:
 
 def run_pair(args: argparse.Namespace, seed: int, out: Path) -> dict:
     """Both runs (or ``--only`` one) for one seed; prints the table; returns the summary."""
-    from learning_quick import reference_gflops  # the same machine figure as the other learning benches
-
     out.mkdir(parents=True, exist_ok=True)
     kinds = [args.only] if args.only else ["handcrafted", "learned"]
     results: dict[str, dict] = {}

@@ -258,16 +258,22 @@ def test_teacher_ground_truth_and_options():
 
 
 # ---------------------------------------------------------------- learned reward
-def test_learned_reward_relabels_learner_batches_with_received_weights():
-    data = rollout(8)[0]
+def learner_batch(data: dict[str, np.ndarray]) -> TensorDict:
+    """A learner batch (the replay's transitions as the learner samples them) from rollout arrays."""
     B = len(data["action"])
-    batch = TensorDict({
+    return TensorDict({
         "agents": torch.from_numpy(data["agents"]), "visible": torch.from_numpy(data["visible"] != 0),
         "robot": torch.from_numpy(data["robot"]), "action": torch.from_numpy(data["action"]),
         "next": {"agents": torch.from_numpy(data["next_agents"]),
                  "visible": torch.from_numpy(data["next_visible"] != 0),
                  "robot": torch.from_numpy(data["next_robot"]), "reward": torch.zeros(B, 1)},
     }, batch_size=[B])
+
+
+def test_learned_reward_relabels_learner_batches_with_received_weights():
+    data = rollout(8)[0]
+    B = len(data["action"])
+    batch = learner_batch(data)
     source = RewardEnsemble(feature_dim(4), 3, (32, 32))
     reward = LearnedReward(4, 3, (32, 32))
     assert reward.version == 0
@@ -649,14 +655,8 @@ def test_outcome_dominance_makes_colliding_worse_and_arriving_better_than_any_co
         r = {k: float(reward.model.standardised(f)) for k, f in steps.items()}
         assert r["arrival"] < 20 and r["collision"] > -20  # r̂ alone: a collision is no worse than a bad step
     B = len(data["action"])
-    batch = TensorDict({
-        "agents": torch.from_numpy(data["agents"]), "visible": torch.from_numpy(data["visible"] != 0),
-        "robot": torch.from_numpy(data["robot"]), "action": torch.from_numpy(data["action"]),
-        "next": {"agents": torch.from_numpy(data["next_agents"]),
-                 "visible": torch.from_numpy(data["next_visible"] != 0),
-                 "robot": torch.from_numpy(data["next_robot"]), "reward": torch.zeros(B, 1),
-                 "terminated": torch.zeros(B, 1, dtype=torch.bool)},
-    }, batch_size=[B])
+    batch = learner_batch(data)
+    batch.set(("next", "terminated"), torch.zeros(B, 1, dtype=torch.bool))
     ordinary = reward(batch)
     scale, outcome = cfg.reward.sac_scale, (cfg.reward.step_clip * horizon + 1.0) * cfg.reward.sac_scale
     assert float(ordinary.abs().max()) <= cfg.reward.step_clip * scale + 1e-6  # clipped, then scaled
