@@ -1,21 +1,25 @@
 """Transport: transitions/s from an actor process to a replay process, codec vs raw Zenoh, in one run.
 
-A receiver subprocess subscribes on loopback; this process publishes the same
-transition batches (B transitions of the given scenario per message) three ways:
+A receiver subprocess subscribes on loopback; this process sends the same transition
+batches (B transitions of the given scenario per message) four ways:
 
-  raw zenoh      the encoded bytes, received and counted without decoding
-  codec          received bytes decoded and fully validated (protocol.decode)
-  codec+replay   decoded, validated and inserted into a ReplayStore (the real replay path)
+  raw zenoh      pre-built payloads of the same bytes, received and counted without decoding
+  codec only     encode + decode with full validation in this process, no Zenoh (the codec's own ceiling)
+  codec+zenoh    encoded per message, sent, received, decoded and fully validated (protocol.decode)
+  codec+replay   as codec+zenoh, then inserted into a ReplayStore (the real replay path)
 
-and prints transitions/s and MB/s for each, with the ratio to raw.
+for each B of --batch, in --rounds interleaved rounds (the machine's speed drifts: compare
+figures of one run only). It prints the best transitions/s and MB/s of each mode over the
+rounds, with its ratio to raw zenoh's best, and the median of the ratios within a round.
 
-    python bench/transport.py [--batch 32] [--messages 2000] [--humans 5]
+    python bench/transport.py [--batch 32,256] [--transitions 128000] [--rounds 3] [--humans 5]
 """
 
 from __future__ import annotations
 
 import argparse
 import socket
+import statistics
 import subprocess
 import sys
 import time
@@ -26,7 +30,8 @@ import zenoh
 from protocol import Message, ZenohConfig, decode, encode, open_session
 from protocol.messages import transitions_message
 
-MODES = ("raw zenoh", "codec", "codec+replay")
+MODES = ("raw zenoh", "codec only", "codec+zenoh", "codec+replay")
+TOPICS = {"raw zenoh": "raw", "codec+zenoh": "codec", "codec+replay": "replay"}  # modes that go through Zenoh
 
 
 def make_batch(batch: int, humans: int, history: int) -> Message:
@@ -46,7 +51,8 @@ def make_batch(batch: int, humans: int, history: int) -> Message:
     return transitions_message("bench", 0, arrays)
 
 
-def receiver(endpoint: str, expected: int) -> None:
+def receiver(endpoint: str) -> None:
+    """Count messages per key ``bench/<topic>/<tag>/<count>``; report ``<key>`` on bench/done after <count>."""
     import torch
 
     from replay.store import ReplayConfig, ReplayStore
@@ -54,22 +60,23 @@ def receiver(endpoint: str, expected: int) -> None:
     torch.set_num_threads(1)  # as the replay service does
     session = open_session(ZenohConfig(mode="peer", connect=(endpoint,)))
     store = ReplayStore(ReplayConfig(capacity=200_000, min_size_to_sample=1))
-    counts = dict.fromkeys(MODES, 0)
+    counts: dict[str, int] = {}
     done = session.declare_publisher("bench/done", congestion_control=zenoh.CongestionControl.BLOCK)
 
-    def handler(mode: str):
+    def handler(topic: str):
         def on_sample(sample: zenoh.Sample) -> None:
             payload = sample.payload.to_bytes()
-            if mode != "raw zenoh":
+            if topic != "raw":
                 message = decode(payload, "transitions")
-                if mode == "codec+replay":
+                if topic == "replay":
                     store.insert(message)
-            counts[mode] += 1
-            if counts[mode] == expected:
-                done.put(mode.encode())
+            key = str(sample.key_expr)
+            counts[key] = counts.get(key, 0) + 1
+            if counts[key] == int(key.rsplit("/", 1)[1]):
+                done.put(key.encode())
         return on_sample
 
-    subs = [session.declare_subscriber(f"bench/{i}", handler(mode)) for i, mode in enumerate(MODES)]
+    subs = [session.declare_subscriber(f"bench/{topic}/**", handler(topic)) for topic in TOPICS.values()]
     ready = session.declare_publisher("bench/ready")
     stop = session.declare_subscriber("bench/stop", lambda s: counts.__setitem__("stop", 1))
     while "stop" not in counts:
@@ -81,66 +88,84 @@ def receiver(endpoint: str, expected: int) -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--batch", type=int, default=32, help="transitions per message (default 32)")
-    parser.add_argument("--messages", type=int, default=2000, help="messages per mode (default 2000)")
+    parser.add_argument("--batch", default="32,256", help="transitions per message, comma-separated (32,256)")
+    parser.add_argument("--transitions", type=int, default=128_000,
+                        help="transitions per mode and round (default 128000; codec+replay sends a quarter)")
+    parser.add_argument("--rounds", type=int, default=3, help="interleaved rounds of all modes (default 3)")
     parser.add_argument("--humans", type=int, default=5, help="humans in the scenario (default 5)")
     parser.add_argument("--history", type=int, default=4, help="observation history T (default 4)")
     parser.add_argument("--receiver", help=argparse.SUPPRESS)
-    parser.add_argument("--expected", type=int, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.receiver:
-        receiver(args.receiver, args.expected)
+        receiver(args.receiver)
         return
 
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         endpoint = f"tcp/127.0.0.1:{s.getsockname()[1]}"
     session = open_session(ZenohConfig(listen=(endpoint,)))
-    finished: list[tuple[str, float]] = []
+    finished: dict[str, float] = {}
     ready: list[bool] = []
-    session.declare_subscriber("bench/done", lambda s: finished.append((s.payload.to_bytes().decode(),
-                                                                       time.perf_counter())))
+    session.declare_subscriber("bench/done", lambda s: finished.__setitem__(s.payload.to_bytes().decode(),
+                                                                            time.perf_counter()))
     session.declare_subscriber("bench/ready", lambda s: ready.append(True))
-    child = subprocess.Popen([sys.executable, __file__, "--receiver", endpoint, "--expected", str(args.messages)])
+    child = subprocess.Popen([sys.executable, __file__, "--receiver", endpoint])
     try:
         deadline = time.monotonic() + 60
         while not ready and time.monotonic() < deadline:
             time.sleep(0.05)
         if not ready:
             raise SystemExit("receiver did not come up")
-        message = make_batch(args.batch, args.humans, args.history)
-        t0 = time.perf_counter()
-        for _ in range(200):
-            payload = encode(message)
-        encode_s = (time.perf_counter() - t0) / 200
-        t0 = time.perf_counter()
-        for _ in range(200):
-            decode(payload)
-        decode_s = (time.perf_counter() - t0) / 200
-        print(f"message: {args.batch} transitions, {len(payload) / 1024:.1f} KiB; "
-              f"encode {encode_s * 1e6:.0f} us, decode+validate {decode_s * 1e6:.0f} us (this process)")
-        results = {}
-        for i, mode in enumerate(MODES):
-            pub = session.declare_publisher(f"bench/{i}", congestion_control=zenoh.CongestionControl.BLOCK)
-            time.sleep(0.3)
-            start = time.perf_counter()
-            for _ in range(args.messages):
-                # Encode every message in every mode: the sender's cost is part of the transport.
-                pub.put(encode(message) if mode != "raw zenoh" else payload)
-            while not any(m == mode for m, _ in finished):
-                if time.perf_counter() - start > 300:
-                    raise SystemExit(f"{mode}: receiver did not get all messages")
-                time.sleep(0.001)
-            end = next(t for m, t in finished if m == mode)
-            results[mode] = args.messages / (end - start)
-        print(f"{'mode':<14} {'msgs/s':>9} {'transitions/s':>14} {'MB/s':>8} {'vs raw':>7}")
-        for mode, rate in results.items():
-            print(f"{mode:<14} {rate:>9.0f} {rate * args.batch:>14.0f} {rate * len(payload) / 1e6:>8.1f} "
-                  f"{rate / results['raw zenoh']:>7.2f}")
+        for batch in (int(b) for b in args.batch.split(",")):
+            run_batch(session, finished, batch, args)
     finally:
         session.put("bench/stop", b"1")
         child.wait(timeout=10)
         session.close()
+
+
+def run_batch(session: zenoh.Session, finished: dict[str, float], batch: int, args: argparse.Namespace) -> None:
+    message = make_batch(batch, args.humans, args.history)
+    payload = encode(message)
+    decode(payload, "transitions")
+    timings = {}
+    for name, fn in (("encode", lambda: encode(message)), ("decode+validate", lambda: decode(payload))):
+        t0 = time.perf_counter()
+        for _ in range(200):
+            fn()
+        timings[name] = (time.perf_counter() - t0) / 200
+    print(f"\nB={batch}: {len(payload) / 1024:.1f} KiB per message; encode {timings['encode'] * 1e6:.0f} us, "
+          f"decode+validate {timings['decode+validate'] * 1e6:.0f} us (this process, 200 each)")
+    rates: dict[str, list[float]] = {mode: [] for mode in MODES}  # messages/s per round
+    for round_ in range(args.rounds):
+        for mode in MODES:
+            count = max(50, args.transitions // batch // (4 if mode == "codec+replay" else 1))
+            if mode == "codec only":
+                start = time.perf_counter()
+                for _ in range(count):
+                    decode(encode(message), "transitions")
+                rates[mode].append(count / (time.perf_counter() - start))
+                continue
+            key = f"bench/{TOPICS[mode]}/b{batch}r{round_}/{count}"
+            pub = session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+            time.sleep(0.2)
+            start = time.perf_counter()
+            for _ in range(count):
+                # Encode every message in the codec modes: the sender's cost is part of the transport.
+                pub.put(payload if mode == "raw zenoh" else encode(message))
+            while key not in finished:
+                if time.perf_counter() - start > 300:
+                    raise SystemExit(f"{mode}: receiver did not get all messages")
+                time.sleep(0.0005)
+            rates[mode].append(count / (finished[key] - start))
+            pub.undeclare()
+    raw = max(rates["raw zenoh"])
+    print(f"{'mode':<13} {'msgs/s':>9} {'transitions/s':>14} {'MB/s':>8} {'vs raw':>7} {'median of rounds':>17}")
+    for mode, per_round in rates.items():
+        best = max(per_round)
+        median = statistics.median(r / q for r, q in zip(per_round, rates["raw zenoh"], strict=True))
+        print(f"{mode:<13} {best:>9.0f} {best * batch:>14.0f} {best * len(payload) / 1e6:>8.1f} {best / raw:>7.2f} "
+              f"{median:>17.2f}")
 
 
 if __name__ == "__main__":

@@ -88,15 +88,16 @@ class _Layout:
     checks: tuple
     suffix: bytes
     pads: tuple[bytes, ...]
+    head: bytes  # the header's start, up to the meta object
 
     @staticmethod
     def make(kind: str, arrays: list[tuple[str, tuple[int, ...], np.dtype, int]], suffix: bytes) -> _Layout:
-        from protocol.schemas import SCHEMAS, value_plan
-
         placed = [(name, dtype, offset, math.prod(shape)) for name, shape, dtype, offset in arrays]
         end = max((offset + count * dtype.itemsize for _, dtype, offset, count in placed), default=0)
         pads = tuple(_ZEROS[_pad(count * dtype.itemsize)] for _, dtype, _, count in placed)
-        return _Layout(kind, SCHEMAS[kind].max_bytes, tuple(arrays), end, value_plan(kind, placed), suffix, pads)
+        head = b'{"type":' + _JSON.encode(kind).encode() + b',"meta":'
+        return _Layout(kind, _schemas.SCHEMAS[kind].max_bytes, tuple(arrays), end,
+                       _schemas.value_plan(kind, placed), suffix, pads, head)
 
 
 _ENCODING: dict[tuple, _Layout] = {}  # (type, (name, dtype, shape) per array in message order) -> layout
@@ -115,16 +116,14 @@ def encode(message: Message) -> bytes:
     The reference encoder writes the arrays in header order: those with the same value checks (float32;
     0/1 flags; int64 >= 0; ...) next to each other, so that receivers check each group at once.
     """
-    from protocol.schemas import meta_ok, validate, values_ok
-
     key = _encoding_key(message)
     layout = _ENCODING.get(key) if key is not None else None
-    if layout is not None and meta_ok(message.type, message.meta):
+    if layout is not None and _schemas.meta_ok(message.type, message.meta):
         frame, data_start = _build(layout, message.meta, message.arrays)
-        if not values_ok(frame, data_start, layout.checks):
-            validate(message)  # says which check failed
+        if not _schemas.values_ok(frame, data_start, layout.checks):
+            _schemas.validate(message)  # says which check failed
         return frame
-    validate(message)
+    _schemas.validate(message)
     arrays = {}
     for name, array in message.arrays.items():
         arr = np.ascontiguousarray(array)
@@ -132,27 +131,28 @@ def encode(message: Message) -> bytes:
         arrays[name] = arr.astype(dtype, copy=False)
     layout = _encoding_layout(message.type, arrays)
     frame, _ = _build(layout, message.meta, arrays)
-    if key is not None and _layout_is_valid(layout):
+    if key is not None and all(arr.dtype in _DTYPE_NAMES for arr in message.arrays.values()) \
+            and _layout_is_valid(layout):
         _remember(_ENCODING, key, layout)
     return frame
 
 
 def _encoding_key(message: Message) -> tuple | None:
+    """What the layout of ``message`` depends on: None for arrays that are not numpy's."""
     if type(message.arrays) is not dict or type(message.meta) is not dict or type(message.type) is not str:
         return None
     key: list[Any] = [message.type]
     for name, arr in message.arrays.items():
-        if not isinstance(arr, np.ndarray) or arr.dtype not in _DTYPE_NAMES:
+        if not isinstance(arr, np.ndarray):
             return None
         key.append((name, arr.dtype, arr.shape))
     return tuple(key)
 
 
 def _encoding_layout(kind: str, arrays: dict[str, np.ndarray]) -> _Layout:
-    from protocol.schemas import value_class
-
     classes: dict[Any, int] = {}  # value class -> rank, in order of first appearance
-    rank = {name: classes.setdefault(value_class(kind, name, arr.dtype), len(classes)) for name, arr in arrays.items()}
+    rank = {name: classes.setdefault(_schemas.value_class(kind, name, arr.dtype), len(classes))
+            for name, arr in arrays.items()}
     names = sorted(arrays, key=rank.__getitem__)  # stable: message order within a class
     placed, entries, offset = [], [], 0
     for name in names:
@@ -166,12 +166,11 @@ def _encoding_layout(kind: str, arrays: dict[str, np.ndarray]) -> _Layout:
 
 def _layout_is_valid(layout: _Layout) -> bool:
     """The layout passes every check that does not look at values (protocol.schemas.check_layout)."""
-    from protocol.schemas import SCHEMAS, check_layout
-
-    if layout.kind not in SCHEMAS:
+    if layout.kind not in _schemas.SCHEMAS:
         return False
     try:
-        check_layout(layout.kind, [(name, _DTYPE_NAMES[dtype], shape) for name, shape, dtype, _ in layout.arrays])
+        _schemas.check_layout(layout.kind, [(name, _DTYPE_NAMES[dtype], shape)
+                                            for name, shape, dtype, _ in layout.arrays])
     except ProtocolError:
         return False
     return True
@@ -179,17 +178,18 @@ def _layout_is_valid(layout: _Layout) -> bool:
 
 def _build(layout: _Layout, meta: dict, arrays: dict[str, np.ndarray]) -> tuple[bytes, int]:
     """The frame of a message laid out by ``layout``, and where its data section starts."""
-    header = b'{"type":' + _JSON.encode(layout.kind).encode() + b',"meta":' + _JSON.encode(meta).encode() \
-        + layout.suffix
+    header = layout.head + _JSON.encode(meta).encode() + layout.suffix
     data_start = PREFIX.size + len(header) + _pad(PREFIX.size + len(header))
-    parts: list[Any] = [PREFIX.pack(MAGIC, SCHEMA_VERSION, 0, len(header)), header, _ZEROS[_pad(PREFIX.size +
-                                                                                               len(header))]]
+    parts: list[Any] = [PREFIX.pack(MAGIC, SCHEMA_VERSION, 0, len(header)), header,
+                        _ZEROS[data_start - PREFIX.size - len(header)]]
     for (name, _, _, _), pad in zip(layout.arrays, layout.pads, strict=True):
-        arr = arrays[name]
-        parts.append(arr if arr.flags.c_contiguous else np.ascontiguousarray(arr))
+        parts.append(arrays[name])
         if pad:
             parts.append(pad)
-    return b"".join(parts), data_start
+    try:
+        return b"".join(parts), data_start
+    except TypeError:  # an array that is not C-contiguous has no flat buffer
+        return b"".join([p if isinstance(p, bytes) else np.ascontiguousarray(p) for p in parts]), data_start
 
 
 def decode(payload: bytes | bytearray | memoryview, expected_type: str | None = None) -> Message:
@@ -218,44 +218,42 @@ def decode(payload: bytes | bytearray | memoryview, expected_type: str | None = 
     return message if message is not None else _decode_in_full(payload, PREFIX.size + header_len, expected_type)
 
 
-def _split_header(payload: bytes, header_end: int) -> tuple[int, dict] | None:
-    """Where ``,"arrays":`` starts and the header before it parsed, if the header is that plus an array table.
+def _split_header(payload: bytes, header_end: int, at: int) -> dict | None:
+    """The header before ``,"arrays":`` at ``at`` parsed, if the header is that plus an array table.
 
     If the header up to (not including) that key, closed with ``}``, is a JSON object of exactly ``type`` and
     ``meta``, and the rest is ``,"arrays":<JSON value>}``, the whole header is that object plus ``arrays``: the
     key cannot lie inside a string (the quote after the comma would end it, and a letter cannot follow), so it
     is a key of the outermost object, whose closing brace is the last byte.
     """
-    at = payload.rfind(_ARRAYS_KEY, PREFIX.size, header_end)
-    if at < 0 or payload[header_end - 1] != 0x7D:  # "}"
+    if payload[header_end - 1] != 0x7D:  # "}"
         return None
     try:
         head = json.loads(payload[PREFIX.size:at].decode("utf-8") + "}")
     except (ValueError, RecursionError):
         return None
-    if type(head) is not dict or len(head) != 2 or "type" not in head or type(head.get("meta")) is not dict:
+    if type(head) is not dict or len(head) != 2 or type(head.get("type")) is not str \
+            or type(head.get("meta")) is not dict:
         return None
-    return at, head
+    return head
 
 
 def _decode_known_layout(payload: bytes, header_end: int, expected_type: str | None) -> Message | None:
     """The message, if its array table is one already checked; None: decode it in full (also to say why not)."""
-    from protocol.schemas import meta_ok, values_ok
-
     at = payload.rfind(_ARRAYS_KEY, PREFIX.size, header_end)
     layout = _DECODING.get(payload[at:header_end]) if at >= 0 else None
     if layout is None:
         return None
-    split = _split_header(payload, header_end)
-    if split is None or split[0] != at:
+    head = _split_header(payload, header_end, at)
+    if head is None:
         return None
-    kind, meta = split[1]["type"], split[1]["meta"]
-    if type(kind) is not str or kind != layout.kind or (expected_type is not None and kind != expected_type):
+    kind, meta = head["type"], head["meta"]
+    if kind != layout.kind or (expected_type is not None and kind != expected_type):
         return None
     data_start = header_end + _pad(header_end)
     if not data_start + layout.end <= len(payload) <= layout.max_bytes:
         return None
-    if not meta_ok(kind, meta) or not values_ok(payload, data_start, layout.checks):
+    if not _schemas.meta_ok(kind, meta) or not _schemas.values_ok(payload, data_start, layout.checks):
         return None
     arrays = {name: np.ndarray(shape, dtype, payload, data_start + offset) for name, shape, dtype, offset
               in layout.arrays}
@@ -263,8 +261,7 @@ def _decode_known_layout(payload: bytes, header_end: int, expected_type: str | N
 
 
 def _decode_in_full(payload: bytes, header_end: int, expected_type: str | None) -> Message:
-    from protocol.schemas import SCHEMAS, validate
-
+    SCHEMAS = _schemas.SCHEMAS
     try:
         header = json.loads(payload[PREFIX.size:header_end].decode("utf-8"))
     except (ValueError, RecursionError) as err:  # also a number of more than 4300 digits
@@ -293,17 +290,20 @@ def _decode_in_full(payload: bytes, header_end: int, expected_type: str | None) 
             raise ProtocolError("schema", f"array {name!r} appears twice")
         arrays[name] = arr
     message = Message(kind, meta, arrays)
-    validate(message)
+    _schemas.validate(message)
     _learn_layout(payload, header_end, kind, entries)
     return message
 
 
 def _learn_layout(payload: bytes, header_end: int, kind: str, entries: list[dict]) -> None:
     """Remember the array table of a frame that passed every check, to check only meta and values next time."""
-    split = _split_header(payload, header_end)
-    if split is None or header_end - split[0] > _MAX_LAYOUT_SUFFIX or split[1]["type"] != kind:
+    at = payload.rfind(_ARRAYS_KEY, PREFIX.size, header_end)
+    if at < 0 or header_end - at > _MAX_LAYOUT_SUFFIX:
         return
-    suffix = payload[split[0]:header_end]
+    head = _split_header(payload, header_end, at)
+    if head is None or head["type"] != kind:
+        return
+    suffix = payload[at:header_end]
     try:
         table = json.loads(suffix[len(_ARRAYS_KEY):-1].decode("utf-8"))
     except (ValueError, RecursionError):
@@ -338,3 +338,6 @@ def _read_array(buf: bytes, data_start: int, data_len: int, entry: Any) -> tuple
         raise ProtocolError("size", f"array {name!r}: {nbytes} bytes at offset {offset} overrun the data section")
     arr = np.frombuffer(buf, dtype=dtype, count=count, offset=data_start + offset).reshape(shape)
     return name, arr
+
+
+from protocol import schemas as _schemas  # noqa: E402  (it imports ProtocolError from here)

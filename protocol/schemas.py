@@ -316,7 +316,8 @@ def _check_values(where: str, arr: np.ndarray, low: float | None, high: float | 
 # The codec validates a message's array layout (names, dtypes, shapes: everything but the values) once per layout
 # and remembers it; per message it then runs the meta checks and the value checks below. Each returns False
 # instead of raising: the codec then runs validate() (or its full decoder), which raises with the exact reason.
-ValueCheck = tuple[np.dtype, int, int, bool, "float | None", "float | None"]  # view dtype, offset, count, finite, lo, hi
+# (view dtype, offset in the data section, count, finite?, low, high: a number, or a uint8 array of bounds per byte)
+ValueCheck = tuple[np.dtype, int, int, bool, "float | None", "float | np.ndarray | None"]
 _CHECK_CHUNK = 1 << 20  # values per check: bounds the temporary of np.isfinite
 
 
@@ -381,7 +382,7 @@ def value_plan(kind: str, placed: list[tuple[str, np.dtype, int, int]]) -> tuple
         cls = value_class(kind, name, dtype) if count else None
         if cls is not None:
             groups.setdefault(cls, []).append((offset, offset + count * dtype.itemsize))
-    plan: list[ValueCheck] = []
+    plan: list[ValueCheck] = list(_bytewise_checks(groups))
     for (dtype, finite, low, high), spans in groups.items():
         zero_ok = (low is None or low <= 0) and (high is None or high >= 0)
         runs: list[list[int]] = []
@@ -397,6 +398,38 @@ def value_plan(kind: str, placed: list[tuple[str, np.dtype, int, int]]) -> tuple
     return tuple(plan)
 
 
+def _bytewise_checks(groups: dict[tuple, list[tuple[int, int]]]) -> list[ValueCheck]:
+    """Take from ``groups`` the integer checks that are a bound on each byte, as one check of a byte range.
+
+    Little-endian data: a one-byte value <= ``high`` is its byte <= ``high``; a wider signed value >= 0 is its
+    last byte <= 0x7F. One comparison with a per-byte bound (0xFF where nothing is checked: padding, other
+    arrays) then checks flags and non-negative counters together, exactly.
+    """
+    bound: dict[int, int] = {}  # byte position in an element -> its bound, per group below
+    picked = []
+    for cls in groups:
+        dtype, finite, low, high = cls
+        if not finite and dtype.itemsize == 1 and low is None and high is not None and 0 <= high < 255:
+            picked.append((cls, {0: int(high)}))
+        elif not finite and dtype.kind == "i" and dtype.itemsize > 1 and low == 0 and high is None:
+            picked.append((cls, {dtype.itemsize - 1: 0x7F}))
+    spans = [(span, cls[0].itemsize, bound) for cls, bound in picked for span in groups[cls]]
+    if len(spans) < 2:
+        return []
+    start, end = min(s for (s, _), _, _ in spans), max(e for (_, e), _, _ in spans)
+    if end - start > 2 * sum(e - s for (s, e), _, _ in spans) + 4096:  # far apart: not worth a mask
+        return []
+    mask = np.full(end - start, 0xFF, np.uint8)
+    for (s, e), itemsize, bound in spans:
+        for position, limit in bound.items():
+            view = mask[s - start + position:e - start:itemsize]
+            np.minimum(view, limit, out=view)
+    for cls, _ in picked:
+        del groups[cls]
+    mask.flags.writeable = False
+    return [(np.dtype("u1"), start, end - start, False, None, mask)]
+
+
 def values_ok(buf: bytes, base: int, plan: tuple[ValueCheck, ...]) -> bool:
     """``plan`` (from value_plan) passes on the data section of ``buf`` that starts at ``base``."""
     for dtype, offset, count, finite, low, high in plan:
@@ -405,6 +438,10 @@ def values_ok(buf: bytes, base: int, plan: tuple[ValueCheck, ...]) -> bool:
             return False
         if low is not None and values.min() < low:
             return False
-        if high is not None and values.max() > high:
-            return False
+        if high is not None:
+            if type(high) is np.ndarray:  # a bound per byte
+                if np.greater(values, high).any():
+                    return False
+            elif values.max() > high:
+                return False
     return True
