@@ -4,6 +4,7 @@ A receiver subprocess subscribes on loopback; this process sends the same transi
 batches (B transitions of the given scenario per message) four ways:
 
   raw zenoh      pre-built payloads of the same bytes, received and counted without decoding
+  raw, copies    the same, but a fresh copy of the payload per message (what any encoder hands Zenoh)
   codec only     encode + decode with full validation in this process, no Zenoh (the codec's own ceiling)
   codec+zenoh    encoded per message, sent, received, decoded and fully validated (protocol.decode)
   codec+replay   as codec+zenoh, then inserted into a ReplayStore (the real replay path)
@@ -30,8 +31,9 @@ import zenoh
 from protocol import Message, ZenohConfig, decode, encode, open_session
 from protocol.messages import transitions_message
 
-MODES = ("raw zenoh", "codec only", "codec+zenoh", "codec+replay")
-TOPICS = {"raw zenoh": "raw", "codec+zenoh": "codec", "codec+replay": "replay"}  # modes that go through Zenoh
+MODES = ("raw zenoh", "raw, copies", "codec only", "codec+zenoh", "codec+replay")
+# modes that go through Zenoh: the receiver's work per topic
+TOPICS = {"raw zenoh": "raw", "raw, copies": "raw", "codec+zenoh": "codec", "codec+replay": "replay"}
 
 
 def make_batch(batch: int, humans: int, history: int) -> Message:
@@ -146,13 +148,18 @@ def run_batch(session: zenoh.Session, finished: dict[str, float], batch: int, ar
                     decode(encode(message), "transitions")
                 rates[mode].append(count / (time.perf_counter() - start))
                 continue
-            key = f"bench/{TOPICS[mode]}/b{batch}r{round_}/{count}"
+            key = f"bench/{TOPICS[mode]}/b{batch}r{round_}m{MODES.index(mode)}/{count}"
             pub = session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
             time.sleep(0.2)
             start = time.perf_counter()
             for _ in range(count):
                 # Encode every message in the codec modes: the sender's cost is part of the transport.
-                pub.put(payload if mode == "raw zenoh" else encode(message))
+                if mode == "raw zenoh":
+                    pub.put(payload)
+                elif mode == "raw, copies":
+                    pub.put(b"".join((payload, b"")))  # a new bytes object of the same content
+                else:
+                    pub.put(encode(message))
             while key not in finished:
                 if time.perf_counter() - start > 300:
                     raise SystemExit(f"{mode}: receiver did not get all messages")

@@ -19,12 +19,22 @@ Each entry of ``header.arrays`` is ``{"name": str, "dtype": str, "shape": [int, 
 decoding is ``json.loads`` plus ``numpy.frombuffer`` on validated offsets.
 :func:`decode` checks the frame and then the message's schema
 (:mod:`protocol.schemas`), raising :class:`ProtocolError` with a short reason code.
+
+Speed: both directions check an array table (names, dtypes, shapes, offsets) once and remember it (a
+``_Layout``, keyed by the array names and shapes when encoding and by the table's exact header bytes when
+decoding). A message with a known table then gets its meta checks and its value checks only, the latter
+over whole runs of arrays at once (protocol.schemas.value_plan); anything that fails there, or any table
+not seen before, goes through the full checks, which give the reason. The decoded arrays are views of
+one structured view of the data section.
 """
 
 from __future__ import annotations
 
 import json
+import json.encoder
+import json.scanner
 import math
+import operator
 import struct
 from dataclasses import dataclass, field
 from typing import Any
@@ -67,6 +77,7 @@ def _pad(n: int) -> int:
 
 _ZEROS = tuple(b"\0" * n for n in range(ALIGN))
 _JSON = json.JSONEncoder(separators=(",", ":"), allow_nan=False)
+_scan_json = json.scanner.make_scanner(json.JSONDecoder())  # what json.loads runs, less its checks around
 _ARRAYS_KEY = b',"arrays":'
 _MAX_LAYOUTS = 64  # remembered layouts per direction (the cache is emptied when full)
 _MAX_LAYOUT_SUFFIX = 64 * 1024  # header bytes of the array table of a remembered decoding layout
@@ -78,7 +89,9 @@ class _Layout:
 
     ``arrays``: (name, shape, dtype, offset in the data section) in header order; ``end``: the data section
     must be at least this long; ``checks``: the value checks (24-25, protocol.schemas.value_plan); ``suffix``:
-    the header bytes from ``,"arrays":`` to its end; ``pads``: zero padding after each array (encoding).
+    the header bytes from ``,"arrays":`` to its end; ``pads``: zero padding after each array (encoding);
+    ``record``: a structured dtype with one field per array, so that one view of the data section gives
+    every array as a view of one of its fields (decoding).
     """
 
     kind: str
@@ -89,25 +102,39 @@ class _Layout:
     suffix: bytes
     pads: tuple[bytes, ...]
     head: bytes  # the header's start, up to the meta object
+    record: np.dtype | None
+    given: tuple  # (shape, dtype) of each array in message order (encoding: the arrays it fits)
+    names: tuple[str, ...]  # of the arrays, in header order
+    padded: bool  # some array is followed by padding
 
     @staticmethod
-    def make(kind: str, arrays: list[tuple[str, tuple[int, ...], np.dtype, int]], suffix: bytes) -> _Layout:
+    def make(kind: str, arrays: list[tuple[str, tuple[int, ...], np.dtype, int]], suffix: bytes,
+             given: tuple = ()) -> _Layout:
         placed = [(name, dtype, offset, math.prod(shape)) for name, shape, dtype, offset in arrays]
         end = max((offset + count * dtype.itemsize for _, dtype, offset, count in placed), default=0)
         pads = tuple(_ZEROS[_pad(count * dtype.itemsize)] for _, dtype, _, count in placed)
         head = b'{"type":' + _JSON.encode(kind).encode() + b',"meta":'
-        return _Layout(kind, _schemas.SCHEMAS[kind].max_bytes, tuple(arrays), end,
-                       _schemas.value_plan(kind, placed), suffix, pads, head)
+        record = None
+        if end:
+            try:
+                record = np.dtype({"names": [a[0] for a in arrays], "formats": [(a[2], a[1]) for a in arrays],
+                                   "offsets": [a[3] for a in arrays], "itemsize": end})
+            except (TypeError, ValueError):  # one view per array instead
+                record = None
+        schema = _schemas.SCHEMAS.get(kind)  # None: not a valid message (validate() was switched off)
+        return _Layout(kind, schema.max_bytes if schema else 0, tuple(arrays), end,
+                       _schemas.value_plan(kind, placed), suffix, pads, head, record, given,
+                       tuple(name for name, _, _, _ in arrays), any(pads))
 
 
-_ENCODING: dict[tuple, _Layout] = {}  # (type, (name, dtype, shape) per array in message order) -> layout
-_DECODING: dict[bytes, _Layout] = {}  # header bytes from ',"arrays":' to the end -> layout
+_ENCODING: dict[tuple, list[_Layout]] = {}  # (type, array names in message order) -> layouts, newest first
+_DECODING: dict[bytes, tuple[_Layout, ...]] = {}  # header bytes from ',"arrays":' to the end -> layout per type
 
 
-def _remember(cache: dict, key: Any, layout: _Layout) -> None:
-    if len(cache) >= _MAX_LAYOUTS:
+def _remember(cache: dict, key: Any, value: Any) -> None:
+    if key not in cache and len(cache) >= _MAX_LAYOUTS:
         cache.clear()
-    cache[key] = layout
+    cache[key] = value
 
 
 def encode(message: Message) -> bytes:
@@ -116,37 +143,38 @@ def encode(message: Message) -> bytes:
     The reference encoder writes the arrays in header order: those with the same value checks (float32;
     0/1 flags; int64 >= 0; ...) next to each other, so that receivers check each group at once.
     """
-    key = _encoding_key(message)
-    layout = _ENCODING.get(key) if key is not None else None
-    if layout is not None and _schemas.meta_ok(message.type, message.meta):
-        frame, data_start = _build(layout, message.meta, message.arrays)
-        if not _schemas.values_ok(frame, data_start, layout.checks):
-            _schemas.validate(message)  # says which check failed
-        return frame
+    kind, meta, arrays = message.type, message.meta, message.arrays
+    if type(arrays) is dict and type(meta) is dict and type(kind) is str:
+        known = _ENCODING.get((kind, *arrays))
+        if known is not None and set(map(type, arrays.values())) <= _NDARRAY:
+            given = tuple(map(_SHAPE_DTYPE, arrays.values()))
+            layout = next((layout for layout in known if layout.given == given), None)
+            if layout is not None and _schemas.meta_ok(kind, meta):
+                frame, data_start = _build(layout, "".join(_meta_json(meta, 0)), arrays)
+                if not _schemas.values_ok(frame, data_start, layout.checks):
+                    _schemas.validate(message)  # says which check failed
+                return frame
     _schemas.validate(message)
-    arrays = {}
+    converted = {}
     for name, array in message.arrays.items():
         arr = np.ascontiguousarray(array)
         dtype = arr.dtype.newbyteorder("<") if arr.dtype.byteorder == ">" else arr.dtype
-        arrays[name] = arr.astype(dtype, copy=False)
-    layout = _encoding_layout(message.type, arrays)
-    frame, _ = _build(layout, message.meta, arrays)
-    if key is not None and all(arr.dtype in _DTYPE_NAMES for arr in message.arrays.values()) \
-            and _layout_is_valid(layout):
-        _remember(_ENCODING, key, layout)
+        converted[name] = arr.astype(dtype, copy=False)
+    layout = _encoding_layout(kind, converted)
+    frame, _ = _build(layout, _JSON.encode(meta), converted)
+    if type(arrays) is dict and type(meta) is dict and type(kind) is str and _layout_is_valid(layout) \
+            and set(map(type, arrays.values())) <= _NDARRAY and all(a.dtype in _DTYPE_NAMES for a in arrays.values()):
+        known = _ENCODING.get((kind, *arrays), [])
+        _remember(_ENCODING, (kind, *arrays), [layout, *known[:7]])
     return frame
 
 
-def _encoding_key(message: Message) -> tuple | None:
-    """What the layout of ``message`` depends on: None for arrays that are not numpy's."""
-    if type(message.arrays) is not dict or type(message.meta) is not dict or type(message.type) is not str:
-        return None
-    key: list[Any] = [message.type]
-    for name, arr in message.arrays.items():
-        if not isinstance(arr, np.ndarray):
-            return None
-        key.append((name, arr.dtype, arr.shape))
-    return tuple(key)
+_NDARRAY = {np.ndarray}
+_SHAPE_DTYPE = operator.attrgetter("shape", "dtype")
+# json.dumps(meta, separators=(",", ":"), allow_nan=False) without its per-call set-up or circularity check
+# (meta that passed its checks holds numbers, strings and at most a dict of numbers)
+_meta_json = json.encoder.c_make_encoder(None, _JSON.default, json.encoder.encode_basestring_ascii, None, ":", ",",
+                                         False, False, False) if json.encoder.c_make_encoder else _JSON.iterencode
 
 
 def _encoding_layout(kind: str, arrays: dict[str, np.ndarray]) -> _Layout:
@@ -161,7 +189,8 @@ def _encoding_layout(kind: str, arrays: dict[str, np.ndarray]) -> _Layout:
         entries.append({"name": name, "dtype": _DTYPE_NAMES[arr.dtype], "shape": list(arr.shape), "offset": offset})
         offset += arr.nbytes + _pad(arr.nbytes)
     suffix = _ARRAYS_KEY + _JSON.encode(entries).encode() + b"}"
-    return _Layout.make(kind, placed, suffix)
+    given = tuple((a.shape, a.dtype) for a in arrays.values())
+    return _Layout.make(kind, placed, suffix, given)
 
 
 def _layout_is_valid(layout: _Layout) -> bool:
@@ -176,16 +205,19 @@ def _layout_is_valid(layout: _Layout) -> bool:
     return True
 
 
-def _build(layout: _Layout, meta: dict, arrays: dict[str, np.ndarray]) -> tuple[bytes, int]:
-    """The frame of a message laid out by ``layout``, and where its data section starts."""
-    header = layout.head + _JSON.encode(meta).encode() + layout.suffix
+def _build(layout: _Layout, meta: str, arrays: dict[str, np.ndarray]) -> tuple[bytes, int]:
+    """The frame of a message laid out by ``layout`` (``meta``: its JSON), and where its data section starts."""
+    header = layout.head + meta.encode() + layout.suffix
     data_start = PREFIX.size + len(header) + _pad(PREFIX.size + len(header))
     parts: list[Any] = [PREFIX.pack(MAGIC, SCHEMA_VERSION, 0, len(header)), header,
                         _ZEROS[data_start - PREFIX.size - len(header)]]
-    for (name, _, _, _), pad in zip(layout.arrays, layout.pads, strict=True):
-        parts.append(arrays[name])
-        if pad:
-            parts.append(pad)
+    if layout.padded:
+        for name, pad in zip(layout.names, layout.pads, strict=True):
+            parts.append(arrays[name])
+            if pad:
+                parts.append(pad)
+    else:  # every array a multiple of 8 bytes long
+        parts += map(arrays.__getitem__, layout.names)
     try:
         return b"".join(parts), data_start
     except TypeError:  # an array that is not C-contiguous has no flat buffer
@@ -228,9 +260,12 @@ def _split_header(payload: bytes, header_end: int, at: int) -> dict | None:
     """
     if payload[header_end - 1] != 0x7D:  # "}"
         return None
-    try:
-        head = json.loads(payload[PREFIX.size:at].decode("utf-8") + "}")
-    except (ValueError, RecursionError):
+    try:  # json.loads less its whitespace handling: none before or after (else the full decoder decides)
+        text = payload[PREFIX.size:at].decode("utf-8") + "}"
+        head, end = _scan_json(text, 0)
+    except (ValueError, RecursionError, StopIteration):
+        return None
+    if end != len(text):
         return None
     if type(head) is not dict or len(head) != 2 or type(head.get("type")) is not str \
             or type(head.get("meta")) is not dict:
@@ -241,22 +276,27 @@ def _split_header(payload: bytes, header_end: int, at: int) -> dict | None:
 def _decode_known_layout(payload: bytes, header_end: int, expected_type: str | None) -> Message | None:
     """The message, if its array table is one already checked; None: decode it in full (also to say why not)."""
     at = payload.rfind(_ARRAYS_KEY, PREFIX.size, header_end)
-    layout = _DECODING.get(payload[at:header_end]) if at >= 0 else None
-    if layout is None:
+    layouts = _DECODING.get(payload[at:header_end]) if at >= 0 and header_end - at <= _MAX_LAYOUT_SUFFIX else None
+    if layouts is None:
         return None
     head = _split_header(payload, header_end, at)
     if head is None:
         return None
     kind, meta = head["type"], head["meta"]
-    if kind != layout.kind or (expected_type is not None and kind != expected_type):
+    layout = next((layout for layout in layouts if layout.kind == kind), None)
+    if layout is None or (expected_type is not None and kind != expected_type):
         return None
     data_start = header_end + _pad(header_end)
     if not data_start + layout.end <= len(payload) <= layout.max_bytes:
         return None
     if not _schemas.meta_ok(kind, meta) or not _schemas.values_ok(payload, data_start, layout.checks):
         return None
-    arrays = {name: np.ndarray(shape, dtype, payload, data_start + offset) for name, shape, dtype, offset
-              in layout.arrays}
+    if layout.record is None:
+        arrays = {name: np.ndarray(shape, dtype, payload, data_start + offset)
+                  for name, shape, dtype, offset in layout.arrays}
+    else:
+        record = np.ndarray((), layout.record, payload, data_start)  # read-only: payload is bytes
+        arrays = {name: record[name] for name in layout.names}
     return Message(kind, meta, arrays)
 
 
@@ -313,7 +353,7 @@ def _learn_layout(payload: bytes, header_end: int, kind: str, entries: list[dict
     layout = _Layout.make(kind, [(e["name"], tuple(e["shape"]), DTYPES[e["dtype"]], e["offset"]) for e in entries],
                           suffix)
     if _layout_is_valid(layout):
-        _remember(_DECODING, suffix, layout)
+        _remember(_DECODING, suffix, (layout, *(known for known in _DECODING.get(suffix, ()) if known.kind != kind)))
 
 
 def _read_array(buf: bytes, data_start: int, data_len: int, entry: Any) -> tuple[str, np.ndarray]:

@@ -319,6 +319,7 @@ def _check_values(where: str, arr: np.ndarray, low: float | None, high: float | 
 # (view dtype, offset in the data section, count, finite?, low, high: a number, or a uint8 array of bounds per byte)
 ValueCheck = tuple[np.dtype, int, int, bool, "float | None", "float | np.ndarray | None"]
 _CHECK_CHUNK = 1 << 20  # values per check: bounds the temporary of np.isfinite
+_MAX_MASK = 1 << 20  # bytes of a per-byte bound (one per remembered layout)
 
 
 def meta_ok(kind: str, meta: dict) -> bool:
@@ -405,19 +406,18 @@ def _bytewise_checks(groups: dict[tuple, list[tuple[int, int]]]) -> list[ValueCh
     last byte <= 0x7F. One comparison with a per-byte bound (0xFF where nothing is checked: padding, other
     arrays) then checks flags and non-negative counters together, exactly.
     """
-    bound: dict[int, int] = {}  # byte position in an element -> its bound, per group below
-    picked = []
+    picked = []  # (class, {byte position in a value: its bound})
     for cls in groups:
-        dtype, finite, low, high = cls
-        if not finite and dtype.itemsize == 1 and low is None and high is not None and 0 <= high < 255:
+        dtype, _, low, high = cls
+        if dtype.kind == "u" and dtype.itemsize == 1 and low is None and high is not None and 0 <= high < 255:
             picked.append((cls, {0: int(high)}))
-        elif not finite and dtype.kind == "i" and dtype.itemsize > 1 and low == 0 and high is None:
+        elif dtype.kind == "i" and dtype.itemsize > 1 and low == 0 and high is None:
             picked.append((cls, {dtype.itemsize - 1: 0x7F}))
     spans = [(span, cls[0].itemsize, bound) for cls, bound in picked for span in groups[cls]]
     if len(spans) < 2:
         return []
     start, end = min(s for (s, _), _, _ in spans), max(e for (_, e), _, _ in spans)
-    if end - start > 2 * sum(e - s for (s, e), _, _ in spans) + 4096:  # far apart: not worth a mask
+    if end - start > min(_MAX_MASK, 2 * sum(e - s for (s, e), _, _ in spans) + 4096):  # far apart, or huge
         return []
     mask = np.full(end - start, 0xFF, np.uint8)
     for (s, e), itemsize, bound in spans:
