@@ -230,14 +230,14 @@ def test_without_labels_the_learner_explores_then_waits_and_the_actors_pause(tmp
     """PEBBLE's exploration phase has a fixed length: with no preference source the learner stops at the first
     feedback round instead of exploring on (or finishing) without the method's reward, and the actors pause."""
     from learner.checkpoint import load_checkpoint
-    from navistar.cluster import launch, replay_config
+    from navistar.cluster import launch
     from tests.test_cluster import processes_mentioning, tiny
 
     run_dir = tmp_path / "run"
-    cfg = tiny(total_env_steps=1_000_000, updates_per_step=0.25, time_budget_s=25.0).with_overrides([
+    cfg = tiny(total_env_steps=1_000_000, updates_per_step=0.25, time_budget_s=40.0).with_overrides([
         "reward.kind=learned", "reward.scripted_teacher=false", "reward.first_round_steps=100",
         "reward.unsupervised_steps=600", "reward.hidden=[32,32]"])
-    code, summary = launch(cfg, run_dir, run_id="nolabels", progress=False)
+    code, _ = launch(cfg, run_dir, run_id="nolabels", progress=False)
     assert code == 0
     assert load_checkpoint(run_dir / "checkpoints" / "last.pt")["reward_version"] == 0
     learner_log = (run_dir / "logs" / "learner.log").read_text()
@@ -245,11 +245,10 @@ def test_without_labels_the_learner_explores_then_waits_and_the_actors_pause(tmp
     assert "never received a learned reward" in capsys.readouterr().err
     with open(run_dir / "cluster_curve.csv") as fh:
         rows = list(csv.DictReader(fh))
-    assert rows and float(rows[-1]["learner_waiting_for_reward"]) == 1
-    # Paused: once the learner stops sampling, the replay's ratio lets the actors run at most error_buffer /
-    # samples_per_insert transitions ahead of the samples drawn (which may themselves be that far ahead of the
-    # inserts), plus what is in flight; unpaused, 25 s make several thousand.
-    replay = replay_config(cfg)
-    slack = 2 * replay.error_buffer / replay.samples_per_insert + 4 * cfg.num_envs * cfg.cluster.num_actors
-    assert summary["env_steps"] <= cfg.reward.first_round_due + slack, (summary["env_steps"], slack)
+    waiting = [row for row in rows if float(row["learner_waiting_for_reward"]) == 1]
+    assert len(waiting) >= 2, rows
+    # Paused: while the learner waits (no sampling), the replay's ratio holds the actors; 10 s of curve rows
+    # apart, the env steps may grow only by what was in flight (unpaused: ~200-500 steps/s here).
+    in_flight = 4 * cfg.num_envs * cfg.cluster.send_every * cfg.cluster.num_actors
+    assert float(waiting[-1]["env_steps"]) - float(waiting[0]["env_steps"]) <= in_flight, waiting
     assert processes_mentioning(str(run_dir)) == []
