@@ -81,6 +81,19 @@ class Node:
         self.rejections.reject("key", f"a message naming {name!r} arrived on {sample.key_expr} (key says {last!r})")
         return False
 
+    def status_from(self, sample: zenoh.Sample) -> Message | None:
+        """A received ``status`` message, or None (counted) if it is malformed or its role/id disagree with
+        the ``status/<role>/<id>`` key it came on (the key is what the ACL let its sender write)."""
+        message = self.rejections.decode(sample.payload.to_bytes(), "status")
+        if message is None:
+            return None
+        role, node_id = str(sample.key_expr).split("/")[-2:]
+        if (message.meta["role"], message.meta["id"]) != (role, node_id):
+            self.rejections.reject("key", f"a status of {message.meta['role']}/{message.meta['id']} arrived on "
+                                          f"{sample.key_expr}")
+            return None
+        return message
+
     def subscribe(self, key: str, callback: Callable[[zenoh.Sample], None]) -> None:
         self._subscribers.append(self.session.declare_subscriber(key, callback))
 

@@ -131,12 +131,17 @@ class ZenohReplayPace:
         self._waiting_for = set(consumers)
         node.subscribe(node.keys.status("replay", "*"), self._on_status)
         for role in consumers:
-            node.subscribe(node.keys.status(role, "*"), lambda _sample, role=role: self._waiting_for.discard(role))
+            node.subscribe(node.keys.status(role, "*"), self._on_consumer_status)
 
     def _on_status(self, sample: zenoh.Sample) -> None:
-        message = self._node.rejections.decode(sample.payload.to_bytes(), "status")
+        message = self._node.status_from(sample)
         if message is not None:
             self._ahead = float(message.meta.get("stats", {}).get("ahead", 0.0))
+
+    def _on_consumer_status(self, sample: zenoh.Sample) -> None:
+        message = self._node.status_from(sample)
+        if message is not None:
+            self._waiting_for.discard(message.meta["role"])
 
     def ahead(self) -> float:
         return float("inf") if self._waiting_for else self._ahead

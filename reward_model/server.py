@@ -57,7 +57,7 @@ class RewardModelServer:
         self.model.add_transitions(message.arrays, message.meta["actor_id"])
 
     def _on_replay_status(self, sample: zenoh.Sample) -> None:
-        message = self.node.rejections.decode(sample.payload.to_bytes(), "status")
+        message = self.node.status_from(sample)
         if message is not None:
             self.model.observe_run_steps(int(message.meta.get("stats", {}).get("inserts", 0)))
 

@@ -17,7 +17,7 @@ from deploy.credentials import credentials_path, provision
 from navistar.cluster import launch
 from navistar.config import ConfigError
 from navistar.node import Node
-from navistar.transport import ZenohWeightsSource, poll
+from navistar.transport import ZenohReplayPace, ZenohWeightsSource, poll
 from protocol import Keys, Message, ZenohConfig, decode, encode, open_session
 from protocol.access import access_control, username
 from protocol.messages import transitions_message, weights_message
@@ -76,11 +76,18 @@ def test_a_message_on_another_senders_key_is_rejected(zenoh_pair):
     listen, connect = zenoh_pair
     node = Node("learner", "learner-0", Keys("kc"), listen)
     source = ZenohWeightsSource(node, "policy")
+    pace = ZenohReplayPace(node)
     with open_session(connect) as session:
         time.sleep(0.5)
         reward_weights = weights_message("reward", 5, {"w": np.zeros(3, np.float32)})
         session.put(Keys("kc").weights("policy"), encode(reward_weights))  # a reward model's weights, wrong key
         assert poll(lambda: node.rejections.counts.get("key", 0) == 1, 5)
+        # A status naming the real replay, sent on another replay id's key: not believed.
+        status = Message("status", {"role": "replay", "id": "replay-0", "state": "ok", "stats": {"ahead": -5.0}})
+        session.put(Keys("kc").status("replay", "evil"), encode(status))
+        assert poll(lambda: node.rejections.counts.get("key", 0) == 2, 5)
+        session.put(Keys("kc").status("replay", "replay-0"), encode(status))  # on its own key: believed
+        assert poll(lambda: pace.ahead() == -5.0, 5)
     assert source.latest() is None
     node.close()
 
