@@ -372,12 +372,22 @@ def test_a_stop_the_supervisor_did_not_send_ends_the_run_without_restarts(tmp_pa
     sent: dict[str, float] = {}
 
     def forge():
-        if not poll(lambda: (run_dir / "checkpoints").exists() or len(processes_mentioning(str(run_dir))) >= 4,
-                    60, 0.2):
+        if not poll(lambda: len(processes_mentioning(str(run_dir))) >= 4, 60, 0.2):
             return
-        time.sleep(6.0)  # training under way
+        stepped: list[float] = []
+
+        def on_status(sample: zenoh.Sample) -> None:
+            meta = decode(sample.payload.to_bytes()).meta
+            if meta["role"] == "actor":
+                stepped.append(float(meta["stats"].get("env_steps", 0.0)))
+
         client = ZenohConfig(mode="client", connect=(f"tcp/127.0.0.1:{listen_port}",))
         with open_session(client) as session:
+            session.declare_subscriber(Keys("fs").status(), on_status)
+            # Training under way: an actor has reported steps (a fixed sleep was too short on a loaded CI host).
+            if not poll(lambda: any(s > 0 for s in stepped), 120, 0.2):
+                return
+            time.sleep(2.0)  # the supervisor hears the same status
             session.put(Keys("fs").control, encode(Message("control", {"command": "stop"})))
             sent["at"] = time.monotonic()
             time.sleep(0.5)
