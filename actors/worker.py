@@ -1,7 +1,7 @@
 """An actor: steps a batch of environments with its newest policy and streams what happened.
 
-Transport-free: experience goes to an :class:`~navistar.core.ExperienceSink`,
-weights come from a :class:`~navistar.core.WeightsSource`. Until the first
+Transport-free: experience goes to an :class:`~runtime.interfaces.ExperienceSink`,
+weights come from a :class:`~runtime.interfaces.WeightsSource`. Until the first
 weights arrive it acts with a warm-up policy (ORCA or uniform random) and
 stamps those transitions with policy version 0.
 """
@@ -19,10 +19,10 @@ from crowd_env.cases import CaseCounter
 from crowd_env.config import EnvConfig
 from crowd_env.orca_policy import OrcaPolicy
 from crowd_env.sim import CrowdSimBatch
-from navistar.config import Config, doc
-from navistar.core import ExperienceSink, WeightsSource
 from protocol.codec import Message
 from protocol.messages import episodes_message, transitions_message
+from runtime.config import Config, doc
+from runtime.interfaces import ExperienceSink, WeightsSource
 
 # Environments one actor steps together (protocol/schemas.py DIM_LIMITS['E'] bounds its episode messages).
 MAX_NUM_ENVS = 4096

@@ -42,7 +42,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from deploy.credentials import credentials_path  # noqa: E402
-from protocol import Keys, ZenohConfig, decode, open_session  # noqa: E402
+from protocol import Keys, decode  # noqa: E402
+from runtime.session import ZenohConfig, open_session  # noqa: E402
 
 CYCLE = ("replay", "learner", "reward-model", "teacher", "actor")
 STATUS_NAME = {"replay": "replay/replay-0", "learner": "learner/learner-0", "reward-model": "reward/reward-0",

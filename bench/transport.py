@@ -28,8 +28,9 @@ import time
 import numpy as np
 import zenoh
 
-from protocol import Message, ZenohConfig, decode, encode, open_session
+from protocol import Message, decode, encode
 from protocol.messages import transitions_message
+from runtime.session import ZenohConfig, open_session
 
 MODES = ("raw zenoh", "raw, copies", "codec only", "codec+zenoh", "codec+replay")
 # modes that go through Zenoh: the receiver's work per topic

@@ -7,7 +7,7 @@ import math
 from dataclasses import field
 from typing import Literal
 
-from navistar.config import Config, ConfigError, doc
+from runtime.config import Config, ConfigError, doc
 
 
 @dataclasses.dataclass(frozen=True)

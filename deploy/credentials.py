@@ -15,8 +15,8 @@ import secrets
 from collections.abc import Iterable
 from pathlib import Path
 
-from navistar.files import atomic_write_text
 from protocol.access import username
+from runtime.files import atomic_write_text
 
 
 def credentials_path(run_dir: Path, role: str, node_id: str) -> Path:

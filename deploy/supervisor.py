@@ -25,7 +25,8 @@ from pathlib import Path
 import zenoh
 from tqdm import tqdm
 
-from protocol import Keys, Message, RejectionCounter, ZenohConfig, encode, open_session
+from protocol import Keys, Message, RejectionCounter, encode
+from runtime.session import ZenohConfig, open_session
 
 log = logging.getLogger("navistar.deploy")
 _PR_SET_PDEATHSIG = 1

@@ -22,8 +22,8 @@ from typing import Any
 
 import torch
 
-from navistar.config import ConfigError
-from navistar.files import atomic_write
+from runtime.config import ConfigError
+from runtime.files import atomic_write
 
 FORMAT = "navistar.sac/1"
 DIGEST_KEY = "sha256"
@@ -61,7 +61,7 @@ def digest(payload: dict[str, Any]) -> str:
 def save_checkpoint(payload: dict[str, Any], path: str | Path) -> Path:
     """Write ``payload`` (plus format and digest) to ``path`` atomically (tmp file + fsync + os.replace).
 
-    A failed write (disk full, read-only) raises :class:`navistar.files.WriteError` naming the file and
+    A failed write (disk full, read-only) raises :class:`runtime.files.WriteError` naming the file and
     leaves the previous checkpoint as it was.
     """
     full = {"format": FORMAT, **payload}

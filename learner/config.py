@@ -10,7 +10,7 @@ from typing import ClassVar, Literal
 
 import torch
 
-from navistar.config import Config, ConfigError, doc
+from runtime.config import Config, ConfigError, doc
 
 
 @dataclasses.dataclass(frozen=True)
@@ -117,3 +117,25 @@ class LearnerConfig(Config):
                 raise ConfigError(f"device: {self.device!r} requested but only {torch.cuda.device_count()} "
                                   "CUDA device(s) are visible")
         return device
+
+
+@dataclasses.dataclass(frozen=True)
+class LearnerLoopConfig(Config):
+    """The learner role around its SAC updates: budget, publishing, checkpoints (the run config's slice)."""
+
+    seed: int = field(default=0, metadata=doc("network init and sampling seed"))
+    total_env_steps: int = field(default=1_000_000, metadata=doc("stop once the replay has received this many"))
+    time_budget_s: float | None = field(
+        default=None, metadata=doc("also stop after this much wall time (s, summed over resumes); null = none")
+    )
+    publish_every: int = field(default=50, metadata=doc("updates between policy weight publications"))
+    checkpoint_every_updates: int = field(default=5_000, metadata=doc("write checkpoints/last.pt this often"))
+    checkpoint_every_s: float = field(default=60.0, metadata=doc("... and at least this often (s)"))
+    log_every_updates: int = field(default=100, metadata=doc("write learner scalars to TensorBoard this often"))
+
+    def validate(self) -> None:
+        self._require(self.total_env_steps > 0, "total_env_steps", "must be > 0")
+        self._require(self.time_budget_s is None or self.time_budget_s > 0, "time_budget_s", "must be > 0 or null")
+        for name in ("publish_every", "checkpoint_every_updates", "log_every_updates"):
+            self._require(getattr(self, name) >= 1, name, "must be >= 1")
+        self._require(self.checkpoint_every_s > 0, "checkpoint_every_s", "must be > 0")

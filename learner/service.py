@@ -13,9 +13,9 @@ import torch
 from tensordict import TensorDict
 
 from learner.agent import SacAgent
-from navistar.core import BatchSource, WeightsSink
 from protocol.codec import Message
 from protocol.messages import weights_message
+from runtime.interfaces import BatchSource, WeightsSink
 
 
 def batch_from_message(message: Message) -> TensorDict:

@@ -11,8 +11,8 @@ from crowd_env.cases import Case
 from crowd_env.sim import CrowdSimBatch
 from learner.agent import SacAgent
 from learner.buffer import obs_to_tensors
-from navistar.config import ConfigError
 from networks.star import StarEncoder
+from runtime.config import ConfigError
 
 
 def render_attention(checkpoint: str | Path, case_index: int = 0, step: int = 10, out: str | Path = "attention.png",

@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
-from navistar.config import ConfigError, describe
-from navistar.files import WriteError
+from runtime.config import ConfigError, describe
+from runtime.files import WriteError
 
 DESCRIPTION = """\
 navistar: socially aware robot navigation with a spatio-temporal graph transformer,
@@ -259,13 +260,13 @@ ROLE_IDS = {"replay": "replay-0", "learner": "learner-0", "reward-model": "rewar
 
 
 def _role_common(args: argparse.Namespace):
-    from navistar.roles import zenoh_client
     from navistar.training import TrainConfig
     from protocol import Keys
+    from runtime.session import client_config
 
     run_dir = Path(args.run_dir)
     cfg = TrainConfig.load(args.config or run_dir / "config.json")
-    zcfg = zenoh_client(args.connect)
+    zcfg = client_config(args.connect)
     if zcfg.mode == "client":
         zcfg = zcfg.replace(connect_timeout_s=args.connect_timeout)
     credentials = args.credentials
@@ -305,31 +306,44 @@ def cmd_role(args: argparse.Namespace) -> int:
 
 
 def _run_role(args: argparse.Namespace) -> int:
-    from navistar import roles
+    """Hand each role its slice of the run config (roles never see the whole of it)."""
+    from navistar import cluster
 
     cfg, run_dir, keys, zcfg = _role_common(args)
     if args.command == "replay":
-        return roles.run_replay(cfg, run_dir, keys, zcfg)
+        from replay.main import run_replay
+
+        return run_replay(cluster.replay_config(cfg), run_dir / "replay",
+                          (cfg.env.history_length, cfg.env.num_humans + 1), keys, zcfg)
     if args.command == "learner":
-        return roles.run_learner(cfg, run_dir, keys, zcfg, resume=args.resume)
+        from learner.main import run_learner
+
+        return run_learner(cfg.env, cfg.encoder, cfg.learner, cluster.learner_loop_config(cfg), run_dir, keys, zcfg,
+                           resume=args.resume, reward=cluster.reward_plan(cfg),
+                           torch_threads=cfg.cluster.learner_torch_threads, prefetch=cfg.cluster.prefetch)
     if args.command == "reward-model":
-        from reward_model.roles import run_reward_model
+        from reward_model.main import run_reward_model
 
-        return run_reward_model(cfg, run_dir, keys, zcfg)
+        return run_reward_model(cfg.reward, run_dir / "reward_model", cfg.env.num_humans + 1, cfg.env.time_step,
+                                keys, zcfg)
     if args.command == "teacher":
-        from reward_model.roles import run_teacher
+        from reward_model.main import run_teacher
 
-        return run_teacher(cfg, keys, zcfg, source_id=args.id)
+        return run_teacher(cfg.reward.teacher, keys, zcfg, source_id=args.id)
+    from actors.main import actor_seed, run_actor
+
     index = int(args.id.rsplit("-", 1)[-1]) if args.id.rsplit("-", 1)[-1].isdigit() else 0
-    return roles.run_actor(cfg, keys, zcfg, actor_id=args.id, index=index)
+    seed = actor_seed(cfg.seed, index, int(os.environ.get("NAVISTAR_RESTARTS", "0")))
+    return run_actor(cfg.env, cfg.encoder, cfg.learner.actor_hidden, cluster.actor_config(cfg), keys, zcfg, args.id,
+                     seed, wait_for=("reward",) if cfg.reward.kind == "learned" else ())
 
 
 def cmd_label(args: argparse.Namespace) -> int:
-    from navistar.roles import zenoh_client
     from protocol import Keys
     from reward_model.labeller import run_labeller
+    from runtime.session import client_config
 
-    zcfg = zenoh_client(args.connect)
+    zcfg = client_config(args.connect)
     if zcfg.mode == "client":
         zcfg = zcfg.replace(connect_timeout_s=args.connect_timeout)
     if args.credentials:

@@ -23,14 +23,17 @@ from dataclasses import field
 from pathlib import Path
 from typing import TYPE_CHECKING, Literal
 
-from navistar.config import Config, doc
+from runtime.config import Config, doc
 
 if TYPE_CHECKING:
     from actors.worker import ActorConfig
     from deploy.supervisor import RoleProcess
+    from learner.config import LearnerLoopConfig
+    from learner.main import RewardPlan
     from navistar.training import TrainConfig
-    from protocol import Keys, ZenohConfig
+    from protocol import Keys
     from replay.store import ReplayConfig
+    from runtime.session import ZenohConfig
 
 log = logging.getLogger("navistar.cluster")
 
@@ -101,6 +104,27 @@ class ClusterConfig(Config):
                       f"off would open the run to anyone who reaches {self.listen}; keep it on beyond loopback")
 
 
+def learner_loop_config(cfg: TrainConfig) -> LearnerLoopConfig:
+    from learner.config import LearnerLoopConfig
+
+    return LearnerLoopConfig(seed=cfg.seed, total_env_steps=cfg.total_env_steps, time_budget_s=cfg.time_budget_s,
+                             publish_every=cfg.cluster.publish_every,
+                             checkpoint_every_updates=cfg.cluster.checkpoint_every_updates,
+                             checkpoint_every_s=cfg.cluster.checkpoint_every_s)
+
+
+def reward_plan(cfg: TrainConfig) -> RewardPlan | None:
+    """The learner's learned reward (None: the environment's handcrafted one)."""
+    from learner.main import RewardPlan
+
+    if cfg.reward.kind != "learned":
+        return None
+    num_agents, horizon = cfg.env.num_humans + 1, cfg.discounted_horizon
+    return RewardPlan(make=lambda resumed: cfg.reward.learned_reward(num_agents, resumed, horizon),
+                      first_round_due=cfg.reward.first_round_due,
+                      reset_critic=cfg.reward.resets_critic_on(0, 1))
+
+
 def actor_config(cfg: TrainConfig) -> ActorConfig:
     from actors.worker import ActorConfig
 
@@ -159,7 +183,8 @@ def launch(cfg: TrainConfig, run_dir: Path, run_id: str, resume: bool = False,
     Returns the learner's exit code and the supervisor's last summary of the cluster.
     """
     from deploy.supervisor import RoleProcess, Supervisor, role_argv
-    from protocol import Keys, ZenohConfig
+    from protocol import Keys
+    from runtime.session import ZenohConfig
 
     run_dir.mkdir(parents=True, exist_ok=True)
     cfg.save(run_dir / "config.json")
@@ -177,9 +202,12 @@ def launch(cfg: TrainConfig, run_dir: Path, run_id: str, resume: bool = False,
     for i in range(cfg.cluster.num_actors):
         processes.append(RoleProcess("actor", f"actor-{i}", role_argv("actor", *common, "--id", f"actor-{i}"),
                                      restart=True, log_path=logs / f"actor-{i}.log"))
-    from reward_model.roles import cluster_processes
-
-    processes += cluster_processes(cfg, common, logs)  # reward model + scripted teacher when reward.kind=learned
+    if cfg.reward.kind == "learned":  # the reward model and (unless humans label) the scripted teacher
+        processes.append(RoleProcess("reward", "reward-0", role_argv("reward-model", *common), restart=True,
+                                     log_path=logs / "reward-model.log"))
+        if cfg.reward.scripted_teacher:
+            processes.append(RoleProcess("source", "teacher-0", role_argv("teacher", *common), restart=True,
+                                         log_path=logs / "teacher.log"))
     keys = Keys(run_id)
     router = ZenohConfig(mode="router", listen=(endpoint,))
     if cfg.cluster.security == "on":

@@ -39,9 +39,9 @@ from learner.agent import Policy, SacAgent, load_policy
 from learner.buffer import make_replay_buffer, make_transitions
 from learner.config import LearnerConfig
 from navistar.cluster import ClusterConfig
-from navistar.config import Config, ConfigError, doc
 from networks.config import EncoderConfig
 from reward_model.config import RewardModelConfig
+from runtime.config import Config, ConfigError, doc
 
 __all__ = ["TRAIN_PRESETS", "TrainConfig", "load_policy", "train"]
 

@@ -17,8 +17,8 @@ import math
 from dataclasses import field
 from typing import Literal
 
-from navistar.config import Config, ConfigError, doc
 from networks.base import ObservationEncoder
+from runtime.config import Config, ConfigError, doc
 
 
 @dataclasses.dataclass(frozen=True)

@@ -1,4 +1,4 @@
-"""The wire protocol: key expressions, message schemas (with SCHEMA_VERSION), the codec and Zenoh config.
+"""The wire protocol: key expressions, message schemas (with SCHEMA_VERSION), the codec.
 
 Every process talks to every other only through messages defined here; see
 protocol/README.md for the language-independent specification.
@@ -8,9 +8,7 @@ from protocol.codec import SCHEMA_VERSION, Message, ProtocolError, decode, encod
 from protocol.keys import Keys
 from protocol.rejections import RejectionCounter
 from protocol.schemas import SCHEMAS
-from protocol.session import ZenohConfig, open_session
 
 __all__ = [
-    "SCHEMAS", "SCHEMA_VERSION", "Keys", "Message", "ProtocolError", "RejectionCounter", "ZenohConfig", "decode",
-    "encode", "open_session",
+    "SCHEMAS", "SCHEMA_VERSION", "Keys", "Message", "ProtocolError", "RejectionCounter", "decode", "encode",
 ]

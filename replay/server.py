@@ -8,11 +8,12 @@ from pathlib import Path
 
 import zenoh
 
-from navistar.node import Node
-from protocol import Keys, ZenohConfig
+from protocol import Keys
 from protocol.codec import Message
 from protocol.schemas import transition_bytes
 from replay.store import ReplayConfig, ReplayStore
+from runtime.node import Node
+from runtime.session import ZenohConfig
 
 log = logging.getLogger("navistar.replay")
 

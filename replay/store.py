@@ -33,10 +33,10 @@ import torch
 from tensordict import TensorDict
 from torchrl.data import LazyMemmapStorage, LazyTensorStorage, ReplayBuffer
 
-from navistar.config import Config, doc
-from navistar.files import atomic_write_text
 from protocol.codec import Message
 from protocol.schemas import TRANSITION_ARRAYS
+from runtime.config import Config, doc
+from runtime.files import atomic_write_text
 
 log = logging.getLogger("navistar.replay")
 STATE_FILE = "state.json"

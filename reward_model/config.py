@@ -7,7 +7,7 @@ import math
 from dataclasses import field
 from typing import Literal
 
-from navistar.config import Config, doc
+from runtime.config import Config, doc
 
 
 @dataclasses.dataclass(frozen=True)

@@ -16,10 +16,11 @@ from pathlib import Path
 
 import numpy as np
 
-from navistar.node import Node
-from protocol import Keys, Message, ZenohConfig
+from protocol import Keys, Message
 from reward_model.sources import PreferenceClient, label_with_retry
 from reward_model.teacher import TeacherConfig
+from runtime.node import Node
+from runtime.session import ZenohConfig
 
 KEYS = {"l": "left", "r": "right", "e": "equal", "s": "skip"}
 

@@ -14,18 +14,49 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import zenoh
 
-from navistar.node import Node
-from navistar.transport import ZenohWeightsSink
-from protocol import Keys, Message, ZenohConfig
+from protocol import Keys, Message
 from reward_model.config import RewardModelConfig
 from reward_model.service import RewardModel
 from reward_model.store import LabelStore
+from runtime.interfaces import WeightsSink
+from runtime.node import Node
+from runtime.session import ZenohConfig
+from runtime.transport import ZenohWeightsSink
 
 log = logging.getLogger("navistar.reward_model")
+
+
+class RewardModelLoop:
+    """The reward model's own work, placement-free: feedback rounds, training, publishing ``weights/reward``
+    (and re-publishing the newest every few seconds, so a learner that joins or restarts late gets it)."""
+
+    def __init__(self, model: RewardModel, weights: WeightsSink, report: Callable[[str, dict[str, float]], None],
+                 republish_every_s: float = 5.0) -> None:
+        self.model, self.weights, self.report = model, weights, report
+        self.republish_every_s = republish_every_s
+        self._last_publish = 0.0
+
+    def step(self) -> bool:
+        """Round, training, publication, status; True if it trained."""
+        self._republish_if_due()  # first: a restarted service serves its stored version before it trains
+        self.model.maybe_start_round()
+        weights = self.model.maybe_train()
+        if weights is not None:
+            self.weights.publish(weights)
+            self._last_publish = time.monotonic()
+        self.report("running", self.model.stats())
+        return weights is not None
+
+    def _republish_if_due(self) -> None:
+        now = time.monotonic()
+        if self.model.latest_weights is not None and now - self._last_publish >= self.republish_every_s:
+            self.weights.publish(self.model.latest_weights)
+            self._last_publish = now
 
 
 class RewardModelServer:
@@ -40,11 +71,10 @@ class RewardModelServer:
         # The run's env steps are the replay's inserts: a reward model that joined late or restarted must not
         # wait for steps it never saw (the learner waits for its first reward, which pauses the actors).
         self.node.subscribe(keys.status("replay", "*"), self._on_replay_status)
-        self._weights = ZenohWeightsSink(self.node, "reward")
+        self.loop = RewardModelLoop(self.model, ZenohWeightsSink(self.node, "reward"), self.node.report,
+                                    republish_every_s)
         self.node.serve(keys.prefs_query, self._answer_query_request)
         self.node.serve(keys.prefs_label, self._answer_label)
-        self.republish_every_s = republish_every_s
-        self._last_publish = 0.0
 
     def _on_transitions(self, sample: zenoh.Sample) -> None:
         message = self.node.rejections.decode(sample.payload.to_bytes(), "transitions")
@@ -74,21 +104,8 @@ class RewardModelServer:
         return ack
 
     def step(self) -> bool:
-        """One pass of the service loop: round, training, publication, status. True if it trained."""
-        self._republish_if_due()  # first: a restarted service serves its stored version before it trains
-        self.model.maybe_start_round()
-        weights = self.model.maybe_train()
-        if weights is not None:
-            self._weights.publish(weights)
-            self._last_publish = time.monotonic()
-        self.node.report("running", self.model.stats())
-        return weights is not None
-
-    def _republish_if_due(self) -> None:
-        now = time.monotonic()
-        if self.model.latest_weights is not None and now - self._last_publish >= self.republish_every_s:
-            self._weights.publish(self.model.latest_weights)
-            self._last_publish = now
+        """One pass of the service loop (:class:`RewardModelLoop`). True if it trained."""
+        return self.loop.step()
 
     def serve(self, until: float | None = None) -> None:
         """Run until the supervisor's stop (or ``until``, monotonic seconds)."""
@@ -104,34 +121,3 @@ class RewardModelServer:
         self.node.stop_serving()
         self.model.store.close()
         self.node.close()
-
-
-def main(argv: list[str] | None = None) -> int:
-    """``python -m reward_model.server --connect EP --run-id RUN --dir DIR --agents A [--config JSON]``."""
-    import argparse
-
-    from navistar.roles import zenoh_client
-
-    p = argparse.ArgumentParser(description="the reward-model service alone (navistar reward-model wraps this)")
-    p.add_argument("--connect", action="append", default=[])
-    p.add_argument("--listen", action="append", default=[])
-    p.add_argument("--run-id", required=True)
-    p.add_argument("--dir", required=True, help="folder of labels.sqlite")
-    p.add_argument("--agents", type=int, required=True, help="agents per observation (humans + 1)")
-    p.add_argument("--time-step", type=float, default=0.25)
-    p.add_argument("--config", help="RewardModelConfig JSON file")
-    p.add_argument("--id", default="reward-0")
-    args = p.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    cfg = RewardModelConfig.load(args.config) if args.config else RewardModelConfig()
-    zcfg = ZenohConfig(listen=tuple(args.listen)) if args.listen else zenoh_client(args.connect)
-    server = RewardModelServer(cfg, Keys(args.run_id), zcfg, args.dir, args.agents, args.time_step, args.id)
-    print("reward model ready", flush=True)
-    server.serve()
-    return 0
-
-
-if __name__ == "__main__":
-    import sys
-
-    sys.exit(main())

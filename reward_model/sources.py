@@ -1,4 +1,4 @@
-"""Preference sources over Zenoh: the client every source uses, and the scripted-teacher process.
+"""Preference sources: the Zenoh client every remote source uses, and the scripted teacher (any placement).
 
 A source declares the liveliness token ``alive/source/<source_id>``, then loops:
 ``get prefs/query`` (payload ``query_request``) -> ``preference_query`` or ``no_query``;
@@ -11,11 +11,14 @@ from __future__ import annotations
 import logging
 import threading
 
-from navistar.node import Node
-from protocol import Keys, Message, ZenohConfig, encode
+from protocol import Keys, Message, decode, encode
 from protocol.messages import preference_label_message
 from reward_model.config import TeacherConfig
+from reward_model.service import RewardModel
 from reward_model.teacher import ScriptedTeacher
+from runtime.interfaces import PreferenceChannel
+from runtime.node import Node
+from runtime.session import ZenohConfig
 
 log = logging.getLogger("navistar.sources")
 
@@ -55,7 +58,7 @@ class PreferenceClient:
         return self._get(self.node.keys.prefs_label, payload, ("label_ack",))
 
 
-def label_with_retry(client: PreferenceClient, query_id: str, label: str, attempts: int = 3) -> Message | None:
+def label_with_retry(client: PreferenceChannel, query_id: str, label: str, attempts: int = 3) -> Message | None:
     """Send until an ack arrives; a resend of an already stored label comes back as ``duplicate``."""
     for _ in range(attempts):
         ack = client.send(query_id, label)
@@ -71,62 +74,63 @@ def _counts_stats(counts: dict[str, int]) -> dict[str, float]:
             "queries": float(counts["queries"])}
 
 
+class TeacherLoop:
+    """A scripted teacher answering queries on any :class:`~runtime.interfaces.PreferenceChannel`."""
+
+    def __init__(self, channel: PreferenceChannel, cfg: TeacherConfig | None = None) -> None:
+        self.channel, self.teacher = channel, ScriptedTeacher(cfg)
+        self.counts = {"accepted": 0, "rejected": 0, "queries": 0}
+        self.retry_after_s = 0.0  # how long the reward model asked it to wait (0: ask again at once)
+
+    def step(self) -> bool:
+        """Fetch one query and label it; False if there was none (see :attr:`retry_after_s`)."""
+        message = self.channel.fetch()
+        if message is None or message.type == "no_query":
+            self.retry_after_s = 0.5 if message is None else min(message.meta["retry_after"], 1.0)
+            return False
+        self.counts["queries"] += 1
+        ack = label_with_retry(self.channel, message.meta["query_id"], self.teacher.label(message.arrays))
+        self.counts["accepted" if ack is not None and ack.meta["accepted"] else "rejected"] += 1
+        return True
+
+    def stats(self) -> dict[str, float]:
+        return _counts_stats(self.counts)
+
+
 def run_scripted_teacher(keys: Keys, zenoh_config: ZenohConfig, cfg: TeacherConfig | None = None,
                          source_id: str = "teacher-0", max_labels: int | None = None,
                          stop: threading.Event | None = None) -> dict[str, int]:
-    """Answer queries with :class:`ScriptedTeacher` until stopped (control message, ``stop`` set, or
+    """``navistar teacher``: answer queries over Zenoh until stopped (control message, ``stop`` set, or
     ``max_labels`` accepted); returns counts."""
-    teacher = ScriptedTeacher(cfg)
     node = Node("source", source_id, keys, zenoh_config)
     if stop is not None:
         node.stop = stop
-    client = PreferenceClient(node, source_id)
-    counts = {"accepted": 0, "rejected": 0, "queries": 0}
+    loop = TeacherLoop(PreferenceClient(node, source_id), cfg)
     try:
-        while not node.stop.is_set() and (max_labels is None or counts["accepted"] < max_labels):
-            message = client.fetch()
-            if message is None:
-                node.stop.wait(0.5)
-                continue
-            if message.type == "no_query":
-                node.report("idle", _counts_stats(counts))
-                node.stop.wait(min(message.meta["retry_after"], 1.0))
-                continue
-            counts["queries"] += 1
-            ack = label_with_retry(client, message.meta["query_id"], teacher.label(message.arrays))
-            if ack is not None and ack.meta["accepted"]:
-                counts["accepted"] += 1
+        while not node.stop.is_set() and (max_labels is None or loop.counts["accepted"] < max_labels):
+            if loop.step():
+                node.report("running", loop.stats())
             else:
-                counts["rejected"] += 1
-            node.report("running", _counts_stats(counts))
+                node.report("idle", loop.stats())
+                node.stop.wait(loop.retry_after_s)
     finally:
-        node.report("stopped", _counts_stats(counts), force=True)
+        node.report("stopped", loop.stats(), force=True)
         node.close()
-    return counts
+    return loop.counts
 
 
-def main(argv: list[str] | None = None) -> int:
-    """``python -m reward_model.sources --connect EP --run-id RUN [--config TEACHER_JSON] [--id teacher-0]``."""
-    import argparse
+class InProcessPreferences:
+    """The reward model's query and label endpoints for a source in the same process (serial placement).
 
-    from navistar.roles import zenoh_client
+    Every query and label still goes through the codec (encoded, decoded, validated), as over Zenoh.
+    """
 
-    p = argparse.ArgumentParser(description="a scripted-teacher preference source (navistar teacher wraps this)")
-    p.add_argument("--connect", action="append", default=[])
-    p.add_argument("--peer", action="store_true", help="join as a peer instead of a router client")
-    p.add_argument("--run-id", required=True)
-    p.add_argument("--config", help="TeacherConfig JSON file")
-    p.add_argument("--id", default="teacher-0")
-    args = p.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    cfg = TeacherConfig.load(args.config) if args.config else TeacherConfig()
-    zcfg = ZenohConfig(connect=tuple(args.connect)) if args.peer else zenoh_client(args.connect)
-    counts = run_scripted_teacher(Keys(args.run_id), zcfg, cfg, args.id)
-    log.info("teacher %s done: %s", args.id, counts)
-    return 0
+    def __init__(self, model: RewardModel, source_id: str) -> None:
+        self.model, self.source_id = model, source_id
 
+    def fetch(self) -> Message | None:
+        return decode(encode(self.model.next_query(self.source_id)))
 
-if __name__ == "__main__":
-    import sys
-
-    sys.exit(main())
+    def send(self, query_id: str, label: str) -> Message | None:
+        return decode(encode(self.model.submit_label(encode(preference_label_message(query_id, self.source_id,
+                                                                                    label)))))

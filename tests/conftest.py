@@ -6,7 +6,7 @@ import socket
 
 import pytest
 
-from protocol import ZenohConfig
+from runtime.session import ZenohConfig
 
 
 def free_port() -> int:

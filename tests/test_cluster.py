@@ -21,12 +21,13 @@ from deploy.supervisor import Supervisor
 from learner.agent import SacAgent
 from learner.service import LearnerWorker, policy_parameters
 from navistar.cluster import actor_config, launch, replay_config
-from navistar.node import Node
 from navistar.training import TrainConfig
-from navistar.transport import InProcessHub, ZenohReplayPace, ZenohWeightsSource, poll
-from protocol import Keys, Message, ZenohConfig, decode, encode, open_session
+from protocol import Keys, Message, decode, encode
 from protocol.messages import weights_message
 from replay.store import ReplayStore
+from runtime.node import Node
+from runtime.session import ZenohConfig, open_session
+from runtime.transport import InProcessHub, ZenohReplayPace, ZenohWeightsSource, poll
 from tests.conftest import free_port
 
 TINY = [
@@ -298,7 +299,7 @@ def test_status_reports_the_process_cpu_share(zenoh_pair):
 
 def test_learner_without_a_replay_service_backs_off(zenoh_pair):
     """Nobody answers the sample queries: the prefetch thread waits between them instead of spinning."""
-    from navistar.transport import ZenohBatchSource
+    from runtime.transport import ZenohBatchSource
 
     listen, connect = zenoh_pair
     with open_session(listen):
@@ -318,7 +319,7 @@ def test_learner_without_a_replay_service_backs_off(zenoh_pair):
 
 def test_a_second_holder_of_a_role_id_is_refused():
     """Two processes with one actor id would interleave sequence numbers and episode ids: the second is refused."""
-    from navistar.config import ConfigError
+    from runtime.config import ConfigError
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     router = ZenohConfig(mode="router", listen=(endpoint,))

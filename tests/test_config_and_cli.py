@@ -8,7 +8,7 @@ import pytest
 
 from crowd_env.config import EnvConfig, preset
 from navistar.cli import main
-from navistar.config import ConfigError, describe
+from runtime.config import ConfigError, describe
 
 
 def test_round_trip_through_json(tmp_path):

@@ -14,7 +14,7 @@ from crowd_env import ENV_ID, Case, CrowdSimBatch, EnvConfig
 from crowd_env.env import CrowdNavEnv
 from crowd_env.scenarios import Layout, generate_layout
 from crowd_env.sim import COLLISION, RUNNING, SUCCESS, TIMEOUT
-from navistar.config import ConfigError
+from runtime.config import ConfigError
 
 
 def layout(robot, goal, humans, human_goals=None, radius=0.3, v_pref=1.0) -> Layout:

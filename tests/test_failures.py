@@ -13,8 +13,8 @@ import pytest
 
 from deploy.supervisor import Supervisor
 from navistar.cli import main
-from navistar.files import WriteError
 from protocol import Keys
+from runtime.files import WriteError
 from tests.conftest import free_port
 
 

@@ -18,8 +18,8 @@ from learner import (
     make_replay_buffer,
     make_transitions,
 )
-from navistar.config import ConfigError
 from networks.config import EncoderConfig
+from runtime.config import ConfigError
 
 ENV = EnvConfig(time_limit=5.0)
 ENCODER = EncoderConfig(kind="mlp", mlp_width=16)

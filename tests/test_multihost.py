@@ -21,7 +21,7 @@ from pathlib import Path
 import pytest
 
 from deploy.credentials import credentials_path
-from navistar.transport import poll
+from runtime.transport import poll
 from tests.conftest import free_port
 from tests.test_cluster import TINY, processes_mentioning
 
@@ -32,7 +32,8 @@ A_TO_B, A_TO_C = "10.77.0.1", "10.77.1.1"
 
 WATCHER = """
 import json, sys, threading, time
-from protocol import ZenohConfig, decode, open_session, Keys
+from protocol import decode, Keys
+from runtime.session import ZenohConfig, open_session
 endpoint, run, credentials, out = sys.argv[1:5]
 status, lock = {}, threading.Lock()
 def on_status(sample):

@@ -8,7 +8,6 @@ import math
 import pytest
 import torch
 
-from navistar.config import ConfigError
 from networks import (
     EncoderConfig,
     MlpEncoder,
@@ -17,6 +16,7 @@ from networks import (
     plot_attention_maps,
 )
 from networks.star import ChebGraphConv, chebyshev_terms, gaussian_adjacency, scaled_laplacian
+from runtime.config import ConfigError
 
 T, M = 4, 6  # history length, agents (robot + 5 humans)
 

@@ -13,16 +13,17 @@ from pathlib import Path
 
 import pytest
 
-from navistar.node import Node
-from navistar.transport import ZenohWeightsSource, poll
 from networks.reward import LearnedReward
-from protocol import Keys, ZenohConfig, encode
+from protocol import Keys, encode
 from protocol.messages import transitions_message
 from reward_model.config import RewardModelConfig
 from reward_model.server import RewardModelServer
 from reward_model.service import RewardModel
 from reward_model.sources import PreferenceClient, run_scripted_teacher
 from reward_model.store import LabelStore
+from runtime.node import Node
+from runtime.session import ZenohConfig, open_session
+from runtime.transport import ZenohWeightsSource, poll
 from tests.conftest import free_port
 from tests.test_reward_model import rollout
 
@@ -52,17 +53,26 @@ def fetch_query(client: PreferenceClient, node: Node, timeout: float = 20.0, rep
 
 
 def test_acknowledged_label_survives_sigkill_of_the_reward_model(tmp_path):
+    """``navistar reward-model`` as its own process: a label it acknowledged is on disk when it is killed."""
+    from navistar.training import TrainConfig
+
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    cfg_path = tmp_path / "reward.json"
-    SMALL.replace(train_every_labels=1000).save(cfg_path)
-    state = tmp_path / "state"
+    run = tmp_path / "run"
+    run.mkdir()
+    TrainConfig().replace(reward=SMALL.replace(train_every_labels=1000)).with_overrides(
+        ["env.num_humans=3"]).save(run / "config.json")
+    state = run / "reward_model"
+    router = open_session(ZenohConfig(mode="router", listen=(endpoint,)))
+    heard: list[str] = []
+    router.declare_subscriber(Keys("durable").status("reward", "*"), lambda sample: heard.append(str(sample.key_expr)))
     proc = subprocess.Popen(
-        [sys.executable, "-m", "reward_model.server", "--listen", endpoint, "--run-id", "durable", "--dir",
-         str(state), "--agents", "4", "--config", str(cfg_path)],
-        cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)}, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+        [sys.executable, "-m", "navistar.cli", "reward-model", "--connect", endpoint, "--run-dir", str(run),
+         "--run-id", "durable", "--connect-timeout", "5"],
+        cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)}, stdout=(tmp_path / "rm.log").open("wb"),
+        stderr=subprocess.STDOUT)
     node = None
     try:
-        assert proc.stdout.readline().strip() == b"reward model ready"
+        assert poll(lambda: bool(heard), 60, 0.1), (tmp_path / "rm.log").read_text()
         node = Node("source", "human-1", Keys("durable"), ZenohConfig(connect=(endpoint,)))
         client = PreferenceClient(node, "human-1")
         query = fetch_query(client, node, republish=lambda: publish_transitions(node, "a0", 20))
@@ -77,6 +87,7 @@ def test_acknowledged_label_survives_sigkill_of_the_reward_model(tmp_path):
             proc.wait()
         if node is not None:
             node.close()
+        router.close()
     store = LabelStore(state / "labels.sqlite")
     stored = [(lab.query_id, lab.source, lab.label) for lab in store.labels()]
     assert stored == [(qid, "human-1", "right")]

@@ -8,8 +8,9 @@ import struct
 import numpy as np
 import pytest
 
-from protocol import SCHEMA_VERSION, Keys, Message, ProtocolError, RejectionCounter, ZenohConfig, decode, encode
+from protocol import SCHEMA_VERSION, Keys, Message, ProtocolError, RejectionCounter, decode, encode
 from protocol.codec import PREFIX
+from runtime.session import ZenohConfig
 
 
 def transitions(b=4, t=3, a=6, seed=0) -> Message:
@@ -174,7 +175,7 @@ def test_keys_and_ids():
 
 
 def test_zenoh_config_validation():
-    from navistar.config import ConfigError
+    from runtime.config import ConfigError
 
     with pytest.raises(ConfigError, match="connect"):
         ZenohConfig(connect=("127.0.0.1:7447",))

@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 import zenoh
 
-from navistar.node import Node
-from navistar.transport import ZenohBatchSource, ZenohExperienceSink, poll
 from protocol import Keys, Message, decode, encode
 from replay.server import ReplayServer
 from replay.store import ReplayConfig, ReplayStore
+from runtime.node import Node
+from runtime.transport import ZenohBatchSource, ZenohExperienceSink, poll
 from tests.test_protocol import transitions
 
 
@@ -64,7 +64,7 @@ def test_persist_and_reload(tmp_path):
 
 
 def test_invalid_config_rejected():
-    from navistar.config import ConfigError
+    from runtime.config import ConfigError
 
     with pytest.raises(ConfigError, match="min_size_to_sample"):
         ReplayConfig(capacity=10, min_size_to_sample=11)

@@ -15,13 +15,13 @@ import pytest
 
 from deploy.credentials import credentials_path, provision
 from navistar.cluster import launch
-from navistar.config import ConfigError
-from navistar.node import Node
-from navistar.transport import ZenohReplayPace, ZenohWeightsSource, poll
-from protocol import Keys, Message, ZenohConfig, decode, encode, open_session
+from protocol import Keys, Message, decode, encode
 from protocol.access import access_control, username
 from protocol.messages import transitions_message, weights_message
-from protocol.session import ConnectError
+from runtime.config import ConfigError
+from runtime.node import Node
+from runtime.session import ConnectError, ZenohConfig, open_session
+from runtime.transport import ZenohReplayPace, ZenohWeightsSource, poll
 from tests.conftest import free_port
 from tests.test_cluster import processes_mentioning, tiny
 from tests.test_reward_model import rollout

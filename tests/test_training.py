@@ -7,8 +7,8 @@ import json
 import numpy as np
 import pytest
 
-from navistar.config import ConfigError
 from navistar.training import TRAIN_PRESETS, TrainConfig, load_policy, train
+from runtime.config import ConfigError
 
 TINY = {
     "env": {"time_limit": 5.0},

@@ -10,10 +10,11 @@ from collections.abc import Callable
 
 import zenoh
 
-from navistar.config import ConfigError
-from protocol import Keys, Message, ProtocolError, RejectionCounter, ZenohConfig, encode, open_session
+from protocol import Keys, Message, ProtocolError, RejectionCounter, encode
+from runtime.config import ConfigError
+from runtime.session import ZenohConfig, open_session
 
-log = logging.getLogger("navistar.node")
+log = logging.getLogger("runtime.node")
 
 
 class RoleIdTakenError(ConfigError):

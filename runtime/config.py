@@ -162,7 +162,7 @@ class Config:
 
     def save(self, path: str | Path) -> None:
         """Write the JSON atomically (never a torn or empty file); WriteError names disk-full / read-only."""
-        from navistar.files import atomic_write_text
+        from runtime.files import atomic_write_text
 
         atomic_write_text(path, self.to_json() + "\n")
 

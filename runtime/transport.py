@@ -1,4 +1,4 @@
-"""Transports behind the :mod:`navistar.core` interfaces: in-process and Zenoh."""
+"""Transports behind the :mod:`runtime.interfaces` interfaces: in-process and Zenoh."""
 
 from __future__ import annotations
 
@@ -10,10 +10,10 @@ from collections.abc import Callable
 
 import zenoh
 
-from navistar.node import Node
 from protocol import Message, encode
+from runtime.node import Node
 
-log = logging.getLogger("navistar.transport")
+log = logging.getLogger("runtime.transport")
 
 
 # ------------------------------------------------------------------ in-process

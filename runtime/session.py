@@ -10,7 +10,7 @@ from dataclasses import field
 from pathlib import Path
 from typing import Literal
 
-from navistar.config import Config, ConfigError, doc
+from runtime.config import Config, ConfigError, doc
 
 
 @dataclasses.dataclass(frozen=True)
@@ -116,3 +116,8 @@ def open_session(cfg: ZenohConfig, say: Callable[[str], None] | None = None):
         f"cannot join the Zenoh router at {', '.join(cfg.connect)} ({who}){waited}: it is not reachable there, or "
         "it refused this peer; a secured run (cluster.security=on) accepts only the credentials in its "
         "RUN_DIR/secrets/ (pass --credentials FILE)")
+
+
+def client_config(connect: list[str] | tuple[str, ...]) -> ZenohConfig:
+    """A role's session: a client of the router(s) at ``connect``; with none, a standalone peer."""
+    return ZenohConfig(mode="client", connect=tuple(connect)) if connect else ZenohConfig()

@@ -1,0 +1,74 @@
+"""The actor role: steps its environments while the replay keeps up; its process main.
+
+:class:`ActorLoop` is placement-free (the serial runner steps it beside the learner over the
+in-process transport); :func:`run_actor` runs it as ``navistar actor`` in a cluster, over Zenoh.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import torch
+
+from actors.policy import NetworkPolicy
+from actors.worker import ActorConfig, ActorWorker
+from crowd_env.config import EnvConfig
+from networks.config import EncoderConfig
+from protocol import Keys
+from runtime.interfaces import ReplayPace
+from runtime.session import ZenohConfig
+
+Report = Callable[[str, dict[str, float]], None]
+
+
+class ActorLoop:
+    """Step :class:`ActorWorker` unless the replay says the learner is behind (then hold what it has)."""
+
+    def __init__(self, worker: ActorWorker, pace: ReplayPace, report: Report,
+                 reject: Callable[[str, str], None]) -> None:
+        self.worker, self.pace, self.report, self.reject = worker, pace, report, reject
+
+    def step(self) -> bool:
+        """One batched env step; False when throttled (the learner is behind: keep the replay ratio)."""
+        if self.pace.ahead() > 0:
+            self.worker.flush()
+            self.report("throttled", self.worker.stats())
+            return False
+        try:
+            self.worker.step()
+        except ValueError as err:  # weights for another architecture: keep acting with what we have
+            self.reject("schema", str(err))
+        self.report("running", self.worker.stats())
+        return True
+
+    def close(self) -> None:
+        self.worker.flush()
+
+
+def actor_seed(run_seed: int, index: int, restarts: int) -> int:
+    """Distinct training-case streams per actor and per restart of it."""
+    return run_seed * 1_000_003 + index * 7919 + restarts
+
+
+def run_actor(env: EnvConfig, encoder: EncoderConfig, actor_hidden: tuple[int, ...], cfg: ActorConfig,
+              keys: Keys, zenoh_cfg: ZenohConfig, actor_id: str, seed: int,
+              wait_for: tuple[str, ...] = ()) -> int:
+    """``navistar actor``: until the supervisor's stop. ``wait_for``: roles that must be up before streaming
+    (the reward model of a learned-reward run cuts its segments from the same stream)."""
+    from runtime.node import Node
+    from runtime.transport import ZenohExperienceSink, ZenohReplayPace, ZenohWeightsSource
+
+    torch.set_num_threads(cfg.torch_threads)
+    node = Node("actor", actor_id, keys, zenoh_cfg)
+    worker = ActorWorker(actor_id, env, cfg, NetworkPolicy(env, encoder, actor_hidden),
+                         ZenohExperienceSink(node, actor_id), ZenohWeightsSource(node), seed=seed)
+    loop = ActorLoop(worker, ZenohReplayPace(node, consumers=wait_for), node.report, node.rejections.reject)
+    try:
+        while not node.stop.is_set():
+            if not loop.step():
+                node.stop.wait(0.02)
+        loop.close()
+    finally:
+        node.report("stopped", worker.stats(), force=True)
+        node.close()
+    return 0

@@ -1,0 +1,186 @@
+"""The learner role: SAC updates on replay batches, policy weights out, checkpoints.
+
+:class:`LearnerLoop` is the role itself, placement-free: the serial runner steps it in one process
+beside the other roles (in-process transport), :func:`run_learner` is its process main in a
+cluster (``navistar learner``, Zenoh transport). It stops at the run's env-step or time budget and
+always leaves ``checkpoints/last.pt``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import logging
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from crowd_env.config import EnvConfig
+from learner.agent import SacAgent
+from learner.config import LearnerConfig, LearnerLoopConfig
+from learner.service import LearnerWorker
+from networks.config import EncoderConfig
+from protocol import Keys
+from runtime.files import WriteError
+from runtime.interfaces import WeightsSource
+from runtime.session import ZenohConfig
+
+log = logging.getLogger("navistar.learner")
+
+Report = Callable[[str, dict[str, float]], None]
+
+
+@dataclasses.dataclass(frozen=True)
+class RewardPlan:
+    """A learned reward for the learner to relabel its batches with (the run config decides it).
+
+    ``make(resumed_version)`` builds the reward function (a :class:`networks.reward.LearnedReward`);
+    a fresh learner explores (PEBBLE) until ``first_round_due`` env steps, then waits for the first
+    weights; ``reset_critic``: re-initialise the Q heads when the first learned reward arrives.
+    """
+
+    make: Callable[[int], Any]
+    first_round_due: int
+    reset_critic: bool
+
+
+class LearnerLoop:
+    """One learner, stepped by its placement until :meth:`done`; :meth:`finish` publishes and checkpoints."""
+
+    def __init__(self, agent: SacAgent, worker: LearnerWorker, cfg: LearnerLoopConfig, checkpoint_path: Path,
+                 report: Report, reject: Callable[[str, str], None], reward: RewardPlan | None = None,
+                 reward_weights: WeightsSource | None = None, writer=None, resumed: dict[str, Any] | None = None
+                 ) -> None:
+        self.agent, self.worker, self.cfg = agent, worker, cfg
+        self.checkpoint_path, self.report, self.reject, self.writer = checkpoint_path, report, reject, writer
+        resumed = resumed or {}
+        self.elapsed_before = float(resumed.get("wall_time_s", 0.0))
+        self.resumed_reward = int(resumed.get("reward_version", 0))
+        self.plan, self.reward_weights, self.reward = reward, reward_weights, None
+        if reward is not None:
+            self.reward = reward.make(self.resumed_reward)
+            agent.set_reward_function(self.reward)
+        self.started = time.monotonic()
+        self.last_checkpoint = time.monotonic()
+        self.waiting_logged = False
+
+    def elapsed_s(self) -> float:
+        return self.elapsed_before + time.monotonic() - self.started
+
+    def done(self) -> bool:
+        over_time = self.cfg.time_budget_s is not None and self.elapsed_s() >= self.cfg.time_budget_s
+        return self.worker.env_steps >= self.cfg.total_env_steps or over_time
+
+    def step(self) -> bool:
+        """One update if a batch is there (False: nothing to do now, e.g. waiting for the first reward)."""
+        if self.reward is not None:
+            self._refresh_reward()
+            if self._waits_for_reward():
+                self.report("waiting for reward", self.worker.stats())
+                return False
+        updated = self.worker.step()
+        if updated:
+            updates = self.agent.num_updates
+            if self.writer is not None and updates % self.cfg.log_every_updates == 0:
+                for key, value in self.worker.stats().items():
+                    self.writer.add_scalar(f"learner/{key}", value, updates)
+            if (updates % self.cfg.checkpoint_every_updates == 0
+                    or time.monotonic() - self.last_checkpoint >= self.cfg.checkpoint_every_s):
+                self.checkpoint()
+        self.report("running", self.worker.stats())
+        return updated
+
+    def _waits_for_reward(self) -> bool:
+        # A resumed learner waits for the (restarting) reward model rather than learn a zero reward; a fresh
+        # one explores (PEBBLE) only until the first feedback round, then waits for r̂, which also pauses the
+        # actors (the replay's ratio): a slow teacher must not stretch the exploration phase or let the run
+        # end before the method's reward was ever used.
+        assert self.plan is not None
+        if self.reward.version != 0 or not (self.resumed_reward or self.worker.env_steps >= self.plan.first_round_due):
+            return False
+        if not self.waiting_logged:
+            log.info("learner waits for the first learned reward (%d env steps; the first feedback round is due "
+                     "at %d)", self.worker.env_steps, self.plan.first_round_due)
+            self.waiting_logged = True
+        return True
+
+    def _refresh_reward(self) -> bool:
+        message = self.reward_weights.latest() if self.reward_weights is not None else None
+        if message is None:
+            return False
+        previous = self.reward.version or self.resumed_reward
+        try:
+            loaded = self.reward.load(message)
+        except ValueError as err:  # another architecture: keep the current reward
+            self.reject("schema", str(err))
+            return False
+        if loaded and self.plan.reset_critic and previous == 0 and self.reward.version > 0:
+            self.agent.reset_critic()  # PEBBLE: the exploration phase's Q values are for another reward
+            log.info("first learned reward (v%d) replaces the exploration reward: Q heads re-initialised",
+                     self.reward.version)
+        return loaded
+
+    def checkpoint(self) -> None:
+        self.agent.save_checkpoint(self.checkpoint_path, extra={
+            "wall_time_s": self.elapsed_s(), "env_steps": self.worker.env_steps,
+            "policy_version": self.worker.policy_version})
+        self.last_checkpoint = time.monotonic()
+
+    def finish(self) -> None:
+        self.worker.publish()
+        self.checkpoint()
+        log.info("learner done: %d updates, %d env steps", self.agent.num_updates, self.worker.env_steps)
+
+
+def make_agent(env: EnvConfig, encoder: EncoderConfig, learner: LearnerConfig, seed: int,
+               checkpoint: Path | None) -> tuple[SacAgent, dict[str, Any]]:
+    """A seeded agent, resumed from ``checkpoint`` when given; returns it and the checkpoint's extras."""
+    torch.manual_seed(seed)
+    agent = SacAgent(env, encoder, learner)
+    if checkpoint is None:
+        return agent, {}
+    extra = agent.load_checkpoint(checkpoint)
+    log.info("learner resumed from %s at %d updates", checkpoint, agent.num_updates)
+    return agent, extra
+
+
+def run_learner(env: EnvConfig, encoder: EncoderConfig, learner: LearnerConfig, cfg: LearnerLoopConfig,
+                run_dir: Path, keys: Keys, zenoh_cfg: ZenohConfig, resume: bool = False,
+                reward: RewardPlan | None = None, torch_threads: int = 1, prefetch: int = 4,
+                node_id: str = "learner-0") -> int:
+    """``navistar learner``: the learner of a cluster, until the budget or the supervisor's stop."""
+    from torch.utils.tensorboard import SummaryWriter
+
+    from runtime.node import Node
+    from runtime.transport import ZenohBatchSource, ZenohWeightsSink, ZenohWeightsSource
+
+    if torch_threads:
+        torch.set_num_threads(torch_threads)
+    last = run_dir / "checkpoints" / "last.pt"
+    agent, resumed = make_agent(env, encoder, learner, cfg.seed, last if resume and last.exists() else None)
+    node = Node("learner", node_id, keys, zenoh_cfg)
+    source = ZenohBatchSource(node, node_id, learner.batch_size, prefetch=prefetch)
+    worker = LearnerWorker(agent, source, ZenohWeightsSink(node), publish_every=cfg.publish_every)
+    writer = SummaryWriter(str(run_dir / "tb"))
+    loop = LearnerLoop(agent, worker, cfg, last, node.report, node.rejections.reject, reward=reward,
+                       reward_weights=ZenohWeightsSource(node, "reward") if reward is not None else None,
+                       writer=writer, resumed=resumed)
+    failed: WriteError | None = None
+    try:
+        while not node.stop.is_set() and not loop.done():
+            if not loop.step() and loop.reward is not None and loop.reward.version == 0:
+                node.stop.wait(0.05)  # waiting for the first reward (a missing batch already waited)
+        loop.finish()
+    except WriteError as err:  # disk full / read-only: the previous checkpoint is intact; stop cleanly, say why
+        failed = err
+        log.error("learner stopped: %s (the previous checkpoint, if any, is intact)", err)
+    finally:
+        source.close()
+        with contextlib.suppress(Exception):
+            writer.close()
+        node.report("stopped", worker.stats(), force=True)
+        node.close()
+    return 1 if failed else 0

@@ -1,0 +1,58 @@
+"""The small interfaces every role is written against (after Acme's core.py).
+
+Roles never know where their peers live: an actor adds experience to an
+:class:`ExperienceSink`, reads weights from a :class:`WeightsSource` and holds
+back while the :class:`ReplayPace` says the learner is behind; the learner
+draws from a :class:`BatchSource` and publishes to a :class:`WeightsSink`.
+:mod:`runtime.transport` implements each over Zenoh and in-process (one shared
+:class:`~runtime.transport.InProcessHub`): the serial and the cluster runner
+build the same role loops (``actors.main.ActorLoop``, ``learner.main.LearnerLoop``,
+``reward_model.main``) and differ only in which transport they hand them.
+"""
+
+from __future__ import annotations
+
+from typing import Protocol, runtime_checkable
+
+from protocol.codec import Message
+
+
+@runtime_checkable
+class ExperienceSink(Protocol):
+    def add(self, message: Message) -> None:
+        """Accept a ``transitions`` or ``episodes`` message."""
+
+
+@runtime_checkable
+class BatchSource(Protocol):
+    def sample(self, batch_size: int, timeout: float) -> Message | None:
+        """A ``sample`` message of ``batch_size`` transitions, or None if none could be had within ``timeout``."""
+
+
+@runtime_checkable
+class WeightsSink(Protocol):
+    def publish(self, message: Message) -> None:
+        """Make a ``weights`` message available to every consumer."""
+
+
+@runtime_checkable
+class WeightsSource(Protocol):
+    def latest(self) -> Message | None:
+        """The newest ``weights`` message not returned before, or None."""
+
+
+@runtime_checkable
+class ReplayPace(Protocol):
+    def ahead(self) -> float:
+        """How far collection is ahead of what the learner's replay ratio allows; > 0: actors should pause."""
+
+
+@runtime_checkable
+class PreferenceChannel(Protocol):
+    """A preference source's line to the reward model (queries out, labels back)."""
+
+    def fetch(self) -> Message | None:
+        """A ``preference_query`` or ``no_query``; None if the reward model did not answer."""
+
+    def send(self, query_id: str, label: str) -> Message | None:
+        """Submit a label; its ``label_ack``, or None if none came (a resend is safe: duplicates are refused)."""
