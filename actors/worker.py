@@ -15,6 +15,7 @@ from typing import Literal, Protocol
 
 import numpy as np
 
+from actors.episodes import EpisodeTracker
 from crowd_env.cases import CaseCounter
 from crowd_env.config import EnvConfig
 from crowd_env.orca_policy import OrcaPolicy
@@ -66,9 +67,7 @@ class ActorWorker:
         self.env_steps = 0
         self.episodes_done = 0
         self.seq = 0
-        self._next_episode = config.num_envs
-        self.episode_id = np.arange(config.num_envs, dtype=np.int64)
-        self.episode_step = np.zeros(config.num_envs, dtype=np.int32)
+        self.episodes = EpisodeTracker(config.num_envs)
         self._pending: list[dict[str, np.ndarray]] = []
         self._finished: list[dict] = []
         self.recent_outcomes: list[str] = []
@@ -96,22 +95,12 @@ class ActorWorker:
         obs = self.sim.obs
         actions = np.asarray(self._actions(obs), dtype=np.float64)
         result = self.sim.step(actions)
-        rc = result.reward_components
-        self._pending.append({
-            "agents": obs["agents"], "visible": obs["visible"], "robot": obs["robot"],
-            "action": actions, "reward": result.reward,
-            "reward_components": np.stack([rc[k] for k in ("success", "collision", "timeout", "discomfort",
-                                                              "progress")], -1),
-            "next_agents": result.obs["agents"], "next_visible": result.obs["visible"],
-            "next_robot": result.obs["robot"], "terminated": result.terminated, "truncated": result.truncated,
-            "episode_id": self.episode_id.copy(), "step": self.episode_step.copy(),
-            "policy_version": np.full(self.sim.num_envs, self.policy_version),
-        })
-        self.episode_step += 1
+        arrays = self.episodes.arrays(obs, actions, result, self.policy_version)
+        self._pending.append(arrays)
         self.env_steps += self.sim.num_envs
         for b, summary in result.episodes:
             self._finished.append({
-                "episode_id": int(self.episode_id[b]), "outcome": summary.outcome, "length": summary.length,
+                "episode_id": int(arrays["episode_id"][b]), "outcome": summary.outcome, "length": summary.length,
                 "nav_time": summary.nav_time, "episode_return": summary.episode_return,
                 "path_length": summary.path_length, "min_separation": summary.min_separation,
                 "discomfort_steps": summary.discomfort_steps,
@@ -119,9 +108,6 @@ class ActorWorker:
                 "policy_version": self.policy_version,
             })
             self.recent_outcomes = [*self.recent_outcomes[-99:], summary.outcome]
-            self.episode_id[b] = self._next_episode
-            self._next_episode += 1
-            self.episode_step[b] = 0
             self.episodes_done += 1
         if len(self._pending) >= self.config.send_every:
             self.flush()

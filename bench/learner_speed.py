@@ -2,7 +2,7 @@
 
 Usage: python bench/learner_speed.py [--batch 256] [--seconds 8] [--threads 1] [--only NAME ...]
 
-Fills a replay buffer from the environment (random actions), then times ``SacAgent.update`` on
+Fills a replay store from an actor (random actions), then times ``SacAgent.update`` on
 uniformly sampled batches (sampling included) for each configuration, in one run and side by side:
 
 * STAR small (T=4, the CrowdNav scenario), STAR paper (the official sizes), the ``quick``
@@ -28,12 +28,15 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without reinstalling
 
-from crowd_env import CrowdSimBatch
+from actors.policy import NetworkPolicy
+from actors.worker import ActorConfig, ActorWorker
 from crowd_env.config import EnvConfig, preset
-from learner import LearnerConfig, SacAgent, make_replay_buffer, make_transitions
+from learner import LearnerConfig, SacAgent, batch_from_message
 from navistar.training import TrainConfig
 from networks.config import EncoderConfig
 from networks.star import StarEncoder
+from replay.store import ReplayConfig, ReplayStore
+from runtime.transport import InProcessHub
 
 QUICK_STAR = TrainConfig.preset("quick")
 QUICK_MLP = TrainConfig.preset("quick-mlp")
@@ -47,17 +50,26 @@ CONFIGS: dict[str, tuple[EncoderConfig, int | None, int | None]] = {
 }
 
 
-def fill_buffer(env_cfg: EnvConfig, capacity: int, batch: int):
-    buffer = make_replay_buffer(capacity, batch)
-    env = CrowdSimBatch(env_cfg, 32, seed=0)
-    obs = env.reset()
-    rng = np.random.default_rng(0)
-    while len(buffer) < capacity:
-        actions = rng.uniform(-env_cfg.robot_v_pref, env_cfg.robot_v_pref, (32, 2))
-        step = env.step(actions)
-        buffer.extend(make_transitions(obs, actions, step.obs, step.reward, step.terminated, step.truncated))
-        obs = env.obs
-    return buffer
+class FilledReplay:
+    """A replay store that a real actor filled with uniform random actions; ``sample()`` is a learner batch
+    in the protocol's layout (what the learner gets in either placement), sampling cost included."""
+
+    def __init__(self, env_cfg: EnvConfig, capacity: int, batch: int) -> None:
+        store = ReplayStore(ReplayConfig(capacity=capacity, min_size_to_sample=1, samples_per_insert=0,
+                                         memory_mapped=False))
+        self.hub, self.batch = InProcessHub(store), batch
+        actor = ActorWorker("bench", env_cfg, ActorConfig(num_envs=32, send_every=1, warmup_policy="random"),
+                            NetworkPolicy(env_cfg, EncoderConfig(kind="mlp", mlp_width=8), (8,)), self.hub,
+                            self.hub.weights_source(), seed=0)
+        while store.inserts < capacity:
+            actor.step()
+
+    def sample(self):
+        return batch_from_message(self.hub.sample(self.batch))
+
+
+def fill_buffer(env_cfg: EnvConfig, capacity: int, batch: int) -> FilledReplay:
+    return FilledReplay(env_cfg, capacity, batch)
 
 
 def time_updates(agent: SacAgent, buffer, seconds: float) -> tuple[float, int]:

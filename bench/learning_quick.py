@@ -69,7 +69,8 @@ def train_cluster(preset: str, args: argparse.Namespace, seed: int, run_dir: Pat
 
 
 def train_serial(preset: str, args: argparse.Namespace, seed: int, run_dir: Path) -> dict:
-    from navistar.training import TrainConfig, train
+    from navistar.runners.serial import train
+    from navistar.training import TrainConfig
 
     config = TrainConfig.preset(preset, time_budget_s=args.minutes * 60, seed=seed, test_episodes=args.test_episodes,
                                 total_env_steps=10_000_000).with_overrides(args.overrides)

@@ -30,13 +30,15 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a check
 import numpy as np
 import torch
 
+from actors.episodes import EpisodeTracker
 from crowd_env.cases import CaseCounter
 from crowd_env.config import EnvConfig
 from crowd_env.orca_policy import OrcaPolicy
 from crowd_env.sim import CrowdSimBatch
 from reward_model.config import RewardModelConfig
 from reward_model.segments import SegmentBuilder
-from reward_model.serial import EpisodeTracker, SerialPreferences
+from reward_model.service import RewardModel
+from reward_model.sources import InProcessPreferences, TeacherLoop
 from reward_model.teacher import segment_returns
 
 
@@ -72,11 +74,11 @@ def rollouts(env_cfg: EnvConfig, steps: int, num_envs: int, seed: int, stream: s
 
 
 @torch.no_grad()
-def agreement(prefs: SerialPreferences, segments, pairs: int, rng: np.random.Generator) -> dict[str, float]:
-    cfg = prefs.model.cfg.teacher
+def agreement(model: RewardModel, segments, pairs: int, rng: np.random.Generator) -> dict[str, float]:
+    cfg = model.cfg.teacher
     f = torch.stack([s.features for s in segments])
     v = torch.stack([s.valid for s in segments])
-    learned = prefs.model.model.segment_returns(f, v).mean(0).numpy()
+    learned = model.model.segment_returns(f, v).mean(0).numpy()
     truth = np.array([float(segment_returns(s.arrays, cfg)) for s in segments])
     i = rng.integers(0, len(segments), pairs)
     j = rng.integers(0, len(segments), pairs)
@@ -109,25 +111,29 @@ def main() -> int:
                             round_every_steps=max(1, args.steps // (rounds + 1)), selection=args.selection,
                             train_every_labels=args.per_round, train_epochs=args.epochs, seed=args.seed,
                             hidden=tuple(int(h) for h in args.hidden.split(",")))
-    prefs = SerialPreferences(cfg, env_cfg.num_humans + 1, env_cfg.time_step, num_envs)
+    model = RewardModel(cfg, env_cfg.num_humans + 1, env_cfg.time_step)
+    teacher = TeacherLoop(InProcessPreferences(model, "teacher-0"), cfg.teacher)  # as the serial runner labels
     started = time.monotonic()
     history = []
     for arrays in rollouts(env_cfg, args.steps, num_envs, args.seed, "train"):
-        prefs.model.add_transitions(arrays, "bench")
-        if prefs.tick():
-            s = prefs.stats()
+        model.add_transitions(arrays, "bench")
+        if model.maybe_start_round():
+            while teacher.step():
+                pass
+        if model.maybe_train() is not None:
+            s = model.stats()
             history.append({"labels": s["labels"], "version": s["reward_version"],
                             "holdout_accuracy": s.get("holdout_accuracy"), "t": time.monotonic() - started})
             print(f"v{int(s['reward_version'])}: {int(s['labels'])} labels, held-out label accuracy "
                   f"{s.get('holdout_accuracy', float('nan')):.3f}, {time.monotonic() - started:.0f} s", flush=True)
-    if prefs.model.labels and len(prefs.model.labels) > prefs.model._labels_at_train:
-        prefs.model.train()
+    if model.labels and len(model.labels) > model._labels_at_train:
+        model.train()
     # Held-out rollouts: other cases ("val" stream), other seed.
     builder = SegmentBuilder(cfg.segment_length, max_segments=100_000)
     for arrays in rollouts(env_cfg, args.eval_steps, num_envs, args.seed + 1000, "val"):
         builder.add(arrays, "eval")
-    result = agreement(prefs, list(builder.pool), args.eval_pairs, np.random.default_rng(args.seed + 1))
-    stats = prefs.stats()
+    result = agreement(model, list(builder.pool), args.eval_pairs, np.random.default_rng(args.seed + 1))
+    stats = model.stats()
     summary = {
         "labels": int(stats["labels"]), "reward_version": int(stats["reward_version"]),
         "holdout_label_accuracy": stats.get("holdout_accuracy"), "heldout_preference_agreement": result["agreement"],

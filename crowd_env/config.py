@@ -18,7 +18,8 @@ class RewardConfig(Config):
     collision: float = field(default=-20.0, metadata=doc("reward for colliding with a human"))
     timeout: float = field(default=0.0, metadata=doc("reward when the time limit ends the episode"))
     discomfort_dist: float = field(
-        default=0.25, metadata=doc("separation (m, surface to surface) below which discomfort is penalised")
+        default=0.25, metadata=doc("the handcrafted reward's discomfort zone (m, surface to surface; CrowdNav's "
+                                   "name); the metrics' d_u is env.discomfort_dist")
     )
     discomfort_factor: float = field(
         default=10.0, metadata=doc("discomfort penalty = factor * (d - discomfort_dist) * time_step")
@@ -68,7 +69,8 @@ class EnvConfig(Config):
         metadata=doc("frame of observations and actions: 'goal' (robot at origin, x toward goal) or 'world' axes"),
     )
     discomfort_dist: float = field(
-        default=0.45, metadata=doc("separation (m) below which a step counts as a discomfort event in info/metrics")
+        default=0.45, metadata=doc("d_u (m): separation below which a step counts as a discomfort event in "
+                                   "info/metrics (F_SC); the scripted teacher's is reward.teacher.discomfort_dist")
     )
     orca_neighbor_dist: float = field(default=10.0, metadata=doc("ORCA neighbour distance (m)"))
     orca_max_neighbors: int = field(default=10, metadata=doc("ORCA max neighbours"))

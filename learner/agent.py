@@ -15,7 +15,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.objectives import SoftUpdate
 
 from crowd_env.config import EnvConfig
-from learner.buffer import OBS_KEYS, obs_to_tensors
+from learner.batches import OBS_KEYS, obs_to_tensors
 from learner.checkpoint import load_checkpoint as _read_checkpoint
 from learner.checkpoint import save_checkpoint as _write_checkpoint
 from learner.config import LearnerConfig
@@ -160,7 +160,7 @@ class SacAgent:
 
     # ------------------------------------------------------------------ update
     def update(self, batch: TensorDictBase) -> dict[str, float]:
-        """One SAC gradient step on ``batch`` (transitions, see learner.buffer); returns stats.
+        """One SAC gradient step on ``batch`` (transitions, see learner.batches); returns stats.
 
         The reward function reads the batch where it arrived (the reward model runs on the CPU); then the
         batch moves to the learner's device. All statistics are read back in one transfer at the end, so

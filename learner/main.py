@@ -52,10 +52,11 @@ class LearnerLoop:
 
     def __init__(self, agent: SacAgent, worker: LearnerWorker, cfg: LearnerLoopConfig, checkpoint_path: Path,
                  report: Report, reject: Callable[[str, str], None], reward: RewardPlan | None = None,
-                 reward_weights: WeightsSource | None = None, writer=None, resumed: dict[str, Any] | None = None
-                 ) -> None:
+                 reward_weights: WeightsSource | None = None, writer=None, resumed: dict[str, Any] | None = None,
+                 hooks: tuple[Callable[[LearnerLoop], None], ...] = ()) -> None:
         self.agent, self.worker, self.cfg = agent, worker, cfg
         self.checkpoint_path, self.report, self.reject, self.writer = checkpoint_path, report, reject, writer
+        self.hooks = hooks  # called after every update (e.g. the run's validation; they check their own period)
         resumed = resumed or {}
         self.elapsed_before = float(resumed.get("wall_time_s", 0.0))
         self.resumed_reward = int(resumed.get("reward_version", 0))
@@ -90,6 +91,8 @@ class LearnerLoop:
             if (updates % self.cfg.checkpoint_every_updates == 0
                     or time.monotonic() - self.last_checkpoint >= self.cfg.checkpoint_every_s):
                 self.checkpoint()
+            for hook in self.hooks:
+                hook(self)
         self.report("running", self.worker.stats())
         return updated
 
@@ -123,11 +126,13 @@ class LearnerLoop:
                      self.reward.version)
         return loaded
 
-    def checkpoint(self) -> None:
-        self.agent.save_checkpoint(self.checkpoint_path, extra={
+    def checkpoint(self, path: Path | None = None) -> None:
+        """Write ``checkpoints/last.pt`` (or ``path``, e.g. the best policy so far)."""
+        self.agent.save_checkpoint(path or self.checkpoint_path, extra={
             "wall_time_s": self.elapsed_s(), "env_steps": self.worker.env_steps,
             "policy_version": self.worker.policy_version})
-        self.last_checkpoint = time.monotonic()
+        if path is None:
+            self.last_checkpoint = time.monotonic()
 
     def finish(self) -> None:
         self.worker.publish()
@@ -150,7 +155,7 @@ def make_agent(env: EnvConfig, encoder: EncoderConfig, learner: LearnerConfig, s
 def run_learner(env: EnvConfig, encoder: EncoderConfig, learner: LearnerConfig, cfg: LearnerLoopConfig,
                 run_dir: Path, keys: Keys, zenoh_cfg: ZenohConfig, resume: bool = False,
                 reward: RewardPlan | None = None, torch_threads: int = 1, prefetch: int = 4,
-                node_id: str = "learner-0") -> int:
+                hooks: tuple[Callable[[LearnerLoop], None], ...] = (), node_id: str = "learner-0") -> int:
     """``navistar learner``: the learner of a cluster, until the budget or the supervisor's stop."""
     from torch.utils.tensorboard import SummaryWriter
 
@@ -167,7 +172,7 @@ def run_learner(env: EnvConfig, encoder: EncoderConfig, learner: LearnerConfig, 
     writer = SummaryWriter(str(run_dir / "tb"))
     loop = LearnerLoop(agent, worker, cfg, last, node.report, node.rejections.reject, reward=reward,
                        reward_weights=ZenohWeightsSource(node, "reward") if reward is not None else None,
-                       writer=writer, resumed=resumed)
+                       writer=writer, resumed=resumed, hooks=hooks)
     failed: WriteError | None = None
     try:
         while not node.stop.is_set() and not loop.done():

@@ -9,43 +9,11 @@ from __future__ import annotations
 import time
 
 import numpy as np
-import torch
-from tensordict import TensorDict
 
 from learner.agent import SacAgent
-from protocol.codec import Message
+from learner.batches import batch_from_message
 from protocol.messages import weights_message
 from runtime.interfaces import BatchSource, WeightsSink
-
-
-def batch_from_message(message: Message) -> TensorDict:
-    """A ``sample`` message -> the learner's transition TensorDict (see learner.buffer)."""
-    a = message.arrays
-    B = len(a["reward"])
-
-    def obs(prefix: str) -> dict[str, torch.Tensor]:
-        return {
-            "agents": torch.from_numpy(np.array(a[f"{prefix}agents"], dtype=np.float32)),
-            "visible": torch.from_numpy(np.asarray(a[f"{prefix}visible"]) != 0),
-            "robot": torch.from_numpy(np.array(a[f"{prefix}robot"], dtype=np.float32)),
-        }
-
-    terminated = torch.from_numpy(np.asarray(a["terminated"]) != 0).reshape(B, 1)
-    truncated = torch.from_numpy(np.asarray(a["truncated"]) != 0).reshape(B, 1)
-    return TensorDict(
-        {
-            **obs(""),
-            "action": torch.from_numpy(np.array(a["action"], dtype=np.float32)),
-            "reward_components": torch.from_numpy(np.array(a["reward_components"], dtype=np.float32)),
-            "next": {
-                **obs("next_"),
-                "reward": torch.from_numpy(np.array(a["reward"], dtype=np.float32)).reshape(B, 1),
-                "done": terminated | truncated,
-                "terminated": terminated,
-            },
-        },
-        batch_size=[B],
-    )
 
 
 def policy_parameters(agent: SacAgent) -> dict[str, np.ndarray]:

@@ -10,7 +10,7 @@ import torch
 from crowd_env.cases import Case
 from crowd_env.sim import CrowdSimBatch
 from learner.agent import SacAgent
-from learner.buffer import obs_to_tensors
+from learner.batches import obs_to_tensors
 from networks.star import StarEncoder
 from runtime.config import ConfigError
 

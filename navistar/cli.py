@@ -207,7 +207,7 @@ def _train(args: argparse.Namespace, run_dir: Path) -> int:
     if args.serial:
         import logging
 
-        from navistar.training import train
+        from navistar.runners.serial import train
 
         # One process: show our own milestones (reward-model versions, the PEBBLE switch), not libraries' chatter.
         logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s %(levelname)s %(message)s")
@@ -235,22 +235,9 @@ def _train(args: argparse.Namespace, run_dir: Path) -> int:
         print(f"navistar train: error: the run trained nothing (0 updates, {int(summary['env_steps'])} env steps): "
               f"no actor delivered experience; see {run_dir / 'logs'}", file=sys.stderr)
         return 1
-    return _final_test(cfg, run_dir, progress=not args.no_progress)
+    from navistar.runners.hooks import final_test
 
-
-def _final_test(cfg, run_dir: Path, progress: bool) -> int:
-    from learner.agent import load_policy
-    from navistar.evaluation import evaluate_policy
-
-    checkpoint = run_dir / "checkpoints" / "last.pt"
-    print(f"checkpoint: {checkpoint}")
-    if not cfg.test_episodes:
-        return 0
-    policy, env_cfg = load_policy(checkpoint)
-    result = evaluate_policy(policy, env_cfg, episodes=cfg.test_episodes, stream="test", num_envs=cfg.eval_num_envs,
-                             progress=progress, name="SAC (cluster)")
-    result.save_json(run_dir / "test.json")
-    print(result.table())
+    final_test(cfg, run_dir, progress=not args.no_progress)
     return 0
 
 
@@ -316,11 +303,16 @@ def _run_role(args: argparse.Namespace) -> int:
         return run_replay(cluster.replay_config(cfg), run_dir / "replay",
                           (cfg.env.history_length, cfg.env.num_humans + 1), keys, zcfg)
     if args.command == "learner":
-        from learner.main import run_learner
+        from torch.utils.tensorboard import SummaryWriter
 
+        from learner.main import run_learner
+        from navistar.runners.hooks import Validation
+
+        validation = Validation(cfg, run_dir, SummaryWriter(str(run_dir / "tb" / "val")))
         return run_learner(cfg.env, cfg.encoder, cfg.learner, cluster.learner_loop_config(cfg), run_dir, keys, zcfg,
                            resume=args.resume, reward=cluster.reward_plan(cfg),
-                           torch_threads=cfg.cluster.learner_torch_threads, prefetch=cfg.cluster.prefetch)
+                           torch_threads=cfg.cluster.learner_torch_threads, prefetch=cfg.cluster.prefetch,
+                           hooks=(validation,))
     if args.command == "reward-model":
         from reward_model.main import run_reward_model
 
@@ -375,13 +367,14 @@ def build_parser() -> argparse.ArgumentParser:
         description="Train SAC over the observation encoder (STAR in every preset but quick-mlp).\n"
                     "By default this starts a local cluster: a Zenoh router in this process, one replay\n"
                     "service, one learner and --actors actor processes; Ctrl-C stops it cleanly with a\n"
-                    "final checkpoint. --serial runs collection,\n"
-                    "replay and updates in this one process. The run folder receives config.json,\n"
+                    "final checkpoint. --serial steps the same roles in this one process (same\n"
+                    "config, same run folder). The run folder receives config.json,\n"
                     "checkpoints/, tb/ (TensorBoard), logs/ and test.json (final test evaluation).\n"
                     "The reward: --set reward.kind=learned (NaviSTAR: a preference reward model trained on\n"
                     "a scripted teacher's labels, two more processes) or reward.kind=handcrafted (the\n"
                     "environment's reward; the ablation). See all fields: navistar config --section train.")
-    tr.add_argument("--serial", action="store_true", help="one process: no Zenoh, no child processes")
+    tr.add_argument("--serial", action="store_true",
+                    help="one process: the same roles over the in-process transport (no Zenoh, no child processes)")
     tr.add_argument("--preset", default="quick",
                     help="training preset: quick (default; STAR encoder at CPU sizes, CrowdNav scenario, ~30 min on "
                          "2 CPU cores), quick-mlp (the same with the MLP encoder: the paper's ablation), navistar "
@@ -390,7 +383,8 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--config", metavar="FILE", help="training config JSON (e.g. a run's config.json)")
     tr.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                     help="override a field, e.g. --set env.num_humans=10 --set encoder.kind=star")
-    tr.add_argument("--actors", type=int, help="actor processes (cluster.num_actors)")
+    tr.add_argument("--actors", type=int,
+                    help="actors (cluster.num_actors): processes, or with --serial actors in this process")
     tr.add_argument("--minutes", type=float, help="wall-clock budget (time_budget_s = 60 x minutes)")
     tr.add_argument("--run-dir", help="run folder (default runs/navistar-DATE-TIME)")
     tr.add_argument("--run-id", help="Zenoh run id (default: the run folder's name)")

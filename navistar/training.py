@@ -1,19 +1,8 @@
-"""Serial training: collection (CrowdSimBatch) -> replay -> SAC updates, in one process.
+"""The run config (:class:`TrainConfig`) and its presets: every role's settings, for either placement.
 
-``train(config, run_dir)`` writes into ``run_dir``::
-
-    config.json            the TrainConfig of the run
-    checkpoints/last.pt    latest checkpoint (every checkpoint_interval env steps and at the end)
-    checkpoints/best.pt    checkpoint with the best validation success rate so far
-    curve.csv              wall time, env steps, updates, validation rates per evaluation
-    test.json              final evaluation on the held-out test cases
-    tb/                    TensorBoard event files
-
-``train(config, run_dir, resume=True)`` continues the run from ``last.pt``:
-weights, optimisers, temperature, counters, the training-case counter and the
-RNG states are restored. The replay buffer is not checkpointed (it would be
-hundreds of MB); after a resume, updates pause until it again holds
-``warmup_steps`` transitions collected by the current policy.
+A run is trained by :func:`navistar.runners.serial.train` (one process, ``navistar train --serial``)
+or :func:`navistar.cluster.launch` (one process per role, ``navistar train``); each role gets its
+slice of this config (``navistar.cluster.actor_config`` ...), so a field means the same in both.
 """
 
 from __future__ import annotations
@@ -21,29 +10,18 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
-import time
-from collections import deque
 from dataclasses import field
-from pathlib import Path
 from typing import Any, Literal
 
-import numpy as np
-import torch
-from tqdm import tqdm
-
-from crowd_env.cases import CaseCounter
 from crowd_env.config import PRESETS as ENV_PRESETS
 from crowd_env.config import EnvConfig
-from crowd_env.sim import CrowdSimBatch
-from learner.agent import Policy, SacAgent, load_policy
-from learner.buffer import make_replay_buffer, make_transitions
 from learner.config import LearnerConfig
 from navistar.cluster import ClusterConfig
 from networks.config import EncoderConfig
 from reward_model.config import RewardModelConfig
 from runtime.config import Config, ConfigError, doc
 
-__all__ = ["TRAIN_PRESETS", "TrainConfig", "load_policy", "train"]
+__all__ = ["TRAIN_PRESETS", "TrainConfig"]
 
 
 log = logging.getLogger("navistar.training")
@@ -51,7 +29,7 @@ log = logging.getLogger("navistar.training")
 
 @dataclasses.dataclass(frozen=True)
 class TrainConfig(Config):
-    """Serial SAC training run (collection, replay and updates in one process)."""
+    """A training run: environment, STAR/MLP encoder, SAC learner, reward, budget and placement settings."""
 
     env: EnvConfig = field(default_factory=EnvConfig, metadata=doc("training environment"))
     encoder: EncoderConfig = field(default_factory=EncoderConfig, metadata=doc("observation encoder"))
@@ -79,15 +57,11 @@ class TrainConfig(Config):
         default="last", metadata=doc("policy of the final test: the last one or the best on validation")
     )
     eval_num_envs: int = field(default=16, metadata=doc("environments stepped together when evaluating"))
-    checkpoint_interval: int = field(
-        default=50_000, metadata=doc("write checkpoints/last.pt every this many env steps")
-    )
-    log_interval: int = field(default=2000, metadata=doc("write training scalars every this many env steps"))
-    log_dir: str = field(default="runs", metadata=doc("parent folder of run folders when no run_dir is given"))
-    torch_threads: int = field(default=0, metadata=doc("torch CPU threads; 0 = torch's default"))
     seed: int = field(default=0, metadata=doc("run seed: training cases, network init, sampling"))
     cluster: ClusterConfig = field(
-        default_factory=ClusterConfig, metadata=doc("distributed mode: actor processes, replay, learner, router")
+        default_factory=ClusterConfig,
+        metadata=doc("how the roles run: actor processes, router and security (cluster only); learner threads, "
+                     "publishing, checkpoints and the replay's slack (both placements)"),
     )
     reward: RewardModelConfig = field(
         default_factory=RewardModelConfig,
@@ -115,9 +89,8 @@ class TrainConfig(Config):
         )
         for name in ("eval_interval", "test_episodes"):
             self._require(getattr(self, name) >= 0, name, "must be >= 0")
-        for name in ("eval_episodes", "eval_num_envs", "checkpoint_interval", "log_interval"):
+        for name in ("eval_episodes", "eval_num_envs"):
             self._require(getattr(self, name) >= 1, name, "must be >= 1")
-        self._require(self.torch_threads >= 0, "torch_threads", "must be >= 0")
         self._require(self.seed >= 0, "seed", "must be >= 0")
         self._check_protocol_limits()
 
@@ -175,7 +148,6 @@ TRAIN_PRESETS: dict[str, dict[str, Any]] = {
         "eval_interval": 10_000,
         "eval_episodes": 100,
         "test_episodes": 500,
-        "checkpoint_interval": 25_000,
         "time_budget_s": 1800.0,
         # With reward.kind=learned: the 3x128 reward model, 20 epochs per round, trains in a quarter of
         # the 3x256 model's time for 1.7 points less held-out agreement (89.2 vs 90.9 %,
@@ -190,9 +162,6 @@ TRAIN_PRESETS: dict[str, dict[str, Any]] = {
         # rose to 0.95.
         "reward": {"hidden": [128, 128, 128], "train_epochs": 20, "unsupervised_steps": 10_000,
                    "round_every_steps": 2500, "queries_per_round": 60, "train_every_labels": 60},
-        # One intra-op thread: on a shared 2-core machine two threads stall whenever another
-        # process holds a core (measured: 0.9 vs 48 updates/s while a neighbour ran).
-        "torch_threads": 1,
     },
     # The paper's MLP-encoder ablation of quick (what quick was before STAR learned on a CPU): MLP width 64,
     # batch 256; every other setting as in quick.
@@ -234,228 +203,3 @@ def _merge(base: dict[str, Any], changes: dict[str, Any]) -> dict[str, Any]:
         else:
             out[key] = value
     return out
-
-
-@dataclasses.dataclass
-class _LoopState:
-    """Counters of the training loop (checkpointed under ``extra``)."""
-
-    env_steps: int = 0
-    episodes: int = 0
-    next_case: int = 0
-    update_debt: float = 0.0
-    wall_time_s: float = 0.0
-    best_val_success: float = -1.0
-    last_eval_step: int = 0
-    last_checkpoint_step: int = 0
-    last_log_step: int = 0
-    recent_success: list[float] = dataclasses.field(default_factory=list)
-
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> _LoopState:
-        return cls(**data)
-
-
-CURVE_COLUMNS = (
-    "wall_time_s", "env_steps", "updates", "val_success_rate", "val_collision_rate", "val_timeout_rate",
-    "val_nav_time", "train_success_rate",
-)
-
-
-def train(
-    config: TrainConfig, run_dir: str | Path | None = None, resume: bool = False, progress: bool = True
-) -> dict[str, Any]:
-    """Train SAC serially as ``config`` says; returns a summary (see module docstring for files)."""
-    from torch.utils.tensorboard import SummaryWriter
-
-    from crowd_env.orca_policy import OrcaPolicy
-    from navistar.evaluation import evaluate_policy
-
-    run_dir = Path(run_dir) if run_dir is not None else Path(config.log_dir) / time.strftime("sac-%Y%m%d-%H%M%S")
-    ckpt_dir = run_dir / "checkpoints"
-    last_path, best_path = ckpt_dir / "last.pt", ckpt_dir / "best.pt"
-    if resume:
-        if not last_path.is_file():
-            raise FileNotFoundError(f"resume: no checkpoint at {str(last_path)!r}")
-        saved = TrainConfig.load(run_dir / "config.json")
-        for section in ("env", "encoder", "learner"):
-            if getattr(saved, section) != getattr(config, section):
-                raise ConfigError(f"{section}: differs from the run being resumed ({run_dir / 'config.json'})")
-    elif last_path.exists():
-        raise FileExistsError(f"{str(run_dir)!r} already holds a run; pass resume=True or use a new run_dir")
-    run_dir.mkdir(parents=True, exist_ok=True)
-    config.save(run_dir / "config.json")
-
-    if config.torch_threads:
-        torch.set_num_threads(config.torch_threads)
-    torch.manual_seed(config.seed)
-    rng = np.random.default_rng(config.seed)
-    agent = SacAgent(config.env, config.encoder, config.learner)
-    prefs = None
-    if config.reward.kind == "learned":  # reward model + scripted teacher in this process
-        from reward_model.serial import SerialPreferences
-
-        prefs = SerialPreferences(config.reward, config.env.num_humans + 1, config.env.time_step, config.num_envs,
-                                  run_dir / "reward_model", discounted_horizon=config.discounted_horizon)
-        agent.set_reward_function(prefs.reward_fn)
-    state = _LoopState()
-    if resume:
-        extra = agent.load_checkpoint(last_path)
-        if prefs is not None and extra["reward_version"] > 0:  # trained on r̂ already: no exploration, no reset
-            prefs.reward_fn.exploration = None
-            prefs.resumed_version = extra["reward_version"]
-        state = _LoopState.from_dict(extra["loop"])
-        torch.set_rng_state(extra["torch_rng"])
-        rng.bit_generator.state = extra["numpy_rng"]
-
-    cfg_l = config.learner
-    buffer = make_replay_buffer(cfg_l.replay_capacity, cfg_l.batch_size)
-    learning_starts = min(max(cfg_l.batch_size, config.warmup_steps), cfg_l.replay_capacity)
-    cases = CaseCounter("train", state.next_case, config.seed)
-    env = CrowdSimBatch(config.env, config.num_envs, cases=cases)
-    obs = env.reset()
-    warmup: Policy = OrcaPolicy(config.env) if config.warmup_policy == "orca" else (
-        lambda o: rng.uniform(-config.env.robot_v_pref, config.env.robot_v_pref, (len(o["robot"]), 2))
-    )
-    writer = SummaryWriter(str(run_dir / "tb"), purge_step=state.env_steps if resume else None)
-    curve_path = run_dir / "curve.csv"
-    if not curve_path.exists():
-        curve_path.write_text(",".join(CURVE_COLUMNS) + "\n")
-    recent = deque(state.recent_success, maxlen=100)
-    returns: deque[float] = deque(maxlen=100)
-    stat_sums: dict[str, float] = {}
-    stat_count = 0
-    last_val: dict[str, Any] | None = None
-
-    def checkpoint(path: Path) -> None:
-        state.next_case = cases.next_index
-        state.recent_success = list(recent)
-        extra = {"loop": state.to_dict(), "torch_rng": torch.get_rng_state(),
-                 "numpy_rng": rng.bit_generator.state}
-        agent.save_checkpoint(path, extra=extra)
-
-    def validate() -> dict[str, Any]:
-        result = evaluate_policy(agent.policy(deterministic=True), config.env, episodes=config.eval_episodes,
-                                 stream="val", num_envs=config.eval_num_envs, progress=False, name="SAC")
-        m = result.metrics
-        for key in ("success_rate", "collision_rate", "timeout_rate", "nav_time", "social_score", "return"):
-            if m.get(key) is not None:
-                writer.add_scalar(f"val/{key}", m[key], state.env_steps)
-        row = [state.wall_time_s, state.env_steps, agent.num_updates, m["success_rate"], m["collision_rate"],
-               m["timeout_rate"], m["nav_time"] if m["nav_time"] is not None else "",
-               float(np.mean(recent)) if recent else ""]
-        with open(curve_path, "a") as fh:
-            fh.write(",".join(f"{v:.6g}" if isinstance(v, float) else str(v) for v in row) + "\n")
-        return m
-
-    def out_of_time() -> bool:
-        return config.time_budget_s is not None and state.wall_time_s >= config.time_budget_s
-
-    bar = tqdm(total=config.total_env_steps, initial=min(state.env_steps, config.total_env_steps),
-               unit="step", disable=not progress, dynamic_ncols=True, desc="train")
-    t_prev = time.perf_counter()
-    rate_t, rate_updates, rate_steps = t_prev, agent.num_updates, state.env_steps
-    postfix: dict[str, str] = {}
-    try:
-        while state.env_steps < config.total_env_steps and not out_of_time():
-            use_warmup = state.env_steps < config.warmup_steps and not resume
-            actions = warmup(obs) if use_warmup else agent.act(obs, deterministic=False)
-            step = env.step(actions)
-            buffer.extend(make_transitions(obs, actions, step.obs, step.reward, step.terminated, step.truncated))
-            if prefs is not None:
-                prefs.observe(obs, actions, step)
-                previous = prefs.reward_fn.version or prefs.resumed_version
-                if prefs.tick() and config.reward.resets_critic_on(previous, prefs.reward_fn.version):
-                    agent.reset_critic()  # PEBBLE: the exploration phase's Q values are for another reward
-                    log.info("first learned reward (v%d) replaces the exploration reward: Q heads re-initialised",
-                             prefs.reward_fn.version)
-            obs = env.obs
-            state.env_steps += config.num_envs
-            for _, summary in step.episodes:
-                state.episodes += 1
-                recent.append(float(summary.outcome == "success"))
-                returns.append(summary.episode_return)
-            bar.update(config.num_envs)
-
-            if len(buffer) >= learning_starts:
-                state.update_debt += config.num_envs * config.updates_per_step
-                while state.update_debt >= 1.0:
-                    state.update_debt -= 1.0
-                    stats = agent.update(buffer.sample())
-                    for key, value in stats.items():
-                        stat_sums[key] = stat_sums.get(key, 0.0) + value
-                    stat_count += 1
-
-            now = time.perf_counter()
-            state.wall_time_s += now - t_prev
-            t_prev = now
-
-            if state.env_steps - state.last_log_step >= config.log_interval:
-                state.last_log_step = state.env_steps
-                dt = max(now - rate_t, 1e-9)
-                ups, sps = (agent.num_updates - rate_updates) / dt, (state.env_steps - rate_steps) / dt
-                rate_t, rate_updates, rate_steps = now, agent.num_updates, state.env_steps
-                for key, total in stat_sums.items():
-                    writer.add_scalar(f"learner/{key}", total / max(stat_count, 1), state.env_steps)
-                stat_sums, stat_count = {}, 0
-                writer.add_scalar("speed/updates_per_s", ups, state.env_steps)
-                writer.add_scalar("speed/env_steps_per_s", sps, state.env_steps)
-                writer.add_scalar("train/updates", agent.num_updates, state.env_steps)
-                writer.add_scalar("train/episodes", state.episodes, state.env_steps)
-                if prefs is not None:
-                    for key, value in prefs.stats().items():
-                        writer.add_scalar(f"reward_model/{key}", value, state.env_steps)
-                if recent:
-                    writer.add_scalar("train/success_rate", float(np.mean(recent)), state.env_steps)
-                if returns:
-                    writer.add_scalar("train/episode_return", float(np.mean(returns)), state.env_steps)
-                postfix.update(upd_s=f"{ups:.0f}", succ=f"{np.mean(recent):.2f}" if recent else "-")
-                bar.set_postfix(postfix, refresh=False)
-
-            if config.eval_interval and state.env_steps - state.last_eval_step >= config.eval_interval:
-                state.last_eval_step = state.env_steps
-                last_val = validate()
-                postfix["val"] = f"{last_val['success_rate']:.2f}"
-                bar.set_postfix(postfix, refresh=False)
-                if last_val["success_rate"] > state.best_val_success:
-                    state.best_val_success = last_val["success_rate"]
-                    checkpoint(best_path)
-                t_prev = time.perf_counter()
-                state.wall_time_s += t_prev - now
-
-            if state.env_steps - state.last_checkpoint_step >= config.checkpoint_interval:
-                state.last_checkpoint_step = state.env_steps
-                checkpoint(last_path)
-    finally:
-        bar.close()
-
-    checkpoint(last_path)
-    if not best_path.exists():
-        checkpoint(best_path)
-    summary: dict[str, Any] = {
-        "run_dir": str(run_dir), "checkpoint": str(last_path), "best_checkpoint": str(best_path),
-        "env_steps": state.env_steps, "updates": agent.num_updates, "episodes": state.episodes,
-        "wall_time_s": state.wall_time_s, "val": last_val, "best_val_success": state.best_val_success,
-        "test": None, "test_table": None,
-        "reward_model": prefs.stats() if prefs is not None else None,
-    }
-    if config.test_episodes:
-        if config.test_checkpoint == "best":
-            policy, _ = load_policy(best_path)
-        else:
-            policy = agent.policy(deterministic=True)
-        result = evaluate_policy(policy, config.env, episodes=config.test_episodes, stream="test",
-                                 num_envs=config.eval_num_envs, progress=progress, name="SAC")
-        result.save_json(run_dir / "test.json")
-        for key, value in result.metrics.items():
-            if isinstance(value, (int, float)):
-                writer.add_scalar(f"test/{key}", value, state.env_steps)
-        summary["test"] = result.metrics
-        summary["test_table"] = result.table()
-        if progress:
-            print(result.table())
-    writer.close()
-    return summary

@@ -18,21 +18,28 @@ log = logging.getLogger("runtime.transport")
 
 # ------------------------------------------------------------------ in-process
 class InProcessHub:
-    """Serial mode: one object plays replay service, weights channel and episode feed.
+    """Serial placement: one object plays replay service, weights channel and episode feed.
 
-    ``store`` is anything with ``insert(message)`` and ``sample(batch_size) -> Message``
-    (a :class:`replay.store.ReplayStore`).
+    ``store`` is anything with ``insert(message)``, ``sample(batch_size) -> Message`` and ``ahead()``
+    (a :class:`replay.store.ReplayStore`); ``on_transitions`` adds another consumer of the actors'
+    stream (the reward model, as it subscribes ``transitions/*`` in a cluster).
     """
 
     def __init__(self, store) -> None:
         self.store = store
         self.episodes: list[Message] = []
         self._weights: dict[str, Message] = {}
+        self._transition_consumers: list[Callable[[Message], None]] = []
+
+    def on_transitions(self, consumer: Callable[[Message], None]) -> None:
+        self._transition_consumers.append(consumer)
 
     # ExperienceSink
     def add(self, message: Message) -> None:
         if message.type == "transitions":
             self.store.insert(message)
+            for consumer in self._transition_consumers:
+                consumer(message)
         elif message.type == "episodes":
             self.episodes.append(message)
 

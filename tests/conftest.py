@@ -20,3 +20,23 @@ def zenoh_pair():
     """(listener config, connector config) for two peers on a fresh loopback port."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     return ZenohConfig(listen=(endpoint,)), ZenohConfig(connect=(endpoint,))
+
+
+def random_experience(env, transitions: int, seed: int = 0, num_envs: int = 8):
+    """An in-process hub whose replay store holds ``transitions`` that a real actor collected with uniform
+    random actions: the learner's batches in the protocol's layout (``hub.sample(n)``)."""
+    from actors.policy import NetworkPolicy
+    from actors.worker import ActorConfig, ActorWorker
+    from networks.config import EncoderConfig
+    from replay.store import ReplayConfig, ReplayStore
+    from runtime.transport import InProcessHub
+
+    store = ReplayStore(ReplayConfig(capacity=transitions, min_size_to_sample=1, samples_per_insert=0,
+                                     memory_mapped=False), seed=seed)
+    hub = InProcessHub(store)
+    actor = ActorWorker("a0", env, ActorConfig(num_envs=num_envs, send_every=1, warmup_policy="random"),
+                        NetworkPolicy(env, EncoderConfig(kind="mlp", mlp_width=8), (8,)), hub,
+                        hub.weights_source(), seed=seed)
+    while store.inserts < transitions:
+        actor.step()
+    return hub

@@ -30,6 +30,8 @@ from runtime.session import ZenohConfig, open_session
 from runtime.transport import InProcessHub, ZenohReplayPace, ZenohWeightsSource, poll
 from tests.conftest import free_port
 
+pytestmark = pytest.mark.cluster  # Zenoh sessions or role processes (run the fast tests with -m 'not cluster')
+
 TINY = [
     "env.num_humans=3", "encoder.kind=mlp", "encoder.mlp_width=32", "learner.actor_hidden=[32,32]",
     "learner.critic_hidden=[32,32]", "learner.batch_size=32", "warmup_steps=200", "num_envs=4",

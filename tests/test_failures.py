@@ -17,6 +17,8 @@ from protocol import Keys
 from runtime.files import WriteError
 from tests.conftest import free_port
 
+pytestmark = pytest.mark.cluster  # Zenoh sessions or role processes (run the fast tests with -m 'not cluster')
+
 
 @pytest.fixture
 def small_disk(tmp_path):

@@ -6,20 +6,20 @@ import numpy as np
 import pytest
 import torch
 
-from crowd_env import CrowdSimBatch, EnvConfig
+from crowd_env import EnvConfig
 from learner import (
     ConstantReward,
     EnvironmentReward,
     LearnerConfig,
     RewardFunction,
     SacAgent,
+    batch_from_message,
     load_checkpoint,
     load_policy,
-    make_replay_buffer,
-    make_transitions,
 )
 from networks.config import EncoderConfig
 from runtime.config import ConfigError
+from tests.conftest import random_experience
 
 ENV = EnvConfig(time_limit=5.0)
 ENCODER = EncoderConfig(kind="mlp", mlp_width=16)
@@ -34,17 +34,8 @@ def make_agent(**changes) -> SacAgent:
 
 @pytest.fixture(scope="module")
 def batch():
-    """A fixed batch of 64 transitions from random actions."""
-    env = CrowdSimBatch(ENV, 8, seed=1)
-    obs = env.reset()
-    rng = np.random.default_rng(0)
-    buffer = make_replay_buffer(256, 64)
-    for _ in range(8):
-        actions = rng.uniform(-1, 1, (8, 2))
-        step = env.step(actions)
-        buffer.extend(make_transitions(obs, actions, step.obs, step.reward, step.terminated, step.truncated))
-        obs = env.obs
-    return buffer[:64]
+    """A fixed batch of 64 transitions from random actions (sampled as the learner gets them)."""
+    return batch_from_message(random_experience(ENV, 64, seed=1).sample(64))
 
 
 def test_transition_layout(batch):

@@ -25,6 +25,8 @@ from runtime.transport import poll
 from tests.conftest import free_port
 from tests.test_cluster import TINY, processes_mentioning
 
+pytestmark = pytest.mark.cluster  # Zenoh sessions or role processes (run the fast tests with -m 'not cluster')
+
 SUFFIX = f"{os.getpid() % 100000}"
 NS = {name: f"nv{name}{SUFFIX}" for name in "ABC"}
 A_TO_B, A_TO_C = "10.77.0.1", "10.77.1.1"

@@ -27,6 +27,8 @@ from runtime.transport import ZenohWeightsSource, poll
 from tests.conftest import free_port
 from tests.test_reward_model import rollout
 
+pytestmark = pytest.mark.cluster  # Zenoh sessions or role processes (run the fast tests with -m 'not cluster')
+
 REPO = Path(__file__).resolve().parents[1]
 SMALL = RewardModelConfig(kind="learned", segment_length=5, first_round_steps=0, round_every_steps=40,
                           queries_per_round=20, train_every_labels=10, train_epochs=3, hidden=(16, 16),

@@ -15,6 +15,8 @@ from runtime.node import Node
 from runtime.transport import ZenohBatchSource, ZenohExperienceSink, poll
 from tests.test_protocol import transitions
 
+pytestmark = pytest.mark.cluster  # Zenoh sessions or role processes (run the fast tests with -m 'not cluster')
+
 
 def batch(n: int, first_id: int = 0) -> Message:
     message = transitions(b=n, t=2, a=3, seed=first_id)

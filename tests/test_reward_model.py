@@ -9,6 +9,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
+from actors.episodes import EpisodeTracker
 from crowd_env.cases import CaseCounter
 from crowd_env.config import EnvConfig
 from crowd_env.orca_policy import OrcaPolicy
@@ -28,7 +29,6 @@ from protocol.messages import preference_label_message, weights_message
 from reward_model.config import RewardModelConfig, TeacherConfig
 from reward_model.segments import SegmentBuilder
 from reward_model.selection import score_pairs, select_pairs
-from reward_model.serial import EpisodeTracker, SerialPreferences
 from reward_model.service import RewardModel
 from reward_model.teacher import ScriptedTeacher, segment_returns, step_rewards
 
@@ -314,23 +314,31 @@ def test_learned_reward_relabels_learner_batches_with_received_weights():
     assert float(shifted[1:].std()) == pytest.approx(1.0, abs=1e-3)
 
 
-def test_serial_loop_trains_and_versions_the_reward():
+def test_serial_placement_of_the_reward_model_and_teacher_versions_the_reward():
+    """The serial runner's preference roles: RewardModelLoop + TeacherLoop on the in-process channel."""
+    from reward_model.server import RewardModelLoop
+    from reward_model.sources import InProcessPreferences, TeacherLoop
+    from runtime.transport import InProcessHub
+
     cfg = RewardModelConfig(kind="learned", segment_length=10, first_round_steps=100, round_every_steps=200,
                             queries_per_round=40, train_every_labels=40, train_epochs=5, hidden=(32, 32))
-    prefs = SerialPreferences(cfg, 4, ENV.time_step, num_envs=4)
-    sim = CrowdSimBatch(ENV, 4, cases=CaseCounter("train", 0, 0))
-    obs = sim.reset()
-    orca = OrcaPolicy(ENV)
+    model = RewardModel(cfg, 4, ENV.time_step)
+    hub = InProcessHub(store=None)
+    loop = RewardModelLoop(model, hub, report=lambda state, stats: None)
+    teacher = TeacherLoop(InProcessPreferences(model, "teacher-0"), cfg.teacher)
+    reward = cfg.learned_reward(4)
+    weights = hub.weights_source("reward")
     versions = []
-    for _ in range(150):
-        a = orca(obs)
-        result = sim.step(a)
-        prefs.observe(obs, a, result)
-        obs = sim.obs
-        if prefs.tick():
-            versions.append(prefs.reward_fn.version)
+    for arrays in rollout(150, random_share=0.0):
+        model.add_transitions(arrays, "a0")
+        loop.step()
+        while teacher.step():
+            pass
+        message = weights.latest()
+        if message is not None and reward.load(message):
+            versions.append(reward.version)
     assert versions and versions == sorted(versions) and versions[-1] >= 2
-    assert prefs.stats()["labels"] >= 80
+    assert model.stats()["labels"] >= 80 and teacher.counts["accepted"] == model.stats()["labels"]
 
 
 def test_labels_rejected_with_reasons():

@@ -26,6 +26,8 @@ from tests.conftest import free_port
 from tests.test_cluster import processes_mentioning, tiny
 from tests.test_reward_model import rollout
 
+pytestmark = pytest.mark.cluster  # Zenoh sessions or role processes (run the fast tests with -m 'not cluster')
+
 
 def test_every_role_gets_only_its_own_writes():
     keys = Keys("acl")

@@ -1,4 +1,4 @@
-"""Serial training loop: a tiny run end to end, resume, presets and config checks."""
+"""The serial placement: a tiny run end to end, resume, presets and config checks."""
 
 from __future__ import annotations
 
@@ -7,7 +7,9 @@ import json
 import numpy as np
 import pytest
 
-from navistar.training import TRAIN_PRESETS, TrainConfig, load_policy, train
+from learner.agent import load_policy
+from navistar.runners.serial import train
+from navistar.training import TRAIN_PRESETS, TrainConfig
 from runtime.config import ConfigError
 
 TINY = {
@@ -22,8 +24,7 @@ TINY = {
     "eval_episodes": 2,
     "test_episodes": 2,
     "eval_num_envs": 2,
-    "checkpoint_interval": 120,
-    "log_interval": 40,
+    "cluster": {"publish_every": 10, "num_actors": 1},
 }
 
 
@@ -36,9 +37,10 @@ def tiny_run(tmp_path_factory):
 
 def test_tiny_run_writes_everything(tiny_run):
     config, run_dir, summary = tiny_run
-    assert summary["env_steps"] == 240
+    assert summary["env_steps"] == 240  # 15 messages of num_envs x send_every = 16 transitions
     # Updates start once warmup_steps transitions are stored: (240 - 64) * 0.25 ~ 44.
     assert 40 <= summary["updates"] <= 48
+    assert json.loads((run_dir / "replay" / "state.json").read_text())["inserts"] >= 240  # resumable
     assert (run_dir / "checkpoints" / "last.pt").is_file()
     assert (run_dir / "checkpoints" / "best.pt").is_file()
     assert TrainConfig.load(run_dir / "config.json") == config
@@ -68,9 +70,9 @@ def test_resume_continues_the_run(tiny_run):
     longer = config.replace(total_env_steps=320, test_episodes=0)
     summary = train(longer, run_dir, resume=True, progress=False)
     assert summary["env_steps"] == 320
-    assert summary["episodes"] > first["episodes"]
-    # The replay buffer restarts empty: updates pause until it holds warmup_steps again.
-    assert first["updates"] <= summary["updates"] <= first["updates"] + (320 - 240 - 64) * 0.25 + 1
+    assert summary["episodes"] > 0
+    # The replay store persisted with the run: updates go on at once at the replay ratio, (320 - 240) * 0.25.
+    assert first["updates"] + 16 <= summary["updates"] <= first["updates"] + 24
     assert summary["wall_time_s"] > first["wall_time_s"]
 
 
@@ -117,7 +119,7 @@ def test_serial_learned_reward_with_pebble_pre_training(tmp_path, caplog):
         "kind": "learned", "segment_length": 5, "first_round_steps": 0, "unsupervised_steps": 160,
         "round_every_steps": 80, "queries_per_round": 20, "train_every_labels": 20, "train_epochs": 3,
         "hidden": [16]}})
-    with caplog.at_level("INFO", logger="navistar.training"):
+    with caplog.at_level("INFO", logger="navistar"):
         summary = train(config, tmp_path, progress=False)
     resets = [r for r in caplog.records if "Q heads re-initialised" in r.getMessage()]
     assert len(resets) == 1
@@ -126,7 +128,7 @@ def test_serial_learned_reward_with_pebble_pre_training(tmp_path, caplog):
     assert (tmp_path / "reward_model" / "labels.sqlite").is_file()
 
     caplog.clear()  # resuming a learner already trained on r̂: no exploration phase, no second reset
-    with caplog.at_level("INFO", logger="navistar.training"):
+    with caplog.at_level("INFO", logger="navistar"):
         resumed = train(config.replace(total_env_steps=560, test_episodes=0), tmp_path, resume=True, progress=False)
     assert resumed["env_steps"] == 560
     assert not [r for r in caplog.records if "Q heads re-initialised" in r.getMessage()]

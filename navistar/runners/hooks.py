@@ -1,0 +1,90 @@
+"""What both placements do around the roles: validation (curve.csv, best.pt) and the final test."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from runtime.files import atomic_write_text
+
+if TYPE_CHECKING:
+    from learner.main import LearnerLoop
+    from navistar.training import TrainConfig
+
+log = logging.getLogger("navistar.runners")
+
+CURVE_COLUMNS = ("wall_time_s", "env_steps", "updates", "val_success_rate", "val_collision_rate",
+                 "val_timeout_rate", "val_nav_time", "val_social_score")
+
+
+class Validation:
+    """Every ``eval_interval`` env steps: the deterministic policy on ``eval_episodes`` validation cases.
+
+    Appends a row to ``RUN_DIR/curve.csv``, writes ``val/*`` to TensorBoard and keeps the best policy
+    so far in ``checkpoints/best.pt``. Runs inside the learner (either placement): while it validates,
+    the replay's ratio holds the actors back, so validation costs wall time, not replay ratio.
+    """
+
+    def __init__(self, cfg: TrainConfig, run_dir: Path, writer=None) -> None:
+        self.cfg, self.writer = cfg, writer
+        self.curve_path, self.best_path = run_dir / "curve.csv", run_dir / "checkpoints" / "best.pt"
+        self.best, self.next_at, self.last = -1.0, cfg.eval_interval, None
+        if self.curve_path.exists():  # a resumed run: continue its curve and its best
+            rows = self.curve_path.read_text().splitlines()[1:]
+            values = [float(r.split(",")[3]) for r in rows if r]
+            self.best = max(values, default=-1.0)
+            if rows:
+                self.next_at = int(float(rows[-1].split(",")[1])) + cfg.eval_interval
+        else:
+            atomic_write_text(self.curve_path, ",".join(CURVE_COLUMNS) + "\n")
+
+    def __call__(self, loop: LearnerLoop) -> None:
+        steps, every = loop.worker.env_steps, self.cfg.eval_interval
+        if not every or steps < self.next_at:
+            return
+        self.next_at = (steps // every + 1) * every
+        self.last = m = self.evaluate(loop)
+        row = [loop.elapsed_s(), steps, loop.agent.num_updates, m["success_rate"], m["collision_rate"],
+               m["timeout_rate"], m["nav_time"], m.get("social_score")]
+        with open(self.curve_path, "a") as fh:
+            fh.write(",".join("" if v is None else f"{v:.6g}" if isinstance(v, float) else str(v) for v in row) + "\n")
+        if m["success_rate"] > self.best:
+            self.best = m["success_rate"]
+            loop.checkpoint(self.best_path)
+        log.info("validation at %d env steps: success %.2f (best %.2f)", steps, m["success_rate"], self.best)
+
+    def evaluate(self, loop: LearnerLoop) -> dict[str, Any]:
+        from navistar.evaluation import evaluate_policy
+
+        cfg = self.cfg
+        result = evaluate_policy(loop.agent.policy(deterministic=True), cfg.env, episodes=cfg.eval_episodes,
+                                 stream="val", num_envs=cfg.eval_num_envs, progress=False, name="SAC")
+        if self.writer is not None:
+            for key in ("success_rate", "collision_rate", "timeout_rate", "nav_time", "social_score", "return"):
+                if result.metrics.get(key) is not None:
+                    self.writer.add_scalar(f"val/{key}", result.metrics[key], loop.worker.env_steps)
+        return result.metrics
+
+
+def final_test(cfg: TrainConfig, run_dir: Path, progress: bool) -> dict[str, Any] | None:
+    """The run's test: ``test_episodes`` held-out cases with the ``test_checkpoint`` policy -> ``test.json``.
+
+    With ``test_checkpoint=best`` and no validation yet (no best.pt), the last policy is tested (and said).
+    """
+    from learner.agent import load_policy
+    from navistar.evaluation import evaluate_policy
+
+    checkpoint = run_dir / "checkpoints" / f"{cfg.test_checkpoint}.pt"
+    if not checkpoint.is_file():
+        log.warning("no %s yet (no validation ran): testing checkpoints/last.pt", checkpoint.name)
+        checkpoint = run_dir / "checkpoints" / "last.pt"
+    print(f"checkpoint: {checkpoint}")
+    if not cfg.test_episodes:
+        return None
+    policy, env_cfg = load_policy(checkpoint)
+    result = evaluate_policy(policy, env_cfg, episodes=cfg.test_episodes, stream="test", num_envs=cfg.eval_num_envs,
+                             progress=progress, name="SAC")
+    result.save_json(run_dir / "test.json")
+    print(result.table())
+    return {**result.metrics, "table": result.table()}

@@ -1,0 +1,192 @@
+"""The serial placement: every role of a run in this process, over the in-process transport.
+
+``train(config, run_dir)`` builds what ``navistar train`` starts as processes (``cluster.num_actors``
+actors, the replay store, the learner and, with ``reward.kind=learned``, the reward model with its
+scripted teacher) and steps them in turn; the replay's samples-per-insert limit paces the actors
+against the learner exactly as in a cluster. It writes into ``run_dir``::
+
+    config.json            the run config
+    checkpoints/last.pt    the learner's checkpoint (cluster.checkpoint_every_updates / _s, and at the end)
+    checkpoints/best.pt    the best policy on validation so far (eval_interval)
+    curve.csv              validation rows (navistar.runners.hooks.CURVE_COLUMNS)
+    replay/                the replay store's memory-mapped transitions and state
+    reward_model/          labels and published reward weights (reward.kind=learned)
+    test.json              the final test on held-out cases
+    tb/                    TensorBoard event files
+
+``train(config, run_dir, resume=True)`` continues from ``last.pt`` and the stored replay, as a
+resumed cluster does.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections import deque
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from actors.main import ActorLoop, actor_seed
+from actors.policy import NetworkPolicy
+from actors.worker import ActorWorker
+from learner.main import LearnerLoop, make_agent
+from learner.service import LearnerWorker
+from navistar.cluster import actor_config, learner_loop_config, replay_config, reward_plan
+from navistar.runners.hooks import Validation, final_test
+from navistar.training import TrainConfig
+from protocol.messages import OUTCOME_CODES
+from protocol.rejections import RejectionCounter
+from protocol.schemas import transition_bytes
+from replay.store import ReplayStore
+from runtime.config import ConfigError
+from runtime.transport import InProcessHub
+
+log = logging.getLogger("navistar.serial")
+
+
+def _check_run_dir(config: TrainConfig, run_dir: Path, resume: bool) -> None:
+    last = run_dir / "checkpoints" / "last.pt"
+    if resume:
+        if not last.is_file():
+            raise FileNotFoundError(f"resume: no checkpoint at {str(last)!r}")
+        saved = TrainConfig.load(run_dir / "config.json")
+        for section in ("env", "encoder", "learner"):
+            if getattr(saved, section) != getattr(config, section):
+                raise ConfigError(f"{section}: differs from the run being resumed ({run_dir / 'config.json'})")
+    elif last.exists():
+        raise FileExistsError(f"{str(run_dir)!r} already holds a run; pass resume=True or use a new run_dir")
+    if config.cluster.num_actors < 1:
+        raise ConfigError("cluster.num_actors: a serial run has no remote actors; it needs at least 1 (each steps "
+                          "num_envs environments in this process)")
+    if config.reward.kind == "learned" and not config.reward.scripted_teacher:
+        raise ConfigError("reward.scripted_teacher: a serial run has no other preference source (nobody could "
+                          "label, and the learner would wait for its first reward forever); use the cluster "
+                          "(navistar train) with `navistar label` attached, or keep the scripted teacher")
+
+
+def train(config: TrainConfig, run_dir: str | Path | None = None, resume: bool = False,
+          progress: bool = True) -> dict[str, Any]:
+    """Train in one process as ``config`` says; returns a summary (files: see the module docstring)."""
+    from torch.utils.tensorboard import SummaryWriter
+
+    run_dir = Path(run_dir) if run_dir is not None else Path("runs") / time.strftime("serial-%Y%m%d-%H%M%S")
+    _check_run_dir(config, run_dir, resume)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    config.save(run_dir / "config.json")
+    if config.cluster.learner_torch_threads:
+        torch.set_num_threads(config.cluster.learner_torch_threads)
+    T, A = config.env.history_length, config.env.num_humans + 1
+    last = run_dir / "checkpoints" / "last.pt"
+    rejections = RejectionCounter("serial")  # in one process a rejection is a bug: it is logged and counted
+    status: dict[str, dict[str, float]] = {}
+
+    def reporter(role: str):
+        def report(state: str, stats: dict[str, float]) -> None:
+            status[role] = stats
+        return report
+
+    store = ReplayStore(replay_config(config), run_dir / "replay", transition_bytes=transition_bytes(T, A))
+    hub = InProcessHub(store)
+    agent, resumed = make_agent(config.env, config.encoder, config.learner, config.seed, last if resume else None)
+    writer = SummaryWriter(str(run_dir / "tb"))
+    validation = Validation(config, run_dir, writer)
+    learner = LearnerLoop(agent, LearnerWorker(agent, hub, hub, publish_every=config.cluster.publish_every),
+                          learner_loop_config(config), last, reporter("learner"), rejections.reject,
+                          reward=reward_plan(config), reward_weights=hub.weights_source("reward"), writer=writer,
+                          resumed=resumed, hooks=(validation,))
+    # cluster.num_actors actors, each with the seed its process would have; after a resume they play other
+    # training cases than the first part did (as restarted actors do).
+    actors = []
+    for index in range(config.cluster.num_actors):
+        worker = ActorWorker(f"actor-{index}", config.env, actor_config(config),
+                             NetworkPolicy(config.env, config.encoder, config.learner.actor_hidden), hub,
+                             hub.weights_source("policy"),
+                             seed=actor_seed(config.seed, index, int(resumed.get("env_steps", 0))))
+        actors.append(ActorLoop(worker, hub, reporter(f"actor-{index}"), rejections.reject))
+    preferences = _preference_roles(config, run_dir, hub, reporter("reward")) if config.reward.kind == "learned" \
+        else None
+
+    recent: deque[float] = deque(maxlen=100)
+    returns: deque[float] = deque(maxlen=100)
+    episodes = 0
+    bar = tqdm(total=config.total_env_steps, initial=min(store.inserts, config.total_env_steps), unit="step",
+               disable=not progress, dynamic_ncols=True, desc="train (serial)")
+    try:
+        while not learner.done():
+            acted = sum(actor.step() for actor in actors) > 0
+            if preferences is not None:
+                preferences.step(store.inserts)
+            learned = learner.step()
+            for message in hub.drain_episodes():
+                episodes += len(message.arrays["outcome"])
+                recent.extend((message.arrays["outcome"] == OUTCOME_CODES["success"]).astype(float))
+                returns.extend(message.arrays["episode_return"].astype(float))
+            if not acted and not learned and learner.reward is None:
+                raise RuntimeError("serial run stalled: the actor is throttled and the learner gets no batch "
+                                   f"(replay {store.stats()})")
+            bar.n = min(store.inserts, config.total_env_steps)
+            if acted and actors[0].worker.env_steps % (50 * config.num_envs) == 0:
+                bar.set_postfix(upd=agent.num_updates, succ=f"{np.mean(recent):.2f}" if recent else "-",
+                                val="-" if validation.last is None else f"{validation.last['success_rate']:.2f}",
+                                refresh=False)
+                bar.refresh()
+        learner.finish()
+        for actor in actors:
+            actor.close()
+    finally:
+        bar.close()
+        store.snapshot()
+        if preferences is not None:
+            preferences.close()
+    if rejections.counts:
+        log.warning("serial run: messages rejected in-process: %s", dict(rejections.counts))
+    summary: dict[str, Any] = {
+        "run_dir": str(run_dir), "checkpoint": str(last), "best_checkpoint": str(validation.best_path),
+        "env_steps": learner.worker.env_steps, "updates": agent.num_updates, "episodes": episodes,
+        "train_success_rate": float(np.mean(recent)) if recent else None,
+        "episode_return": float(np.mean(returns)) if returns else None,
+        "wall_time_s": learner.elapsed_s(), "val": validation.last, "best_val_success": validation.best,
+        "test": None, "test_table": None, "reward_model": status.get("reward"),
+    }
+    test = final_test(config, run_dir, progress=progress)
+    if test is not None:
+        summary["test_table"] = test.pop("table")
+        summary["test"] = test
+        for key, value in test.items():
+            if isinstance(value, (int, float)):
+                writer.add_scalar(f"test/{key}", value, summary["env_steps"])
+    writer.close()
+    return summary
+
+
+class _PreferenceRoles:
+    """The reward model and its scripted teacher, stepped beside the learner."""
+
+    def __init__(self, model, loop, teacher) -> None:
+        self.model, self.loop, self.teacher = model, loop, teacher
+
+    def step(self, run_steps: int) -> None:
+        self.model.observe_run_steps(run_steps)  # the run's env steps: the replay's inserts, as in a cluster
+        self.loop.step()
+        while self.teacher.step():  # answer every ready query
+            pass
+
+    def close(self) -> None:
+        self.model.store.close()
+
+
+def _preference_roles(config: TrainConfig, run_dir: Path, hub: InProcessHub, report) -> _PreferenceRoles:
+    from reward_model.server import RewardModelLoop
+    from reward_model.service import RewardModel
+    from reward_model.sources import InProcessPreferences, TeacherLoop
+    from reward_model.store import LabelStore
+
+    store = LabelStore(run_dir / "reward_model" / "labels.sqlite")
+    model = RewardModel(config.reward, config.env.num_humans + 1, config.env.time_step, store)
+    hub.on_transitions(lambda message: model.add_transitions(message.arrays, message.meta["actor_id"]))
+    teacher = TeacherLoop(InProcessPreferences(model, "teacher-0"), config.reward.teacher)
+    return _PreferenceRoles(model, RewardModelLoop(model, hub, report), teacher)
