@@ -9,8 +9,10 @@ from pathlib import Path
 import torch
 
 from protocol import Keys
+from protocol.schemas import transition_bytes
 from replay.server import ReplayServer
-from replay.store import ReplayConfig
+from replay.store import ReplayConfig, ReplayStore
+from runtime.node import Node
 from runtime.session import ZenohConfig
 
 log = logging.getLogger("navistar.replay")
@@ -21,7 +23,8 @@ def run_replay(cfg: ReplayConfig, directory: Path, expected_dims: tuple[int, int
     """Serve until the supervisor's stop; the transitions persist in ``directory`` (memory-mapped)."""
     # Indexed writes/gathers are tiny; with several OpenMP threads on a busy machine they cost ~1000x more.
     torch.set_num_threads(1)
-    server = ReplayServer(cfg, keys, zenoh_cfg, directory, expected_dims=expected_dims, node_id=node_id)
+    store = ReplayStore(cfg, directory, transition_bytes=transition_bytes(*expected_dims))
+    server = ReplayServer(store, Node("replay", node_id, keys, zenoh_cfg), expected_dims=expected_dims)
     log.info("replay serving with %d stored transitions", len(server.store.buffer))
     server.serve()
     return 0

@@ -4,22 +4,18 @@ from __future__ import annotations
 
 import logging
 import time
-from pathlib import Path
 
 import zenoh
 
-from protocol import Keys
 from protocol.codec import Message
-from protocol.schemas import transition_bytes
-from replay.store import ReplayConfig, ReplayStore
+from replay.store import ReplayStore
 from runtime.node import Node
-from runtime.session import ZenohConfig
 
 log = logging.getLogger("navistar.replay")
 
 
 class ReplayServer:
-    """Serves a :class:`ReplayStore` over Zenoh until stopped.
+    """Serves a :class:`ReplayStore` over Zenoh, on the node it is given, until stopped.
 
     Every incoming ``transitions`` payload is decoded and validated; invalid ones
     (or ones whose history/agent dimensions differ from ``expected_dims``) are
@@ -28,14 +24,10 @@ class ReplayServer:
     but a ``sample_refused`` naming the problem.
     """
 
-    def __init__(self, config: ReplayConfig, keys: Keys, zenoh_config: ZenohConfig, directory: str | Path | None,
-                 expected_dims: tuple[int, int] | None = None, node_id: str = "replay-0") -> None:
-        self.store = ReplayStore(config, directory,
-                                 transition_bytes=transition_bytes(*expected_dims) if expected_dims else None)
-        self.expected_dims = expected_dims
-        self.node = Node("replay", node_id, keys, zenoh_config)
-        self.node.subscribe(keys.transitions(), self._on_transitions)
-        self.node.serve(keys.replay_sample, self._answer_sample)
+    def __init__(self, store: ReplayStore, node: Node, expected_dims: tuple[int, int] | None = None) -> None:
+        self.store, self.node, self.expected_dims = store, node, expected_dims
+        node.subscribe(node.keys.transitions(), self._on_transitions)
+        node.serve(node.keys.replay_sample, self._answer_sample)
         self._last_snapshot = time.monotonic()
 
     def _on_transitions(self, sample: zenoh.Sample) -> None:

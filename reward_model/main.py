@@ -15,7 +15,10 @@ import torch
 from protocol import Keys
 from reward_model.config import RewardModelConfig, TeacherConfig
 from reward_model.server import RewardModelServer
+from reward_model.service import RewardModel
 from reward_model.sources import run_scripted_teacher
+from reward_model.store import LabelStore
+from runtime.node import Node
 from runtime.session import ZenohConfig
 
 log = logging.getLogger("navistar.reward_model")
@@ -25,7 +28,8 @@ def run_reward_model(cfg: RewardModelConfig, directory: Path, num_agents: int, t
                      zenoh_cfg: ZenohConfig, node_id: str = "reward-0") -> int:
     """Serve until the supervisor's stop; labels and the last published weights live in ``directory``."""
     torch.set_num_threads(1)
-    server = RewardModelServer(cfg, keys, zenoh_cfg, directory, num_agents, time_step, node_id=node_id)
+    model = RewardModel(cfg, num_agents, time_step, LabelStore(directory / "labels.sqlite"))
+    server = RewardModelServer(model, Node("reward", node_id, keys, zenoh_cfg))
     log.info("reward model serving with %d stored labels", len(server.model.labels))
     server.serve()
     return 0

@@ -15,17 +15,13 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable
-from pathlib import Path
 
 import zenoh
 
-from protocol import Keys, Message
-from reward_model.config import RewardModelConfig
+from protocol import Message
 from reward_model.service import RewardModel
-from reward_model.store import LabelStore
 from runtime.interfaces import WeightsSink
 from runtime.node import Node
-from runtime.session import ZenohConfig
 from runtime.transport import ZenohWeightsSink
 
 log = logging.getLogger("navistar.reward_model")
@@ -60,13 +56,11 @@ class RewardModelLoop:
 
 
 class RewardModelServer:
-    def __init__(self, cfg: RewardModelConfig, keys: Keys, zenoh_config: ZenohConfig, directory: str | Path | None,
-                 num_agents: int, time_step: float, node_id: str = "reward-0",
-                 republish_every_s: float = 5.0) -> None:
-        store = LabelStore(Path(directory) / "labels.sqlite" if directory is not None else None)
-        self.model = RewardModel(cfg, num_agents, time_step, store)
-        self.num_agents = num_agents
-        self.node = Node("reward", node_id, keys, zenoh_config)
+    """Serves a :class:`RewardModel` over Zenoh, on the node it is given (:class:`RewardModelLoop` does the work)."""
+
+    def __init__(self, model: RewardModel, node: Node, republish_every_s: float = 5.0) -> None:
+        self.model, self.node, self.num_agents = model, node, model.num_agents
+        keys = node.keys
         self.node.subscribe(keys.transitions(), self._on_transitions)
         # The run's env steps are the replay's inserts: a reward model that joined late or restarted must not
         # wait for steps it never saw (the learner waits for its first reward, which pauses the actors).

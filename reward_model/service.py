@@ -64,7 +64,7 @@ class RewardModel:
     def __init__(self, cfg: RewardModelConfig, num_agents: int, time_step: float,
                  store: LabelStore | None = None) -> None:
         self.cfg = cfg
-        self.time_step = time_step
+        self.num_agents, self.time_step = num_agents, time_step
         self.store = store or LabelStore(None)
         torch.manual_seed(cfg.seed)
         self.model = RewardEnsemble(feature_dim(num_agents), cfg.members, cfg.hidden, cfg.output_scale)

@@ -183,7 +183,8 @@ def test_every_key_survives_fuzzing(zenoh_pair, tmp_path):
     client = connect.replace(mode="client")
     keys = Keys("fuzz")
     cfg = tiny()
-    server = ReplayServer(replay_config(cfg).replace(min_size_to_sample=1), keys, client, None)
+    server = ReplayServer(ReplayStore(replay_config(cfg).replace(min_size_to_sample=1)), Node("replay", "replay-0",
+                                                                                           keys, client))
     actor_node = Node("actor", "a0", keys, client)
     weights = ZenohWeightsSource(actor_node)
     pace = ZenohReplayPace(actor_node)

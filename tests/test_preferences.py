@@ -105,8 +105,9 @@ def test_acknowledged_label_survives_sigkill_of_the_reward_model(tmp_path):
 def test_cluster_reward_model_teacher_and_learner_reward_version_advances(tmp_path):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     keys = Keys("prefs")
-    server = RewardModelServer(SMALL, keys, ZenohConfig(listen=(endpoint,)), tmp_path / "rm", num_agents=4,
-                               time_step=0.25, republish_every_s=0.5)
+    model = RewardModel(SMALL, 4, 0.25, LabelStore(tmp_path / "rm" / "labels.sqlite"))
+    server = RewardModelServer(model, Node("reward", "reward-0", keys, ZenohConfig(listen=(endpoint,))),
+                               republish_every_s=0.5)
     peer = ZenohConfig(connect=(endpoint,))
     actor = Node("actor", "a0", keys, peer)
     learner = Node("learner", "learner-0", keys, peer)
@@ -173,8 +174,8 @@ def test_terminal_labeller_renders_the_pair_and_sends_the_key(tmp_path):
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     keys = Keys("human")
-    server = RewardModelServer(SMALL.replace(train_every_labels=1000), keys, ZenohConfig(listen=(endpoint,)), None,
-                               num_agents=4, time_step=0.25)
+    server = RewardModelServer(RewardModel(SMALL.replace(train_every_labels=1000), 4, 0.25),
+                               Node("reward", "reward-0", keys, ZenohConfig(listen=(endpoint,))))
     serving = threading.Thread(target=server.serve, kwargs={"until": time.monotonic() + 30}, daemon=True)
     serving.start()
     actor = Node("actor", "a0", keys, ZenohConfig(connect=(endpoint,)))

@@ -76,8 +76,8 @@ def test_invalid_config_rejected():
 def replay_service(zenoh_pair, tmp_path):
     listen, connect = zenoh_pair
     keys = Keys("test")
-    server = ReplayServer(ReplayConfig(capacity=1000, min_size_to_sample=8, samples_per_insert=0), keys, listen,
-                          tmp_path / "replay", expected_dims=(2, 3))
+    store = ReplayStore(ReplayConfig(capacity=1000, min_size_to_sample=8, samples_per_insert=0), tmp_path / "replay")
+    server = ReplayServer(store, Node("replay", "replay-0", keys, listen), expected_dims=(2, 3))
     client = Node("learner", "l0", keys, connect)
     yield server, client
     client.close()
