@@ -9,14 +9,17 @@ SIGKILLs one role process, cycling replay -> learner -> reward model -> teacher
 session) follows every role's status and the published weights, and for each
 kill reports:
 
-* back: seconds from the kill until the restarted role is on the network again
-  (its liveliness token), and serve: until it does its job again (replay: the
-  learner's updates move; learner: its updates move; reward model: a reward
-  weights message; teacher: a label accepted; actor: its env steps move);
-* lost: replay transitions stored before the kill and missing after the restart
-  (its size); labels the teacher had acknowledged that the reward model does
-  not hold after its restart; learner updates between its last checkpoint and
-  the kill;
+* restart: seconds from the kill until the supervisor has started a new process,
+  back: until the restarted role is on the network again (its liveliness
+  token), status: until its first status (replay: what it reloaded, its
+  subscriber already declared), and serve: until it does its job again
+  (replay: the learner's updates move; learner: its updates move; reward model:
+  a reward weights message; teacher: a label accepted; actor: its env steps
+  move); every figure counts from the kill;
+* lost: replay transitions stored before the kill and missing from the first
+  status after the restart (its size); labels the reward model held or the
+  teacher had acknowledged that it does not hold after its restart; learner
+  updates between its last checkpoint and the kill;
 * counters that went backwards in the supervisor's curve (env steps, updates).
 
 At the end: every kill in a table, the restarts the supervisor counted, and
@@ -41,11 +44,22 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from results import append_row, reference_gflops  # noqa: E402
+
 from deploy.credentials import credentials_path  # noqa: E402
 from protocol import Keys, decode  # noqa: E402
 from runtime.session import ZenohConfig, open_session  # noqa: E402
 
 CYCLE = ("replay", "learner", "reward-model", "teacher", "actor")
+RESULTS = ROOT / "docs" / "results" / "chaos.csv"
+COLUMNS = ("date", "commit", "minutes", "kill_every_s", "overrides", "exit_code", "kills", "back_under_5s",
+           "back_median_s", "back_max_s", "stepped", "stored", "replay_lost", "labels_lost", "learner_updates_lost",
+           "test_success", "reference_gflops")
+
+
+def commit() -> str:
+    return subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True,
+                          text=True).stdout.strip()
 STATUS_NAME = {"replay": "replay/replay-0", "learner": "learner/learner-0", "reward-model": "reward/reward-0",
                "teacher": "source/teacher-0", "actor": "actor/actor-0"}
 
@@ -58,6 +72,9 @@ class Watcher:
         self.status: dict[str, dict[str, float]] = {}
         self.alive: dict[str, float] = {}  # name -> monotonic time its token (re)appeared; absent: gone
         self.reward_weights: list[tuple[float, int]] = []
+        # The first status of a restarted process: what it reloaded, before new work fills the gap.
+        self.armed: set[str] = set()
+        self.first: dict[str, dict[str, float]] = {}
         keys = Keys(run_id)
         cfg = ZenohConfig(mode="client", connect=(endpoint,), connect_timeout_s=60).with_credentials(credentials)
         self.session = open_session(cfg)
@@ -68,8 +85,18 @@ class Watcher:
 
     def _on_status(self, sample) -> None:
         m = decode(sample.payload.to_bytes(), "status")
+        name, stats = f"{m.meta['role']}/{m.meta['id']}", {**m.meta["stats"], "_at": time.monotonic()}
         with self.lock:
-            self.status[f"{m.meta['role']}/{m.meta['id']}"] = {**m.meta["stats"], "_at": time.monotonic()}
+            self.status[name] = stats
+            if name in self.armed:
+                self.armed.discard(name)
+                self.first[name] = stats
+
+    def arm(self, name: str) -> None:
+        """Keep the next status of ``name`` in :attr:`first` (call when no status of its old process is in flight)."""
+        with self.lock:
+            self.first.pop(name, None)
+            self.armed.add(name)
 
     def _on_weights(self, sample) -> None:
         m = decode(sample.payload.to_bytes(), "weights")
@@ -128,36 +155,51 @@ def kill_and_measure(role: str, run_dir: Path, w: Watcher, timeout: float = 120.
         return {"role": role, "error": "process not found"}
     before = {"replay_size": w.stat("replay/replay-0", "size"), "updates": w.stat("learner/learner-0", "updates"),
               "labels_acked": w.stat("source/teacher-0", "accepted"), "labels": w.stat("reward/reward-0", "labels"),
-              "env_steps": w.stat("actor/actor-0", "env_steps")}
-    with w.lock:
-        n_weights = len(w.reward_weights)
+              "env_steps": w.stat("actor/actor-0", "env_steps"),
+              "reward_version": w.stat("reward/reward-0", "reward_version"),
+              "rounds": w.stat("reward/reward-0", "rounds"), "budget_left": w.stat("reward/reward-0", "budget_left")}
     killed = time.monotonic()
     os.kill(pid, signal.SIGKILL)
-    wait_for(lambda: role_pid(run_dir, role) not in (None, pid), timeout)  # the supervisor restarted it
-    back = wait_for(lambda: w.alive.get(name, 0.0) > killed, timeout)
-    if role in ("replay", "learner"):
-        serve = wait_for(lambda: (w.fresh_stat("learner/learner-0", "updates", killed) or 0.0)
-                         > max(before["updates"], 1.0) + (0 if role == "learner" else 1), timeout)
-    elif role == "reward-model":
-        serve = wait_for(lambda: len(w.reward_weights) > n_weights and w.reward_weights[-1][0] > killed, timeout)
-    elif role == "teacher":
-        serve = wait_for(lambda: (w.fresh_stat(name, "accepted", killed) or 0.0) > 0, timeout)
-    else:
-        serve = wait_for(lambda: (w.fresh_stat(name, "env_steps", killed) or 0.0) > 0, timeout)
-    out = {"role": role, "back_s": back, "serve_s": (serve + 0.0) if serve is not None else None, "lost": 0.0}
+
+    def after_kill(condition) -> float | None:
+        # wait_for counts from its own start; the waits run one after another, so every figure is from the kill.
+        return None if wait_for(condition, timeout) is None else time.monotonic() - killed
+
+    restart = after_kill(lambda: role_pid(run_dir, role) not in (None, pid))  # the supervisor restarted it
+    # Armed only now: the new process is still importing, and the killed one's last statuses arrived long ago.
+    w.arm(name)
+    with w.lock:
+        n_weights = len(w.reward_weights)
+    back = after_kill(lambda: w.alive.get(name, 0.0) > killed)
+    status = after_kill(lambda: name in w.first)
+    first = w.first.get(name, {})
+    out: dict = {"role": role, "restart_s": restart, "back_s": back, "status_s": status}
     if role == "replay":
-        size = w.fresh_stat("replay/replay-0", "size", killed)
-        out["lost"] = max(before["replay_size"] - (size or 0.0), 0.0)
+        # The learner's prefetched batches are spent long before the replay is back: updates that move past
+        # their count now were sampled from the new replay.
+        updates = w.stat("learner/learner-0", "updates")
+        out["serve_s"] = after_kill(lambda: w.stat("learner/learner-0", "updates") > updates)
+    elif role == "learner":  # a resumed learner starts at its checkpoint's count
+        out["serve_s"] = after_kill(lambda: "updates" in first and w.stat(name, "updates") > first["updates"])
+    elif role == "reward-model" and not before["reward_version"]:
+        out["serve_s"], out["note"] = None, "no reward version yet: nothing to republish"  # would only time out
+    elif role == "reward-model":
+        out["serve_s"] = after_kill(lambda: len(w.reward_weights) > n_weights)
+    elif role == "teacher" and not ((before["rounds"] or before["labels"]) and before["budget_left"]):
+        out["serve_s"], out["note"] = None, "no feedback round yet (or no budget left): nothing to label"
+    else:  # a new teacher / actor process counts from 0; its statuses are the ones after `first`
+        key = "accepted" if role == "teacher" else "env_steps"
+        out["serve_s"] = after_kill(lambda: name in w.first and w.stat(name, key) > 0)
+    if role == "replay":
+        out["lost"] = max(before["replay_size"] - first["size"], 0.0) if first else None
         out["what"] = "transitions stored before the kill, missing after"
     elif role == "reward-model":
-        labels = w.fresh_stat("reward/reward-0", "labels", killed)
-        out["lost"] = max(before["labels_acked"] - (labels or 0.0), 0.0) if labels is not None else None
+        # The teacher's count restarts with it; what the reward model reported holding was acknowledged too.
+        held = max(before["labels_acked"], before["labels"])
+        out["lost"] = max(held - first["labels"], 0.0) if first else None
         out["what"] = "labels acknowledged to the teacher, missing after"
     elif role == "learner":
-        updates = None
-        if wait_for(lambda: w.fresh_stat("learner/learner-0", "updates", killed) is not None, 60):
-            updates = w.fresh_stat("learner/learner-0", "updates", killed)
-        out["lost"] = max(before["updates"] - (updates or 0.0), 0.0) if updates is not None else None
+        out["lost"] = max(before["updates"] - first["updates"], 0.0) if first else None
         out["what"] = "updates since the last checkpoint (the first status after the restart)"
     return out
 
@@ -184,6 +226,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default=None, help="run folder (default runs/chaos-<time>)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     args = p.parse_args(argv)
+    reference = reference_gflops()  # the machine's speed, before the run loads it
+    print(f"machine reference: {reference:.1f} GFLOP/s (1 thread, 256x256 matmul chain)", flush=True)
     run_dir = Path(args.out or time.strftime("runs/chaos-%Y%m%d-%H%M%S")).resolve()
     from tests.conftest import free_port
 
@@ -201,30 +245,55 @@ def main(argv: list[str] | None = None) -> int:
     started = time.monotonic()
     kills: list[dict] = []
     deadline = started + args.minutes * 60 - 20
-    time.sleep(args.warmup)
-    i = 0
-    while train.poll() is None and time.monotonic() + args.kill_every < deadline:
-        role = CYCLE[i % len(CYCLE)]
-        i += 1
-        result = kill_and_measure(role, run_dir, watcher)
-        kills.append(result)
-        print(f"[{time.strftime('%H:%M:%S')}] killed {role}: " + json.dumps(result), flush=True)
-        time.sleep(max(args.kill_every - (result.get("serve_s") or 0.0), 1.0))
+    try:
+        time.sleep(args.warmup)
+        i = 0
+        while train.poll() is None and time.monotonic() + args.kill_every < deadline:
+            role = CYCLE[i % len(CYCLE)]
+            i += 1
+            result = kill_and_measure(role, run_dir, watcher)
+            kills.append(result)
+            print(f"[{time.strftime('%H:%M:%S')}] killed {role}: " + json.dumps(result), flush=True)
+            time.sleep(max(args.kill_every - (result.get("serve_s") or 0.0), 1.0))
+    finally:
+        # A client session still open once the run's router is gone blocks the interpreter's exit for good.
+        watcher.session.close()
     code = train.wait()
     test = json.loads((run_dir / "test.json").read_text()) if (run_dir / "test.json").exists() else {}
     regress = curve_regressions(run_dir / "cluster_curve.csv")
-    print(f"\n{'role':14s}{'back (s)':>10s}{'serve (s)':>11s}{'lost':>8s}  what")
+    print(f"\n{'role':14s}{'restart (s)':>12s}{'back (s)':>10s}{'status (s)':>12s}{'serve (s)':>11s}{'lost':>8s}  what")
     for k in kills:
         def cell(v):
             return "-" if v is None else f"{v:.1f}"
-        print(f"{k['role']:14s}{cell(k.get('back_s')):>10s}{cell(k.get('serve_s')):>11s}"
-              f"{cell(k.get('lost')):>8s}  {k.get('what', k.get('error', ''))}")
+        print(f"{k['role']:14s}{cell(k.get('restart_s')):>12s}{cell(k.get('back_s')):>10s}{cell(k.get('status_s')):>12s}"
+              f"{cell(k.get('serve_s')):>11s}"
+              f"{cell(k.get('lost')):>8s}  {k.get('what', k.get('error', ''))}  {k.get('note', '')}")
     slow = [k for k in kills if (k.get("back_s") or 1e9) >= 5.0]
     print(f"\nexit code {code}; kills {len(kills)}; back in < 5 s: {len(kills) - len(slow)}/{len(kills)}; "
           f"curve regressions {regress}; test success {test.get('success_rate', float('nan')):.3f}")
+    # Stepped vs stored: the actors' env steps (the supervisor's last curve row) against the replay's inserts.
+    rows = list(csv.DictReader((run_dir / "cluster_curve.csv").open())) if (run_dir / "cluster_curve.csv").exists() \
+        else []
+    stepped = float(rows[-1]["env_steps"]) if rows else float("nan")
+    state = run_dir / "replay" / "state.json"
+    stored = float(json.loads(state.read_text())["inserts"]) if state.exists() else float("nan")
+    print(f"env steps stepped {stepped:.0f}, stored {stored:.0f} (lost while a replay was down: "
+          f"{stepped - stored:.0f})")
     (run_dir / "chaos.json").write_text(json.dumps({"kills": kills, "exit_code": code, "regressions": regress,
-                                                    "test": test}, indent=2))
+                                                    "test": test, "stepped": stepped, "stored": stored}, indent=2))
     print(f"wrote {run_dir / 'chaos.json'}")
+    backs = sorted(k["back_s"] for k in kills if k.get("back_s") is not None)
+    lost = {role: sum(k.get("lost") or 0.0 for k in kills if k["role"] == role)
+            for role in ("replay", "reward-model", "learner")}
+    append_row(RESULTS, COLUMNS, {
+        "date": time.strftime("%Y-%m-%d"), "commit": commit(), "minutes": args.minutes, "kill_every_s": args.kill_every,
+        "overrides": " ".join(args.overrides), "exit_code": code, "kills": len(kills),
+        "back_under_5s": len(kills) - len(slow), "back_median_s": backs[len(backs) // 2] if backs else "",
+        "back_max_s": backs[-1] if backs else "", "stepped": stepped, "stored": stored,
+        "replay_lost": lost["replay"], "labels_lost": lost["reward-model"], "learner_updates_lost": lost["learner"],
+        "test_success": test.get("success_rate", ""), "reference_gflops": reference,
+    })
+    print(f"appended to {RESULTS}")
     return 0 if code == 0 else 1
 
 

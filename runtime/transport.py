@@ -129,12 +129,17 @@ class ZenohReplayPace:
     Until the first status of the replay service (and of every other role in
     ``consumers``, e.g. the reward model, which builds its segments from the same
     stream) arrives, that role may not even be listening, so :meth:`ahead` is
-    infinite: actors wait instead of streaming into the void.
+    infinite: actors wait instead of streaming into the void. The same once the
+    replay's status is older than ``stale_after_s`` (it reports every 0.05 s): a
+    killed replay's last figure must not let actors stream while it restarts
+    (measured with bench/chaos.py: 10,400 of 20,712 env steps lost that way).
     """
 
-    def __init__(self, node: Node, consumers: tuple[str, ...] = ()) -> None:
+    def __init__(self, node: Node, consumers: tuple[str, ...] = (), stale_after_s: float = 2.0) -> None:
         self._node = node
         self._ahead = float("inf")
+        self._heard = float("-inf")  # monotonic time of the replay's last status
+        self.stale_after_s = stale_after_s
         self._waiting_for = set(consumers)
         node.subscribe(node.keys.status("replay", "*"), self._on_status)
         for role in consumers:
@@ -144,6 +149,7 @@ class ZenohReplayPace:
         message = self._node.status_from(sample)
         if message is not None:
             self._ahead = float(message.meta.get("stats", {}).get("ahead", 0.0))
+            self._heard = time.monotonic()
 
     def _on_consumer_status(self, sample: zenoh.Sample) -> None:
         message = self._node.status_from(sample)
@@ -151,7 +157,9 @@ class ZenohReplayPace:
             self._waiting_for.discard(message.meta["role"])
 
     def ahead(self) -> float:
-        return float("inf") if self._waiting_for else self._ahead
+        if self._waiting_for or time.monotonic() - self._heard > self.stale_after_s:
+            return float("inf")
+        return self._ahead
 
 
 class ZenohBatchSource:

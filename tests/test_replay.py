@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import threading
 import time
 
 import numpy as np
@@ -12,7 +13,7 @@ from protocol import Keys, Message, decode, encode
 from replay.server import ReplayServer
 from replay.store import ReplayConfig, ReplayStore
 from runtime.node import Node
-from runtime.transport import ZenohBatchSource, ZenohExperienceSink, poll
+from runtime.transport import ZenohBatchSource, ZenohExperienceSink, ZenohReplayPace, poll
 from tests.test_protocol import transitions
 
 pytestmark = pytest.mark.cluster  # Zenoh sessions or role processes (run the fast tests with -m 'not cluster')
@@ -135,3 +136,22 @@ def test_fuzzed_payloads_are_counted_and_service_survives(replay_service):
     replies = list(client.session.get(client.keys.replay_sample, timeout=3.0,
                                       payload=encode(Message("sample_request", {"learner_id": "x", "batch_size": 4}))))
     assert decode(replies[0].ok.payload.to_bytes()).type == "sample"
+
+
+def test_actors_pause_once_the_replay_falls_silent(zenoh_pair, tmp_path):
+    """A killed replay's last 'ahead' must not keep actors streaming into a key nobody stores (chaos bench)."""
+    listen, connect = zenoh_pair
+    keys = Keys("silent")
+    store = ReplayStore(ReplayConfig(capacity=1000, min_size_to_sample=8, samples_per_insert=0), tmp_path / "replay")
+    server = ReplayServer(store, Node("replay", "replay-0", keys, listen))
+    serving = threading.Thread(target=server.serve, daemon=True)
+    serving.start()
+    actor = Node("actor", "actor-0", keys, connect)
+    try:
+        pace = ZenohReplayPace(actor, stale_after_s=1.0)
+        assert poll(lambda: pace.ahead() <= 0, 10.0), "the replay's status never arrived"
+        server.node.stop.set()  # the replay stops reporting (as when it is killed)
+        serving.join(timeout=10)
+        assert poll(lambda: pace.ahead() == float("inf"), 5.0)
+    finally:
+        actor.close()
