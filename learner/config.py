@@ -6,11 +6,12 @@ import dataclasses
 import math
 import re
 from dataclasses import field
-from typing import ClassVar, Literal
-
-import torch
+from typing import TYPE_CHECKING, ClassVar, Literal
 
 from runtime.config import Config, ConfigError, doc
+
+if TYPE_CHECKING:
+    import torch
 
 
 @dataclasses.dataclass(frozen=True)
@@ -106,6 +107,8 @@ class LearnerConfig(Config):
 
     def resolved_device(self) -> torch.device:
         """The torch device ``device`` names; ConfigError if it names a GPU this machine does not have."""
+        import torch
+
         if self.device == "auto":
             return torch.device("cuda" if torch.cuda.is_available() else "cpu")
         device = torch.device(self.device)

@@ -89,7 +89,8 @@ class ClusterConfig(Config):
         self._require(self.num_actors >= 0, "num_actors", "must be >= 0")
         for name in ("send_every", "publish_every", "prefetch", "checkpoint_every_updates"):
             self._require(getattr(self, name) >= 1, name, "must be >= 1")
-        self._require(self.error_buffer_batches >= 0, "error_buffer_batches", "must be >= 0")
+        # Below one batch the limiter can hold actors (ahead > 0) and refuse the learner's batch at once.
+        self._require(self.error_buffer_batches >= 1, "error_buffer_batches", "must be >= 1")
         self._require(self.snapshot_interval_s >= 0, "snapshot_interval_s", "must be >= 0")
         self._require(self.checkpoint_every_s > 0, "checkpoint_every_s", "must be > 0")
         self._require(self.actor_torch_threads >= 1, "actor_torch_threads", "must be >= 1")

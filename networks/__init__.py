@@ -2,12 +2,8 @@
 
 from __future__ import annotations
 
+import importlib
 from typing import Any
-
-from networks.base import ObservationEncoder
-from networks.config import PRESETS, EncoderConfig, build_encoder
-from networks.mlp import MlpEncoder
-from networks.star import StarEncoder
 
 __all__ = [
     "PRESETS",
@@ -20,10 +16,14 @@ __all__ = [
 ]
 
 
-def __getattr__(name: str) -> Any:
-    # Lazy: importing networks (actors, learner) should not pull in matplotlib.
-    if name == "plot_attention_maps":
-        from networks.attention_plot import plot_attention_maps
+# Lazy: a config module (networks.config, read by every role's CLI) must not pull in torch, nor anything
+# matplotlib; what a name needs is imported on first use.
+_HOMES = {"PRESETS": "networks.config", "EncoderConfig": "networks.config", "build_encoder": "networks.config",
+          "ObservationEncoder": "networks.base", "MlpEncoder": "networks.mlp", "StarEncoder": "networks.star",
+          "plot_attention_maps": "networks.attention_plot"}
 
-        return plot_attention_maps
+
+def __getattr__(name: str) -> Any:
+    if name in _HOMES:
+        return getattr(importlib.import_module(_HOMES[name]), name)
     raise AttributeError(f"module 'networks' has no attribute {name!r}")

@@ -15,10 +15,12 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import field
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
-from networks.base import ObservationEncoder
 from runtime.config import Config, ConfigError, doc
+
+if TYPE_CHECKING:
+    from networks.base import ObservationEncoder
 
 
 @dataclasses.dataclass(frozen=True)

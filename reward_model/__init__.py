@@ -1,2 +1,2 @@
-"""Preference learning: the reward-model service, preference sources (scripted teacher, terminal labeller)
-and the serial in-process loop. See docs/reward_model.md."""
+"""Preference learning: the reward model (its loop and Zenoh service), preference sources (scripted teacher,
+terminal labeller, the in-process channel of the serial placement). See docs/reward_model.md."""

@@ -10,15 +10,18 @@ from __future__ import annotations
 
 import logging
 import threading
+from typing import TYPE_CHECKING
 
 from protocol import Keys, Message, decode, encode
 from protocol.messages import preference_label_message
 from reward_model.config import TeacherConfig
-from reward_model.service import RewardModel
 from reward_model.teacher import ScriptedTeacher
 from runtime.interfaces import PreferenceChannel
 from runtime.node import Node
 from runtime.session import ZenohConfig
+
+if TYPE_CHECKING:
+    from reward_model.service import RewardModel  # torch: not needed by a remote source
 
 log = logging.getLogger("navistar.sources")
 
