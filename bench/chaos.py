@@ -277,8 +277,9 @@ def main(argv: list[str] | None = None) -> int:
     stepped = float(rows[-1]["env_steps"]) if rows else float("nan")
     state = run_dir / "replay" / "state.json"
     stored = float(json.loads(state.read_text())["inserts"]) if state.exists() else float("nan")
-    print(f"env steps stepped {stepped:.0f}, stored {stored:.0f} (lost while a replay was down: "
-          f"{stepped - stored:.0f})")
+    # The curve's last row is up to 10 s old, so stored may exceed it; only a shortfall is a loss.
+    print(f"env steps stepped {stepped:.0f} (the supervisor's last curve row), stored {stored:.0f} (the replay's "
+          f"inserts); lost while a replay was down: {max(stepped - stored, 0.0):.0f}")
     (run_dir / "chaos.json").write_text(json.dumps({"kills": kills, "exit_code": code, "regressions": regress,
                                                     "test": test, "stepped": stepped, "stored": stored}, indent=2))
     print(f"wrote {run_dir / 'chaos.json'}")
