@@ -303,12 +303,10 @@ def _run_role(args: argparse.Namespace) -> int:
         return run_replay(cluster.replay_config(cfg), run_dir / "replay",
                           (cfg.env.history_length, cfg.env.num_humans + 1), keys, zcfg)
     if args.command == "learner":
-        from torch.utils.tensorboard import SummaryWriter
-
         from learner.main import run_learner
         from navistar.runners.hooks import Validation
 
-        validation = Validation(cfg, run_dir, SummaryWriter(str(run_dir / "tb" / "val")))
+        validation = Validation(cfg, run_dir)  # val/* go to the learner's TensorBoard writer, closed with it
         return run_learner(cfg.env, cfg.encoder, cfg.learner, cluster.learner_loop_config(cfg), run_dir, keys, zcfg,
                            resume=args.resume, reward=cluster.reward_plan(cfg),
                            torch_threads=cfg.cluster.learner_torch_threads, prefetch=cfg.cluster.prefetch,

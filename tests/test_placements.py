@@ -10,6 +10,7 @@ import json
 
 import numpy as np
 import pytest
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from navistar.cluster import launch
 from navistar.runners.hooks import final_test
@@ -58,4 +59,6 @@ def test_serial_and_cluster_placements_agree(tmp_path):
         rows = (tmp_path / run / "curve.csv").read_text().splitlines()
         assert rows[0].startswith("wall_time_s,env_steps,updates,val_success_rate") and len(rows) >= 2, run
         assert (tmp_path / run / "checkpoints" / "best.pt").is_file(), run
+        events = EventAccumulator(str(tmp_path / run / "tb")).Reload()  # the learner's own writer, closed with it
+        assert "val/success_rate" in events.Tags()["scalars"], (run, events.Tags()["scalars"])
         assert json.loads((tmp_path / run / "test.json").read_text())["episodes"] == 2, run

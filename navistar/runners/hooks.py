@@ -27,6 +27,7 @@ class Validation:
     """
 
     def __init__(self, cfg: TrainConfig, run_dir: Path, writer=None) -> None:
+        """``writer``: a TensorBoard SummaryWriter; None: the learner loop's own (closed with it)."""
         self.cfg, self.writer = cfg, writer
         self.curve_path, self.best_path = run_dir / "curve.csv", run_dir / "checkpoints" / "best.pt"
         self.best, self.next_at, self.last = -1.0, cfg.eval_interval, None
@@ -60,10 +61,11 @@ class Validation:
         cfg = self.cfg
         result = evaluate_policy(loop.agent.policy(deterministic=True), cfg.env, episodes=cfg.eval_episodes,
                                  stream="val", num_envs=cfg.eval_num_envs, progress=False, name="SAC")
-        if self.writer is not None:
+        writer = self.writer if self.writer is not None else loop.writer
+        if writer is not None:
             for key in ("success_rate", "collision_rate", "timeout_rate", "nav_time", "social_score", "return"):
                 if result.metrics.get(key) is not None:
-                    self.writer.add_scalar(f"val/{key}", result.metrics[key], loop.worker.env_steps)
+                    writer.add_scalar(f"val/{key}", result.metrics[key], loop.worker.env_steps)
         return result.metrics
 
 
