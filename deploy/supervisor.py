@@ -18,13 +18,13 @@ import subprocess
 import sys
 import threading
 import time
-from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import zenoh
 from tqdm import tqdm
 
+from deploy.monitor import RunMonitor
 from protocol import Keys, Message, RejectionCounter, encode
 from runtime.session import ZenohConfig, open_session
 
@@ -84,20 +84,6 @@ class RoleProcess:
         return None if self.process is None else self.process.poll()
 
 
-@dataclass
-class ClusterView:
-    """What the supervisor has heard: status stats per role instance, liveliness, recent episodes."""
-
-    status: dict[str, dict[str, float]] = field(default_factory=dict)
-    alive: set[str] = field(default_factory=set)
-    outcomes: deque = field(default_factory=lambda: deque(maxlen=200))
-    lock: threading.Lock = field(default_factory=threading.Lock)
-
-    def role_stats(self, role: str) -> list[dict[str, float]]:
-        with self.lock:
-            return [s for key, s in self.status.items() if key.startswith(f"{role}/")]
-
-
 class Supervisor:
     """Runs the role processes of one training run until the learner finishes or a stop is requested."""
 
@@ -116,20 +102,12 @@ class Supervisor:
         self.restart_delay_s = restart_delay_s
         self.max_restarts = max_restarts
         self.shutdown_timeout_s = shutdown_timeout_s
-        self.progress = progress
-        self.view = ClusterView()
-        self.curve_path, self.curve_every_s = curve_path, curve_every_s
-        self._last_curve = 0.0
+        # The run's status, bar, curve (and its TensorBoard copy, cluster/<column>) and learned-reward warnings.
+        self.monitor = RunMonitor(curve_path, curve_every_s, tb_dir, progress, waiting_hint=(
+            f" (`navistar teacher --connect {listen} --run-dir RUN_DIR` or `navistar label --connect {listen} "
+            f"--run-id {keys.run}`)"))
         self._run_started = time.monotonic()
         self._last_starved_warning = 0.0
-        self._waiting_since: float | None = None
-        self._last_waiting_warning = 0.0
-        self._curve_failing = False
-        self._sign_checked_version = 0.0
-        self.tb_dir = tb_dir  # the curve's columns also go to TensorBoard (cluster/<column>, step = updates)
-        self._tb = None
-        self._curve_columns: tuple[str, ...] | None = None
-        self._started = time.monotonic()
         self.rejections = RejectionCounter("supervisor")
         self.stop_requested = threading.Event()
         self.interrupted = False  # stopped by a signal (Ctrl-C / SIGTERM) rather than by the learner finishing
@@ -161,37 +139,17 @@ class Supervisor:
     def _on_status(self, sample: zenoh.Sample) -> None:
         message = self.rejections.decode(sample.payload.to_bytes(), "status")
         if message is not None:
-            key = f"{message.meta['role']}/{message.meta['id']}"
-            stats = dict(message.meta.get("stats", {}))
-            with self.view.lock:
-                if message.meta["role"] == "actor" and "env_steps" in stats:
-                    # A restarted actor counts from 0 again: keep what its predecessors collected, so the run's
-                    # env-step counter never goes backwards.
-                    before = self.view.status.get(key, {})
-                    offset = before.get("_env_steps_offset", 0.0)
-                    if stats["env_steps"] + offset < before.get("env_steps", 0.0):
-                        offset = before["env_steps"]
-                    stats["env_steps"] += offset
-                    stats["_env_steps_offset"] = offset
-                self.view.status[key] = {
-                    **stats, "_at": time.monotonic(),
-                    "_stopped": float(message.meta["state"] == "stopped"),
-                    "_waiting_for_reward": float(message.meta["state"] == "waiting for reward"),
-                }
+            self.monitor.record_status(message.meta["role"], message.meta["id"], message.meta["state"],
+                                       message.meta.get("stats", {}))
 
     def _on_episodes(self, sample: zenoh.Sample) -> None:
         message = self.rejections.decode(sample.payload.to_bytes(), "episodes")
         if message is not None:
-            with self.view.lock:
-                self.view.outcomes.extend(message.arrays["outcome"].tolist())
+            self.monitor.record_outcomes(message.arrays["outcome"].tolist())
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         name = str(sample.key_expr).removeprefix(f"{self.keys.prefix}/alive/")
-        with self.view.lock:
-            if sample.kind == zenoh.SampleKind.PUT:
-                self.view.alive.add(name)
-            else:
-                self.view.alive.discard(name)
+        self.monitor.set_alive(name, sample.kind == zenoh.SampleKind.PUT)
 
     # ---------------------------------------------------------------- running
     def run(self, done_role: str = "learner") -> int:
@@ -207,26 +165,19 @@ class Supervisor:
             proc.start()
             log.info("started %s/%s (pid %d)", proc.role, proc.id, proc.process.pid)
         code = 0
-        bar = tqdm(desc="training", unit="upd", disable=not self.progress, dynamic_ncols=True)
         try:
             while not self.stop_requested.is_set():
                 finished = self._check_processes(done_role)
                 if finished is not None:
                     code = finished
                     break
-                summary = self.summary()  # once per tick, for the bar, the curve and the warnings
-                self._update_bar(bar, summary)
-                self._log_curve(summary)
-                self._warn_if_starved(summary)
-                self._warn_if_waiting_for_reward(summary)
-                self._check_reward_signs(summary)
+                self._warn_if_starved(self.monitor.tick())  # bar, curve, learned-reward warnings
                 self.stop_requested.wait(0.5)
             else:
                 log.info("stop requested: shutting the cluster down")
                 if self.failure:  # a foreign stop ended the run: not a success
                     code = 1
         finally:
-            bar.close()
             self.shutdown()
             signal.signal(signal.SIGINT, previous)
         return code
@@ -281,163 +232,18 @@ class Supervisor:
         self.failure = f"{proc.role}/{proc.id} {why}: {reason or 'no error logged'}"
         return code if code != 0 else 1
 
-    def summary(self) -> dict[str, float]:
-        learner = (self.view.role_stats("learner") or [{}])[0]
-        replay = (self.view.role_stats("replay") or [{}])[0]
-        reward = (self.view.role_stats("reward") or [{}])[0]
-        actors = self.view.role_stats("actor")
-        with self.view.lock:
-            outcomes = list(self.view.outcomes)
-        return {
-            "updates": learner.get("updates", 0.0),
-            "updates_per_s": learner.get("updates_per_s", 0.0),
-            "learner_waiting_for_reward": learner.get("_waiting_for_reward", 0.0),
-            "learner_wait": learner.get("wait_fraction", 0.0),
-            # Updates between the newest published policy and the ones actors act with.
-            "policy_lag": (learner.get("policy_version", 0.0) - sum(a.get("policy_version", 0.0) for a in actors)
-                           / len(actors)) if actors else 0.0,
-            "sample_age": learner.get("sample_age", 0.0),
-            "policy_version": learner.get("policy_version", 0.0),
-            "env_steps": sum(a.get("env_steps", 0.0) for a in actors),
-            "env_steps_per_s": sum(a.get("env_steps_per_s", 0.0) for a in actors),
-            "replay_size": replay.get("size", 0.0),
-            # Of the newest 200 episodes (protocol OUTCOME_CODES: 1 success, 2 collision, 3 timeout).
-            "success_rate": (outcomes.count(1) / len(outcomes)) if outcomes else 0.0,
-            "collision_rate": (outcomes.count(2) / len(outcomes)) if outcomes else 0.0,
-            "timeout_rate": (outcomes.count(3) / len(outcomes)) if outcomes else 0.0,
-            "actors_alive": float(sum(1 for name in self.view.alive if name.startswith("actor/"))),
-            "actor_policy_version": max((a.get("policy_version", 0.0) for a in actors), default=0.0),
-            "rejected": sum(s.get("rejected", 0.0) for key, s in self._all_status()),
-            # Cores each role used over its last status period (Node.report); the learner's share is what
-            # training speed follows on a shared machine.
-            "learner_cpu": learner.get("cpu_share", 0.0),
-            "replay_cpu": replay.get("cpu_share", 0.0),
-            "actors_cpu": sum(a.get("cpu_share", 0.0) for a in actors),
-            "reward_model_cpu": sum(s.get("cpu_share", 0.0) for s in self.view.role_stats("reward")),
-            "sources_cpu": sum(s.get("cpu_share", 0.0) for s in self.view.role_stats("source")),
-            # The learned reward (reward-model status; NaN in a handcrafted-reward run): version, held-out
-            # preference accuracy, and what it pays for arriving / colliding, in std of an ordinary step.
-            "reward_version": reward.get("reward_version", float("nan")),
-            "learner_reward_version": learner.get("reward_version", 0.0),
-            "reward_holdout_accuracy": reward.get("holdout_accuracy", float("nan")),
-            "reward_labels": reward.get("labels", float("nan")),
-            "arrival_value": reward.get("arrival_value", float("nan")),
-            "collision_value": reward.get("collision_value", float("nan")),
-        }
-
-    def _all_status(self) -> list[tuple[str, dict[str, float]]]:
-        with self.view.lock:
-            return list(self.view.status.items())
-
-    CURVE_COLUMNS = ("wall_time_s", "env_steps", "updates", "updates_per_s", "env_steps_per_s", "replay_size",
-                     "policy_lag", "learner_wait", "success_rate", "actors_alive", "collision_rate", "timeout_rate",
-                     "learner_cpu", "replay_cpu", "actors_cpu", "reward_model_cpu", "sources_cpu",
-                     "reward_version", "reward_holdout_accuracy", "reward_labels", "arrival_value", "collision_value",
-                     "learner_reward_version", "learner_waiting_for_reward")
-
-    @staticmethod
-    def _reward_text(s: dict[str, float]) -> str:
-        if s["reward_version"] != s["reward_version"]:  # NaN: no reward model in this run
-            return ""
-        acc = s["reward_holdout_accuracy"]
-        return (f" r̂ v{int(s['reward_version'])} acc {'-' if acc != acc else f'{acc:.2f}'} "
-                f"arr {s['arrival_value']:+.1f} col {s['collision_value']:+.1f}")
-
-    def _check_reward_signs(self, s: dict[str, float] | None = None) -> None:
-        """Warn once per reward version whose terminal values contradict the teacher (arrival good, collision bad)."""
-        s = s or self.summary()
-        version, arrival, collision = s["reward_version"], s["arrival_value"], s["collision_value"]
-        if version != version or version < 1 or version == self._sign_checked_version:
-            return
-        if arrival != arrival or collision != collision:
-            return
-        self._sign_checked_version = version
-        wrong = [text for text, bad in ((f"arriving {arrival:+.1f}", arrival <= 0),
-                                        (f"colliding {collision:+.1f}", collision >= 0)) if bad]
-        if wrong:
-            text = (f"[supervisor] warning: learned reward v{int(version)} pays {' and '.join(wrong)} std of a step: "
-                    "its sign disagrees with the teacher on terminal outcomes (SAC is being paid for the wrong thing)")
-            log.warning(text)
-            tqdm.write(text)
-
-    def _warn_if_waiting_for_reward(self, s: dict[str, float], after_s: float = 30.0, every_s: float = 60.0) -> None:
-        """Say so, every minute, while the learner has waited for the first learned reward (no labels come)."""
-        now = time.monotonic()
-        if not s["learner_waiting_for_reward"]:
-            self._waiting_since = None
-            return
-        self._waiting_since = self._waiting_since or now
-        if now - self._waiting_since < after_s or now - self._last_waiting_warning < every_s:
-            return
-        self._last_waiting_warning = now
-        labels = s["reward_labels"]
-        tqdm.write(f"[supervisor] warning: the learner has waited {now - self._waiting_since:.0f} s for the first "
-                   f"learned reward ({'no reward model status' if labels != labels else f'{labels:.0f} labels'}); "
-                   "training and the actors are paused until a preference source answers the reward model's "
-                   f"queries (`navistar teacher --connect {self.listen} --run-dir RUN_DIR` or "
-                   f"`navistar label --connect {self.listen} --run-id {self.keys.run}`)")
-
     def _warn_if_starved(self, s: dict[str, float] | None = None, after_s: float = 30.0,
                          every_s: float = 60.0) -> None:
         """Say so, every minute, while no actor is connected and nothing was collected."""
         now = time.monotonic()
         if now - self._run_started < after_s or now - self._last_starved_warning < every_s:
             return
-        s = s or self.summary()
+        s = s or self.monitor.summary()
         if s["actors_alive"] == 0 and s["env_steps"] == 0 and s["replay_size"] == 0:
             self._last_starved_warning = now
             tqdm.write(f"[supervisor] warning: no actor has connected in {now - self._run_started:.0f} s, so there "
                        f"is nothing to train on; start some with `navistar actor --connect {self.listen} --run-dir "
                        "RUN_DIR --id actor-remote-1` (or set cluster.num_actors)")
-
-    def _log_curve(self, s: dict[str, float] | None = None) -> None:
-        """Append the cluster summary to ``curve_path`` (CSV) every ``curve_every_s`` seconds."""
-        now = time.monotonic()
-        if self.curve_path is None or now - self._last_curve < self.curve_every_s:
-            return
-        self._last_curve = now
-        s = {**(s or self.summary()), "wall_time_s": now - self._started}
-        try:
-            if self._curve_columns is None:  # a resumed run keeps the columns its file started with
-                if self.curve_path.exists():
-                    with open(self.curve_path) as fh:
-                        header = fh.readline().strip().split(",")
-                    self._curve_columns = tuple(header)
-                else:
-                    self.curve_path.write_text(",".join(self.CURVE_COLUMNS) + "\n")
-                    self._curve_columns = self.CURVE_COLUMNS
-            with open(self.curve_path, "a") as fh:
-                fh.write(",".join(f"{s.get(c, float('nan')):.6g}" for c in self._curve_columns) + "\n")
-            self._curve_failing = False
-            self._log_tensorboard(s)
-        except OSError as err:  # disk full or read-only: training goes on, the curve has a gap; say it once
-            if not self._curve_failing:
-                log.warning("cannot write %s (%s); training continues without curve rows", self.curve_path, err)
-                tqdm.write(f"[supervisor] warning: cannot write {self.curve_path} ({err.strerror or err}); "
-                           "training continues, the curve will have a gap")
-            self._curve_failing = True
-
-    def _update_bar(self, bar: tqdm, s: dict[str, float]) -> None:
-        bar.n = int(s["updates"])
-        bar.set_postfix_str(
-            f"env {int(s['env_steps'])} ({s['env_steps_per_s']:.0f}/s) upd/s {s['updates_per_s']:.1f} "
-            f"replay {int(s['replay_size'])} lag {s['policy_lag']:.1f} succ {s['success_rate']:.2f} "
-            f"coll {s['collision_rate']:.2f} actors {int(s['actors_alive'])} "
-            f"learner cpu {s['learner_cpu']:.2f}" + self._reward_text(s), refresh=False)
-        bar.refresh()
-
-    def _log_tensorboard(self, s: dict[str, float]) -> None:
-        if self.tb_dir is None:
-            return
-        if self._tb is None:
-            from torch.utils.tensorboard import SummaryWriter
-
-            self._tb = SummaryWriter(str(self.tb_dir))
-        step = int(s["updates"])
-        for column in self.CURVE_COLUMNS:
-            value = s.get(column, float("nan"))
-            if column != "updates" and value == value:
-                self._tb.add_scalar(f"cluster/{column}", value, step)
 
     def shutdown(self) -> None:
         """Ask every role to stop (learner writes its final checkpoint), then terminate stragglers.
@@ -467,9 +273,7 @@ class Supervisor:
         for sub in self._subs:
             sub.undeclare()
         self.session.close()
-        if self._tb is not None:
-            with contextlib.suppress(Exception):  # a full or read-only disk must not turn a clean stop into a crash
-                self._tb.close()
+        self.monitor.close()
 
 
 def role_argv(role: str, *args: str) -> list[str]:

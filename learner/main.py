@@ -48,25 +48,52 @@ class RewardPlan:
 
 
 class LearnerLoop:
-    """One learner, stepped by its placement until :meth:`done`; :meth:`finish` publishes and checkpoints."""
+    """One learner, stepped by its placement until :meth:`done`; :meth:`finish` publishes and checkpoints.
+
+    A :class:`runtime.interfaces.Saveable`: :meth:`save` writes ``checkpoint_path``, :meth:`restore` (before
+    the first step) resumes the agent, the run's clock and the reward version from it.
+    """
 
     def __init__(self, agent: SacAgent, worker: LearnerWorker, cfg: LearnerLoopConfig, checkpoint_path: Path,
                  report: Report, reject: Callable[[str, str], None], reward: RewardPlan | None = None,
-                 reward_weights: WeightsSource | None = None, writer=None, resumed: dict[str, Any] | None = None,
+                 reward_weights: WeightsSource | None = None, writer=None,
                  hooks: tuple[Callable[[LearnerLoop], None], ...] = ()) -> None:
         self.agent, self.worker, self.cfg = agent, worker, cfg
         self.checkpoint_path, self.report, self.reject, self.writer = checkpoint_path, report, reject, writer
         self.hooks = hooks  # called after every update (e.g. the run's validation; they check their own period)
-        resumed = resumed or {}
-        self.elapsed_before = float(resumed.get("wall_time_s", 0.0))
-        self.resumed_reward = int(resumed.get("reward_version", 0))
+        self.hook_stats: dict[str, float] = {}  # what hooks add to the learner's status (e.g. val_success_rate)
+        self.resumed: dict[str, Any] = {}  # the restored checkpoint's extras (wall_time_s, env_steps, ...)
+        self.elapsed_before = 0.0
+        self.resumed_reward = 0
         self.plan, self.reward_weights, self.reward = reward, reward_weights, None
-        if reward is not None:
-            self.reward = reward.make(self.resumed_reward)
-            agent.set_reward_function(self.reward)
+        self._use_reward(0)
         self.started = time.monotonic()
         self.last_checkpoint = time.monotonic()
         self.waiting_logged = False
+
+    def _use_reward(self, resumed_version: int) -> None:
+        if self.plan is not None:
+            self.reward = self.plan.make(resumed_version)
+            self.agent.set_reward_function(self.reward)
+
+    def restore(self) -> bool:
+        """Resume from ``checkpoint_path`` (False if there is none): the agent's weights, optimisers and update
+        count, the run's wall time, and the learned reward's version (a learner trained on r̂ neither explores
+        nor resets its critic again)."""
+        if self.agent.num_updates or not self.checkpoint_path.is_file():
+            return False
+        self.resumed = self.agent.load_checkpoint(self.checkpoint_path)
+        self.elapsed_before = float(self.resumed.get("wall_time_s", 0.0))
+        self.resumed_reward = int(self.resumed.get("reward_version", 0))
+        self._use_reward(self.resumed_reward)
+        self.started = time.monotonic()
+        self.worker.count_rate_from_now()
+        log.info("learner resumed from %s at %d updates", self.checkpoint_path, self.agent.num_updates)
+        return True
+
+    def save(self) -> None:
+        """Write ``checkpoints/last.pt`` (atomically; the previous one stays until the new one is complete)."""
+        self.checkpoint()
 
     def elapsed_s(self) -> float:
         return self.elapsed_before + time.monotonic() - self.started
@@ -80,7 +107,7 @@ class LearnerLoop:
         if self.reward is not None:
             self._refresh_reward()
             if self._waits_for_reward():
-                self.report("waiting for reward", self.worker.stats())
+                self.report("waiting for reward", self.stats())
                 return False
         updated = self.worker.step()
         if updated:
@@ -93,8 +120,12 @@ class LearnerLoop:
                 self.checkpoint()
             for hook in self.hooks:
                 hook(self)
-        self.report("running", self.worker.stats())
+        self.report("running", self.stats())
         return updated
+
+    def stats(self) -> dict[str, float]:
+        """The learner's status: the worker's counters and what the hooks measured."""
+        return {**self.worker.stats(), **self.hook_stats}
 
     def _waits_for_reward(self) -> bool:
         # A resumed learner waits for the (restarting) reward model rather than learn a zero reward; a fresh
@@ -140,16 +171,10 @@ class LearnerLoop:
         log.info("learner done: %d updates, %d env steps", self.agent.num_updates, self.worker.env_steps)
 
 
-def make_agent(env: EnvConfig, encoder: EncoderConfig, learner: LearnerConfig, seed: int,
-               checkpoint: Path | None) -> tuple[SacAgent, dict[str, Any]]:
-    """A seeded agent, resumed from ``checkpoint`` when given; returns it and the checkpoint's extras."""
+def make_agent(env: EnvConfig, encoder: EncoderConfig, learner: LearnerConfig, seed: int) -> SacAgent:
+    """The run's SAC agent, its initial weights drawn from ``seed``."""
     torch.manual_seed(seed)
-    agent = SacAgent(env, encoder, learner)
-    if checkpoint is None:
-        return agent, {}
-    extra = agent.load_checkpoint(checkpoint)
-    log.info("learner resumed from %s at %d updates", checkpoint, agent.num_updates)
-    return agent, extra
+    return SacAgent(env, encoder, learner)
 
 
 def run_learner(env: EnvConfig, encoder: EncoderConfig, learner: LearnerConfig, cfg: LearnerLoopConfig,
@@ -165,14 +190,16 @@ def run_learner(env: EnvConfig, encoder: EncoderConfig, learner: LearnerConfig, 
     if torch_threads:
         torch.set_num_threads(torch_threads)
     last = run_dir / "checkpoints" / "last.pt"
-    agent, resumed = make_agent(env, encoder, learner, cfg.seed, last if resume and last.exists() else None)
+    agent = make_agent(env, encoder, learner, cfg.seed)
     node = Node("learner", node_id, keys, zenoh_cfg)
     source = ZenohBatchSource(node, node_id, learner.batch_size, prefetch=prefetch)
     worker = LearnerWorker(agent, source, ZenohWeightsSink(node), publish_every=cfg.publish_every)
     writer = SummaryWriter(str(run_dir / "tb"))
     loop = LearnerLoop(agent, worker, cfg, last, node.report, node.rejections.reject, reward=reward,
                        reward_weights=ZenohWeightsSource(node, "reward") if reward is not None else None,
-                       writer=writer, resumed=resumed, hooks=hooks)
+                       writer=writer, hooks=hooks)
+    if resume:
+        loop.restore()
     failed: WriteError | None = None
     try:
         while not node.stop.is_set() and not loop.done():
@@ -186,6 +213,6 @@ def run_learner(env: EnvConfig, encoder: EncoderConfig, learner: LearnerConfig, 
         source.close()
         with contextlib.suppress(Exception):
             writer.close()
-        node.report("stopped", worker.stats(), force=True)
+        node.report("stopped", loop.stats(), force=True)
         node.close()
     return 1 if failed else 0

@@ -40,6 +40,10 @@ class LearnerWorker:
         self._started = time.monotonic()
         self._updates_at_start = agent.num_updates
 
+    def count_rate_from_now(self) -> None:
+        """updates_per_s counts from here (after the agent was restored from a checkpoint)."""
+        self._started, self._updates_at_start = time.monotonic(), self.agent.num_updates
+
     def step(self) -> bool:
         """One update if a batch arrives within the timeout; returns whether it updated."""
         start = time.monotonic()

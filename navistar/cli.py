@@ -27,9 +27,11 @@ Commands:
   config     list every configuration field with its default and meaning
   replay, learner, actor, reward-model, teacher
              run one role of a distributed training run by hand (e.g. actors on
-             another machine): navistar actor --connect tcp/HOST:PORT --run-dir DIR
+             another machine): navistar actor --connect tls/HOST:PORT --run-dir DIR
+             --credentials FILE (the run's RUN_DIR/secrets/actor.<id>.json)
   label      label preference queries yourself: shows both segments (PNG [+ GIF] + text)
-             and reads l/r/e/s: navistar label --connect tcp/HOST:PORT --run-id RUN
+             and reads l/r/e/s: navistar label --connect tls/HOST:PORT --run-id RUN
+             --credentials FILE
 
 Run `navistar COMMAND --help` for a command's options.
 """
@@ -399,7 +401,8 @@ def build_parser() -> argparse.ArgumentParser:
                             description=f"Run {text}. It reads RUN_DIR/config.json (written by navistar train) "
                                         "and joins the run's Zenoh network at --connect.")
         rp.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
-                        help="Zenoh router endpoint, e.g. tcp/10.0.0.5:7447 (repeatable)")
+                        help="Zenoh router endpoint: tls/10.0.0.5:7447 from another machine, tcp/127.0.0.1:PORT "
+                             "on the router's own (repeatable)")
         rp.add_argument("--run-dir", required=True, help="the run folder (shared or copied config.json)")
         rp.add_argument("--config", help="config JSON if not RUN_DIR/config.json")
         rp.add_argument("--run-id", help="Zenoh run id (default: the run folder's name)")
@@ -407,8 +410,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="keep retrying to reach the router this long before giving up (default 60 s: a "
                              "worker may start before its router)")
         rp.add_argument("--credentials", metavar="FILE",
-                        help="this role's user/password file from the run's secrets/ folder (secured runs, the "
-                             "default); default: RUN_DIR/secrets/<role>.<id>.json when it exists")
+                        help="this role's credentials file from the run's secrets/ folder (user, password and "
+                             "the run's TLS authority; secured runs, the default); default: "
+                             "RUN_DIR/secrets/<role>.<id>.json when it exists")
         if role == "actor":
             rp.add_argument("--id", default="actor-0", help="actor id, unique within the run (default actor-0)")
         if role == "teacher":
@@ -422,13 +426,14 @@ def build_parser() -> argparse.ArgumentParser:
                                     "to OUT/<query>.png, print its path and a summary, and read l (left better), "
                                     "r (right), e (equal), s (skip) or q (quit).")
     lb.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
-                    help="Zenoh router endpoint of the run, e.g. tcp/10.0.0.5:7447 (repeatable)")
+                    help="Zenoh router endpoint of the run, e.g. tls/10.0.0.5:7447 (repeatable)")
     lb.add_argument("--run-id", required=True, help="the run's Zenoh id (its run folder's name)")
     lb.add_argument("--id", default="human-0", help="source id recorded with your labels (default human-0)")
     lb.add_argument("--connect-timeout", type=float, default=60.0, metavar="S",
                     help="keep retrying to reach the run's router this long (default 60 s)")
     lb.add_argument("--credentials", metavar="FILE",
-                    help="your user/password file, RUN_DIR/secrets/source.<id>.json of the run (secured runs)")
+                    help="your credentials file, RUN_DIR/secrets/source.<id>.json of the run (user, password, "
+                         "the run's TLS authority)")
     lb.add_argument("--out", default="labels", help="folder for the pair images (default labels/)")
     lb.add_argument("--gif", action="store_true",
                     help="also write an animated GIF of each pair, both sides stepping in sync (~1 s per query)")

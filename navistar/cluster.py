@@ -68,7 +68,9 @@ class ClusterConfig(Config):
     )
     listen: str = field(
         default="tcp/127.0.0.1:0",
-        metadata=doc("endpoint the supervisor's Zenoh router listens on (port 0 = pick a free one)"),
+        metadata=doc("endpoint the supervisor's Zenoh router listens on (port 0 = pick a free one): tcp/ on "
+                     "loopback; beyond it tls/HOST:PORT (encrypted, the router proves itself with a certificate "
+                     "made in RUN_DIR/secrets/tls/; the local roles then use a loopback tcp/ endpoint)"),
     )
     restart_delay_s: float = field(default=1.0, metadata=doc("wait before restarting a dead actor (s)"))
     max_restarts: int = field(default=20, metadata=doc("restarts allowed per actor before giving up"))
@@ -95,13 +97,21 @@ class ClusterConfig(Config):
         self._require(self.checkpoint_every_s > 0, "checkpoint_every_s", "must be > 0")
         self._require(self.actor_torch_threads >= 1, "actor_torch_threads", "must be >= 1")
         self._require(self.learner_torch_threads >= 0, "learner_torch_threads", "must be >= 0")
-        self._require(self.listen.startswith("tcp/"), "listen", "must be a tcp/HOST:PORT endpoint")
+        proto, _, address = self.listen.partition("/")
+        host, _, port = address.rpartition(":")
+        self._require(proto in ("tcp", "tls") and host and port.isdigit(), "listen",
+                      "must be a tcp/HOST:PORT or tls/HOST:PORT endpoint")
+        loopback = host.strip("[]") in ("127.0.0.1", "localhost", "::1")
+        self._require(proto == "tls" or loopback, "listen",
+                      f"beyond loopback the router speaks TLS only (on tcp/ anyone on the way reads and alters "
+                      f"the run's traffic): use tls/{address} (its certificates are made in RUN_DIR/secrets/tls/)")
+        self._require(proto == "tcp" or self.security == "on", "security",
+                      "a tls/ router needs security=on (its certificates and the peers' credentials go together)")
         self._require(self.restart_delay_s >= 0, "restart_delay_s", "must be >= 0")
         self._require(self.max_restarts >= 0, "max_restarts", "must be >= 0")
         self._require(self.remote_actors >= 0, "remote_actors", "must be >= 0")
         self._require(self.remote_sources >= 0, "remote_sources", "must be >= 0")
-        host = self.listen.removeprefix("tcp/").rpartition(":")[0].strip("[]")
-        self._require(self.security == "on" or host in ("127.0.0.1", "localhost", "::1"), "security",
+        self._require(self.security == "on" or loopback, "security",
                       f"off would open the run to anyone who reaches {self.listen}; keep it on beyond loopback")
 
 
@@ -148,12 +158,13 @@ def replay_config(cfg: TrainConfig) -> ReplayConfig:
 
 def resolve_listen(endpoint: str) -> str:
     """Replace port 0 by a free port (the endpoint is handed to children, so it must be concrete)."""
-    host, _, port = endpoint.removeprefix("tcp/").rpartition(":")
+    proto, _, address = endpoint.partition("/")
+    host, _, port = address.rpartition(":")
     if port != "0":
         return endpoint
     with socket.socket() as s:
-        s.bind((host, 0))
-        return f"tcp/{host}:{s.getsockname()[1]}"
+        s.bind((host.strip("[]"), 0))
+        return f"{proto}/{host}:{s.getsockname()[1]}"
 
 
 def secure_router(router: ZenohConfig, cfg: TrainConfig, run_dir: Path, keys: Keys,
@@ -162,13 +173,18 @@ def secure_router(router: ZenohConfig, cfg: TrainConfig, run_dir: Path, keys: Ke
     the router's config with the user dictionary and the run's ACL (protocol/access.py)."""
     import json
 
-    from deploy.credentials import credentials_path, provision
+    from deploy.credentials import credentials_path, provision, router_certificates
     from protocol.access import access_control
 
     members = [(proc.role, proc.id) for proc in processes]
     members += [("actor", f"actor-remote-{i}") for i in range(cfg.cluster.remote_actors)]
     members += [("source", f"human-{i}") for i in range(cfg.cluster.remote_sources)]
-    users = provision(run_dir, members)
+    if any(endpoint.startswith("tls/") for endpoint in router.listen):
+        certificate, key, root_ca = router_certificates(run_dir)
+        router = router.replace(tls_certificate=str(certificate), tls_private_key=str(key))
+    else:
+        root_ca = ""
+    users = provision(run_dir, members, root_ca)
     for proc in processes:
         credentials = ["--credentials", str(credentials_path(run_dir, proc.role, proc.id))]
         proc.argv = [*proc.argv, *credentials]
@@ -190,9 +206,11 @@ def launch(cfg: TrainConfig, run_dir: Path, run_id: str, resume: bool = False,
     run_dir.mkdir(parents=True, exist_ok=True)
     cfg.save(run_dir / "config.json")
     endpoint = resolve_listen(cfg.cluster.listen)
+    # A tls/ router is for the other machines; the roles on this one join it on a loopback tcp/ endpoint.
+    local = resolve_listen("tcp/127.0.0.1:0") if endpoint.startswith("tls/") else endpoint
     # The router is up before its roles start: a role that cannot join within 5 s is refused (e.g. a wrong
     # credentials file) and exits, so the supervisor's crash-loop check sees it.
-    common = ["--connect", endpoint, "--run-dir", str(run_dir), "--run-id", run_id, "--connect-timeout", "5"]
+    common = ["--connect", local, "--run-dir", str(run_dir), "--run-id", run_id, "--connect-timeout", "5"]
     logs = run_dir / "logs"
     processes = [
         RoleProcess("replay", "replay-0", role_argv("replay", *common), restart=True, log_path=logs / "replay.log"),
@@ -210,7 +228,7 @@ def launch(cfg: TrainConfig, run_dir: Path, run_id: str, resume: bool = False,
             processes.append(RoleProcess("source", "teacher-0", role_argv("teacher", *common), restart=True,
                                          log_path=logs / "teacher.log"))
     keys = Keys(run_id)
-    router = ZenohConfig(mode="router", listen=(endpoint,))
+    router = ZenohConfig(mode="router", listen=tuple(dict.fromkeys((endpoint, local))))
     if cfg.cluster.security == "on":
         router = secure_router(router, cfg, run_dir, keys, processes)
     supervisor = Supervisor(keys, endpoint, processes, restart_delay_s=cfg.cluster.restart_delay_s,
@@ -218,15 +236,18 @@ def launch(cfg: TrainConfig, run_dir: Path, run_id: str, resume: bool = False,
                             curve_path=run_dir / "cluster_curve.csv", tb_dir=run_dir / "tb" / "cluster",
                             router_config=router)
     started = time.monotonic()
-    print(f"cluster {run_id}: router on {endpoint}; logs in {logs}", flush=True)
+    where = f"{endpoint} (TLS, for other machines) and {local} (this machine's roles)" if local != endpoint \
+        else endpoint
+    print(f"cluster {run_id}: router on {where}; logs in {logs}", flush=True)
     if cfg.cluster.security == "on":
-        print(f"cluster {run_id}: secured (Zenoh user/password + ACL); a peer on another machine needs its "
-              f"credentials file from {run_dir / 'secrets'} (e.g. actor.actor-remote-0.json, source.human-0.json)",
-              flush=True)
+        tls = " and the run's TLS authority" if local != endpoint else ""
+        print(f"cluster {run_id}: secured (Zenoh user/password + ACL{' + TLS' if tls else ''}); a peer on another "
+              f"machine needs its credentials file from {run_dir / 'secrets'} (e.g. actor.actor-remote-0.json, "
+              f"source.human-0.json: its user, password{tls})", flush=True)
     code = supervisor.run(done_role="learner")
     if supervisor.failure:
         print(f"cluster {run_id}: stopped because {supervisor.failure}", file=sys.stderr, flush=True)
-    summary = supervisor.summary()
+    summary = supervisor.monitor.summary()
     summary["restarts"] = float(sum(p.restarts for p in processes))
     summary["interrupted"] = float(supervisor.interrupted)
     print(f"cluster {run_id}: finished in {time.monotonic() - started:.0f} s with exit code {code}; "

@@ -24,6 +24,7 @@ def run_replay(cfg: ReplayConfig, directory: Path, expected_dims: tuple[int, int
     # Indexed writes/gathers are tiny; with several OpenMP threads on a busy machine they cost ~1000x more.
     torch.set_num_threads(1)
     store = ReplayStore(cfg, directory, transition_bytes=transition_bytes(*expected_dims))
+    store.restore()  # a restarted or resumed replay goes on with what it had saved
     server = ReplayServer(store, Node("replay", node_id, keys, zenoh_cfg), expected_dims=expected_dims)
     log.info("replay serving with %d stored transitions", len(server.store.buffer))
     server.serve()

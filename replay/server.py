@@ -59,7 +59,7 @@ class ReplayServer:
                 if interval and time.monotonic() - self._last_snapshot > interval:
                     self._last_snapshot = time.monotonic()
                     try:
-                        self.store.snapshot()
+                        self.store.save()
                         snapshot_failing = False
                     except OSError as err:  # keep serving from memory; retried every period, logged once
                         if not snapshot_failing:
@@ -73,7 +73,7 @@ class ReplayServer:
         self.node.report("stopped", self.store.stats(), force=True)
         self.node.stop_serving()  # no sampling while the snapshot is written
         try:
-            self.store.snapshot()
+            self.store.save()
         except OSError as err:  # disk full / read-only: say so and still leave (a hung replay blocks shutdown)
             log.error("replay: could not write its final snapshot: %s", err)
         finally:

@@ -12,8 +12,9 @@ told to retry shortly otherwise, so it cannot overfit a stalled stream, and
 never starves once actors produce.
 
 Persistence: the storage lives in memory-mapped files under ``directory``;
-:meth:`snapshot` writes a small JSON state (size, cursor, counters) atomically,
-and a new store on the same directory reloads the transitions.
+:meth:`save` writes a small JSON state (size, cursor, counters) atomically, and
+:meth:`restore` on a new store in the same directory reloads the transitions
+(the store is a :class:`runtime.interfaces.Saveable`).
 """
 
 from __future__ import annotations
@@ -87,10 +88,9 @@ class ReplayStore:
         self._generator = torch.Generator().manual_seed(seed)
         self._started = time.monotonic()
         previous = self._previous_state()
+        # A new generation of files: restore() copies the previous one's transitions in before removing it.
         self._generation = (previous["generation"] + 1) if previous else 0
         self.buffer = ReplayBuffer(storage=self._make_storage(), batch_size=1)
-        if previous:
-            self._reload(previous)
 
     # ---------------------------------------------------------------- storage
     def _generation_dir(self, generation: int) -> Path:
@@ -147,6 +147,15 @@ class ReplayStore:
             log.warning("ignoring unreadable replay state %s (%s)", self.directory / STATE_FILE, err)
             return None
 
+    def restore(self) -> bool:
+        """Reload the transitions and counters the folder's previous store saved (False: none, or this store
+        has restored or saved already, which made the folder's state its own)."""
+        state = self._previous_state()
+        if state is None or state["generation"] >= self._generation:
+            return False
+        self._reload(state)
+        return True
+
     def _reload(self, state: dict) -> None:
         old_dir = self._generation_dir(state["generation"])
         size, cursor = int(state["size"]), int(state["cursor"])
@@ -158,10 +167,10 @@ class ReplayStore:
             self.buffer.extend(old[torch.as_tensor(keep)].clone())
         self.inserts, self.samples = int(state["inserts"]), int(state["samples"])
         log.info("replay reloaded %d transitions from %s", len(self.buffer), old_dir)
-        self.snapshot()
+        self.save()
         shutil.rmtree(old_dir, ignore_errors=True)
 
-    def snapshot(self) -> None:
+    def save(self) -> None:
         """Persist size/cursor/counters atomically (the data itself is already in the memmap files)."""
         if self.directory is None or not self.config.memory_mapped:
             return

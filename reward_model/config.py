@@ -134,6 +134,14 @@ class RewardModelConfig(Config):
     holdout_fraction: float = field(
         default=0.1, metadata=doc("share of labels held out (by query id hash) to measure label accuracy")
     )
+    agreement_segments: int = field(
+        default=200,
+        metadata=doc("diagnostic: the newest this many segments (the newest policy's) on which r̂'s ordering is "
+                     "compared with the scripted teacher's ground truth (status teacher_agreement); 0 = off"),
+    )
+    agreement_every_s: float = field(
+        default=30.0, metadata=doc("diagnostic: re-measure teacher_agreement this often (and after every version)")
+    )
     teacher: TeacherConfig = field(default_factory=TeacherConfig, metadata=doc("scripted teacher"))
     scripted_teacher: bool = field(default=True, metadata=doc("cluster: also start a scripted-teacher process"))
     seed: int = field(default=0, metadata=doc("reward-model seed (init, selection, holdout split)"))
@@ -155,6 +163,9 @@ class RewardModelConfig(Config):
                      "reward_batch", "train_epochs", "train_every_labels"):
             self._require(getattr(self, name) >= 1, name, "must be >= 1")
         self._require(self.first_round_steps >= 0, "first_round_steps", "must be >= 0")
+        self._require(self.agreement_segments >= 0, "agreement_segments", "must be >= 0")
+        self._require(math.isfinite(self.agreement_every_s) and self.agreement_every_s > 0, "agreement_every_s",
+                      "must be > 0 s")
         self._require(self.unsupervised_steps >= 0, "unsupervised_steps", "must be >= 0")
         self._require(self.entropy_k >= 1, "entropy_k", "must be >= 1")
         self._require(self.max_feedback >= 0, "max_feedback", "must be >= 0")

@@ -29,6 +29,7 @@ def run_reward_model(cfg: RewardModelConfig, directory: Path, num_agents: int, t
 
     torch.set_num_threads(1)
     model = RewardModel(cfg, num_agents, time_step, LabelStore(directory / "labels.sqlite"))
+    model.restore()  # a restarted or resumed service goes on with its labels and serves its last version
     server = RewardModelServer(model, Node("reward", node_id, keys, zenoh_cfg))
     log.info("reward model serving with %d stored labels", len(server.model.labels))
     server.serve()

@@ -36,15 +36,20 @@ class RewardModelLoop:
         self.model, self.weights, self.report = model, weights, report
         self.republish_every_s = republish_every_s
         self._last_publish = 0.0
+        self._last_agreement = time.monotonic()
 
     def step(self) -> bool:
         """Round, training, publication, status; True if it trained."""
         self._republish_if_due()  # first: a restarted service serves its stored version before it trains
         self.model.maybe_start_round()
         weights = self.model.maybe_train()
+        now = time.monotonic()
         if weights is not None:
             self.weights.publish(weights)
-            self._last_publish = time.monotonic()
+            self._last_publish = self._last_agreement = now  # training measured the agreement
+        elif now - self._last_agreement >= self.model.cfg.agreement_every_s:
+            self.model.measure_teacher_agreement()  # the policy moved on since: same r̂, newer segments
+            self._last_agreement = now
         self.report("running", self.model.stats())
         return weights is not None
 

@@ -39,6 +39,7 @@ from reward_model.config import RewardModelConfig
 from reward_model.segments import Segment, SegmentBuilder
 from reward_model.selection import select_pairs
 from reward_model.store import Label, LabelStore
+from reward_model.teacher import segment_returns
 
 log = logging.getLogger("navistar.reward_model")
 
@@ -79,18 +80,12 @@ class RewardModel:
         self.queries: dict[str, Query] = {}
         self.ready: deque[str] = deque()
         self.expired: set[str] = set()
-        self.answered: set[str] = self.store.query_ids()
-        self.labels: list[Label] = self.store.labels()
-        stale = [lab for lab in self.labels if lab.features0.shape[-1] != self.model.in_dim]
-        if stale:
-            raise ValueError(f"label store {self.store.path}: {len(stale)} labels hold reward features of another "
-                             f"layout (e.g. query {stale[0].query_id}: {stale[0].features0.shape[-1]} features, this "
-                             f"model reads {self.model.in_dim}); they were written by another version of navistar")
-        self.version = int(self.store.get_meta("version", "0"))
+        self.answered: set[str] = set()
+        self.labels: list[Label] = []
+        self.version = 0
         self.env_steps = 0
         self.rounds = 0
-        # PEBBLE: explore first; a restarted service with labels goes on at the usual pace.
-        self._next_round_at = cfg.round_every_steps if self.labels else cfg.first_round_due
+        self._next_round_at = cfg.first_round_due  # PEBBLE: explore first
         self._labels_at_train = 0
         self._run_steps_seen = False
         self.rejected: dict[str, int] = {}
@@ -98,11 +93,37 @@ class RewardModel:
         self.train_accuracy = float("nan")
         self.last_loss = float("nan")
         self.arrival_value = self.collision_value = float("nan")
+        self.teacher_agreement = float("nan")
         self.latest_weights: Message | None = None
         self.offered = 0
+
+    # ----------------------------------------------------------- save/restore
+    def save(self) -> None:
+        """Labels and published versions are committed as they come (a label before its ack); this folds the
+        store's write-ahead log into its file, so the folder can be copied as it is."""
+        self.store.checkpoint()
+
+    def restore(self) -> bool:
+        """Reload the store's labels and version counter into this fresh model and serve its last published
+        version at once; False if the store was empty. A restarted service with labels skips PEBBLE's wait."""
+        with self._lock:
+            if self.labels or self.version:
+                return False
+            labels = self.store.labels()
+            stale = [lab for lab in labels if lab.features0.shape[-1] != self.model.in_dim]
+            if stale:
+                raise ValueError(f"label store {self.store.path}: {len(stale)} labels hold reward features of "
+                                 f"another layout (e.g. query {stale[0].query_id}: {stale[0].features0.shape[-1]} "
+                                 f"features, this model reads {self.model.in_dim}); they were written by another "
+                                 "version of navistar")
+            self.labels, self.answered = labels, self.store.query_ids()
+            self.version = int(self.store.get_meta("version", "0"))
+            if labels:
+                self._next_round_at = self.cfg.round_every_steps
         self._restore_published()
-        if self.labels:
-            log.info("reward model: reloaded %d labels, version %d", len(self.labels), self.version)
+        if labels:
+            log.info("reward model: reloaded %d labels, version %d", len(labels), self.version)
+        return bool(labels) or self.version > 0
 
     def _restore_published(self) -> None:
         """A restarted service serves its last published version at once (decoded and checked like any frame
@@ -329,10 +350,44 @@ class RewardModel:
             stats = {"labels": self._labels_at_train, "holdout_accuracy": self.holdout_accuracy,
                      "arrival_value": self.arrival_value, "collision_value": self.collision_value}
             self.store.save_published(self.version, encode(self.latest_weights), json.dumps(stats))
+        self.measure_teacher_agreement()
         log.info("reward model v%d: %d labels, loss %.3f, train acc %.3f, held-out acc %.3f, arrival %+.1f, "
-                 "collision %+.1f (std of a step)", self.version, len(self.labels), self.last_loss,
-                 self.train_accuracy, self.holdout_accuracy, self.arrival_value, self.collision_value)
+                 "collision %+.1f (std of a step), teacher agreement %.3f", self.version, len(self.labels),
+                 self.last_loss, self.train_accuracy, self.holdout_accuracy, self.arrival_value,
+                 self.collision_value, self.teacher_agreement)
+        wrong = [text for text, bad in ((f"arriving {self.arrival_value:+.1f}", self.arrival_value <= 0),
+                                        (f"colliding {self.collision_value:+.1f}", self.collision_value >= 0)) if bad]
+        if wrong:
+            log.warning("reward model v%d pays %s std of an ordinary step: its sign disagrees with the teacher on "
+                        "terminal outcomes (SAC is paid for the wrong thing)", self.version, " and ".join(wrong))
         return self.latest_weights
+
+    _TEACHER_KEYS = ("robot", "next_robot", "next_agents", "next_visible", "valid", "terminated")
+
+    @torch.no_grad()
+    def measure_teacher_agreement(self, pairs: int = 2000) -> float:
+        """How often the ensemble-mean r̂ orders two of the newest ``agreement_segments`` segments (the
+        newest policy's behaviour) as the scripted teacher's ground truth does (pairs the ground truth ties
+        skipped). The held-out accuracy says whether r̂ fits its labels; this says whether it ranks what SAC
+        does now, which the labels of early rounds may not cover. Stored in :attr:`teacher_agreement`
+        (NaN before the first version or with fewer than 2 segments)."""
+        n = self.cfg.agreement_segments
+        with self._lock:
+            pool = list(self.segments.pool)[-n:] if n > 0 and self.latest_weights is not None else []
+        self.teacher_agreement = float("nan")
+        if len(pool) < 2:
+            return self.teacher_agreement
+        truth = segment_returns({k: np.stack([s.arrays[k] for s in pool]) for k in self._TEACHER_KEYS},
+                                self.cfg.teacher)
+        predicted = self.model.segment_returns(torch.stack([s.features for s in pool]),
+                                               torch.stack([s.valid for s in pool])).mean(0).numpy()
+        i, j = np.random.default_rng(self.version).integers(0, len(pool), (2, pairs))
+        decided = truth[i] != truth[j]  # also drops i == j
+        if not decided.any():
+            return self.teacher_agreement
+        agree = (predicted[i] > predicted[j]) == (truth[i] > truth[j])
+        self.teacher_agreement = float(agree[decided].mean())
+        return self.teacher_agreement
 
     def maybe_train(self) -> Message | None:
         if not self.labels:
@@ -355,7 +410,8 @@ class RewardModel:
             }
             for key, value in (("holdout_accuracy", self.holdout_accuracy), ("train_accuracy", self.train_accuracy),
                                ("reward_loss", self.last_loss), ("arrival_value", self.arrival_value),
-                               ("collision_value", self.collision_value)):
+                               ("collision_value", self.collision_value),
+                               ("teacher_agreement", self.teacher_agreement)):
                 if value == value:
                     s[key] = value
             for reason, count in self.rejected.items():

@@ -129,6 +129,12 @@ class LabelStore:
             row = self._db.execute("SELECT version, frame, stats FROM published WHERE id = 1").fetchone()
         return (int(row[0]), bytes(row[1]), str(row[2])) if row else None
 
+    def checkpoint(self) -> None:
+        """Fold the write-ahead log into the database file (everything in it is committed already)."""
+        if self.path is not None:
+            with self._lock:
+                self._db.execute("PRAGMA wal_checkpoint(TRUNCATE)")
+
     def close(self) -> None:
         with self._lock:
             self._db.close()

@@ -3,7 +3,10 @@
 Roles never know where their peers live: an actor adds experience to an
 :class:`ExperienceSink`, reads weights from a :class:`WeightsSource` and holds
 back while the :class:`ReplayPace` says the learner is behind; the learner
-draws from a :class:`BatchSource` and publishes to a :class:`WeightsSink`.
+draws from a :class:`BatchSource` and publishes to a :class:`WeightsSink`. The
+learner loop, the replay store and the reward model are :class:`Saveable`:
+their state outlives the process in the run folder, and a restarted or
+resumed role restores it the same way in either placement.
 :mod:`runtime.transport` implements each over Zenoh and in-process (one shared
 :class:`~runtime.transport.InProcessHub`): the serial and the cluster runner
 build the same role loops (``actors.main.ActorLoop``, ``learner.main.LearnerLoop``,
@@ -56,3 +59,15 @@ class PreferenceChannel(Protocol):
 
     def send(self, query_id: str, label: str) -> Message | None:
         """Submit a label; its ``label_ack``, or None if none came (a resend is safe: duplicates are refused)."""
+
+
+@runtime_checkable
+class Saveable(Protocol):
+    """State kept in the role's own place in the run folder (the learner's ``checkpoints/last.pt``, the replay's
+    memory-mapped storage and state file, the reward model's label store)."""
+
+    def save(self) -> None:
+        """Make the current state durable there (atomically: a crash leaves the previous save)."""
+
+    def restore(self) -> bool:
+        """Load what the last :meth:`save` left there into this freshly built role; False if there was nothing."""

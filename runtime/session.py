@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import base64
 import dataclasses
 import json
 import time
@@ -36,6 +37,17 @@ class ZenohConfig(Config):
     access_control: str = field(
         default="", repr=False, metadata=doc("router only: Zenoh access_control section as JSON (protocol.access)")
     )
+    tls_certificate: str = field(
+        default="", metadata=doc("router only: PEM file of its TLS certificate (for tls/ listen endpoints)")
+    )
+    tls_private_key: str = field(
+        default="", metadata=doc("router only: PEM file of the certificate's private key")
+    )
+    tls_root_ca: str = field(
+        default="", repr=False,
+        metadata=doc("client: PEM text of the run's certificate authority; a tls/ router must present a "
+                     "certificate it signed (the credentials file of a secured run carries it)"),
+    )
 
     def validate(self) -> None:
         for name in ("connect", "listen"):
@@ -50,6 +62,9 @@ class ZenohConfig(Config):
             raise ValueError("user/password: give both (usrpwd authentication) or neither")
         if (self.users_file or self.access_control) and self.mode != "router":
             raise ValueError("users_file/access_control: only a router checks credentials and access rules")
+        tls_listen = any(e.startswith("tls/") for e in self.listen)
+        if tls_listen and not (self.tls_certificate and self.tls_private_key):
+            raise ValueError("listen: a tls/ endpoint needs tls_certificate and tls_private_key")
 
     def with_credentials(self, path: str | Path) -> ZenohConfig:
         """This config authenticating as the user in ``path`` (JSON ``{"user": ..., "password": ...}``)."""
@@ -59,12 +74,15 @@ class ZenohConfig(Config):
             user, password = data["user"], data["password"]
             if not (isinstance(user, str) and isinstance(password, str) and user and password):
                 raise ValueError("user and password must be non-empty strings")
+            root_ca = data.get("tls_root_ca", "")
+            if not isinstance(root_ca, str) or (root_ca and "BEGIN CERTIFICATE" not in root_ca):
+                raise ValueError("tls_root_ca must be a PEM certificate")
         except FileNotFoundError:
             raise ConfigError(f"credentials file {path} does not exist") from None
         except (OSError, UnicodeDecodeError, ValueError, KeyError, TypeError) as err:
             raise ConfigError(f"credentials file {path} is not a JSON object with a user and a password "
                               f"({type(err).__name__}: {err})") from None
-        return self.replace(user=user, password=password)
+        return self.replace(user=user, password=password, tls_root_ca=root_ca or self.tls_root_ca)
 
     def to_zenoh(self):
         import zenoh
@@ -82,6 +100,15 @@ class ZenohConfig(Config):
             conf.insert_json5("transport/auth/usrpwd", json.dumps({"dictionary_file": self.users_file}))
         if self.access_control:
             conf.insert_json5("access_control", self.access_control)
+        if self.tls_certificate:
+            conf.insert_json5("transport/link/tls/listen_certificate", json.dumps(self.tls_certificate))
+            conf.insert_json5("transport/link/tls/listen_private_key", json.dumps(self.tls_private_key))
+        if self.tls_root_ca:
+            conf.insert_json5("transport/link/tls/root_ca_certificate_base64",
+                              json.dumps(base64.b64encode(self.tls_root_ca.encode()).decode()))
+            # The run's own authority signs only its router's certificate, so the certificate chain is the
+            # check; the host name a remote peer dials (an IP, a NAT address) need not be in it.
+            conf.insert_json5("transport/link/tls/verify_name_on_connect", "false")
         return conf
 
 
@@ -94,6 +121,10 @@ def open_session(cfg: ZenohConfig, say: Callable[[str], None] | None = None):
     (saying so through ``say`` every 10 s: a worker may start before its router), then raises ConnectError."""
     import zenoh
 
+    # Checked here, not in the config: a client's config is made from --connect before --credentials adds the CA.
+    if any(e.startswith("tls/") for e in cfg.connect) and not cfg.tls_root_ca:
+        raise ConfigError("connect: a tls/ router is trusted only with the run's certificate authority; the run's "
+                          "credentials files (RUN_DIR/secrets/<role>.<id>.json) carry it: pass --credentials FILE")
     deadline = time.monotonic() + cfg.connect_timeout_s
     said = 0.0
     while True:

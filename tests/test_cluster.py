@@ -17,6 +17,7 @@ import zenoh
 
 from actors.policy import NetworkPolicy
 from actors.worker import ActorWorker
+from deploy.monitor import RunMonitor
 from deploy.supervisor import Supervisor
 from learner.agent import SacAgent
 from learner.service import LearnerWorker, policy_parameters
@@ -263,12 +264,12 @@ def test_supervisor_curve_reports_outcome_rates_and_keeps_a_resumed_files_column
         sup = Supervisor(Keys("curve"), f"tcp/127.0.0.1:{free_port()}", [], progress=False, curve_path=path,
                          curve_every_s=0.0)
         try:
-            sup.view.outcomes.extend([1, 1, 2, 3, 1])  # success, success, collision, timeout, success
-            sup._log_curve()
+            sup.monitor.view.outcomes.extend([1, 1, 2, 3, 1])  # success, success, collision, timeout, success
+            sup.monitor.log_curve()
         finally:
             sup.shutdown()
     rows = list(csv.DictReader(fresh.open()))
-    assert len(rows) == 1 and tuple(rows[0]) == Supervisor.CURVE_COLUMNS
+    assert len(rows) == 1 and tuple(rows[0]) == RunMonitor.CURVE_COLUMNS
     assert [float(rows[0][k]) for k in ("success_rate", "collision_rate", "timeout_rate")] == [0.6, 0.2, 0.2]
     lines = resumed.read_text().splitlines()
     assert lines[0] == "wall_time_s,env_steps,success_rate" and len(lines) == 3
@@ -345,17 +346,18 @@ def test_supervisor_shows_the_learned_reward_and_warns_on_a_wrong_sign(tmp_path,
     sup = Supervisor(Keys("rw"), f"tcp/127.0.0.1:{free_port()}", [], progress=False,
                      curve_path=tmp_path / "curve.csv", curve_every_s=0.0, tb_dir=tmp_path / "tb")
     try:
-        assert sup._reward_text(sup.summary()) == ""  # handcrafted reward: nothing to show
-        with sup.view.lock:  # what a reward model's status carries (reward_model/service.py stats)
-            sup.view.status["reward/rm-0"] = {"reward_version": 2.0, "holdout_accuracy": 0.8, "labels": 180.0,
-                                              "arrival_value": 2.5, "collision_value": 0.9}
-        assert sup._reward_text(sup.summary()) == " r̂ v2 acc 0.80 arr +2.5 col +0.9"
-        sup._check_reward_signs()
-        sup._check_reward_signs()  # once per version
-        with sup.view.lock:
-            sup.view.status["reward/rm-0"].update(reward_version=3.0, collision_value=-1.5)
-        sup._check_reward_signs()  # right signs: quiet
-        sup._log_curve()
+        assert sup.monitor.reward_text(sup.monitor.summary()) == ""  # handcrafted reward: nothing to show
+        with sup.monitor.view.lock:  # what a reward model's status carries (reward_model/service.py stats)
+            sup.monitor.view.status["reward/rm-0"] = {"reward_version": 2.0, "holdout_accuracy": 0.8, "labels": 180.0,
+                                              "arrival_value": 2.5, "collision_value": 0.9,
+                                              "teacher_agreement": 0.64}
+        assert sup.monitor.reward_text(sup.monitor.summary()) == " r̂ v2 acc 0.80 agr 0.64 arr +2.5 col +0.9"
+        sup.monitor.check_reward_signs()
+        sup.monitor.check_reward_signs()  # once per version
+        with sup.monitor.view.lock:
+            sup.monitor.view.status["reward/rm-0"].update(reward_version=3.0, collision_value=-1.5)
+        sup.monitor.check_reward_signs()  # right signs: quiet
+        sup.monitor.log_curve()
     finally:
         sup.shutdown()
     warnings = [r.getMessage() for r in caplog.records if "disagrees with the teacher" in r.getMessage()]
@@ -363,6 +365,7 @@ def test_supervisor_shows_the_learned_reward_and_warns_on_a_wrong_sign(tmp_path,
                         "disagrees with the teacher on terminal outcomes (SAC is being paid for the wrong thing)"]
     row = next(csv.DictReader((tmp_path / "curve.csv").open()))
     assert float(row["reward_version"]) == 3 and float(row["collision_value"]) == -1.5
+    assert float(row["reward_teacher_agreement"]) == 0.64
     assert list((tmp_path / "tb").glob("events.*"))  # the same columns in TensorBoard
 
 
@@ -411,8 +414,8 @@ def test_supervisor_warns_while_no_actor_is_connected(capsys):
     sup = Supervisor(Keys("starve"), f"tcp/127.0.0.1:{free_port()}", [], progress=False)
     try:
         sup._warn_if_starved(after_s=0.0, every_s=0.0)
-        with sup.view.lock:
-            sup.view.alive.add("actor/actor-0")
+        with sup.monitor.view.lock:
+            sup.monitor.view.alive.add("actor/actor-0")
         sup._warn_if_starved(after_s=0.0, every_s=0.0)  # an actor is there: quiet
     finally:
         sup.shutdown()
@@ -424,13 +427,13 @@ def test_supervisor_warns_while_no_actor_is_connected(capsys):
 def test_supervisor_warns_while_the_learner_waits_for_its_first_reward(capsys):
     sup = Supervisor(Keys("wait"), f"tcp/127.0.0.1:{free_port()}", [], progress=False)
     try:
-        with sup.view.lock:
-            sup.view.status["learner/learner-0"] = {"updates": 10.0, "_waiting_for_reward": 1.0}
-            sup.view.status["reward/reward-0"] = {"reward_version": 0.0, "labels": 0.0}
-        sup._warn_if_waiting_for_reward(sup.summary(), after_s=0.0, every_s=0.0)
-        with sup.view.lock:
-            sup.view.status["learner/learner-0"]["_waiting_for_reward"] = 0.0
-        sup._warn_if_waiting_for_reward(sup.summary(), after_s=0.0, every_s=0.0)  # training again: quiet
+        with sup.monitor.view.lock:
+            sup.monitor.view.status["learner/learner-0"] = {"updates": 10.0, "_waiting_for_reward": 1.0}
+            sup.monitor.view.status["reward/reward-0"] = {"reward_version": 0.0, "labels": 0.0}
+        sup.monitor.warn_if_waiting_for_reward(sup.monitor.summary(), after_s=0.0, every_s=0.0)
+        with sup.monitor.view.lock:
+            sup.monitor.view.status["learner/learner-0"]["_waiting_for_reward"] = 0.0
+        sup.monitor.warn_if_waiting_for_reward(sup.monitor.summary(), after_s=0.0, every_s=0.0)  # training again: quiet
     finally:
         sup.shutdown()
     out = capsys.readouterr()

@@ -96,11 +96,11 @@ def test_supervisor_survives_a_curve_it_cannot_write(small_disk, caplog):
     sup = Supervisor(Keys("ro"), f"tcp/127.0.0.1:{free_port()}", [], progress=False, curve_path=curve,
                      curve_every_s=0.0)
     try:
-        sup._log_curve()
+        sup.monitor.log_curve()
         assert len(curve.read_text().splitlines()) == 2
         remount_read_only(small_disk)
-        sup._log_curve()  # no exception: a warning, and training would go on
-        sup._log_curve()
+        sup.monitor.log_curve()  # no exception: a warning, and training would go on
+        sup.monitor.log_curve()
     finally:
         sup.shutdown()
     warnings = [r for r in caplog.records if "cannot write" in r.getMessage()]

@@ -4,8 +4,8 @@
     B (10.77.0.2): two remote actors and a watcher (authenticated preference-source user, read-only)
     C (10.77.1.2): a peer with a wrong password
 
-The B link is cut and restored while training runs. Skipped, with the reason, where the machine forbids
-network namespaces (not root, no ``ip``, or the kernel refuses).
+The router listens on TLS (beyond loopback it must). The B link is cut and restored while training runs.
+Skipped, with the reason, where the machine forbids network namespaces (not root, no ``ip``, or the kernel refuses).
 """
 
 from __future__ import annotations
@@ -97,7 +97,7 @@ def in_ns(ns: str, *argv: str, log: Path | None = None) -> subprocess.Popen:
 
 def test_remote_actors_train_across_namespaces_survive_a_link_cut_and_strangers_are_refused(namespaces, tmp_path):
     run_dir, port = tmp_path / "mh", free_port()
-    endpoint = f"tcp/{A_TO_B}:{port}"
+    endpoint = f"tls/{A_TO_B}:{port}"  # beyond loopback: TLS, the run's authority in every credentials file
     overrides = [*TINY, "cluster.num_actors=0", f"cluster.listen={endpoint}", "total_env_steps=1000000",
                  "cluster.restart_delay_s=0.5"]
     train = in_ns(NS["A"], "train", "--run-dir", str(run_dir), "--minutes", "1.0", "--no-progress",
@@ -114,7 +114,8 @@ def test_remote_actors_train_across_namespaces_survive_a_link_cut_and_strangers_
 
         # A stranger in C: a made-up password for a real user name is refused, in one line, exit 2.
         forged = tmp_path / "forged.json"
-        forged.write_text(json.dumps({"user": "actor.actor-remote-3", "password": "guess"}))
+        root_ca = json.loads(mine[0].read_text())["tls_root_ca"]  # public: what a stranger may well have
+        forged.write_text(json.dumps({"user": "actor.actor-remote-3", "password": "guess", "tls_root_ca": root_ca}))
         stranger = in_ns(NS["C"], "actor", "--connect", endpoint, "--run-dir", str(run_dir), "--id",
                          "actor-remote-3", "--credentials", str(forged), "--connect-timeout", "2",
                          log=tmp_path / "stranger.log")

@@ -28,7 +28,8 @@ WARMUP = 200
 def stored(run_dir, cfg) -> dict[str, np.ndarray]:
     from navistar.cluster import replay_config
 
-    store = ReplayStore(replay_config(cfg), run_dir / "replay")  # reloads the run's memory-mapped transitions
+    store = ReplayStore(replay_config(cfg), run_dir / "replay")
+    assert store.restore()  # the run's memory-mapped transitions
     data = store.buffer.storage[np.arange(WARMUP)]
     return {name: data[name].numpy() for name in TRANSITION_ARRAYS}
 

@@ -94,7 +94,7 @@ def test_acknowledged_label_survives_sigkill_of_the_reward_model(tmp_path):
     stored = [(lab.query_id, lab.source, lab.label) for lab in store.labels()]
     assert stored == [(qid, "human-1", "right")]
     restarted = RewardModel(SMALL, 4, 0.25, store)  # a restart reloads every label and refuses a resend
-    assert len(restarted.labels) == 1
+    assert restarted.restore() and len(restarted.labels) == 1
     from protocol.messages import preference_label_message
 
     again = restarted.submit_label(encode(preference_label_message(qid, "human-1", "right")))

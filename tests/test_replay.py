@@ -57,8 +57,10 @@ def test_persist_and_reload(tmp_path):
     for i in range(4):
         store.insert(batch(4, 4 * i))  # wraps: keeps ids 4..15
     store.sample(3)
-    store.snapshot()
+    store.save()
     reloaded = ReplayStore(cfg, tmp_path)
+    assert len(reloaded.buffer) == 0  # built empty: restoring is explicit
+    assert reloaded.restore() and not reloaded.restore()  # once: the folder's state is its own after that
     assert len(reloaded.buffer) == 12 and reloaded.inserts == 16 and reloaded.samples == 3
     assert sorted(set(reloaded.sample(500).arrays["episode_id"].tolist())) == list(range(4, 16))
     reloaded.insert(batch(4, 16))  # evicts the oldest (4..7) first

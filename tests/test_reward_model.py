@@ -166,7 +166,7 @@ def test_label_store_of_another_feature_layout_is_refused(tmp_path):
     store.close()
     with pytest.raises(ValueError, match=r"q1: 35 features, this model reads 32"):
         RewardModel(RewardModelConfig(kind="learned", hidden=(8,)), 4, ENV.time_step,
-                    LabelStore(tmp_path / "labels.sqlite"))
+                    LabelStore(tmp_path / "labels.sqlite")).restore()
 
 
 # ---------------------------------------------------------------- selection
@@ -510,7 +510,7 @@ def test_restarted_reward_model_with_labels_skips_the_pre_training_wait(tmp_path
     model.store.close()
 
     restarted = RewardModel(cfg, 4, ENV.time_step, LabelStore(tmp_path / "l.sqlite"))
-    assert len(restarted.labels) == 1
+    assert restarted.restore() and len(restarted.labels) == 1
     rounds_at = []
     for arrays in rollout(30, seed=1):
         restarted.add_transitions(arrays, "a0")
@@ -569,8 +569,9 @@ def test_first_reward_model_waits_for_its_round_to_be_answered():
     assert model.version == 1
 
 
-def _first_round(cfg: RewardModelConfig, steps: int = 200) -> RewardModel:
-    """A reward model after its first round: rollout segments, one uniform round, scripted-teacher labels."""
+def _first_round(cfg: RewardModelConfig, steps: int = 200, invert: bool = False) -> RewardModel:
+    """A reward model after its first round: rollout segments, one uniform round, scripted-teacher labels
+    (``invert``: each decided label swapped, a labeller who wants the opposite)."""
     model = RewardModel(cfg, 4, ENV.time_step)
     for arrays in rollout(steps, seed=3):
         model.add_transitions(arrays, "a0")
@@ -579,6 +580,8 @@ def _first_round(cfg: RewardModelConfig, steps: int = 200) -> RewardModel:
     for _ in range(cfg.queries_per_round):
         query = model.next_query("t")
         label = teacher.label(query.arrays)
+        if invert:
+            label = {"left": "right", "right": "left"}.get(label, label)
         model.submit_label(encode(preference_label_message(query.meta["query_id"], "t", label)))
     assert model.maybe_train() is not None and model.version == 1
     return model
@@ -594,6 +597,22 @@ def test_after_the_first_round_arrival_pays_and_collision_costs():
     assert model.arrival_value >= margin - 1e-4 and model.collision_value <= -margin + 1e-4, (
         model.arrival_value, model.collision_value)
     assert model.stats()["arrival_value"] == model.arrival_value  # what status / the supervisor shows
+
+
+def test_status_reports_teacher_agreement_on_the_newest_segments(caplog):
+    """teacher_agreement ranks the newest segments with r̂ against the teacher's ground truth: high for a
+    model fit to the teacher's labels, low for one fit to their opposite, which also pays arriving less than
+    an ordinary step and is warned about (no outcome prior here to hold the signs)."""
+    cfg = RewardModelConfig(kind="learned", segment_length=10, first_round_steps=0, queries_per_round=60,
+                            train_every_labels=60, hidden=(32, 32), train_epochs=50, outcome_prior=False)
+    assert math.isnan(RewardModel(cfg, 4, ENV.time_step).stats().get("teacher_agreement", math.nan))
+    fit = _first_round(cfg)
+    inverted = _first_round(cfg, invert=True)
+    good, bad = fit.stats()["teacher_agreement"], inverted.stats()["teacher_agreement"]
+    assert good > 0.7 and bad < 0.4, (good, bad)
+    assert "disagrees with the teacher on terminal outcomes" in caplog.text  # the inverted one pays collisions
+    fit.cfg = cfg.replace(agreement_segments=0)
+    assert math.isnan(fit.measure_teacher_agreement()) and "teacher_agreement" not in fit.stats()
 
 
 def test_the_outcome_prior_is_what_sets_unseen_outcomes():
@@ -631,9 +650,12 @@ def test_a_restarted_reward_model_serves_its_last_version_at_once(tmp_path):
         query = model.next_query("t")
         model.submit_label(encode(preference_label_message(query.meta["query_id"], "t", teacher.label(query.arrays))))
     published = model.maybe_train()
+    model.save()
+    assert not (tmp_path / "labels.sqlite-wal").stat().st_size  # the write-ahead log folded into the file
     model.store.close()
 
     restarted = RewardModel(cfg, 4, ENV.time_step, LabelStore(tmp_path / "labels.sqlite"))
+    assert restarted.version == 0 and restarted.restore() and not restarted.restore()
     assert restarted.version == 1 and restarted.latest_weights is not None
     assert restarted.latest_weights.meta == published.meta
     for name, value in published.arrays.items():

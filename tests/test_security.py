@@ -6,14 +6,16 @@ Real router (the supervisor's), real role processes, real forged messages from r
 from __future__ import annotations
 
 import json
+import shutil
 import stat
+import subprocess
 import threading
 import time
 
 import numpy as np
 import pytest
 
-from deploy.credentials import credentials_path, provision
+from deploy.credentials import credentials_path, provision, router_certificates
 from navistar.cluster import launch
 from protocol import Keys, Message, decode, encode
 from protocol.access import access_control, username
@@ -68,10 +70,80 @@ def test_credentials_are_private_files_kept_across_restarts(tmp_path):
         ZenohConfig().with_credentials(tmp_path / "missing.json")
 
 
-def test_off_is_refused_beyond_loopback():
+def test_beyond_loopback_the_router_is_secured_and_speaks_tls():
+    with pytest.raises(ConfigError, match=r"listen: beyond loopback the router speaks TLS only .* use "
+                                          r"tls/0\.0\.0\.0:7447"):
+        tiny().with_overrides(["cluster.listen=tcp/0.0.0.0:7447"])
     with pytest.raises(ConfigError, match="security"):
-        tiny().with_overrides(["cluster.listen=tcp/0.0.0.0:7447", "cluster.security=off"])
-    tiny().with_overrides(["cluster.listen=tcp/0.0.0.0:7447"])  # secured: fine
+        tiny().with_overrides(["cluster.listen=tls/0.0.0.0:7447", "cluster.security=off"])
+    with pytest.raises(ConfigError, match="listen: must be a tcp/HOST:PORT or tls/HOST:PORT"):
+        tiny().with_overrides(["cluster.listen=udp/0.0.0.0:7447"])
+    tiny().with_overrides(["cluster.listen=tls/0.0.0.0:7447"])  # secured and encrypted: fine
+    tiny().with_overrides(["cluster.listen=tcp/127.0.0.1:7447"])  # loopback: tcp is fine
+
+
+needs_openssl = pytest.mark.skipif(shutil.which("openssl") is None,
+                                   reason="the openssl command (which makes a run's TLS certificates) is missing")
+
+
+@needs_openssl
+def test_tls_certificates_are_made_once_and_travel_in_the_credentials(tmp_path):
+    cert, key, root_ca = router_certificates(tmp_path)
+    assert "BEGIN CERTIFICATE" in root_ca and stat.S_IMODE(key.stat().st_mode) == 0o600
+    assert not list((tmp_path / "secrets" / "tls").glob("ca.key")) and not list(
+        (tmp_path / "secrets" / "tls").glob(".making-*"))  # the authority's key is gone once it has signed
+    assert router_certificates(tmp_path)[2] == root_ca  # reused (a resume keeps remote peers' files valid)
+    verified = subprocess.run(["openssl", "verify", "-CAfile", str(tmp_path / "secrets" / "tls" / "ca.pem"),
+                               str(cert)], capture_output=True, text=True)
+    assert verified.returncode == 0, verified.stderr
+    provision(tmp_path, [("actor", "actor-remote-0")], root_ca)
+    mine = credentials_path(tmp_path, "actor", "actor-remote-0")
+    peer = ZenohConfig(mode="client", connect=("tls/127.0.0.1:7447",)).with_credentials(mine)
+    assert peer.tls_root_ca == root_ca
+    with pytest.raises(ConfigError, match=r"connect: a tls/ router is trusted only with the run's certificate "
+                                          r"authority.*pass --credentials FILE"):
+        open_session(ZenohConfig(mode="client", connect=("tls/127.0.0.1:7447",)))
+    (tmp_path / "secrets" / "tls" / "router.key").unlink()
+    with pytest.raises(ConfigError, match=r"holds only some of ca\.pem, router\.pem, router\.key"):
+        router_certificates(tmp_path)
+
+
+@needs_openssl
+def test_a_tls_router_trusts_and_is_trusted_only_through_the_runs_authority(tmp_path):
+    """cluster.listen=tls/...: the local roles train over loopback tcp; a peer with the run's credentials file
+    joins over TLS and hears the run; plain tcp on the TLS port, or another authority's trust, gets nowhere."""
+    run_dir, port = tmp_path / "run", free_port()
+    keys = Keys("tls")
+    cfg = tiny(total_env_steps=10**6, time_budget_s=30.0).with_overrides([f"cluster.listen=tls/127.0.0.1:{port}"])
+    outcome: dict[str, object] = {}
+    _, _, other_ca = router_certificates(tmp_path / "other")  # another run's authority
+
+    def peer() -> None:
+        mine = credentials_path(run_dir, "source", "human-0")
+        if not poll(lambda: mine.exists() and len(processes_mentioning(str(run_dir))) >= 4, 60, 0.2):
+            return
+        tls = ZenohConfig(mode="client", connect=(f"tls/127.0.0.1:{port}",))
+        for name, cfg_ in (("plain tcp", ZenohConfig(mode="client", connect=(f"tcp/127.0.0.1:{port}",))),
+                           ("other authority", tls.with_credentials(mine).replace(tls_root_ca=other_ca))):
+            try:
+                open_session(cfg_).close()
+                outcome[name] = "admitted"
+            except ConnectError as err:
+                outcome[name] = str(err)
+        heard: list[int] = []
+        with open_session(tls.with_credentials(mine)) as session:
+            session.declare_subscriber(keys.weights("policy"),
+                                       lambda s: heard.append(decode(s.payload.to_bytes()).meta["version"]))
+            outcome["heard"] = poll(lambda: heard, 60, 0.2) and heard[0]
+
+    thread = threading.Thread(target=peer, daemon=True)
+    thread.start()
+    code, summary = launch(cfg, run_dir, run_id="tls", progress=False)
+    thread.join(timeout=30)
+    assert code == 0 and summary["updates"] > 0, summary
+    assert outcome.get("heard"), outcome  # policy weights, over TLS, to the run's own peer
+    assert "cannot join" in outcome["plain tcp"] and "cannot join" in outcome["other authority"], outcome
+    assert processes_mentioning(str(run_dir)) == []
 
 
 def test_a_message_on_another_senders_key_is_rejected(zenoh_pair):

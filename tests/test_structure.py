@@ -62,3 +62,20 @@ def test_one_command_line():
     for package in (*ROLES, "runtime", "protocol", "deploy"):
         for path in (REPO / package).rglob("*.py"):
             assert "argparse" not in path.read_text(), f"{path.relative_to(REPO)} parses its own command line"
+
+
+def test_stateful_roles_share_one_save_restore_interface(tmp_path):
+    """The learner loop, the replay store and the reward model are Saveable (runtime.interfaces), and a
+    part built on a folder holding nothing restores nothing."""
+    from learner.main import LearnerLoop
+    from replay.store import ReplayConfig, ReplayStore
+    from reward_model.config import RewardModelConfig
+    from reward_model.service import RewardModel
+    from runtime.interfaces import Saveable
+
+    for cls in (LearnerLoop, ReplayStore, RewardModel):
+        assert all(callable(getattr(cls, name, None)) for name in ("save", "restore")), cls
+    store = ReplayStore(ReplayConfig(capacity=8, min_size_to_sample=1), tmp_path / "replay")
+    model = RewardModel(RewardModelConfig(hidden=(4,)), 2, 0.25)
+    assert isinstance(store, Saveable) and isinstance(model, Saveable)
+    assert not store.restore() and not model.restore()

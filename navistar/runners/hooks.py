@@ -50,6 +50,7 @@ class Validation:
                m["timeout_rate"], m["nav_time"], m.get("social_score")]
         with open(self.curve_path, "a") as fh:
             fh.write(",".join("" if v is None else f"{v:.6g}" if isinstance(v, float) else str(v) for v in row) + "\n")
+        loop.hook_stats["val_success_rate"] = m["success_rate"]  # the run's progress bar and curve show it
         if m["success_rate"] > self.best:
             self.best = m["success_rate"]
             loop.checkpoint(self.best_path)

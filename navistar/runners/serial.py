@@ -12,7 +12,8 @@ against the learner exactly as in a cluster. It writes into ``run_dir``::
     replay/                the replay store's memory-mapped transitions and state
     reward_model/          labels and published reward weights (reward.kind=learned)
     test.json              the final test on held-out cases
-    tb/                    TensorBoard event files
+    cluster_curve.csv      the run's status every 10 s (the cluster's columns: deploy.monitor.RunMonitor)
+    tb/                    TensorBoard event files (tb/cluster: the same columns)
 
 ``train(config, run_dir, resume=True)`` continues from ``last.pt`` and the stored replay, as a
 resumed cluster does.
@@ -28,11 +29,11 @@ from typing import Any
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
 from actors.main import ActorLoop, actor_seed
 from actors.policy import NetworkPolicy
 from actors.worker import ActorWorker
+from deploy.monitor import RunMonitor
 from learner.main import LearnerLoop, make_agent
 from learner.service import LearnerWorker
 from navistar.cluster import actor_config, learner_loop_config, replay_config, reward_plan
@@ -43,6 +44,7 @@ from protocol.rejections import RejectionCounter
 from protocol.schemas import transition_bytes
 from replay.store import ReplayStore
 from runtime.config import ConfigError
+from runtime.interfaces import Saveable
 from runtime.transport import InProcessHub
 
 log = logging.getLogger("navistar.serial")
@@ -82,22 +84,30 @@ def train(config: TrainConfig, run_dir: str | Path | None = None, resume: bool =
     T, A = config.env.history_length, config.env.num_humans + 1
     last = run_dir / "checkpoints" / "last.pt"
     rejections = RejectionCounter("serial")  # in one process a rejection is a bug: it is logged and counted
-    status: dict[str, dict[str, float]] = {}
+    # What the cluster's supervisor shows, fed from the roles' reports instead of status messages.
+    monitor = RunMonitor(run_dir / "cluster_curve.csv", tb_dir=run_dir / "tb" / "cluster", progress=progress,
+                         desc="train (serial)", name="serial")
 
-    def reporter(role: str):
+    def reporter(role: str, node_id: str):
         def report(state: str, stats: dict[str, float]) -> None:
-            status[role] = stats
+            monitor.record_status(role, node_id, state, stats)
         return report
 
     store = ReplayStore(replay_config(config), run_dir / "replay", transition_bytes=transition_bytes(T, A))
     hub = InProcessHub(store)
-    agent, resumed = make_agent(config.env, config.encoder, config.learner, config.seed, last if resume else None)
+    agent = make_agent(config.env, config.encoder, config.learner, config.seed)
     writer = SummaryWriter(str(run_dir / "tb"))
     validation = Validation(config, run_dir, writer)
     learner = LearnerLoop(agent, LearnerWorker(agent, hub, hub, publish_every=config.cluster.publish_every),
-                          learner_loop_config(config), last, reporter("learner"), rejections.reject,
+                          learner_loop_config(config), last, reporter("learner", "learner-0"), rejections.reject,
                           reward=reward_plan(config), reward_weights=hub.weights_source("reward"), writer=writer,
-                          resumed=resumed, hooks=(validation,))
+                          hooks=(validation,))
+    preferences = (_preference_roles(config, run_dir, hub, reporter("reward", "reward-0"))
+                   if config.reward.kind == "learned" else None)
+    saveables: list[Saveable] = [learner, store] + ([preferences.model] if preferences is not None else [])
+    if resume:  # the cluster's roles restore the same way when their processes start
+        for part in saveables:
+            part.restore()
     # cluster.num_actors actors, each with the seed its process would have; after a resume they play other
     # training cases than the first part did (as restarted actors do).
     actors = []
@@ -105,16 +115,14 @@ def train(config: TrainConfig, run_dir: str | Path | None = None, resume: bool =
         worker = ActorWorker(f"actor-{index}", config.env, actor_config(config),
                              NetworkPolicy(config.env, config.encoder, config.learner.actor_hidden), hub,
                              hub.weights_source("policy"),
-                             seed=actor_seed(config.seed, index, int(resumed.get("env_steps", 0))))
-        actors.append(ActorLoop(worker, hub, reporter(f"actor-{index}"), rejections.reject))
-    preferences = _preference_roles(config, run_dir, hub, reporter("reward")) if config.reward.kind == "learned" \
-        else None
+                             seed=actor_seed(config.seed, index, int(learner.resumed.get("env_steps", 0))))
+        actors.append(ActorLoop(worker, hub, reporter("actor", f"actor-{index}"), rejections.reject))
+        monitor.set_alive(f"actor/actor-{index}", True)
 
     recent: deque[float] = deque(maxlen=100)
     returns: deque[float] = deque(maxlen=100)
     episodes = 0
-    bar = tqdm(total=config.total_env_steps, initial=min(store.inserts, config.total_env_steps), unit="step",
-               disable=not progress, dynamic_ncols=True, desc="train (serial)")
+    next_tick = 0.0
     try:
         while not learner.done():
             acted = sum(actor.step() for actor in actors) > 0
@@ -123,23 +131,23 @@ def train(config: TrainConfig, run_dir: str | Path | None = None, resume: bool =
             learned = learner.step()
             for message in hub.drain_episodes():
                 episodes += len(message.arrays["outcome"])
+                monitor.record_outcomes(message.arrays["outcome"].tolist())
                 recent.extend((message.arrays["outcome"] == OUTCOME_CODES["success"]).astype(float))
                 returns.extend(message.arrays["episode_return"].astype(float))
             if not acted and not learned and learner.reward is None:
                 raise RuntimeError("serial run stalled: the actor is throttled and the learner gets no batch "
                                    f"(replay {store.stats()})")
-            bar.n = min(store.inserts, config.total_env_steps)
-            if acted and actors[0].worker.env_steps % (50 * config.num_envs) == 0:
-                bar.set_postfix(upd=agent.num_updates, succ=f"{np.mean(recent):.2f}" if recent else "-",
-                                val="-" if validation.last is None else f"{validation.last['success_rate']:.2f}",
-                                refresh=False)
-                bar.refresh()
+            if time.monotonic() >= next_tick:  # as often as the supervisor's loop
+                next_tick = time.monotonic() + 0.5
+                monitor.record_status("replay", "replay-0", "running", store.stats())
+                monitor.tick()
         learner.finish()
         for actor in actors:
             actor.close()
     finally:
-        bar.close()
-        store.snapshot()
+        monitor.close()
+        for part in saveables[1:]:  # the learner saved in finish() (not again after a failure: keep its last)
+            part.save()
         if preferences is not None:
             preferences.close()
     if rejections.counts:
@@ -150,7 +158,7 @@ def train(config: TrainConfig, run_dir: str | Path | None = None, resume: bool =
         "train_success_rate": float(np.mean(recent)) if recent else None,
         "episode_return": float(np.mean(returns)) if returns else None,
         "wall_time_s": learner.elapsed_s(), "val": validation.last, "best_val_success": validation.best,
-        "test": None, "test_table": None, "reward_model": status.get("reward"),
+        "test": None, "test_table": None, "reward_model": (monitor.view.role_stats("reward") or [None])[0],
     }
     test = final_test(config, run_dir, progress=progress)
     if test is not None:
