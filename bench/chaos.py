@@ -124,19 +124,13 @@ class Watcher:
 
 
 def role_pid(run_dir: Path, role: str) -> int | None:
-    """The pid of the role process (``navistar.cli <role>``, actor-0 for actors) of this run."""
-    for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit():
-            continue
-        try:
-            argv = (entry / "cmdline").read_bytes().split(b"\0")
-        except OSError:
-            continue
-        text = [a.decode(errors="replace") for a in argv]
-        if (str(run_dir) in text and "navistar.cli" in text and role in text
-                and (role != "actor" or "actor-0" in text)):
-            return int(entry.name)
-    return None
+    """The pid of the role's process (actor-0 for actors), from the supervisor's ``RUN_DIR/logs/pids.json``
+    (a role handed to a warm spare runs under the spare's command line, so ps cannot tell)."""
+    try:
+        pid = json.loads((run_dir / "logs" / "pids.json").read_text()).get(STATUS_NAME[role])
+    except (OSError, ValueError):
+        return None
+    return int(pid) if pid and Path(f"/proc/{pid}").exists() else None
 
 
 def wait_for(condition, timeout: float, step: float = 0.05) -> float | None:

@@ -28,9 +28,22 @@ def reference_gflops(seconds: float = 3.0) -> float:
 
 def append_row(path: Path, columns: Sequence[str], row: dict) -> None:
     """Append ``row`` (the ``columns`` of it, blank where missing) to the CSV ``path``, header first if new.
-    Counts stay integers, other floats get 4 significant digits."""
+    Counts stay integers, other floats get 4 significant digits. A file written before columns were added
+    is rewritten once with the new header (its rows blank in the new columns)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     new = not path.exists()
+    if not new:
+        with open(path, newline="") as fh:
+            reader = csv.DictReader(fh)
+            header, rows = reader.fieldnames or [], list(reader)
+        if header != list(columns):
+            missing = [c for c in header if c not in columns]
+            if missing:
+                raise ValueError(f"{path}: holds columns {missing} this benchmark does not write")
+            with open(path, "w", newline="") as fh:
+                writer = csv.DictWriter(fh, fieldnames=list(columns))
+                writer.writeheader()
+                writer.writerows(rows)
     with open(path, "a", newline="") as fh:
         writer = csv.DictWriter(fh, fieldnames=list(columns))
         if new:

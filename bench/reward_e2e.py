@@ -1,7 +1,7 @@
 """End to end: SAC on the learned (preference) reward vs on the handcrafted reward, same budget, one run.
 
     python bench/reward_e2e.py [--minutes 30] [--preset quick] [--seeds 0 1 2] [--out runs/reward_e2e]
-                               [--set key=value ...]
+                               [--only learned] [--load N] [--set key=value ...]
 
 Runs ``navistar train`` through the local cluster twice with the same preset,
 seed and wall-clock budget: once with ``reward.kind=handcrafted`` (the
@@ -20,7 +20,9 @@ With several ``--seeds`` the pair runs once per seed (``OUT/seed<k>/``). Every
 finished run appends one row to ``docs/results/reward_e2e.csv`` (seed, reward,
 budget, updates, updates/s, env steps, labels, test success / collision /
 timeout, F_SC, and the machine's reference GFLOP/s measured before the run), so
-seeds accumulate across invocations and sessions.
+seeds accumulate across invocations and sessions. With ``--load N``, N busy
+processes compete for the cores during each run (the learner deliberately
+slowed, as on a shared machine).
 """
 
 from __future__ import annotations
@@ -42,9 +44,12 @@ ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "docs" / "results" / "reward_e2e.csv"
 RESULT_COLUMNS = ("date", "commit", "preset", "reward", "seed", "minutes", "overrides", "reference_gflops",
                   "updates", "updates_per_s", "env_steps", "labels", "success_rate", "collision_rate",
-                  "timeout_rate", "nav_time", "social_score")
+                  "timeout_rate", "nav_time", "social_score", "load", "reward_model_cpu", "teacher_agreement")
 KEYS = ("success_rate", "collision_rate", "timeout_rate", "nav_time", "discomfort_frequency", "social_score")
 TARGET_RATIO = 0.90
+
+
+BUSY = "import time\nwhile True:\n    time.perf_counter()\n"  # one core's worth of a competing program
 
 
 def train(kind: str, args: argparse.Namespace, run_dir: Path, seed: int) -> dict:
@@ -54,7 +59,14 @@ def train(kind: str, args: argparse.Namespace, run_dir: Path, seed: int) -> dict
         cmd += ["--set", override]
     print(f"[{time.strftime('%H:%M:%S')}] {kind}: {' '.join(cmd[2:])}", flush=True)
     started = time.monotonic()
-    code = subprocess.call(cmd)
+    # --load: busy processes beside the run, as on a shared machine (the learner gets fewer updates per second)
+    busy = [subprocess.Popen([sys.executable, "-c", BUSY]) for _ in range(args.load)]
+    try:
+        code = subprocess.call(cmd)
+    finally:
+        for proc in busy:
+            proc.kill()
+            proc.wait()
     if code != 0:
         raise SystemExit(f"reward_e2e: the {kind} run exited with code {code}; see {run_dir / 'logs'}")
     test = json.loads((run_dir / "test.json").read_text())
@@ -62,7 +74,16 @@ def train(kind: str, args: argparse.Namespace, run_dir: Path, seed: int) -> dict
     result = {"wall_s": time.monotonic() - started, "test": {k: test[k] for k in KEYS},
               "env_steps": curve[-1]["env_steps"] if curve else 0.0, "updates": curve[-1]["updates"] if curve else 0.0,
               "curve": curve}
-    return {**result, **label_count(run_dir)}
+    return {**result, **label_count(run_dir), **curve_figures(curve)}
+
+
+def curve_figures(curve: list[dict[str, float]]) -> dict[str, float]:
+    """The reward model's mean CPU share (cores) and its last teacher agreement, from the run's curve."""
+    cpu = [r["reward_model_cpu"] for r in curve if r.get("reward_model_cpu", 0.0) > 0]
+    agreement = [r["reward_teacher_agreement"] for r in curve
+                 if r.get("reward_teacher_agreement", float("nan")) == r.get("reward_teacher_agreement")]
+    return {"reward_model_cpu": sum(cpu) / len(cpu) if cpu else 0.0,
+            "teacher_agreement": agreement[-1] if agreement else float("nan")}
 
 
 def append_result(row: dict) -> None:
@@ -126,7 +147,7 @@ def run_pair(args: argparse.Namespace, seed: int, out: Path) -> dict:
             curve = read_curve(run_dir / "cluster_curve.csv")
             results[kind] = {"test": {k: test[k] for k in KEYS}, "curve": curve,
                              "env_steps": curve[-1]["env_steps"], "updates": curve[-1]["updates"],
-                             **label_count(run_dir)}
+                             **label_count(run_dir), **curve_figures(curve)}
             continue
         if run_dir.exists():  # an unfinished run: training starts over, it is not resumed
             print(f"{kind}: {run_dir} holds an unfinished run; removing it and training again")
@@ -141,7 +162,10 @@ def run_pair(args: argparse.Namespace, seed: int, out: Path) -> dict:
                            "reference_gflops": f"{gflops:.1f}", "updates": int(res["updates"]),
                            "updates_per_s": f"{res['updates'] / (args.minutes * 60):.2f}",
                            "env_steps": int(res["env_steps"]), "labels": res.get("labels", 0),
-                           **{k: round(res["test"][k], 4) for k in KEYS}})
+                           **{k: round(res["test"][k], 4) for k in KEYS}, "load": args.load,
+                           "reward_model_cpu": round(res["reward_model_cpu"], 3),
+                           "teacher_agreement": "" if res["teacher_agreement"] != res["teacher_agreement"]
+                           else round(res["teacher_agreement"], 3)})
 
     print(f"\nseed {seed}{'':15s}" + "".join(f"{k:>14s}" for k in results))
     for key in (*KEYS, "env_steps", "updates", "labels"):
@@ -173,6 +197,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-results", action="store_true", help=f"do not append to {RESULTS.relative_to(ROOT)}")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="config override applied to both runs")
+    parser.add_argument("--load", type=int, default=0, metavar="N",
+                        help="N busy processes beside each run (a shared machine: the learner gets fewer "
+                             "updates per second); recorded in the results' load column")
     args = parser.parse_args(argv)
     out = Path(args.out or time.strftime("runs/reward_e2e-%Y%m%d-%H%M%S"))
     summaries = [run_pair(args, seed, out / f"seed{seed}" if len(args.seeds) > 1 else out) for seed in args.seeds]

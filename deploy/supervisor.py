@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import json
 import logging
 import os
 import signal
@@ -26,6 +27,7 @@ from tqdm import tqdm
 
 from deploy.monitor import RunMonitor
 from protocol import Keys, Message, RejectionCounter, encode
+from runtime.files import atomic_write_text
 from runtime.session import ZenohConfig, open_session
 
 log = logging.getLogger("navistar.deploy")
@@ -67,18 +69,75 @@ class RoleProcess:
                 return line[:max_chars]
         return lines[-1][:max_chars] if lines else ""
 
-    def start(self) -> None:
+    def start(self, spare: subprocess.Popen | None = None) -> None:
+        """Start the role: in a new process, or by handing its command line to a warm ``spare`` (SparePool)."""
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
+        argv = self.restart_argv if (self.restarts and self.restart_argv) else self.argv
+        env = {"NAVISTAR_RESTARTS": str(self.restarts)}
+        if spare is not None:
+            order = json.dumps({"argv": argv, "env": env, "log": str(self.log_path)}) + "\n"
+            try:
+                assert spare.stdin is not None
+                spare.stdin.write(order.encode())
+                spare.stdin.close()
+                self.process, self.started_at = spare, time.monotonic()
+                return
+            except (OSError, ValueError):  # it died meanwhile: start the role the usual way
+                log.warning("a warm spare was gone; starting %s/%s afresh", self.role, self.id)
         log_file = open(self.log_path, "ab")  # noqa: SIM115 - handed to the child, closed below
         try:
-            argv = self.restart_argv if (self.restarts and self.restart_argv) else self.argv
             self.process = subprocess.Popen(argv, stdout=log_file, stderr=subprocess.STDOUT,
                                             stdin=subprocess.DEVNULL, start_new_session=True,
-                                            preexec_fn=_die_with_parent,
-                                            env={**os.environ, "NAVISTAR_RESTARTS": str(self.restarts)})
+                                            preexec_fn=_die_with_parent, env={**os.environ, **env})
         finally:
             log_file.close()
         self.started_at = time.monotonic()
+
+
+class SparePool:
+    """Warm spares: processes that have imported torch, TorchRL and the roles' code (``navistar spare``) and
+    wait to become a restarted role. Those imports are most of a role's start-up (4-8 s on a busy 2-core
+    machine); a spare serves in about a second. A new spare starts ``idle_after_s`` after the last start or
+    hand-over, so its imports do not compete with the roles that are starting."""
+
+    def __init__(self, argv: list[str], size: int, log_path: Path, idle_after_s: float = 20.0) -> None:
+        self.argv, self.size, self.log_path, self.idle_after_s = argv, size, log_path, idle_after_s
+        self.ready: list[subprocess.Popen] = []
+        self._quiet_since = time.monotonic()
+
+    def tick(self) -> None:
+        self.ready = [p for p in self.ready if p.poll() is None]
+        if len(self.ready) >= self.size or time.monotonic() - self._quiet_since < self.idle_after_s:
+            return
+        self.log_path.parent.mkdir(parents=True, exist_ok=True)
+        with open(self.log_path, "ab") as log_file:
+            self.ready.append(subprocess.Popen(self.argv, stdin=subprocess.PIPE, stdout=log_file,
+                                               stderr=subprocess.STDOUT, start_new_session=True,
+                                               preexec_fn=_die_with_parent))
+        self._quiet_since = time.monotonic()
+
+    def take(self) -> subprocess.Popen | None:
+        """A live spare for a role to become (None: none ready, start the role afresh)."""
+        self._quiet_since = time.monotonic()
+        while self.ready:
+            spare = self.ready.pop(0)
+            if spare.poll() is None:
+                return spare
+        return None
+
+    def close(self) -> None:
+        """Spares not needed any more exit on EOF; any still there after a few seconds are killed."""
+        for spare in self.ready:
+            with contextlib.suppress(OSError, ValueError):
+                assert spare.stdin is not None
+                spare.stdin.close()
+        for spare in self.ready:
+            try:
+                spare.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                spare.kill()
+                spare.wait()
+        self.ready = []
 
     def poll(self) -> int | None:
         return None if self.process is None else self.process.poll()
@@ -91,8 +150,12 @@ class Supervisor:
                  max_restarts: int = 20, shutdown_timeout_s: float = 30.0, progress: bool = True,
                  crash_loop_exits: int = 3, crash_loop_s: float = 10.0,
                  curve_path: Path | None = None, curve_every_s: float = 10.0, tb_dir: Path | None = None,
-                 router_config: ZenohConfig | None = None) -> None:
+                 router_config: ZenohConfig | None = None, spares: SparePool | None = None,
+                 pids_path: Path | None = None) -> None:
+        """``spares``: warm processes restarts are handed to; ``pids_path``: a JSON file ``{"role/id": pid}``
+        rewritten at every (re)start (the process of each role, whichever way it started)."""
         self.keys = keys
+        self.spares, self.pids_path = spares, pids_path
         self.listen = listen
         # A role that exits non-zero this many times in a row, each within crash_loop_s of its start, is broken
         # (bad config, disk full), not unlucky: restarting it again only hides why.
@@ -164,9 +227,12 @@ class Supervisor:
         for proc in self.processes:
             proc.start()
             log.info("started %s/%s (pid %d)", proc.role, proc.id, proc.process.pid)
+        self._write_pids()
         code = 0
         try:
             while not self.stop_requested.is_set():
+                if self.spares is not None:
+                    self.spares.tick()
                 finished = self._check_processes(done_role)
                 if finished is not None:
                     code = finished
@@ -197,7 +263,7 @@ class Supervisor:
                                 proc.role, proc.id, -code, proc.restarts, self.max_restarts)
                     tqdm.write(f"[supervisor] {proc.role}/{proc.id} killed (signal {-code}); restarting it from its "
                                f"newest checkpoint ({proc.restarts}/{self.max_restarts})")
-                    proc.start()
+                    self._restart(proc)
                     continue
                 if code != 0:
                     self.failure = f"{proc.role}/{proc.id} exited with {code}: {proc.last_error() or 'no error logged'}"
@@ -220,8 +286,22 @@ class Supervisor:
             log.warning("%s/%s exited with %d; restart %d", proc.role, proc.id, code, proc.restarts)
             tqdm.write(f"[supervisor] {proc.role}/{proc.id} died (exit {code}); restarting "
                        f"({proc.restarts}/{self.max_restarts})")
-            proc.start()
+            self._restart(proc)
         return None
+
+    def _restart(self, proc: RoleProcess) -> None:
+        spare = self.spares.take() if self.spares is not None else None
+        proc.start(spare)
+        log.info("restarted %s/%s (pid %d%s)", proc.role, proc.id, proc.process.pid,
+                 ", a warm spare" if spare is not None else "")
+        self._write_pids()
+
+    def _write_pids(self) -> None:
+        if self.pids_path is None:
+            return
+        pids = {f"{p.role}/{p.id}": p.process.pid for p in self.processes if p.process is not None}
+        with contextlib.suppress(OSError):  # a full disk must not stop the supervision
+            atomic_write_text(self.pids_path, json.dumps(pids))
 
     def _give_up(self, proc: RoleProcess, code: int, why: str) -> int:
         """End the run because ``proc`` cannot go on; one line says which role and its last error."""
@@ -251,6 +331,8 @@ class Supervisor:
         The stop message is repeated until everyone has exited, so a role that was still
         starting up when the first one went out hears a later one.
         """
+        if self.spares is not None:
+            self.spares.close()
         stop = encode(Message("control", {"command": "stop"}))
         self._sent_stop = True
         deadline = time.monotonic() + self.shutdown_timeout_s

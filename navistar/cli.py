@@ -476,12 +476,56 @@ def build_parser() -> argparse.ArgumentParser:
     at.add_argument("--out", default="attention.png", help="output PNG (default attention.png)")
     at.set_defaults(func=cmd_attention)
 
+    sp = sub.add_parser("spare", help="(started by the supervisor) a warm process that becomes a restarted role",
+                        description="Import torch, TorchRL and the roles' code, then wait on stdin for the role "
+                                    "to become: the supervisor keeps one ready (cluster.warm_spares) so that a "
+                                    "killed role serves again in about a second instead of spending its imports.")
+    sp.add_argument("--run-dir", required=True, help="the run folder (names the spare's run in ps)")
+    sp.set_defaults(func=cmd_spare)
+
     cf = sub.add_parser("config", help="list configuration fields, defaults and docs")
     cf.add_argument("--section", choices=["env", "train"], default="train",
                     help="train (the whole training run, default) or env (the environment alone)")
     cf.add_argument("--json", action="store_true", help="print the defaults as JSON instead")
     cf.set_defaults(func=cmd_config)
     return parser
+
+
+def cmd_spare(args: argparse.Namespace) -> int:
+    """A warm spare (deploy.supervisor.SparePool): import what every role needs, then wait for the one JSON line
+    that says which role to become ({"argv": ..., "env": ..., "log": ...}); EOF: not needed, exit."""
+    import time
+
+    started = time.monotonic()
+    import tensordict  # noqa: F401 - the seconds a restarted role would otherwise spend importing
+    import torch  # noqa: F401
+    import torchrl  # noqa: F401
+
+    import actors.main  # noqa: F401
+    import learner.main  # noqa: F401
+    import replay.main  # noqa: F401
+    import reward_model.server
+    import reward_model.service  # noqa: F401
+
+    print(f"spare {os.getpid()} ready (imports took {time.monotonic() - started:.1f} s)", flush=True)
+    line = sys.stdin.readline()
+    if not line:
+        return 0
+    order = json.loads(line)
+    argv, env, log_path = order["argv"], order["env"], order["log"]
+    prefix = [sys.executable, "-m", "navistar.cli"]
+    if argv[:3] != prefix or not isinstance(env, dict) or not isinstance(log_path, str):
+        print(f"navistar spare: error: not a role command line: {argv!r}", file=sys.stderr)
+        return 2
+    fd = os.open(log_path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+    os.dup2(fd, 1)
+    os.dup2(fd, 2)
+    os.close(fd)
+    devnull = os.open(os.devnull, os.O_RDONLY)
+    os.dup2(devnull, 0)
+    os.close(devnull)
+    os.environ.update({str(k): str(v) for k, v in env.items()})
+    return main(argv[3:])
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -73,6 +73,12 @@ class ClusterConfig(Config):
                      "made in RUN_DIR/secrets/tls/; the local roles then use a loopback tcp/ endpoint)"),
     )
     restart_delay_s: float = field(default=1.0, metadata=doc("wait before restarting a dead actor (s)"))
+    warm_spares: int = field(
+        default=1,
+        metadata=doc("processes kept ready with torch, TorchRL and the roles' code imported; a killed role is handed "
+                     "to one and serves again in about a second instead of spending 4-8 s on imports (each waits "
+                     "idle, using memory only); 0 = restart every role as a new process"),
+    )
     max_restarts: int = field(default=20, metadata=doc("restarts allowed per actor before giving up"))
     security: Literal["on", "off"] = field(
         default="on",
@@ -108,6 +114,7 @@ class ClusterConfig(Config):
         self._require(proto == "tcp" or self.security == "on", "security",
                       "a tls/ router needs security=on (its certificates and the peers' credentials go together)")
         self._require(self.restart_delay_s >= 0, "restart_delay_s", "must be >= 0")
+        self._require(0 <= self.warm_spares <= 8, "warm_spares", "must be in [0, 8]")
         self._require(self.max_restarts >= 0, "max_restarts", "must be >= 0")
         self._require(self.remote_actors >= 0, "remote_actors", "must be >= 0")
         self._require(self.remote_sources >= 0, "remote_sources", "must be >= 0")
@@ -199,7 +206,7 @@ def launch(cfg: TrainConfig, run_dir: Path, run_id: str, resume: bool = False,
 
     Returns the learner's exit code and the supervisor's last summary of the cluster.
     """
-    from deploy.supervisor import RoleProcess, Supervisor, role_argv
+    from deploy.supervisor import RoleProcess, SparePool, Supervisor, role_argv
     from protocol import Keys
     from runtime.session import ZenohConfig
 
@@ -231,10 +238,12 @@ def launch(cfg: TrainConfig, run_dir: Path, run_id: str, resume: bool = False,
     router = ZenohConfig(mode="router", listen=tuple(dict.fromkeys((endpoint, local))))
     if cfg.cluster.security == "on":
         router = secure_router(router, cfg, run_dir, keys, processes)
+    spares = SparePool(role_argv("spare", "--run-dir", str(run_dir)), cfg.cluster.warm_spares,
+                       logs / "spare.log") if cfg.cluster.warm_spares else None
     supervisor = Supervisor(keys, endpoint, processes, restart_delay_s=cfg.cluster.restart_delay_s,
                             max_restarts=cfg.cluster.max_restarts, progress=progress,
                             curve_path=run_dir / "cluster_curve.csv", tb_dir=run_dir / "tb" / "cluster",
-                            router_config=router)
+                            router_config=router, spares=spares, pids_path=logs / "pids.json")
     started = time.monotonic()
     where = f"{endpoint} (TLS, for other machines) and {local} (this machine's roles)" if local != endpoint \
         else endpoint

@@ -37,6 +37,7 @@ TINY = [
     "env.num_humans=3", "encoder.kind=mlp", "encoder.mlp_width=32", "learner.actor_hidden=[32,32]",
     "learner.critic_hidden=[32,32]", "learner.batch_size=32", "warmup_steps=200", "num_envs=4",
     "test_episodes=0", "eval_interval=0", "cluster.publish_every=10", "cluster.restart_delay_s=0.5",
+    "cluster.warm_spares=0",  # a spare's imports would cost each short test run seconds of CPU (test below)
 ]
 
 
@@ -151,6 +152,28 @@ def test_a_killed_learner_is_restarted_from_its_checkpoint_and_the_run_finishes(
     log = (run_dir / "logs" / "learner.log").read_text()
     assert "learner resumed from" in log and "learner done" in log
     assert processes_mentioning(str(run_dir)) == []
+
+
+def test_a_warm_spare_becomes_the_restarted_role_at_once_and_spares_leave_with_the_run(tmp_path):
+    """SparePool: the spare imports torch, TorchRL and the roles' code ahead; a role handed to it runs under
+    the spare's pid and writes to the role's own log."""
+    from deploy.supervisor import RoleProcess, SparePool, role_argv
+
+    logs = tmp_path / "logs"
+    pool = SparePool(role_argv("spare", "--run-dir", str(tmp_path)), 1, logs / "spare.log", idle_after_s=0.0)
+    pool.tick()
+    (spare,) = pool.ready
+    assert poll(lambda: f"spare {spare.pid} ready" in (logs / "spare.log").read_text(), 120, 0.2)
+    proc = RoleProcess("replay", "replay-0", role_argv("config", "--json"), restart=True,
+                       log_path=logs / "role.log")
+    proc.start(pool.take())
+    assert proc.process is spare and proc.process.wait(timeout=30) == 0
+    assert '"warm_spares": 1' in (logs / "role.log").read_text()  # the command's output went to the role's log
+    assert pool.ready == [] and pool.take() is None
+    pool.tick()  # a new spare; closing the pool ends it (EOF), no orphan
+    assert len(pool.ready) == 1
+    pool.close()
+    assert processes_mentioning(f"spare --run-dir {tmp_path}") == []
 
 
 def test_ctrl_c_stops_the_cluster_cleanly(tmp_path):
