@@ -354,6 +354,39 @@ def cmd_attention(args: argparse.Namespace) -> int:
     return 0
 
 
+def _positive_int(text: str) -> int:
+    """argparse type: an integer >= 1 (a bad value is argparse's one-line usage error, exit 2)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def _case_index(text: str) -> int:
+    """argparse type: a case index (an integer >= 0)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"a case index is >= 0, got {value}")
+    return value
+
+
+def _positive_float(text: str) -> float:
+    """argparse type: a finite number > 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not (value > 0 and value != float("inf")):
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
+    return value
+
+
 def build_parser() -> argparse.ArgumentParser:
     from navistar.metrics import DEFAULT_FSC_READING, FSC_READINGS
 
@@ -448,9 +481,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help=f"reading of the paper's F_SC formula for social_score (default {DEFAULT_FSC_READING}: "
                          "the one that reproduces the paper's ORCA row; every reading is also reported as "
                          "social_score_<reading>; docs/metrics.md)")
-    ev.add_argument("--episodes", type=int, default=500, help="number of cases (default 500)")
+    ev.add_argument("--episodes", type=_positive_int, default=500, help="number of cases (default 500)")
     ev.add_argument("--stream", default="test", choices=["test", "val"], help="case stream (default test)")
-    ev.add_argument("--num-envs", type=int, default=16, help="environments stepped together (default 16)")
+    ev.add_argument("--num-envs", type=_positive_int, default=16, help="environments stepped together (default 16)")
     ev.add_argument("--json", metavar="PATH", help="also write the figures as JSON")
     ev.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     _env_arguments(ev)
@@ -460,7 +493,7 @@ def build_parser() -> argparse.ArgumentParser:
                         description="Play chosen cases with a policy and save one GIF per case.")
     rd.add_argument("--policy", default="orca", help="policy: orca")
     rd.add_argument("--checkpoint", help="render a trained policy from this checkpoint instead")
-    rd.add_argument("--cases", type=int, nargs="+", default=[0], help="case indices (default 0)")
+    rd.add_argument("--cases", type=_case_index, nargs="+", default=[0], help="case indices (default 0)")
     rd.add_argument("--stream", default="test", choices=["test", "val", "train"], help="case stream")
     rd.add_argument("--out", default="renders", help="output folder (default renders/)")
     _env_arguments(rd)
@@ -476,6 +509,34 @@ def build_parser() -> argparse.ArgumentParser:
     at.add_argument("--out", default="attention.png", help="output PNG (default attention.png)")
     at.set_defaults(func=cmd_attention)
 
+    from navistar.benchmark import SETTING_NAMES, TRAINABLE
+
+    bm = sub.add_parser("benchmark", help="the paper's Table I: methods x settings on the test cases, beside the "
+                                          "paper's values",
+                        description="Evaluate ORCA and every trained run found under --runs (or trained here with "
+                                    "--train) in the six settings of the paper's Table I (open space: FOV 90/180/360 "
+                                    "with 10 humans; 10/15/20 humans at FOV 360) on the same test cases; write "
+                                    "OUT/table1.csv, table1.md and table1.png with the paper's values beside ours. "
+                                    "Resumable: cells already in table1.csv are kept. The paper's CADRL, SARL, RGL, "
+                                    "SRNN, STAR+PPO and NaviSRNN rows are shown with the paper's values only (not "
+                                    "implemented here).")
+    bm.add_argument("--out", default="runs/benchmark", help="output folder (default runs/benchmark)")
+    bm.add_argument("--settings", nargs="+", default=list(SETTING_NAMES), choices=SETTING_NAMES, metavar="SETTING",
+                    help=f"which columns (default all: {' '.join(SETTING_NAMES)})")
+    bm.add_argument("--runs", help="folder searched for trained runs (config.json + checkpoints/) in a setting")
+    bm.add_argument("--train", nargs="+", default=[], choices=list(TRAINABLE), metavar="METHOD",
+                    help=f"train these methods for every chosen setting that has no finished run in "
+                         f"OUT/runs/ ({', '.join(TRAINABLE)})")
+    bm.add_argument("--minutes", type=_positive_float, default=30.0,
+                    help="training budget per method and setting (--train)")
+    bm.add_argument("--preset", default="quick", help="training preset for --train (its env gets the setting's)")
+    bm.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                    help="training config override for --train (repeatable)")
+    bm.add_argument("--episodes", type=_positive_int, default=500, help="test cases per cell (default 500)")
+    bm.add_argument("--num-envs", type=_positive_int, default=16, help="environments stepped together")
+    bm.add_argument("--no-progress", action="store_true", help="no progress bars")
+    bm.set_defaults(func=cmd_benchmark)
+
     sp = sub.add_parser("spare", help="(started by the supervisor) a warm process that becomes a restarted role",
                         description="Import torch, TorchRL and the roles' code, then wait on stdin for the role "
                                     "to become: the supervisor keeps one ready (cluster.warm_spares) so that a "
@@ -489,6 +550,16 @@ def build_parser() -> argparse.ArgumentParser:
     cf.add_argument("--json", action="store_true", help="print the defaults as JSON instead")
     cf.set_defaults(func=cmd_config)
     return parser
+
+
+def cmd_benchmark(args: argparse.Namespace) -> int:
+    from navistar.benchmark import run_benchmark
+
+    rows = run_benchmark(Path(args.out), settings=args.settings, runs=Path(args.runs) if args.runs else None,
+                         train=args.train, minutes=args.minutes, preset_name=args.preset, overrides=args.overrides,
+                         episodes=args.episodes, num_envs=args.num_envs, progress=not args.no_progress)
+    print((Path(args.out) / "table1.md").read_text())
+    return 0 if rows else 1
 
 
 def cmd_spare(args: argparse.Namespace) -> int:

@@ -1,0 +1,312 @@
+"""The paper's Table I as a command: methods x settings on the same test cases, beside the published values.
+
+``navistar benchmark`` evaluates every method it can in the six settings of Table I (the paper's
+open space: FOV 90 / 180 / 360 degrees with 10 humans, and 10 / 15 / 20 humans at FOV 360) on the
+first ``episodes`` (500) test cases of each, and writes into ``out``::
+
+    table1.csv   one row per (method, setting): success, collision, timeout, nav time, discomfort
+                 frequency, F_SC (docs/metrics.md, the default reading), the paper's F_SC, the checkpoint
+    table1.md    Table I (F_SC, ours beside the paper's) and the success rates, as markdown
+    table1.png   bars per setting and method, the paper's values as markers
+
+Methods: ``ORCA`` (no training) and every trained run found under ``runs`` whose environment is one
+of the settings (its ``config.json`` names the method: STAR + learned reward is NaviSTAR; the
+handcrafted-reward and MLP-encoder ablations by their own names), or trained on the spot for the
+settings that have none (``train``: a list of methods, each trained ``minutes`` per setting through
+the local cluster). The paper's other rows (CADRL, SARL, RGL, SRNN, STAR+PPO, NaviSRNN) are printed
+with the paper's values only: those baselines are not implemented here.
+
+Resumable: a cell already in ``table1.csv`` is not evaluated again, a finished training run is
+reused, and an interrupted one resumes from its checkpoint.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import logging
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from tqdm import tqdm
+
+from crowd_env.config import EnvConfig, preset
+from runtime.config import ConfigError
+
+log = logging.getLogger("navistar.benchmark")
+
+
+@dataclass(frozen=True)
+class Setting:
+    name: str
+    fov_deg: float
+    num_humans: int
+    half: str  # which half of Table I: "FOV" or "humans"
+
+    def env(self) -> EnvConfig:
+        return preset("paper", fov_deg=self.fov_deg, num_humans=self.num_humans)
+
+
+SETTINGS = (Setting("fov90", 90.0, 10, "FOV"), Setting("fov180", 180.0, 10, "FOV"),
+            Setting("fov360", 360.0, 10, "FOV"), Setting("humans10", 360.0, 10, "humans"),
+            Setting("humans15", 360.0, 15, "humans"), Setting("humans20", 360.0, 20, "humans"))
+SETTING_NAMES = tuple(s.name for s in SETTINGS)
+
+# Table I of the paper (F_SC), columns in SETTINGS order. fov360 and humans10 are the same setting, printed
+# twice (27.4 vs 29.2 for ORCA): we evaluate it once per method and show it under both.
+PAPER_FSC: dict[str, tuple[float, ...]] = {
+    "ORCA": (21.1, 23.2, 27.4, 29.2, 25.7, 22.6),
+    "CADRL": (62.7, 65.4, 69.6, 77.1, 73.2, 70.1),
+    "SARL": (31.3, 34.1, 39.7, 42.2, 39.1, 36.7),
+    "RGL": (76.5, 81.3, 84.9, 90.3, 88.3, 86.6),
+    "SRNN": (80.4, 84.7, 88.6, 87.1, 84.8, 81.2),
+    "STAR+PPO": (85.1, 88.9, 91.3, 99.2, 95.4, 94.3),
+    "NaviSRNN": (89.3, 91.6, 94.5, 95.7, 93.4, 91.2),
+    "NaviSTAR": (91.7, 93.1, 94.2, 98.9, 98.5, 95.8),
+}
+
+# What a trained run is, from its config: (encoder kind, reward kind) -> method name.
+METHOD_OF_RUN = {("star", "learned"): "NaviSTAR", ("star", "handcrafted"): "STAR+SAC (handcrafted reward)",
+                 ("mlp", "learned"): "MLP+SAC (learned reward)", ("mlp", "handcrafted"): "MLP+SAC (handcrafted reward)"}
+# Methods `train` can make, and the config changes that make them.
+TRAINABLE = {"navistar": ("star", "learned"), "star-handcrafted": ("star", "handcrafted"),
+             "mlp-handcrafted": ("mlp", "handcrafted")}
+# The environment fields that make a setting (a run trained elsewhere does not belong in its cell).
+SETTING_FIELDS = ("scenario", "num_humans", "circle_radius", "goal_distance", "arena_size", "time_limit", "fov_deg",
+                  "robot_visible", "time_step", "human_radius", "robot_radius", "human_v_pref", "robot_v_pref",
+                  "sensor_range")
+COLUMNS = ("method", "setting", "fov_deg", "num_humans", "episodes", "success_rate", "collision_rate",
+           "timeout_rate", "nav_time", "discomfort_frequency", "social_score", "paper_social_score", "checkpoint")
+METRICS = ("success_rate", "collision_rate", "timeout_rate", "nav_time", "discomfort_frequency", "social_score")
+
+
+def setting_of(env: EnvConfig) -> Setting | None:
+    """The Table I setting ``env`` is (None: another scenario)."""
+    mine = env.to_dict()
+    for setting in SETTINGS:
+        theirs = setting.env().to_dict()
+        if setting.name != "humans10" and all(mine.get(k) == theirs.get(k) for k in SETTING_FIELDS):
+            return setting  # (humans10 is fov360's environment: the run's cell is fov360)
+    return None
+
+
+@dataclass(frozen=True)
+class Entry:
+    """One method in one setting: how to get its policy."""
+
+    method: str
+    setting: Setting
+    checkpoint: str  # "" for ORCA
+
+    def policy(self) -> Callable:
+        if not self.checkpoint:
+            from crowd_env.orca_policy import OrcaPolicy
+
+            return OrcaPolicy(self.env())
+        from learner.agent import load_policy
+
+        return load_policy(self.checkpoint)[0]
+
+    def env(self) -> EnvConfig:
+        if not self.checkpoint:
+            return self.setting.env()
+        from learner.checkpoint import load_checkpoint
+
+        return EnvConfig.from_dict(load_checkpoint(self.checkpoint)["env_config"])
+
+
+def find_runs(runs: Path) -> list[Entry]:
+    """Every trained run under ``runs`` (a folder holding config.json and checkpoints/) in a Table I setting."""
+    from navistar.training import TrainConfig
+
+    found = []
+    for config_path in sorted(runs.glob("**/config.json")):
+        run_dir = config_path.parent
+        try:
+            cfg = TrainConfig.load(config_path)
+        except (ConfigError, ValueError, OSError) as err:
+            log.warning("benchmark: skipping %s (%s)", run_dir, err)
+            continue
+        checkpoint = run_dir / "checkpoints" / f"{cfg.test_checkpoint}.pt"
+        if not checkpoint.is_file():
+            checkpoint = run_dir / "checkpoints" / "last.pt"
+        setting = setting_of(cfg.env)
+        if not checkpoint.is_file() or setting is None:
+            continue
+        method = METHOD_OF_RUN[(cfg.encoder.kind, cfg.reward.kind)]
+        found.append(Entry(method, setting, str(checkpoint)))
+    # One run of a method in a setting is its cell; several are told apart by their run folder.
+    counts: dict[tuple[str, str], int] = {}
+    for e in found:
+        counts[(e.method, e.setting.name)] = counts.get((e.method, e.setting.name), 0) + 1
+    return [Entry(e.method if counts[(e.method, e.setting.name)] == 1
+                  else f"{e.method} [{Path(e.checkpoint).parents[1].name}]", e.setting, e.checkpoint) for e in found]
+
+
+def train_missing(methods: Sequence[str], settings: Sequence[Setting], out: Path, minutes: float, preset_name: str,
+                  overrides: Sequence[str], progress: bool) -> list[Entry]:
+    """Train each of ``methods`` in each setting (``minutes`` each, the local cluster) unless done already."""
+    from navistar.cluster import launch
+    from navistar.training import TrainConfig
+
+    entries = []
+    for method in methods:
+        encoder, reward = TRAINABLE[method]
+        for setting in settings:
+            run_dir = out / "runs" / f"{method}-{setting.name}"
+            done = run_dir / "trained.json"
+            if not done.exists():
+                base = TrainConfig.preset(preset_name).with_overrides(list(overrides))
+                env = {**base.env.to_dict(), **{k: v for k, v in setting.env().to_dict().items()
+                                                if k in SETTING_FIELDS}}
+                cfg = base.with_overrides([f"encoder.kind={encoder}", f"reward.kind={reward}", "test_episodes=0"])
+                cfg = cfg.replace(env=EnvConfig.from_dict(env), time_budget_s=minutes * 60)
+                resume = (run_dir / "checkpoints" / "last.pt").is_file()
+                print(f"benchmark: {'resuming' if resume else 'training'} {method} in {setting.name} "
+                      f"({minutes:g} min) in {run_dir}", flush=True)
+                code, _ = launch(cfg, run_dir, run_id=f"bench-{method}-{setting.name}", resume=resume,
+                                 progress=progress)
+                if code != 0:
+                    raise RuntimeError(f"benchmark: training {method} in {setting.name} failed (exit {code}); "
+                                       f"see {run_dir / 'logs'}")
+                done.write_text(json.dumps({"method": method, "setting": setting.name, "minutes": minutes}))
+            cfg = TrainConfig.load(run_dir / "config.json")
+            best = run_dir / "checkpoints" / f"{cfg.test_checkpoint}.pt"
+            checkpoint = best if best.is_file() else run_dir / "checkpoints" / "last.pt"
+            entries.append(Entry(METHOD_OF_RUN[(encoder, reward)], setting, str(checkpoint)))
+    return entries
+
+
+def _done_cells(path: Path) -> dict[tuple[str, str, str], dict[str, str]]:
+    if not path.exists():
+        return {}
+    with open(path, newline="") as fh:
+        return {(r["method"], r["setting"], r["checkpoint"]): r for r in csv.DictReader(fh)}
+
+
+def paper_value(method: str, setting: Setting) -> float | None:
+    values = PAPER_FSC.get(method)
+    return None if values is None else values[SETTING_NAMES.index(setting.name)]
+
+
+def run_benchmark(out: Path, settings: Sequence[str] = SETTING_NAMES, runs: Path | None = None,
+                  train: Sequence[str] = (), minutes: float = 30.0, preset_name: str = "quick",
+                  overrides: Sequence[str] = (), episodes: int = 500, num_envs: int = 16,
+                  progress: bool = True) -> list[dict[str, Any]]:
+    """Evaluate every cell (module docstring); returns the table's rows (also in ``out``)."""
+    from navistar.evaluation import evaluate_policy
+
+    unknown = [s for s in settings if s not in SETTING_NAMES]
+    if unknown:
+        raise ConfigError(f"--settings: unknown {unknown} (known: {', '.join(SETTING_NAMES)})")
+    bad = [m for m in train if m not in TRAINABLE]
+    if bad:
+        raise ConfigError(f"--train: unknown method(s) {bad} (trainable: {', '.join(TRAINABLE)})")
+    if episodes < 1:
+        raise ConfigError(f"--episodes: must be >= 1, got {episodes}")
+    chosen = [s for s in SETTINGS if s.name in settings]
+    # humans10 is fov360's environment: evaluated once, shown in both halves with each half's paper value.
+    evaluated = list(dict.fromkeys(SETTINGS[2] if s.name == "humans10" else s for s in chosen))
+    entries = [Entry("ORCA", s, "") for s in evaluated]
+    if runs is not None:
+        entries += [e for e in find_runs(runs) if e.setting in evaluated]
+    if train:
+        entries += train_missing(train, evaluated, out, minutes, preset_name, overrides, progress)
+    out.mkdir(parents=True, exist_ok=True)
+    csv_path = out / "table1.csv"
+    done = _done_cells(csv_path)
+    todo = [e for e in dict.fromkeys(entries) if (e.method, e.setting.name, e.checkpoint) not in done]
+    if done:
+        print(f"benchmark: {len(entries) - len(todo)} cells already in {csv_path}; {len(todo)} to evaluate")
+    new = not csv_path.exists()
+    with open(csv_path, "a", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=COLUMNS)
+        if new:
+            writer.writeheader()
+        for entry in tqdm(todo, desc="Table I", unit="cell", disable=not progress):
+            env = entry.env()
+            result = evaluate_policy(entry.policy(), env, episodes=episodes, num_envs=num_envs, progress=progress,
+                                     name=entry.method)
+            row = {"method": entry.method, "setting": entry.setting.name, "fov_deg": env.fov_deg,
+                   "num_humans": env.num_humans, "episodes": episodes,
+                   **{k: result.metrics[k] for k in METRICS},
+                   "paper_social_score": paper_value(entry.method, entry.setting), "checkpoint": entry.checkpoint}
+            writer.writerow({k: "" if v is None else v for k, v in row.items()})
+            fh.flush()
+            done[(entry.method, entry.setting.name, entry.checkpoint)] = {k: str(v) for k, v in row.items()}
+    wanted = {(e.method, e.setting.name, e.checkpoint) for e in entries}
+    rows = [r for key, r in done.items() if key in wanted]
+    rows += [{**r, "setting": "humans10", "paper_social_score": paper_value(r["method"], SETTINGS[3]) or ""}
+             for r in list(rows) if r["setting"] == "fov360" and "humans10" in settings]
+    rows = [r for r in rows if r["setting"] in settings]
+    (out / "table1.md").write_text(markdown(rows, chosen, episodes))
+    plot(rows, chosen, out / "table1.png")
+    print(f"benchmark: wrote {csv_path}, {out / 'table1.md'} and {out / 'table1.png'}")
+    return rows
+
+
+def _num(value: Any) -> float | None:
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        return None
+    return number if number == number else None
+
+
+def markdown(rows: list[dict[str, Any]], settings: Sequence[Setting], episodes: int) -> str:
+    """Table I (F_SC: ours / paper) and the success rates, as markdown."""
+    methods = list(dict.fromkeys([*PAPER_FSC, *(r["method"] for r in rows)]))
+    cell = {(r["method"], r["setting"]): r for r in rows}
+    head = "| method | " + " | ".join(f"{s.half} {s.name.removeprefix('fov').removeprefix('humans')}"
+                                     for s in settings) + " |"
+    rule = "|---|" + "---|" * len(settings)
+    lines = [f"Table I, {episodes} test cases per cell (the paper's open space). F_SC: ours / the paper's "
+             "(docs/metrics.md: the `episode` reading). `—`: not run here (the baseline is not implemented, or no "
+             "trained run was found for that setting).", "", "**Social score F_SC (ours / paper)**", "", head, rule]
+    for method in methods:
+        cells = []
+        for s in settings:
+            ours = _num(cell.get((method, s.name), {}).get("social_score"))
+            paper = paper_value(method, s)
+            cells.append(f"{'—' if ours is None else f'{ours:.1f}'} / {'—' if paper is None else f'{paper:.1f}'}")
+        lines.append(f"| {method} | " + " | ".join(cells) + " |")
+    lines += ["", "**Success rate (ours)**", "", head, rule]
+    for method in methods:
+        values = [_num(cell.get((method, s.name), {}).get("success_rate")) for s in settings]
+        if any(v is not None for v in values):
+            lines.append(f"| {method} | " + " | ".join("—" if v is None else f"{v:.3f}" for v in values) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def plot(rows: list[dict[str, Any]], settings: Sequence[Setting], path: Path) -> None:
+    """Bars: our F_SC per setting and method; markers: the paper's value for the same method."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    methods = list(dict.fromkeys(r["method"] for r in rows))
+    width = 0.8 / max(len(methods), 1)
+    fig, ax = plt.subplots(figsize=(max(6, 1.6 * len(settings)), 4))
+    x = np.arange(len(settings))
+    cell = {(r["method"], r["setting"]): r for r in rows}
+    for i, method in enumerate(methods):
+        ours = [_num(cell.get((method, s.name), {}).get("social_score")) for s in settings]
+        offset = x - 0.4 + width * (i + 0.5)
+        bars = ax.bar(offset, [v if v is not None else 0.0 for v in ours], width, label=method)
+        paper = [paper_value(method, s) for s in settings]
+        if any(p is not None for p in paper):
+            ax.scatter(offset, [np.nan if p is None else p for p in paper], marker="D", s=30,
+                       color=bars.patches[0].get_facecolor(), edgecolors="black", linewidths=1,
+                       label=f"{method}: paper", zorder=3)
+    ax.set_xticks(x, [f"{s.half} {s.name.removeprefix('fov').removeprefix('humans')}" for s in settings])
+    ax.set(ylabel="social score F_SC", ylim=(min(0, ax.get_ylim()[0]), 100),
+           title="Table I: ours (bars), the paper's (diamonds)")
+    ax.grid(axis="y", alpha=0.3)
+    ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

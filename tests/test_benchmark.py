@@ -1,0 +1,72 @@
+"""navistar benchmark: Table I cells from ORCA and trained runs found by their environment, resumable."""
+
+from __future__ import annotations
+
+import csv
+import subprocess
+import sys
+
+from crowd_env.config import preset
+from learner.agent import SacAgent
+from learner.config import LearnerConfig
+from navistar.benchmark import PAPER_FSC, run_benchmark, setting_of
+from navistar.training import TrainConfig
+from networks.config import EncoderConfig
+
+
+def trained_run(run_dir, env) -> None:
+    """A run folder as navistar train leaves it (config.json, checkpoints/last.pt), untrained weights."""
+    cfg = TrainConfig().replace(env=env, encoder=EncoderConfig(kind="mlp", mlp_width=16),
+                                learner=LearnerConfig(actor_hidden=(16,), critic_hidden=(16,)))
+    run_dir.mkdir(parents=True)
+    cfg.save(run_dir / "config.json")
+    SacAgent(cfg.env, cfg.encoder, cfg.learner).save_checkpoint(run_dir / "checkpoints" / "last.pt")
+
+
+def test_setting_of_names_the_paper_settings_only():
+    assert setting_of(preset("paper", fov_deg=90.0)).name == "fov90"
+    assert setting_of(preset("paper", num_humans=20)).name == "humans20"
+    assert setting_of(preset("paper")).name == "fov360"  # humans10 is the same environment
+    assert setting_of(preset("crowdnav")) is None
+    assert setting_of(preset("paper", fov_deg=90.0, history_length=1)).name == "fov90"  # not a setting field
+
+
+def test_benchmark_fills_cells_from_orca_and_found_runs_and_resumes(tmp_path, capsys):
+    runs = tmp_path / "runs"
+    trained_run(runs / "fov90-mlp", preset("paper", fov_deg=90.0, history_length=1))
+    trained_run(runs / "elsewhere", preset("crowdnav", history_length=1))  # no Table I setting: not a cell
+    out = tmp_path / "bench"
+    rows = run_benchmark(out, settings=("fov90", "fov360", "humans10"), runs=runs, episodes=3, num_envs=3,
+                         progress=False)
+    cells = {(r["method"], r["setting"]) for r in rows}
+    assert cells == {("ORCA", "fov90"), ("ORCA", "fov360"), ("ORCA", "humans10"),
+                     ("MLP+SAC (handcrafted reward)", "fov90")}
+    orca = {r["setting"]: r for r in rows if r["method"] == "ORCA"}
+    assert float(orca["fov90"]["paper_social_score"]) == PAPER_FSC["ORCA"][0]
+    # fov360 and humans10 are one evaluation shown under both halves' paper values
+    assert orca["fov360"]["social_score"] == orca["humans10"]["social_score"]
+    assert (float(orca["fov360"]["paper_social_score"]), float(orca["humans10"]["paper_social_score"])) == (27.4, 29.2)
+    table = (out / "table1.md").read_text()
+    assert "| NaviSTAR | — / 91.7 | — / 94.2 | — / 98.9 |" in table  # the paper's row, ours not run
+    assert "MLP+SAC (handcrafted reward)" in table and (out / "table1.png").stat().st_size > 0
+    with open(out / "table1.csv") as fh:
+        stored = list(csv.DictReader(fh))
+    assert len(stored) == 3 and {r["episodes"] for r in stored} == {"3"}
+
+    capsys.readouterr()
+    again = run_benchmark(out, settings=("fov90", "fov360", "humans10"), runs=runs, episodes=3, num_envs=3,
+                          progress=False)
+    printed = capsys.readouterr().out
+    assert "3 cells already in" in printed and "0 to evaluate" in printed, printed
+    with open(out / "table1.csv") as fh:
+        assert len(list(csv.DictReader(fh))) == 3  # nothing evaluated twice
+    assert {(r["method"], r["setting"]) for r in again} == cells
+
+
+def test_benchmark_refuses_bad_arguments_in_one_line():
+    for argv, text in ((["--settings", "fov45"], "invalid choice: 'fov45'"),
+                       (["--episodes", "0"], "--episodes: must be >= 1, got 0"),
+                       (["--train", "sarl"], "invalid choice: 'sarl'")):
+        done = subprocess.run([sys.executable, "-m", "navistar.cli", "benchmark", *argv], capture_output=True,
+                              text=True, timeout=60)
+        assert done.returncode == 2 and text in done.stderr and "Traceback" not in done.stderr, done.stderr
