@@ -113,6 +113,17 @@ class TrainConfig(Config):
                               f"the protocol's {per_message:,} with T={T} and {A} agents; lower either")
 
     @classmethod
+    def from_dict(cls, data: dict[str, Any], _path: str = "") -> TrainConfig:
+        """As :meth:`Config.from_dict`; a config saved by an older navistar loads without the fields since
+        retired (:data:`RETIRED_FIELDS`), each dropped with a warning that says what replaced it."""
+        if not _path and isinstance(data, dict) and RETIRED_FIELDS.keys() & data.keys():
+            data = dict(data)
+            for name in sorted(RETIRED_FIELDS.keys() & data.keys()):
+                log.warning("config: %s (= %r) is no longer a field and is ignored: %s", name, data.pop(name),
+                            RETIRED_FIELDS[name])
+        return super().from_dict(data, _path)
+
+    @classmethod
     def preset(cls, name: str, **changes: Any) -> TrainConfig:
         """A named preset (see :data:`TRAIN_PRESETS`) with top-level field changes."""
         if name not in TRAIN_PRESETS:
@@ -124,6 +135,15 @@ class TrainConfig(Config):
         """The ``quick`` preset: SAC + STAR learns the CrowdNav default scenario on a 2-core CPU in ~30 min."""
         return cls.preset("quick", **changes)
 
+
+# Fields older run configs may hold, and what took their place (one runner for both placements, issue 11).
+RETIRED_FIELDS = {
+    "checkpoint_interval": "checkpoints follow cluster.checkpoint_every_updates and cluster.checkpoint_every_s",
+    "log_interval": "both placements log the learner's TensorBoard scalars and the run's status curve",
+    "torch_threads": "the learner's threads are cluster.learner_torch_threads, the actors' "
+                     "cluster.actor_torch_threads",
+    "log_dir": "TensorBoard files go to the run folder's tb/",
+}
 
 # Presets are partial dicts merged over the defaults (nested sections merge field by field).
 TRAIN_PRESETS: dict[str, dict[str, Any]] = {

@@ -71,6 +71,31 @@ def test_evaluate_bad_input_is_a_clear_error(argv, message, capsys):
     assert message in capsys.readouterr().err
 
 
+@pytest.mark.parametrize(("argv", "message"), [
+    (["evaluate", "--episodes", "0"], "argument --episodes: must be >= 1, got 0"),
+    (["evaluate", "--num-envs", "-5"], "argument --num-envs: must be >= 1, got -5"),
+    (["render", "--cases", "-1"], "argument --cases: a case index is >= 0, got -1"),
+])
+def test_bad_counts_are_usage_errors(argv, message, capsys):
+    with pytest.raises(SystemExit) as exit_:
+        main(argv)
+    assert exit_.value.code == 2 and message in capsys.readouterr().err
+
+
+def test_a_run_config_from_an_older_navistar_loads_without_its_retired_fields(tmp_path, caplog):
+    from navistar.training import TrainConfig
+
+    data = TrainConfig.quick().to_dict()
+    path = tmp_path / "config.json"
+    path.write_text(json.dumps({**data, "checkpoint_interval": 10_000, "torch_threads": 2}))
+    assert TrainConfig.load(path) == TrainConfig.quick()
+    assert "checkpoint_interval (= 10000) is no longer a field and is ignored: checkpoints follow" in caplog.text
+    assert "cluster.learner_torch_threads" in caplog.text
+    path.write_text(json.dumps({**data, "checkpoint_intervall": 1}))  # a typo is still an error
+    with pytest.raises(ConfigError, match="checkpoint_intervall: unknown field"):
+        TrainConfig.load(path)
+
+
 def test_render_writes_gif(tmp_path, capsys):
     assert main(["render", "--cases", "0", "--humans", "2", "--out", str(tmp_path)]) == 0
     gifs = list(tmp_path.glob("*.gif"))
