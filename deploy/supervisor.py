@@ -93,6 +93,9 @@ class RoleProcess:
             log_file.close()
         self.started_at = time.monotonic()
 
+    def poll(self) -> int | None:
+        return None if self.process is None else self.process.poll()
+
 
 class SparePool:
     """Warm spares: processes that have imported torch, TorchRL and the roles' code (``navistar spare``) and
@@ -138,9 +141,6 @@ class SparePool:
                 spare.kill()
                 spare.wait()
         self.ready = []
-
-    def poll(self) -> int | None:
-        return None if self.process is None else self.process.poll()
 
 
 class Supervisor:
