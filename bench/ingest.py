@@ -50,6 +50,7 @@ while time.monotonic() < end:
     pub.put(payload)
     sent += 1
 print(sent, flush=True)
+time.sleep(2.0)  # puts still in the send queue leave before the session closes (close would drop them)
 session.close()
 """
 
@@ -128,7 +129,16 @@ def main(argv: list[str] | None = None) -> int:
                             cpu.append(status["cpu_share"])
                     time.sleep(0.5)
                 sent = sum(int(pr.stdout.read().strip() or 0) for pr in procs) * args.batch
-                time.sleep(3.0)  # drain: what is still queued arrives, the next status counts it
+                # Drain: what is still queued arrives; done when the replay's count has not moved for 3 s.
+                last, still_since, give_up = -1.0, time.monotonic(), time.monotonic() + 60
+                while time.monotonic() < give_up:
+                    with lock:
+                        now_inserts = status.get("inserts", 0.0)
+                    if now_inserts != last:
+                        last, still_since = now_inserts, time.monotonic()
+                    elif time.monotonic() - still_since >= 3.0:
+                        break
+                    time.sleep(0.25)
                 with lock:
                     stored = status.get("inserts", 0.0) - before[0]
                     refused = status.get("rejected", 0.0) - before[1]
