@@ -62,9 +62,6 @@ class ZenohConfig(Config):
             raise ValueError("user/password: give both (usrpwd authentication) or neither")
         if (self.users_file or self.access_control) and self.mode != "router":
             raise ValueError("users_file/access_control: only a router checks credentials and access rules")
-        tls_listen = any(e.startswith("tls/") for e in self.listen)
-        if tls_listen and not (self.tls_certificate and self.tls_private_key):
-            raise ValueError("listen: a tls/ endpoint needs tls_certificate and tls_private_key")
 
     def with_credentials(self, path: str | Path) -> ZenohConfig:
         """This config authenticating as the user in ``path`` (JSON ``{"user": ..., "password": ...}``)."""
@@ -121,7 +118,9 @@ def open_session(cfg: ZenohConfig, say: Callable[[str], None] | None = None):
     (saying so through ``say`` every 10 s: a worker may start before its router), then raises ConnectError."""
     import zenoh
 
-    # Checked here, not in the config: a client's config is made from --connect before --credentials adds the CA.
+    # Checked here, not in the config: a config is made from the endpoints first, its certificates added after.
+    if any(e.startswith("tls/") for e in cfg.listen) and not (cfg.tls_certificate and cfg.tls_private_key):
+        raise ConfigError("listen: a tls/ endpoint needs tls_certificate and tls_private_key")
     if any(e.startswith("tls/") for e in cfg.connect) and not cfg.tls_root_ca:
         raise ConfigError("connect: a tls/ router is trusted only with the run's certificate authority; the run's "
                           "credentials files (RUN_DIR/secrets/<role>.<id>.json) carry it: pass --credentials FILE")
