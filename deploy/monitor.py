@@ -249,6 +249,9 @@ class RunMonitor:
                 self._tb.add_scalar(f"cluster/{column}", value, step)
 
     def close(self) -> None:
+        """The curve's last row (the run's final status), then the bar and TensorBoard are closed."""
+        self._last_curve = float("-inf")
+        self.log_curve()
         self.bar.close()
         if self._tb is not None:
             with contextlib.suppress(Exception):  # a full or read-only disk must not turn a clean stop into a crash

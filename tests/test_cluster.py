@@ -292,11 +292,11 @@ def test_supervisor_curve_reports_outcome_rates_and_keeps_a_resumed_files_column
         finally:
             sup.shutdown()
     rows = list(csv.DictReader(fresh.open()))
-    assert len(rows) == 1 and tuple(rows[0]) == RunMonitor.CURVE_COLUMNS
+    assert len(rows) == 2 and tuple(rows[0]) == RunMonitor.CURVE_COLUMNS  # the row logged, and the final one
     assert [float(rows[0][k]) for k in ("success_rate", "collision_rate", "timeout_rate")] == [0.6, 0.2, 0.2]
     lines = resumed.read_text().splitlines()
-    assert lines[0] == "wall_time_s,env_steps,success_rate" and len(lines) == 3
-    assert lines[2].split(",")[1:] == ["0", "0.6"]
+    assert lines[0] == "wall_time_s,env_steps,success_rate" and len(lines) == 4
+    assert lines[2].split(",")[1:] == ["0", "0.6"] == lines[3].split(",")[1:]
 
 
 def test_status_reports_the_process_cpu_share(zenoh_pair):

@@ -6,12 +6,14 @@ are identical in both replays, and both keep the replay ratio and write the same
 
 from __future__ import annotations
 
+import csv
 import json
 
 import numpy as np
 import pytest
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
+from deploy.monitor import RunMonitor
 from navistar.cluster import launch
 from navistar.runners.hooks import final_test
 from navistar.runners.serial import train
@@ -63,3 +65,8 @@ def test_serial_and_cluster_placements_agree(tmp_path):
         events = EventAccumulator(str(tmp_path / run / "tb")).Reload()  # the learner's own writer, closed with it
         assert "val/success_rate" in events.Tags()["scalars"], (run, events.Tags()["scalars"])
         assert json.loads((tmp_path / run / "test.json").read_text())["episodes"] == 2, run
+        # The same monitor: the run's status curve, its last row the final status with the validation in it.
+        with open(tmp_path / run / "cluster_curve.csv") as fh:
+            status = list(csv.DictReader(fh))
+        assert tuple(status[0]) == RunMonitor.CURVE_COLUMNS, run
+        assert float(status[-1]["env_steps"]) >= 1_200 and float(status[-1]["val_success_rate"]) >= 0, run
