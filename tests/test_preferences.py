@@ -227,6 +227,13 @@ def test_learned_reward_cluster_launch_advances_the_learners_reward_version(tmp_
     learner_log = run_dir / "logs" / "learner.log"
     assert learner_log.read_text().count("Q heads re-initialised") == 1  # PEBBLE phase ended
     assert processes_mentioning(str(run_dir)) == []
+    # The diagnostics reach the run's status curve: version, held-out accuracy, teacher agreement, outcomes.
+    import csv
+
+    with open(run_dir / "cluster_curve.csv") as fh:
+        final = list(csv.DictReader(fh))[-1]
+    assert float(final["reward_version"]) >= 1 and 0.0 <= float(final["reward_teacher_agreement"]) <= 1.0, final
+    assert float(final["arrival_value"]) > 0 > float(final["collision_value"]), final
 
     # Resume: the reward model reloads its labels and republishes; the learner (trained on r̂ already)
     # neither explores nor resets its critic again, and its reward version keeps counting.
