@@ -172,15 +172,20 @@ TRAIN_PRESETS: dict[str, dict[str, Any]] = {
         # With reward.kind=learned: the 3x128 reward model, 20 epochs per round, trains in a quarter of
         # the 3x256 model's time for 1.7 points less held-out agreement (89.2 vs 90.9 %,
         # bench/reward_learning.py), and keeps the reward-model process from starving the learner.
-        # PEBBLE pre-training for the first 10k steps: queries drawn from ORCA warm-up segments alone
-        # taught r̂ that moving at all is bad (it scored standing still above driving to the goal).
+        # PEBBLE pre-training until 4k env steps (the 2k ORCA warm-up, then 2k of state-entropy exploration):
+        # queries drawn from ORCA warm-up segments alone taught r̂ that moving at all is bad (before the
+        # outcome prior), so the first round waits for explored segments. It was 10k: on a 2-core machine at
+        # ~9 updates/s, a third of a 30-min run, and the exploring policy collided ever more (training success
+        # 0.42 -> 0.14). Seed 3 side by side (bench/reward_e2e.py, docs/results/reward_e2e.csv), validation
+        # success at 10k / 20k / 30k env steps: 0.19 / 0.61 / 0.57 with 10k, 0.53 / 0.67 / 0.90 with 4k
+        # (handcrafted 0.85 / 1.00 / 0.94); test 0.866 vs 0.956.
         # 60 queries every 2,500 steps spend the 1,400 labels by ~68k steps (18 of 30 min in a run): early
         # labels shape the first r̂, late ones label what the policy does by then, which is where it
         # exploits r̂ (docs/reward_model.md, "Measured"; measured with the MLP encoder, quick-mlp).
         # A new r̂ after every round (train_every_labels = queries_per_round): with the default 100, a wrong
         # first r̂ (v1 paid colliding +0.6 std, seed 0) stayed for two rounds while training collisions
         # rose to 0.95.
-        "reward": {"hidden": [128, 128, 128], "train_epochs": 20, "unsupervised_steps": 10_000,
+        "reward": {"hidden": [128, 128, 128], "train_epochs": 20, "unsupervised_steps": 4_000,
                    "round_every_steps": 2500, "queries_per_round": 60, "train_every_labels": 60},
     },
     # The paper's MLP-encoder ablation of quick (what quick was before STAR learned on a CPU): MLP width 64,
