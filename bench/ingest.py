@@ -11,7 +11,8 @@ Per N it prints transitions/s sent and stored, refused (the replay's rejection c
 stored - refused after a drain), the replay's CPU share and its RSS (peak), and the knee: the N beyond
 which stored/s grows less than 10 %. Rows go to docs/results/ingest.csv with the machine's
 reference figure. On a 2-core machine the publishers take cores from the replay: the knee there is
-the machine's, not the replay's alone.
+the machine's, not the replay's alone. "Sent" counts the puts Zenoh accepted: a put with no route
+(a publisher whose link to the router dropped) returns at once and counts as sent and lost.
 """
 
 from __future__ import annotations
