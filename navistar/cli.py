@@ -354,26 +354,21 @@ def cmd_attention(args: argparse.Namespace) -> int:
     return 0
 
 
-def _positive_int(text: str) -> int:
-    """argparse type: an integer >= 1 (a bad value is argparse's one-line usage error, exit 2)."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
-    return value
+def _integer_at_least(minimum: int, message: str) -> Callable[[str], int]:
+    """An argparse type: an integer >= ``minimum`` (a bad value is argparse's one-line usage error, exit 2)."""
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+        if value < minimum:
+            raise argparse.ArgumentTypeError(message.format(value))
+        return value
+    return parse
 
 
-def _case_index(text: str) -> int:
-    """argparse type: a case index (an integer >= 0)."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"a case index is >= 0, got {value}")
-    return value
+_positive_int = _integer_at_least(1, "must be >= 1, got {}")
+_case_index = _integer_at_least(0, "a case index is >= 0, got {}")
 
 
 def _positive_float(text: str) -> float:
