@@ -45,7 +45,7 @@ class RunMonitor:
                      "learner_cpu", "replay_cpu", "actors_cpu", "reward_model_cpu", "sources_cpu",
                      "reward_version", "reward_holdout_accuracy", "reward_labels", "arrival_value", "collision_value",
                      "learner_reward_version", "learner_waiting_for_reward", "reward_teacher_agreement",
-                     "val_success_rate")
+                     "val_success_rate", "learner_updates_lost")
 
     def __init__(self, curve_path: Path | None = None, curve_every_s: float = 10.0, tb_dir: Path | None = None,
                  progress: bool = True, desc: str = "training", waiting_hint: str = "",
@@ -81,6 +81,17 @@ class RunMonitor:
                     offset = before["env_steps"]
                 stats["env_steps"] += offset
                 stats["_env_steps_offset"] = offset
+            if role == "learner" and "updates" in stats:
+                # A learner restarted from its checkpoint redoes the updates made since: the run's count stays
+                # at its peak until it passes it again (curves never go back), and what was redone is counted.
+                before = self.view.status.get(key, {})
+                peak = max(before.get("_updates_peak", 0.0), before.get("updates", 0.0))
+                lost = before.get("_updates_lost", 0.0)
+                if stats["updates"] < before.get("_updates_seen", 0.0):
+                    lost += before["_updates_seen"] - stats["updates"]
+                stats["_updates_seen"] = stats["updates"]
+                stats["_updates_lost"] = lost
+                stats["_updates_peak"] = max(peak, stats["updates"])
             self.view.status[key] = {**stats, "_at": time.monotonic(), "_stopped": float(state == "stopped"),
                                      "_waiting_for_reward": float(state == "waiting for reward")}
 
@@ -104,7 +115,9 @@ class RunMonitor:
             alive = list(self.view.alive)
             rejected = sum(s.get("rejected", 0.0) for s in self.view.status.values())
         return {
-            "updates": learner.get("updates", 0.0),
+            "updates": max(learner.get("updates", 0.0), learner.get("_updates_peak", 0.0)),
+            # Updates a restarted learner had to redo (made after its newest checkpoint, before it was killed).
+            "learner_updates_lost": learner.get("_updates_lost", 0.0),
             "updates_per_s": learner.get("updates_per_s", 0.0),
             "learner_waiting_for_reward": learner.get("_waiting_for_reward", 0.0),
             "learner_wait": learner.get("wait_fraction", 0.0),
