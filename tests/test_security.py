@@ -169,7 +169,7 @@ def test_a_message_on_another_senders_key_is_rejected(zenoh_pair):
 def test_a_secured_run_admits_only_its_members_and_each_only_for_its_role(tmp_path):
     run_dir, port = tmp_path / "run", free_port()
     keys = Keys("sec")
-    cfg = tiny(total_env_steps=10**6, time_budget_s=40.0).with_overrides([f"cluster.listen=tcp/127.0.0.1:{port}"])
+    cfg = tiny(total_env_steps=10**6, time_budget_s=50.0).with_overrides([f"cluster.listen=tcp/127.0.0.1:{port}"])
     client = ZenohConfig(mode="client", connect=(f"tcp/127.0.0.1:{port}",))
     seen: dict[str, list] = {"transitions": [], "weights": [], "control": []}
     outcome: dict[str, object] = {}
@@ -201,6 +201,8 @@ def test_a_secured_run_admits_only_its_members_and_each_only_for_its_role(tmp_pa
             member.put(keys.transitions("actor-remote-0"), encode(transitions_message("actor-remote-0", 7, arrays)))
             time.sleep(2.0)
         outcome["attacked"] = True
+        # Actors paced by the replay may pause for a while: listen until both local ones have been heard.
+        poll(lambda: {"actor-0", "actor-1"} <= {k.rpartition("/")[2] for k, _ in seen["transitions"]}, 20, 0.2)
         for sub in subs:
             sub.undeclare()
         spy.close()
