@@ -1,7 +1,7 @@
 """End to end: SAC on the learned (preference) reward vs on the handcrafted reward, same budget, one run.
 
     python bench/reward_e2e.py [--minutes 30] [--preset quick] [--seeds 0 1 2] [--out runs/reward_e2e]
-                               [--only learned] [--load N] [--set key=value ...]
+                               [--only learned] [--load N] [--together] [--set key=value ...]
 
 Runs ``navistar train`` through the local cluster twice with the same preset,
 seed and wall-clock budget: once with ``reward.kind=handcrafted`` (the
@@ -22,7 +22,9 @@ budget, updates, updates/s, env steps, labels, test success / collision /
 timeout, F_SC, and the machine's reference GFLOP/s measured before the run), so
 seeds accumulate across invocations and sessions. With ``--load N``, N busy
 processes compete for the cores during each run (the learner deliberately
-slowed, as on a shared machine).
+slowed, as on a shared machine). With ``--together`` the pair trains at the
+same time, each the other's load: both learners slowed to about half their
+updates per second, measured at the same moments on the same machine.
 """
 
 from __future__ import annotations
@@ -44,7 +46,8 @@ ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "docs" / "results" / "reward_e2e.csv"
 RESULT_COLUMNS = ("date", "commit", "preset", "reward", "seed", "minutes", "overrides", "reference_gflops",
                   "updates", "updates_per_s", "env_steps", "labels", "success_rate", "collision_rate",
-                  "timeout_rate", "nav_time", "social_score", "load", "reward_model_cpu", "teacher_agreement")
+                  "timeout_rate", "nav_time", "social_score", "load", "reward_model_cpu", "teacher_agreement",
+                  "together")
 KEYS = ("success_rate", "collision_rate", "timeout_rate", "nav_time", "discomfort_frequency", "social_score")
 TARGET_RATIO = 0.90
 
@@ -52,21 +55,17 @@ TARGET_RATIO = 0.90
 BUSY = "import time\nwhile True:\n    time.perf_counter()\n"  # one core's worth of a competing program
 
 
-def train(kind: str, args: argparse.Namespace, run_dir: Path, seed: int) -> dict:
+def start(kind: str, args: argparse.Namespace, run_dir: Path, seed: int) -> subprocess.Popen:
     cmd = [sys.executable, "-m", "navistar.cli", "train", "--preset", args.preset, "--minutes", str(args.minutes),
            "--run-dir", str(run_dir), "--no-progress", "--set", f"reward.kind={kind}", "--set", f"seed={seed}"]
     for override in args.overrides:
         cmd += ["--set", override]
     print(f"[{time.strftime('%H:%M:%S')}] {kind}: {' '.join(cmd[2:])}", flush=True)
-    started = time.monotonic()
-    # --load: busy processes beside the run, as on a shared machine (the learner gets fewer updates per second)
-    busy = [subprocess.Popen([sys.executable, "-c", BUSY]) for _ in range(args.load)]
-    try:
-        code = subprocess.call(cmd)
-    finally:
-        for proc in busy:
-            proc.kill()
-            proc.wait()
+    return subprocess.Popen(cmd)
+
+
+def finish(kind: str, proc: subprocess.Popen, run_dir: Path, started: float) -> dict:
+    code = proc.wait()
     if code != 0:
         raise SystemExit(f"reward_e2e: the {kind} run exited with code {code}; see {run_dir / 'logs'}")
     test = json.loads((run_dir / "test.json").read_text())
@@ -75,6 +74,27 @@ def train(kind: str, args: argparse.Namespace, run_dir: Path, seed: int) -> dict
               "env_steps": curve[-1]["env_steps"] if curve else 0.0, "updates": curve[-1]["updates"] if curve else 0.0,
               "curve": curve}
     return {**result, **label_count(run_dir), **curve_figures(curve)}
+
+
+def train(kinds: list[str], args: argparse.Namespace, out: Path, seed: int) -> dict[str, dict]:
+    """Train each of ``kinds`` (one after the other, or all at once with --together) under --load."""
+    # --load: busy processes beside the run, as on a shared machine (the learner gets fewer updates per second)
+    busy = [subprocess.Popen([sys.executable, "-c", BUSY]) for _ in range(args.load)]
+    results: dict[str, dict] = {}
+    try:
+        if args.together:  # each run is the other's load: same machine, same moments, half the cores each
+            started = time.monotonic()
+            procs = {kind: start(kind, args, out / kind, seed) for kind in kinds}
+            results = {kind: finish(kind, proc, out / kind, started) for kind, proc in procs.items()}
+        else:
+            for kind in kinds:
+                started = time.monotonic()
+                results[kind] = finish(kind, start(kind, args, out / kind, seed), out / kind, started)
+    finally:
+        for proc in busy:
+            proc.kill()
+            proc.wait()
+    return results
 
 
 def curve_figures(curve: list[dict[str, float]]) -> dict[str, float]:
@@ -139,6 +159,7 @@ def run_pair(args: argparse.Namespace, seed: int, out: Path) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     kinds = [args.only] if args.only else ["handcrafted", "learned"]
     results: dict[str, dict] = {}
+    to_train = []
     for kind in kinds:
         run_dir = out / kind
         if (run_dir / "test.json").exists():  # a finished run from an earlier, interrupted bench
@@ -152,11 +173,20 @@ def run_pair(args: argparse.Namespace, seed: int, out: Path) -> dict:
         if run_dir.exists():  # an unfinished run: training starts over, it is not resumed
             print(f"{kind}: {run_dir} holds an unfinished run; removing it and training again")
             shutil.rmtree(run_dir)
+        to_train.append(kind)
+    # with --together the pair trains at once, so one reference figure stands for both
+    batches = [to_train] if args.together else [[kind] for kind in to_train]
+    for batch in batches:
+        if not batch:
+            continue
         gflops = reference_gflops()
-        print(f"machine reference before the {kind} run: {gflops:.1f} GFLOP/s (1 thread, 256x256 matmuls)")
-        results[kind] = train(kind, args, run_dir, seed)
-        res = results[kind]
-        if not args.no_results:
+        print(f"machine reference before the {' + '.join(batch)} run: {gflops:.1f} GFLOP/s "
+              f"(1 thread, 256x256 matmuls)")
+        trained = train(batch, args, out, seed)
+        results.update(trained)
+        if args.no_results:
+            continue
+        for kind, res in trained.items():
             append_result({"date": time.strftime("%Y-%m-%d %H:%M"), "commit": commit(), "preset": args.preset,
                            "reward": kind, "seed": seed, "minutes": args.minutes, "overrides": " ".join(args.overrides),
                            "reference_gflops": f"{gflops:.1f}", "updates": int(res["updates"]),
@@ -165,7 +195,9 @@ def run_pair(args: argparse.Namespace, seed: int, out: Path) -> dict:
                            **{k: round(res["test"][k], 4) for k in KEYS}, "load": args.load,
                            "reward_model_cpu": round(res["reward_model_cpu"], 3),
                            "teacher_agreement": "" if res["teacher_agreement"] != res["teacher_agreement"]
-                           else round(res["teacher_agreement"], 3)})
+                           else round(res["teacher_agreement"], 3),
+                           "together": int(args.together and len(batch) > 1)})
+    results = {kind: results[kind] for kind in kinds}  # table order: handcrafted, learned
 
     print(f"\nseed {seed}{'':15s}" + "".join(f"{k:>14s}" for k in results))
     for key in (*KEYS, "env_steps", "updates", "labels"):
@@ -200,6 +232,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--load", type=int, default=0, metavar="N",
                         help="N busy processes beside each run (a shared machine: the learner gets fewer "
                              "updates per second); recorded in the results' load column")
+    parser.add_argument("--together", action="store_true",
+                        help="train the pair at the same time, each the other's load (half the cores each: "
+                             "a slowed learner, compared under the same conditions); results' together column")
     args = parser.parse_args(argv)
     out = Path(args.out or time.strftime("runs/reward_e2e-%Y%m%d-%H%M%S"))
     summaries = [run_pair(args, seed, out / f"seed{seed}" if len(args.seeds) > 1 else out) for seed in args.seeds]
