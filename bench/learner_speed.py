@@ -9,6 +9,8 @@ uniformly sampled batches (sampling included) for each configuration, in one run
   preset's STAR (T=1, d_model 32, 2 heads, batch 128): each once with the reference path
   (``StarEncoder(reference=True)``: the fused SDPA kernel and per-layer masks, the encoder as it was
   before the speed work) and once with the optimised path, same weights;
+* DSRNN's structural RNN (``encoder.kind=srnn``, DSRNN's sizes) at T=4, and at the quick preset's
+  T=1 and batch 128 (the SRNN / NaviSRNN baselines);
 * the MLP encoder (width 128) and the ``quick-mlp`` preset's MLP (width 64, T=1) for reference.
 
 For every STAR configuration it also prints the largest absolute difference between the two paths
@@ -45,6 +47,8 @@ CONFIGS: dict[str, tuple[EncoderConfig, int | None, int | None]] = {
     "STAR small": (EncoderConfig.small(), None, None),
     "STAR paper": (EncoderConfig.paper(), None, None),
     "STAR quick": (QUICK_STAR.encoder, QUICK_STAR.env.history_length, QUICK_STAR.learner.batch_size),
+    "SRNN (DSRNN)": (EncoderConfig(kind="srnn"), None, None),
+    "SRNN quick": (EncoderConfig(kind="srnn"), QUICK_STAR.env.history_length, QUICK_STAR.learner.batch_size),
     "MLP (width 128)": (EncoderConfig(kind="mlp"), None, None),
     "MLP quick-mlp": (QUICK_MLP.encoder, QUICK_MLP.env.history_length, QUICK_MLP.learner.batch_size),
 }

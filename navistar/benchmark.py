@@ -10,11 +10,12 @@ first ``episodes`` (500) test cases of each, and writes into ``out``::
     table1.png   bars per setting and method, the paper's values as markers
 
 Methods: ``ORCA`` (no training) and every trained run found under ``runs`` whose environment is one
-of the settings (its ``config.json`` names the method: STAR + learned reward is NaviSTAR; the
-handcrafted-reward and MLP-encoder ablations by their own names), or trained on the spot for the
-settings that have none (``train``: a list of methods, each trained ``minutes`` per setting through
-the local cluster). The paper's other rows (CADRL, SARL, RGL, SRNN, STAR+PPO, NaviSRNN) are printed
-with the paper's values only: those baselines are not implemented here.
+of the settings (its ``config.json`` names the method: STAR + learned reward is NaviSTAR, DSRNN's
+structural RNN + learned reward is NaviSRNN; the handcrafted-reward, SRNN+SAC and MLP-encoder ablations
+by their own names), or trained on the spot for the settings that have none (``train``: a list of
+methods, each trained ``minutes`` per setting through the local cluster). The paper's other rows
+(CADRL, SARL, RGL, SRNN as DSRNN trains it with PPO, STAR+PPO) are printed with the paper's values
+only: those baselines are not implemented here.
 
 Resumable: a cell already in ``table1.csv`` is not evaluated again, a finished training run is
 reused, and an interrupted one resumes from its checkpoint.
@@ -68,10 +69,14 @@ PAPER_FSC: dict[str, tuple[float, ...]] = {
 }
 
 # What a trained run is, from its config: (encoder kind, reward kind) -> method name.
+# NaviSRNN is the paper's own (SRNN + SAC + learned reward); the paper's SRNN row is DSRNN, trained with PPO,
+# which is not here: SRNN's encoder under SAC and the handcrafted reward is its own row.
 METHOD_OF_RUN = {("star", "learned"): "NaviSTAR", ("star", "handcrafted"): "STAR+SAC (handcrafted reward)",
+                 ("srnn", "learned"): "NaviSRNN", ("srnn", "handcrafted"): "SRNN+SAC (handcrafted reward)",
                  ("mlp", "learned"): "MLP+SAC (learned reward)", ("mlp", "handcrafted"): "MLP+SAC (handcrafted reward)"}
 # Methods `train` can make, and the config changes that make them.
 TRAINABLE = {"navistar": ("star", "learned"), "star-handcrafted": ("star", "handcrafted"),
+             "navisrnn": ("srnn", "learned"), "srnn-handcrafted": ("srnn", "handcrafted"),
              "mlp-handcrafted": ("mlp", "handcrafted")}
 # The environment fields that make a setting (a run trained elsewhere does not belong in its cell).
 SETTING_FIELDS = ("scenario", "num_humans", "circle_radius", "goal_distance", "arena_size", "time_limit", "fov_deg",

@@ -1,4 +1,4 @@
-"""Neural networks shared by learner, actors and evaluation: observation encoders (STAR, MLP)."""
+"""Neural networks shared by learner, actors and evaluation: observation encoders (STAR, SRNN, MLP)."""
 
 from __future__ import annotations
 
@@ -10,6 +10,7 @@ __all__ = [
     "EncoderConfig",
     "MlpEncoder",
     "ObservationEncoder",
+    "SrnnEncoder",
     "StarEncoder",
     "build_encoder",
     "plot_attention_maps",
@@ -20,6 +21,7 @@ __all__ = [
 # matplotlib; what a name needs is imported on first use.
 _HOMES = {"PRESETS": "networks.config", "EncoderConfig": "networks.config", "build_encoder": "networks.config",
           "ObservationEncoder": "networks.base", "MlpEncoder": "networks.mlp", "StarEncoder": "networks.star",
+          "SrnnEncoder": "networks.srnn",
           "plot_attention_maps": "networks.attention_plot"}
 
 

@@ -25,10 +25,12 @@ if TYPE_CHECKING:
 
 @dataclasses.dataclass(frozen=True)
 class EncoderConfig(Config):
-    """Observation encoder: the STAR transformer (paper §III-C) or the MLP baseline."""
+    """Observation encoder: the STAR transformer (paper §III-C), DSRNN's structural RNN or the MLP baseline."""
 
-    kind: Literal["star", "mlp"] = field(
-        default="star", metadata=doc("encoder: 'star' (spatio-temporal transformer) or 'mlp' baseline")
+    kind: Literal["star", "srnn", "mlp"] = field(
+        default="star",
+        metadata=doc("encoder: 'star' (spatio-temporal transformer), 'srnn' (DSRNN's structural RNN: the SRNN "
+                     "and NaviSRNN baselines) or 'mlp' baseline"),
     )
     d_model: int = field(default=64, metadata=doc("star: token width d (also the output feature size)"))
     num_heads: int = field(default=4, metadata=doc("star: attention heads per attention layer"))
@@ -51,6 +53,13 @@ class EncoderConfig(Config):
     )
     dropout: float = field(default=0.0, metadata=doc("star: dropout on every residual branch"))
     mlp_width: int = field(default=128, metadata=doc("mlp: hidden width of the MLP baseline"))
+    srnn_node_rnn: int = field(default=128, metadata=doc("srnn: hidden size of the robot node's GRU (DSRNN: 128)"))
+    srnn_edge_rnn: int = field(
+        default=256, metadata=doc("srnn: hidden size of the temporal and spatial edge GRUs (DSRNN: 256)")
+    )
+    srnn_embedding: int = field(default=64, metadata=doc("srnn: width of the node and edge embeddings (DSRNN: 64)"))
+    srnn_attention: int = field(default=64, metadata=doc("srnn: width of the edge attention's embeddings (DSRNN: 64)"))
+    srnn_output: int = field(default=256, metadata=doc("srnn: output feature size (DSRNN's node output: 256)"))
 
     def validate(self) -> None:
         self._require(self.d_model > 0, "d_model", "must be > 0")
@@ -69,6 +78,8 @@ class EncoderConfig(Config):
         )
         self._require(0.0 <= self.dropout < 1.0, "dropout", "must be in [0, 1)")
         self._require(self.mlp_width > 0, "mlp_width", "must be > 0")
+        for name in ("srnn_node_rnn", "srnn_edge_rnn", "srnn_embedding", "srnn_attention", "srnn_output"):
+            self._require(getattr(self, name) > 0, name, "must be > 0")
 
     # -- presets ---------------------------------------------------------------
     @classmethod
@@ -117,4 +128,8 @@ def build_encoder(cfg: EncoderConfig, history_length: int, num_agents: int) -> O
         from networks.star import StarEncoder
 
         return StarEncoder(cfg, history_length, num_agents)
-    raise ConfigError(f"kind: must be one of ['star', 'mlp'], got {cfg.kind!r}")
+    if cfg.kind == "srnn":
+        from networks.srnn import SrnnEncoder
+
+        return SrnnEncoder(cfg, history_length)
+    raise ConfigError(f"kind: must be one of ['star', 'srnn', 'mlp'], got {cfg.kind!r}")

@@ -14,10 +14,11 @@ from navistar.training import TrainConfig
 from networks.config import EncoderConfig
 
 
-def trained_run(run_dir, env) -> None:
+def trained_run(run_dir, env, encoder=EncoderConfig(kind="mlp", mlp_width=16), reward="handcrafted") -> None:
     """A run folder as navistar train leaves it (config.json, checkpoints/last.pt), untrained weights."""
-    cfg = TrainConfig().replace(env=env, encoder=EncoderConfig(kind="mlp", mlp_width=16),
+    cfg = TrainConfig().replace(env=env, encoder=encoder,
                                 learner=LearnerConfig(actor_hidden=(16,), critic_hidden=(16,)))
+    cfg = cfg.with_overrides([f"reward.kind={reward}"])
     run_dir.mkdir(parents=True)
     cfg.save(run_dir / "config.json")
     SacAgent(cfg.env, cfg.encoder, cfg.learner).save_checkpoint(run_dir / "checkpoints" / "last.pt")
@@ -35,12 +36,15 @@ def test_benchmark_fills_cells_from_orca_and_found_runs_and_resumes(tmp_path, ca
     runs = tmp_path / "runs"
     trained_run(runs / "fov90-mlp", preset("paper", fov_deg=90.0, history_length=1))
     trained_run(runs / "elsewhere", preset("crowdnav", history_length=1))  # no Table I setting: not a cell
+    small_srnn = EncoderConfig(kind="srnn", srnn_node_rnn=8, srnn_edge_rnn=8, srnn_embedding=8, srnn_attention=8,
+                               srnn_output=8)
+    trained_run(runs / "fov90-navisrnn", preset("paper", fov_deg=90.0, history_length=2), small_srnn, "learned")
     out = tmp_path / "bench"
     rows = run_benchmark(out, settings=("fov90", "fov360", "humans10"), runs=runs, episodes=3, num_envs=3,
                          progress=False)
     cells = {(r["method"], r["setting"]) for r in rows}
     assert cells == {("ORCA", "fov90"), ("ORCA", "fov360"), ("ORCA", "humans10"),
-                     ("MLP+SAC (handcrafted reward)", "fov90")}
+                     ("MLP+SAC (handcrafted reward)", "fov90"), ("NaviSRNN", "fov90")}
     orca = {r["setting"]: r for r in rows if r["method"] == "ORCA"}
     assert float(orca["fov90"]["paper_social_score"]) == PAPER_FSC["ORCA"][0]
     # fov360 and humans10 are one evaluation shown under both halves' paper values
@@ -49,17 +53,19 @@ def test_benchmark_fills_cells_from_orca_and_found_runs_and_resumes(tmp_path, ca
     table = (out / "table1.md").read_text()
     assert "| NaviSTAR | — / 91.7 | — / 94.2 | — / 98.9 |" in table  # the paper's row, ours not run
     assert "MLP+SAC (handcrafted reward)" in table and (out / "table1.png").stat().st_size > 0
+    navisrnn = next(r for r in rows if r["method"] == "NaviSRNN")  # the paper's NaviSRNN row, ours beside it
+    assert f"| NaviSRNN | {float(navisrnn['social_score']):.1f} / 89.3 |" in table, table
     with open(out / "table1.csv") as fh:
         stored = list(csv.DictReader(fh))
-    assert len(stored) == 3 and {r["episodes"] for r in stored} == {"3"}
+    assert len(stored) == 4 and {r["episodes"] for r in stored} == {"3"}
 
     capsys.readouterr()
     again = run_benchmark(out, settings=("fov90", "fov360", "humans10"), runs=runs, episodes=3, num_envs=3,
                           progress=False)
     printed = capsys.readouterr().out
-    assert "3 cells already in" in printed and "0 to evaluate" in printed, printed
+    assert "4 cells already in" in printed and "0 to evaluate" in printed, printed
     with open(out / "table1.csv") as fh:
-        assert len(list(csv.DictReader(fh))) == 3  # nothing evaluated twice
+        assert len(list(csv.DictReader(fh))) == 4  # nothing evaluated twice
     assert {(r["method"], r["setting"]) for r in again} == cells
 
 

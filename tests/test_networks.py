@@ -11,6 +11,7 @@ import torch
 from networks import (
     EncoderConfig,
     MlpEncoder,
+    SrnnEncoder,
     StarEncoder,
     build_encoder,
     plot_attention_maps,
@@ -179,6 +180,69 @@ def test_gradients_reach_every_parameter(preset, changes):
         assert p.grad.abs().sum() > 0, f"{name}: zero gradient"
 
 
+# --------------------------------------------------------------------------- SRNN (DSRNN's encoder)
+@functools.cache
+def _cached_srnn(history: int) -> SrnnEncoder:
+    torch.manual_seed(0)
+    enc = build_encoder(EncoderConfig(kind="srnn"), history, M)
+    assert isinstance(enc, SrnnEncoder)
+    return enc
+
+
+def srnn(history: int = T) -> SrnnEncoder:
+    enc = _cached_srnn(history)
+    enc.zero_grad(set_to_none=True)
+    return enc.eval()
+
+
+def test_srnn_has_dsrnn_sizes_and_any_window():
+    cfg = EncoderConfig(kind="srnn")
+    assert (cfg.srnn_node_rnn, cfg.srnn_edge_rnn, cfg.srnn_embedding, cfg.srnn_attention, cfg.srnn_output) == (
+        128, 256, 64, 64, 256)
+    for history in (1, T):
+        agents, visible, robot = make_batch(T=history)
+        out = srnn(history)(agents, visible, robot)
+        assert out.shape == (5, 256) and torch.isfinite(out).all()
+    small = build_encoder(EncoderConfig(kind="srnn", srnn_edge_rnn=32, srnn_output=48), T, M)
+    assert small(*make_batch()).shape == (5, 48) and small.feature_dim == 48
+
+
+def test_srnn_unseen_agents_do_not_change_output_and_humans_are_a_set():
+    enc = srnn()
+    agents, visible, robot = make_batch()
+    ref = enc(agents, visible, robot)
+    assert torch.allclose(ref, enc(randomise_masked(agents, visible), visible, robot), atol=1e-5)
+    poisoned = agents.masked_fill(~visible.bool()[..., None], float("nan"))  # robot steps before the episode too
+    assert torch.allclose(ref, enc(poisoned, visible, robot), atol=1e-5)
+    perm = [0, 3, 5, 1, 4, 2]
+    assert torch.allclose(ref, enc(agents[:, :, perm], visible[:, :, perm], robot), atol=1e-5)
+    never = visible.clone()
+    never[:, :, 2] = 0
+    keep = [i for i in range(M) if i != 2]
+    assert torch.allclose(enc(randomise_masked(agents, never), never, robot),
+                          enc(agents[:, :, keep], never[:, :, keep], robot), atol=1e-5)
+    # the attention is over the humans seen in the window; sample 0 never saw agent 2 (human 1)
+    enc(agents, visible, robot)
+    assert torch.allclose(enc.last_attention.sum(-1), torch.ones(5)) and enc.last_attention[0, 1] == 0
+
+
+def test_srnn_with_nobody_seen_is_finite_and_every_parameter_learns():
+    enc = srnn().train()
+    agents, _, robot = make_batch()
+    alone = torch.zeros(5, T, M, dtype=torch.bool)
+    alone[:, -1, 0] = True  # right after reset: only the robot, only now
+    out = enc(randomise_masked(agents, alone), alone, robot)
+    assert torch.isfinite(out).all() and (enc.last_attention == 0).all()
+    out.square().sum().backward()
+    assert all(torch.isfinite(p.grad).all() for p in enc.parameters() if p.grad is not None)
+    enc.zero_grad(set_to_none=True)
+    agents, visible, robot = make_batch(B=8)
+    out = enc(agents, visible, robot)
+    (out * torch.randn_like(out)).sum().backward()
+    for name, p in enc.named_parameters():
+        assert p.grad is not None and p.grad.abs().sum() > 0, f"{name}: no gradient"
+
+
 # --------------------------------------------------------------------------- attention maps
 def test_attention_maps_shapes_and_normalisation():
     enc = star()
@@ -288,6 +352,7 @@ def test_chebyshev_graph_conv_by_hand():
         ({"num_heads": 0}, "num_heads"),
         ({"cheb_order": 0}, "cheb_order"),
         ({"kind": "gru"}, "kind"),
+        ({"kind": "srnn", "srnn_edge_rnn": 0}, "srnn_edge_rnn"),
         ({"d_model": 0}, "d_model"),
         ({"spatial_layers": 0}, "spatial_layers"),
         ({"kernel_sigma": 0.0}, "kernel_sigma"),
