@@ -13,8 +13,10 @@ from navistar.benchmark import PAPER_FSC, run_benchmark, setting_of
 from navistar.training import TrainConfig
 from networks.config import EncoderConfig
 
+SMALL_MLP = EncoderConfig(kind="mlp", mlp_width=16)
 
-def trained_run(run_dir, env, encoder=EncoderConfig(kind="mlp", mlp_width=16), reward="handcrafted") -> None:
+
+def trained_run(run_dir, env, encoder=SMALL_MLP, reward="handcrafted") -> None:
     """A run folder as navistar train leaves it (config.json, checkpoints/last.pt), untrained weights."""
     cfg = TrainConfig().replace(env=env, encoder=encoder,
                                 learner=LearnerConfig(actor_hidden=(16,), critic_hidden=(16,)))
