@@ -128,6 +128,9 @@ class LearnerLoopConfig(Config):
 
     seed: int = field(default=0, metadata=doc("network init and sampling seed"))
     total_env_steps: int = field(default=1_000_000, metadata=doc("stop once the replay has received this many"))
+    total_episodes: int | None = field(
+        default=None, metadata=doc("also stop once the replay has received this many whole episodes; null = none")
+    )
     time_budget_s: float | None = field(
         default=None, metadata=doc("also stop after this much wall time (s, summed over resumes); null = none")
     )
@@ -138,6 +141,7 @@ class LearnerLoopConfig(Config):
 
     def validate(self) -> None:
         self._require(self.total_env_steps > 0, "total_env_steps", "must be > 0")
+        self._require(self.total_episodes is None or self.total_episodes > 0, "total_episodes", "must be > 0 or null")
         self._require(self.time_budget_s is None or self.time_budget_s > 0, "time_budget_s", "must be > 0 or null")
         for name in ("publish_every", "checkpoint_every_updates", "log_every_updates"):
             self._require(getattr(self, name) >= 1, name, "must be >= 1")

@@ -100,7 +100,8 @@ class LearnerLoop:
 
     def done(self) -> bool:
         over_time = self.cfg.time_budget_s is not None and self.elapsed_s() >= self.cfg.time_budget_s
-        return self.worker.env_steps >= self.cfg.total_env_steps or over_time
+        episodes = self.cfg.total_episodes is not None and self.worker.episodes >= self.cfg.total_episodes
+        return self.worker.env_steps >= self.cfg.total_env_steps or episodes or over_time
 
     def step(self) -> bool:
         """One update if a batch is there (False: nothing to do now, e.g. waiting for the first reward)."""

@@ -34,6 +34,7 @@ class LearnerWorker:
         self.sample_timeout_s = sample_timeout_s
         self.policy_version = 0
         self.env_steps = 0  # transitions the replay service has received (from sample replies)
+        self.episodes = 0  # episodes the replay service has received the end of (idem)
         self.last_stats: dict[str, float] = {}
         self.wait_s = 0.0
         self._age: list[float] = []
@@ -52,6 +53,7 @@ class LearnerWorker:
         if message is None:
             return False
         self.env_steps = max(self.env_steps, int(message.meta["inserts"]))
+        self.episodes = max(self.episodes, int(message.meta.get("episodes", 0)))
         versions = np.asarray(message.arrays["policy_version"])
         acted = versions[versions > 0]
         if acted.size:  # how many updates old the (uniformly sampled) experience is
@@ -75,6 +77,7 @@ class LearnerWorker:
             "policy_version": float(self.policy_version),
             "sample_age": float(np.mean(self._age)) if self._age else 0.0,
             "env_steps": float(self.env_steps),
+            "episodes": float(self.episodes),
             # The reward-model version the learner relabels batches with (0: none yet / handcrafted reward).
             "reward_version": float(getattr(self.agent.reward_fn, "version", 0)),
         }

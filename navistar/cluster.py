@@ -125,7 +125,8 @@ class ClusterConfig(Config):
 def learner_loop_config(cfg: TrainConfig) -> LearnerLoopConfig:
     from learner.config import LearnerLoopConfig
 
-    return LearnerLoopConfig(seed=cfg.seed, total_env_steps=cfg.total_env_steps, time_budget_s=cfg.time_budget_s,
+    return LearnerLoopConfig(seed=cfg.seed, total_env_steps=cfg.total_env_steps, total_episodes=cfg.total_episodes,
+                             time_budget_s=cfg.time_budget_s,
                              publish_every=cfg.cluster.publish_every,
                              checkpoint_every_updates=cfg.cluster.checkpoint_every_updates,
                              checkpoint_every_s=cfg.cluster.checkpoint_every_s)

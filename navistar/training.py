@@ -35,6 +35,9 @@ class TrainConfig(Config):
     encoder: EncoderConfig = field(default_factory=EncoderConfig, metadata=doc("observation encoder"))
     learner: LearnerConfig = field(default_factory=LearnerConfig, metadata=doc("SAC learner"))
     total_env_steps: int = field(default=1_000_000, metadata=doc("stop after this many env transitions"))
+    total_episodes: int | None = field(
+        default=None, metadata=doc("also stop after this many whole episodes (the paper: 10^4); null = no limit")
+    )
     time_budget_s: float | None = field(
         default=None, metadata=doc("also stop after this much wall time (s, summed over resumes); null = none")
     )
@@ -79,6 +82,7 @@ class TrainConfig(Config):
 
     def validate(self) -> None:
         self._require(self.total_env_steps > 0, "total_env_steps", "must be > 0")
+        self._require(self.total_episodes is None or self.total_episodes > 0, "total_episodes", "must be > 0 or null")
         self._require(
             self.time_budget_s is None or self.time_budget_s > 0, "time_budget_s", "must be > 0 or null"
         )
@@ -198,10 +202,23 @@ TRAIN_PRESETS: dict[str, dict[str, Any]] = {
     # (preference) reward with the scripted teacher, the paper's open space (10 humans, 8 m circle,
     # 18 m goal, 4-step history). Sized for many cores: STAR-paper runs ~0.1 updates/s on one CPU core
     # (bench/learner_speed.py), so on a laptop use `quick` (or this with --set encoder.d_model=64 ...).
+    # Where each setting comes from (shared/REFERENCE.md):
+    # - learning rate 4e-5 (actor and critic) and a budget of 10^4 episodes: the paper, §IV ("using a
+    #   learning rate of 4e-5 and training for 1e4 episodes"); the temperature's rate stays 3e-4
+    #   (the paper names one rate, for the networks);
+    # - PEBBLE pre-training, 4,000 steps of state-entropy exploration after the 10,000-step ORCA
+    #   warm-up: the official 2023 release's 4,000 unsupervised steps. Without it the first feedback
+    #   round fell inside the ORCA warm-up, the setting docs/reward_model.md reports collapsing;
+    # - batch 256, heads 256 x 256, gamma 0.99, tau 0.005: where the paper is silent, our SAC defaults
+    #   (the official 2024 release uses batch 1024, 4 x 1024 heads, lr 1e-4: a GPU setting; try
+    #   --set learner.batch_size=1024 there).
     "navistar": {
         "env": {**ENV_PRESETS["paper"], "history_length": 4},
         "encoder": EncoderConfig.paper().to_dict(),
-        "reward": {"kind": "learned"},
+        "learner": {"actor_lr": 4e-5, "critic_lr": 4e-5},
+        "reward": {"kind": "learned", "unsupervised_steps": 14_000},
+        "total_episodes": 10_000,
+        "total_env_steps": 10_000_000,  # the episode budget binds first (10^4 episodes of <= 200 steps)
         "num_envs": 16,
         "warmup_steps": 10_000,
         "warmup_policy": "orca",

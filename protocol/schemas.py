@@ -135,7 +135,7 @@ SCHEMAS: dict[str, Schema] = {
         Schema("sample_request", {"learner_id": ID, "batch_size": Field(int, min=1, max=DIM_LIMITS["B"])},
                max_bytes=4096, about="query payload asking the replay service for a batch"),
         Schema("sample", {"replay_size": Field(int, min=0), "inserts": Field(int, min=0),
-                          "samples": Field(int, min=0)},
+                          "samples": Field(int, min=0), "episodes": Field(int, required=False, min=0)},
                TRANSITION_ARRAYS, about="reply to sample_request: B transitions drawn uniformly"),
         Schema("sample_refused", {"reason": Field(str), "retry_after": Field(float, min=0, max=60)},
                max_bytes=8192, about="reply to sample_request when the rate limiter or an empty buffer says no"),

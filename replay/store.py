@@ -82,6 +82,7 @@ class ReplayStore:
         self.transition_bytes = transition_bytes
         self._reserved = False
         self.inserts = 0
+        self.episodes = 0  # episodes whose last transition was inserted (terminated or truncated)
         self.samples = 0
         self.refusals = 0
         self._lock = threading.Lock()
@@ -166,6 +167,7 @@ class ReplayStore:
             keep = order[-self.config.capacity:]
             self.buffer.extend(old[torch.as_tensor(keep)].clone())
         self.inserts, self.samples = int(state["inserts"]), int(state["samples"])
+        self.episodes = int(state.get("episodes", 0))  # a state file from before episodes were counted: 0
         log.info("replay reloaded %d transitions from %s", len(self.buffer), old_dir)
         self.save()
         shutil.rmtree(old_dir, ignore_errors=True)
@@ -178,7 +180,7 @@ class ReplayStore:
             state = {
                 "generation": self._generation, "size": len(self.buffer),
                 "cursor": int(self.buffer.writer.state_dict()["_cursor"]) if len(self.buffer) else 0,
-                "inserts": self.inserts, "samples": self.samples,
+                "inserts": self.inserts, "samples": self.samples, "episodes": self.episodes,
             }
         atomic_write_text(self.directory / STATE_FILE, json.dumps(state))
 
@@ -190,6 +192,8 @@ class ReplayStore:
         with self._lock:
             self.buffer.extend(td)
             self.inserts += td.batch_size[0]
+            self.episodes += int(np.count_nonzero(np.logical_or(message.arrays["terminated"],
+                                                                message.arrays["truncated"])))
             if not self._reserved:  # the lazy storage's files exist from the first extend on
                 self._reserve_storage()
         return td.batch_size[0]
@@ -214,7 +218,8 @@ class ReplayStore:
             index = torch.randint(0, len(self.buffer), (batch_size,), generator=self._generator)
             batch = self.buffer.storage[index]
             self.samples += batch_size
-            meta = {"replay_size": len(self.buffer), "inserts": self.inserts, "samples": self.samples}
+            meta = {"replay_size": len(self.buffer), "inserts": self.inserts, "samples": self.samples,
+                    "episodes": self.episodes}
         return Message("sample", meta, {name: batch[name].numpy() for name in TRANSITION_ARRAYS})
 
     def ahead(self) -> float:
@@ -234,6 +239,6 @@ class ReplayStore:
         return {
             "ahead": self.ahead(),
             "size": float(len(self.buffer)), "inserts": float(self.inserts), "samples": float(self.samples),
-            "refusals": float(self.refusals), "inserts_per_s": self.inserts / elapsed,
+            "episodes": float(self.episodes), "refusals": float(self.refusals), "inserts_per_s": self.inserts / elapsed,
             "samples_per_insert": self.samples / max(self.inserts, 1),
         }

@@ -62,10 +62,25 @@ def test_persist_and_reload(tmp_path):
     assert len(reloaded.buffer) == 0  # built empty: restoring is explicit
     assert reloaded.restore() and not reloaded.restore()  # once: the folder's state is its own after that
     assert len(reloaded.buffer) == 12 and reloaded.inserts == 16 and reloaded.samples == 3
+    assert reloaded.episodes == store.episodes  # the episode count survives too
     assert sorted(set(reloaded.sample(500).arrays["episode_id"].tolist())) == list(range(4, 16))
     reloaded.insert(batch(4, 16))  # evicts the oldest (4..7) first
     assert sorted(set(reloaded.sample(500).arrays["episode_id"].tolist())) == list(range(8, 20))
     assert len(list(tmp_path.glob("storage-*"))) == 1
+
+
+def test_episode_ends_are_counted_and_reach_the_learner_in_every_sample():
+    store = ReplayStore(ReplayConfig(capacity=100, min_size_to_sample=1, samples_per_insert=0))
+    message = batch(6)
+    message.arrays["terminated"][:] = [1, 0, 0, 0, 1, 0]
+    message.arrays["truncated"][:] = [0, 0, 1, 0, 1, 0]  # ended by the time limit; one row has both
+    store.insert(message)
+    assert store.episodes == 3 and store.stats()["episodes"] == 3.0
+    reply = store.sample(2)
+    assert reply.meta["episodes"] == 3
+    assert decode(encode(reply)).meta["episodes"] == 3  # a field of the sample schema
+    del reply.meta["episodes"]  # optional: a replay that does not count episodes still speaks the schema
+    assert "episodes" not in decode(encode(reply)).meta
 
 
 def test_invalid_config_rejected():

@@ -53,6 +53,18 @@ def test_tiny_run_writes_everything(tiny_run):
     assert summary["val"]["episodes"] == 2
 
 
+def test_an_episode_budget_stops_the_run(tmp_path):
+    """total_episodes (the paper's budget is 10^4 episodes): the replay counts episode ends, the learner stops."""
+    config = TrainConfig.from_dict({**TINY, "total_env_steps": 1_000_000, "total_episodes": 6, "eval_interval": 0,
+                                    "test_episodes": 0})
+    summary = train(config, tmp_path / "run", progress=False)
+    replay_state = json.loads((tmp_path / "run" / "replay" / "state.json").read_text())
+    assert replay_state["episodes"] >= 6 and summary["env_steps"] < 1_000  # 4 envs x 20-step episodes: ~ 2 rounds
+    assert summary["updates"] > 0  # stopped by the learner's budget check, which reads the replay's count
+    with pytest.raises(ConfigError, match=r"^total_episodes:"):
+        TrainConfig.from_dict({"total_episodes": 0})
+
+
 def test_load_policy_from_run(tiny_run):
     _, run_dir, _ = tiny_run
     policy, env_cfg = load_policy(run_dir / "checkpoints" / "last.pt")
@@ -107,6 +119,10 @@ def test_presets_and_validation():
     paper = TrainConfig.preset("navistar")  # the paper's method and scenario
     assert (paper.encoder.kind, paper.encoder.d_model, paper.reward.kind) == ("star", 128, "learned")
     assert (paper.env.num_humans, paper.env.circle_radius, paper.env.goal_distance) == (10, 8.0, 18.0)
+    # the paper's training settings (lr 4e-5, 10^4 episodes) and PEBBLE's exploration after the ORCA warm-up
+    assert (paper.learner.actor_lr, paper.learner.critic_lr, paper.total_episodes) == (4e-5, 4e-5, 10_000)
+    assert paper.reward.unsupervised_steps - paper.warmup_steps == 4_000
+    assert paper.reward.first_round_due > paper.warmup_steps  # the first labels compare explored behaviour
     with pytest.raises(ConfigError, match="unknown training preset 'paper'"):
         TrainConfig.preset("paper")
 
