@@ -12,7 +12,7 @@ import numpy as np
 import pyrvo
 
 from crowd_env.config import EnvConfig
-from crowd_env.sim import ORCA_RADIUS_PAD
+from crowd_env.sim import ORCA_RADIUS_PAD, preferred_velocity
 
 
 class OrcaPolicy:
@@ -35,10 +35,7 @@ class OrcaPolicy:
         )
         sim.add_agent((0.0, 0.0))
         sim.set_agent_velocity(0, (float(robot[2]), float(robot[3])))
-        goal = robot[:2].astype(np.float64)
-        dist = float(np.linalg.norm(goal))
-        speed = min(v_pref, dist / cfg.time_step)
-        sim.set_agent_pref_velocity(0, tuple((goal / max(dist, 1e-9) * speed).tolist()))
+        sim.set_agent_pref_velocity(0, tuple(preferred_velocity(robot[:2].astype(np.float64), v_pref).tolist()))
         for j in np.flatnonzero(visible_now[1:]) + 1:
             px, py, vx, vy, radius = (float(x) for x in agents_now[j])
             k = sim.add_agent((px, py))

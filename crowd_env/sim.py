@@ -35,6 +35,17 @@ RUNNING, SUCCESS, COLLISION, TIMEOUT = 0, 1, 2, 3
 OUTCOME_NAMES = {RUNNING: "running", SUCCESS: "success", COLLISION: "collision", TIMEOUT: "timeout"}
 REWARD_COMPONENTS = ("success", "collision", "timeout", "discomfort", "progress")
 ORCA_RADIUS_PAD = 0.01  # CrowdNav pads every ORCA radius by 1 cm
+GOAL_SLOWDOWN_M = 1.0  # CrowdNav's ORCA: within this distance of the goal the preferred speed is the distance
+
+
+def preferred_velocity(to_goal: np.ndarray, v_pref: np.ndarray | float) -> np.ndarray:
+    """ORCA's preferred velocity toward the goal, CrowdNav's rule (crowd_sim/envs/policy/orca.py): full speed
+    beyond ``GOAL_SLOWDOWN_M`` of the goal, within it the vector to the goal itself (speed = distance in m/s),
+    both capped at ``v_pref``. CrowdNav's full speed is 1 m/s, its agents' v_pref; here it is v_pref.
+    ``to_goal`` is (..., 2); ``v_pref`` broadcasts over its leading dimensions."""
+    dist = np.linalg.norm(to_goal, axis=-1)
+    speed = np.minimum(v_pref, np.where(dist > GOAL_SLOWDOWN_M, np.inf, dist))
+    return to_goal * (speed / np.maximum(dist, 1e-9))[..., None]
 
 
 @dataclass
@@ -285,11 +296,7 @@ class CrowdSimBatch:
     def _step_humans(self, robot_velocity: np.ndarray) -> None:
         cfg = self.config
         dt = cfg.time_step
-        to_goal = self.human_goal - self.human_pos
-        dist = np.linalg.norm(to_goal, axis=2)
-        speed = np.minimum(self.human_v_pref, dist / dt)
-        pref = to_goal * (speed / np.maximum(dist, 1e-9))[..., None]
-        pref_list = pref.tolist()
+        pref_list = preferred_velocity(self.human_goal - self.human_pos, self.human_v_pref).tolist()
         N = self.num_humans
         positions: list[tuple[float, float]] = []
         for b, sim in enumerate(self._sims):

@@ -162,6 +162,30 @@ def test_humans_reach_their_goals_without_the_robot():
     assert np.linalg.norm(sim.human_pos[0] - sim.human_goal[0], axis=1).max() < 0.3
 
 
+@pytest.mark.parametrize("v_pref", [1.0, 0.5])
+def test_humans_slow_down_near_their_goals_as_in_crowdnav(v_pref):
+    """CrowdNav's ORCA rule: full speed toward the goal until 1 m from it, then the distance itself (in m/s)."""
+    cfg = EnvConfig(num_humans=1, time_limit=60.0)
+    sim = placed(cfg, layout([50, 50], [50, 60], [[0, 0]], human_goals=[[2, 0]], v_pref=v_pref))
+    dist = 2.0
+    for _ in range(16):
+        speed = v_pref if dist > 1.0 else min(v_pref, dist)
+        dist -= speed * cfg.time_step
+        sim.step(STILL)
+        assert sim.human_goal[0, 0, 0] - sim.human_pos[0, 0, 0] == pytest.approx(dist, abs=1e-5)
+        assert np.hypot(*sim.human_vel[0, 0]) == pytest.approx(speed, abs=1e-4)
+    assert 0.0 < dist < 0.25  # approaching, never overshooting
+
+
+def test_orca_robot_slows_down_near_its_goal_as_in_crowdnav():
+    from crowd_env.orca_policy import OrcaPolicy
+
+    cfg = EnvConfig(num_humans=1)
+    sim = placed(cfg, layout([0, 0], [0.8, 0], [[0, 20]]))
+    action = OrcaPolicy(cfg)(sim.obs)  # nobody near: ORCA keeps the preferred velocity, 0.8 m from the goal
+    assert np.hypot(*action[0]) == pytest.approx(0.8, abs=1e-4)
+
+
 def test_visible_robot_is_avoided_by_humans():
     lay = layout([0, 0], [5, 0], [[0, 3]], human_goals=[[0, -3]])
 
