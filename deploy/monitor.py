@@ -58,13 +58,13 @@ class RunMonitor:
         self.waiting_hint = waiting_hint
         self.bar = tqdm(desc=desc, unit="upd", disable=not progress, dynamic_ncols=True)
         self._started = time.monotonic()
-        self._last_curve = 0.0
+        self._last_curve = float("-inf")  # the first row at once (monotonic time starts at boot)
         self._curve_columns: tuple[str, ...] | None = None
         self._curve_failing = False
         self._tb = None
         self._sign_checked_version = 0.0
         self._waiting_since: float | None = None
-        self._last_waiting_warning = 0.0
+        self._last_waiting_warning = float("-inf")
 
     # ---------------------------------------------------------------- inputs
     def record_status(self, role: str, node_id: str, state: str, stats: dict[str, float]) -> None:

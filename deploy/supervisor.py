@@ -170,7 +170,7 @@ class Supervisor:
             f" (`navistar teacher --connect {listen} --run-dir RUN_DIR` or `navistar label --connect {listen} "
             f"--run-id {keys.run}`)"))
         self._run_started = time.monotonic()
-        self._last_starved_warning = 0.0
+        self._last_starved_warning = float("-inf")
         self.rejections = RejectionCounter("supervisor")
         self.stop_requested = threading.Event()
         self.interrupted = False  # stopped by a signal (Ctrl-C / SIGTERM) rather than by the learner finishing

@@ -35,7 +35,7 @@ class RewardModelLoop:
                  republish_every_s: float = 5.0) -> None:
         self.model, self.weights, self.report = model, weights, report
         self.republish_every_s = republish_every_s
-        self._last_publish = 0.0
+        self._last_publish = float("-inf")
         self._last_agreement = time.monotonic()
 
     def step(self) -> bool:
