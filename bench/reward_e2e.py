@@ -11,7 +11,9 @@ Each run ends with the 500-case test evaluation ``navistar train`` always
 does. Prints both test tables, the success ratio learned / handcrafted (issue
 target: >= 0.90) and the social scores, and writes into ``--out``:
 ``reward_e2e.json``, ``reward_e2e.png`` (training success and env steps vs
-time for both) and the two run folders ``handcrafted/`` and ``learned/``.
+time for both) and the two run folders ``handcrafted/`` and ``learned/``. Each run's best checkpoint on
+validation (``checkpoints/best.pt``) is also tested on the same cases (``best_success_rate``: a late
+regression shows as the gap to the last checkpoint's ``success_rate``).
 
 The learned run carries two extra processes on the same cores, so it gets
 fewer env steps and updates in the same wall time; the table shows both.
@@ -47,7 +49,7 @@ RESULTS = ROOT / "docs" / "results" / "reward_e2e.csv"
 RESULT_COLUMNS = ("date", "commit", "preset", "reward", "seed", "minutes", "overrides", "reference_gflops",
                   "updates", "updates_per_s", "env_steps", "labels", "success_rate", "collision_rate",
                   "timeout_rate", "nav_time", "social_score", "load", "reward_model_cpu", "teacher_agreement",
-                  "together")
+                  "together", "best_success_rate", "best_collision_rate", "best_social_score")
 KEYS = ("success_rate", "collision_rate", "timeout_rate", "nav_time", "discomfort_frequency", "social_score")
 TARGET_RATIO = 0.90
 
@@ -73,7 +75,23 @@ def finish(kind: str, proc: subprocess.Popen, run_dir: Path, started: float) -> 
     result = {"wall_s": time.monotonic() - started, "test": {k: test[k] for k in KEYS},
               "env_steps": curve[-1]["env_steps"] if curve else 0.0, "updates": curve[-1]["updates"] if curve else 0.0,
               "curve": curve}
-    return {**result, **label_count(run_dir), **curve_figures(curve)}
+    return {**result, **label_count(run_dir), **curve_figures(curve), **best_test(run_dir, int(test["episodes"]))}
+
+
+def best_test(run_dir: Path, episodes: int) -> dict[str, float]:
+    """The same test cases for the run's best checkpoint on validation (checkpoints/best.pt), besides the last
+    one its own test used: a late regression shows as the gap. Kept in test_best.json (a rerun reuses it)."""
+    saved = run_dir / "test_best.json"
+    if not saved.exists():
+        best = run_dir / "checkpoints" / "best.pt"
+        if not best.is_file():
+            return {}
+        cmd = [sys.executable, "-m", "navistar.cli", "evaluate", str(best), "--episodes", str(episodes),
+               "--no-progress", "--json", str(saved)]
+        if subprocess.call(cmd, stdout=subprocess.DEVNULL) != 0:
+            raise SystemExit(f"reward_e2e: evaluating {best} failed")
+    test = json.loads(saved.read_text())
+    return {f"best_{k}": float(test[k]) for k in ("success_rate", "collision_rate", "social_score")}
 
 
 def train(kinds: list[str], args: argparse.Namespace, out: Path, seed: int) -> dict[str, dict]:
@@ -168,7 +186,8 @@ def run_pair(args: argparse.Namespace, seed: int, out: Path) -> dict:
             curve = read_curve(run_dir / "cluster_curve.csv")
             results[kind] = {"test": {k: test[k] for k in KEYS}, "curve": curve,
                              "env_steps": curve[-1]["env_steps"], "updates": curve[-1]["updates"],
-                             **label_count(run_dir), **curve_figures(curve)}
+                             **label_count(run_dir), **curve_figures(curve),
+                             **best_test(run_dir, int(test["episodes"]))}
             continue
         if run_dir.exists():  # an unfinished run: training starts over, it is not resumed
             print(f"{kind}: {run_dir} holds an unfinished run; removing it and training again")
@@ -196,11 +215,13 @@ def run_pair(args: argparse.Namespace, seed: int, out: Path) -> dict:
                            "reward_model_cpu": round(res["reward_model_cpu"], 3),
                            "teacher_agreement": "" if res["teacher_agreement"] != res["teacher_agreement"]
                            else round(res["teacher_agreement"], 3),
-                           "together": int(args.together and len(batch) > 1)})
+                           "together": int(args.together and len(batch) > 1),
+                           **{k: round(res[k], 4) for k in ("best_success_rate", "best_collision_rate",
+                                                             "best_social_score") if k in res}})
     results = {kind: results[kind] for kind in kinds}  # table order: handcrafted, learned
 
     print(f"\nseed {seed}{'':15s}" + "".join(f"{k:>14s}" for k in results))
-    for key in (*KEYS, "env_steps", "updates", "labels"):
+    for key in (*KEYS, "best_success_rate", "env_steps", "updates", "labels"):
         cells = [results[k]["test"].get(key) if key in KEYS else results[k].get(key) for k in results]
         print(f"{key:22s}" + "".join(f"{'-' if c is None else f'{c:.3f}' if abs(c) < 100 else f'{c:.0f}':>14s}"
                                      for c in cells))
@@ -213,6 +234,10 @@ def run_pair(args: argparse.Namespace, seed: int, out: Path) -> dict:
         print(f"\nseed {seed}: success ratio learned / handcrafted: {ratio:.3f} ({verdict} the {TARGET_RATIO:.2f} "
               f"target); social score {results['learned']['test']['social_score']:.1f} vs "
               f"{results['handcrafted']['test']['social_score']:.1f}")
+        if all("best_success_rate" in results[k] for k in ("learned", "handcrafted")):
+            best = results["learned"]["best_success_rate"] / max(results["handcrafted"]["best_success_rate"], 1e-9)
+            summary["best_success_ratio"] = best
+            print(f"seed {seed}: with each run's best checkpoint on validation: {best:.3f}")
     (out / "reward_e2e.json").write_text(json.dumps(summary, indent=2))
     plot(results, out / "reward_e2e.png", f"{args.preset} preset, seed {seed}, {args.minutes:g} min each")
     print(f"wrote {out / 'reward_e2e.json'} and {out / 'reward_e2e.png'}")
