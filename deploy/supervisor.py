@@ -19,6 +19,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -28,6 +29,7 @@ from tqdm import tqdm
 from deploy.monitor import RunMonitor
 from protocol import Keys, Message, RejectionCounter, encode
 from runtime.files import atomic_write_text
+from runtime.refusals import RouterRefusals, describe
 from runtime.session import ZenohConfig, open_session
 
 log = logging.getLogger("navistar.deploy")
@@ -151,9 +153,10 @@ class Supervisor:
                  crash_loop_exits: int = 3, crash_loop_s: float = 10.0,
                  curve_path: Path | None = None, curve_every_s: float = 10.0, tb_dir: Path | None = None,
                  router_config: ZenohConfig | None = None, spares: SparePool | None = None,
-                 pids_path: Path | None = None) -> None:
+                 pids_path: Path | None = None, refusals: RouterRefusals | None = None) -> None:
         """``spares``: warm processes restarts are handed to; ``pids_path``: a JSON file ``{"role/id": pid}``
-        rewritten at every (re)start (the process of each role, whichever way it started)."""
+        rewritten at every (re)start (the process of each role, whichever way it started); ``refusals``: the
+        process's count of what the router refused (installed before this opens the router), reported."""
         self.keys = keys
         self.spares, self.pids_path = spares, pids_path
         self.listen = listen
@@ -175,6 +178,9 @@ class Supervisor:
         self.stop_requested = threading.Event()
         self.interrupted = False  # stopped by a signal (Ctrl-C / SIGTERM) rather than by the learner finishing
         # The router of the run; a secured run's config carries the user dictionary and the ACL.
+        self.refusals = refusals
+        self._refusals_at_start = refusals.snapshot() if refusals is not None else None
+        self._refusals_reported: tuple = (Counter(), Counter())
         self.session = open_session(router_config or ZenohConfig(mode="router", listen=(listen,)))
         self._sent_stop = False
         self._subs = [
@@ -238,6 +244,7 @@ class Supervisor:
                     code = finished
                     break
                 self._warn_if_starved(self.monitor.tick())  # bar, curve, learned-reward warnings
+                self._report_refusals()
                 self.stop_requested.wait(0.5)
             else:
                 log.info("stop requested: shutting the cluster down")
@@ -312,6 +319,32 @@ class Supervisor:
         self.failure = f"{proc.role}/{proc.id} {why}: {reason or 'no error logged'}"
         return code if code != 0 else 1
 
+    def refused(self) -> tuple[Counter, Counter]:
+        """What the router refused during this run: messages by kind and key, connection attempts by reason."""
+        if self.refusals is None or self._refusals_at_start is None:
+            return Counter(), Counter()
+        return self.refusals.since(self._refusals_at_start)
+
+    def _report_refusals(self, final: bool = False) -> None:
+        """Warn about what the router refused since the last warning (a forged message, a wrong password)."""
+        if self.refusals is None:
+            return
+        now = self.refused()
+        new = (now[0] - self._refusals_reported[0], now[1] - self._refusals_reported[1])
+        if not (new[0] or new[1]) and not final:
+            return
+        self._refusals_reported = now
+        if final:
+            line = describe(*now)
+            if line:
+                log.warning("the router refused, over the run: %s", line)
+                tqdm.write(f"[supervisor] the router refused, over the run: {line}")
+            return
+        line = describe(*new)
+        log.warning("the router refused: %s", line)
+        tqdm.write(f"[supervisor] warning: the router refused {line} (a peer without this run's credentials, or "
+                   "sending what its role may not; see protocol/access.py)")
+
     def _warn_if_starved(self, s: dict[str, float] | None = None, after_s: float = 30.0,
                          every_s: float = 60.0) -> None:
         """Say so, every minute, while no actor is connected and nothing was collected."""
@@ -356,6 +389,7 @@ class Supervisor:
             sub.undeclare()
         self.session.close()
         self.monitor.close()
+        self._report_refusals(final=True)
 
 
 def role_argv(role: str, *args: str) -> list[str]:

@@ -86,6 +86,12 @@ class ClusterConfig(Config):
                      "user/password) and each may send only its role's messages (Zenoh ACL, protocol/access.py); "
                      "off: anyone who reaches the router can steer the run (loopback only)"),
     )
+    count_refusals: Literal["auto", "on", "off"] = field(
+        default="auto",
+        metadata=doc("count the messages the router's access control denies and the peers its authentication "
+                     "refuses (from Zenoh's log: a few microseconds per routed message), warn and report them; "
+                     "auto: when it listens beyond loopback"),
+    )
     remote_actors: int = field(
         default=4, metadata=doc("credentials made for actors on other machines: ids actor-remote-0 ...")
     )
@@ -120,6 +126,15 @@ class ClusterConfig(Config):
         self._require(self.remote_sources >= 0, "remote_sources", "must be >= 0")
         self._require(self.security == "on" or loopback, "security",
                       f"off would open the run to anyone who reaches {self.listen}; keep it on beyond loopback")
+        self._require(self.count_refusals == "off" or self.security == "on", "count_refusals",
+                      "needs security=on (without access control and credentials nothing is refused)")
+
+    @property
+    def counts_refusals(self) -> bool:
+        """Whether the router's refusals are counted (count_refusals, auto: beyond loopback)."""
+        host = self.listen.partition("/")[2].rpartition(":")[0].strip("[]")
+        beyond = host not in ("127.0.0.1", "localhost", "::1")
+        return self.count_refusals == "on" or (self.count_refusals == "auto" and beyond)
 
 
 def learner_loop_config(cfg: TrainConfig) -> LearnerLoopConfig:
@@ -241,10 +256,15 @@ def launch(cfg: TrainConfig, run_dir: Path, run_id: str, resume: bool = False,
         router = secure_router(router, cfg, run_dir, keys, processes)
     spares = SparePool(role_argv("spare", "--run-dir", str(run_dir)), cfg.cluster.warm_spares,
                        logs / "spare.log") if cfg.cluster.warm_spares else None
+    refusals = None
+    if cfg.cluster.counts_refusals:
+        from runtime.refusals import RouterRefusals
+
+        refusals = RouterRefusals.install()  # before the router's session opens
     supervisor = Supervisor(keys, endpoint, processes, restart_delay_s=cfg.cluster.restart_delay_s,
                             max_restarts=cfg.cluster.max_restarts, progress=progress,
                             curve_path=run_dir / "cluster_curve.csv", tb_dir=run_dir / "tb" / "cluster",
-                            router_config=router, spares=spares, pids_path=logs / "pids.json")
+                            router_config=router, spares=spares, pids_path=logs / "pids.json", refusals=refusals)
     started = time.monotonic()
     where = f"{endpoint} (TLS, for other machines) and {local} (this machine's roles)" if local != endpoint \
         else endpoint
@@ -260,6 +280,10 @@ def launch(cfg: TrainConfig, run_dir: Path, run_id: str, resume: bool = False,
     summary = supervisor.monitor.summary()
     summary["restarts"] = float(sum(p.restarts for p in processes))
     summary["interrupted"] = float(supervisor.interrupted)
+    if refusals is not None:
+        denied, refused = supervisor.refused()
+        summary["refused_messages"] = float(sum(denied.values()))
+        summary["refused_connections"] = float(sum(refused.values()))
     print(f"cluster {run_id}: finished in {time.monotonic() - started:.0f} s with exit code {code}; "
           f"{int(summary['updates'])} updates, {int(summary['env_steps'])} env steps, "
           f"{int(summary['restarts'])} restarts", flush=True)

@@ -9,8 +9,10 @@ import json
 import shutil
 import stat
 import subprocess
+import sys
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -25,7 +27,7 @@ from runtime.node import Node
 from runtime.session import ConnectError, ZenohConfig, open_session
 from runtime.transport import ZenohReplayPace, ZenohWeightsSource, poll
 from tests.conftest import free_port
-from tests.test_cluster import processes_mentioning, tiny
+from tests.test_cluster import TINY, processes_mentioning, tiny
 from tests.test_reward_model import rollout
 
 pytestmark = pytest.mark.cluster  # Zenoh sessions or role processes (run the fast tests with -m 'not cluster')
@@ -257,3 +259,91 @@ def test_a_remote_role_waits_for_its_router_then_joins_or_gives_up_in_one_line(t
     finally:
         if early.poll() is None:
             early.kill()
+
+
+REFUSALS_SCRIPT = r"""
+import json, sys, time
+import zenoh
+from runtime.refusals import RouterRefusals
+port, users = int(sys.argv[1]), sys.argv[2]
+refusals = RouterRefusals.install()
+sys.stdout.write("a line of the process's own\n"); sys.stdout.write("50%\r"); sys.stdout.flush()
+def config(mode, **values):
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(mode))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    for key, value in values.items():
+        conf.insert_json5(key.replace("__", "/"), json.dumps(value))
+    return conf
+router = zenoh.open(config("router", listen__endpoints=[f"tcp/127.0.0.1:{port}"], scouting__gossip__enabled=False,
+                           transport__auth__usrpwd__dictionary_file=users, access_control={
+    "enabled": True, "default_permission": "allow",
+    "rules": [{"id": "r", "messages": ["put"], "flows": ["ingress"], "permission": "deny", "key_exprs": ["no/**"]}],
+    "subjects": [{"id": "s", "interfaces": ["lo"]}], "policies": [{"rules": ["r"], "subjects": ["s"]}]}))
+heard = []
+router.declare_subscriber("**", lambda s: heard.append(str(s.key_expr)))
+peer = dict(connect__endpoints=[f"tcp/127.0.0.1:{port}"], connect__timeout_ms=1500)
+try:
+    zenoh.open(config("client", transport__auth__usrpwd__user="alice", transport__auth__usrpwd__password="guess",
+                      **peer))
+except Exception:
+    pass
+member = zenoh.open(config("client", transport__auth__usrpwd__user="alice", transport__auth__usrpwd__password="pw",
+                           **peer))
+time.sleep(0.5)
+for _ in range(3):
+    member.put("no/weights", b"x"); member.put("yes/status", b"y")
+time.sleep(1.0)
+messages, connections = refusals.snapshot()
+member.close(); router.close()
+print(json.dumps({"messages": messages, "connections": connections, "heard": heard}))
+"""
+
+
+def test_the_routers_refusals_are_counted_and_other_stderr_passes_through(tmp_path):
+    """Zenoh has no API for them: runtime/refusals.py counts them from Zenoh's own log (a process of its own:
+    the redirection is process-wide)."""
+    users = tmp_path / "users.txt"
+    users.write_text("alice:pw\n")
+    done = subprocess.run([sys.executable, "-c", REFUSALS_SCRIPT, str(free_port()), str(users)], capture_output=True,
+                          timeout=60, cwd=Path(__file__).resolve().parents[1])
+    assert done.returncode == 0, done.stderr.decode()
+    own, _, last = done.stdout.partition(b"50%\r")
+    counts = json.loads(last)
+    assert counts["messages"] == {"put ingress on no/weights by alice": 3}  # denied, and counted once each
+    assert counts["heard"] == ["yes/status"] * 3
+    assert counts["connections"].get("invalid password", 0) >= 1  # the client retries until its timeout
+    # Zenoh logs to stdout: the process's own output there passes through unchanged (a progress bar's partial
+    # line too), its last line (printed after the sessions closed, at exit) included; Zenoh's lines do not
+    assert own == b"a line of the process's own\n" and last.endswith(b"}\n"), done.stdout[:300]
+    assert b"authorized" not in done.stdout + done.stderr
+
+
+def test_a_run_reports_what_its_router_refused(tmp_path):
+    """cluster.count_refusals=on (auto: beyond loopback): a forged stop from a member and a wrong password are
+    refused by Zenoh and reported by the run, which trains on undisturbed."""
+    run_dir, port = tmp_path / "refused", free_port()
+    cmd = [sys.executable, "-m", "navistar.cli", "train", "--run-dir", str(run_dir), "--minutes", "0.6",
+           "--no-progress", *[a for s in TINY for a in ("--set", s)], "--set", "total_env_steps=1000000000",
+           "--set", f"cluster.listen=tcp/127.0.0.1:{port}", "--set", "cluster.count_refusals=on"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    client = ZenohConfig(mode="client", connect=(f"tcp/127.0.0.1:{port}",))
+    try:
+        mine = credentials_path(run_dir, "actor", "actor-remote-0")
+        assert poll(lambda: len(processes_mentioning(f"--run-dir {run_dir} --run-id")) >= 4 and mine.exists(), 60, 0.2)
+        with pytest.raises(ConnectError):
+            open_session(client.replace(user=username("actor", "actor-remote-0"), password="guess"))
+        with open_session(client.with_credentials(mine)) as member:
+            member.put(Keys("refused").control, encode(Message("control", {"command": "stop"})))
+            time.sleep(1.0)
+        out, _ = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    text = out.decode()
+    assert proc.returncode == 0, text  # the forged stop reached nobody: the run ended on its budget
+    assert "warning: the router refused 1 messages denied by access control (put ingress on navistar/refused/control by " \
+        in text, text
+    assert "connection attempts refused (invalid password" in text, text
+    assert "the router refused, over the run: 1 messages denied" in text, text
+    assert "authorized" not in text  # Zenoh's own lines stay out of the output
