@@ -156,6 +156,8 @@ def test_remote_actors_train_across_namespaces_survive_a_link_cut_and_strangers_
         assert inserted >= stepped - in_flight, (inserted, stepped)
 
         assert train.wait(timeout=120) == 0, (tmp_path / "train.log").read_text()[-2000:]
+        # ... and the run counted the stranger's refused attempts (cluster.count_refusals: on beyond loopback)
+        assert "connection attempts refused (invalid password" in (tmp_path / "train.log").read_text()
         for actor in actors[:2]:
             assert actor.wait(timeout=30) == 0  # the supervisor's stop reached them across the link
     finally:
