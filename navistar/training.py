@@ -182,7 +182,8 @@ TRAIN_PRESETS: dict[str, dict[str, Any]] = {
         # ~9 updates/s, a third of a 30-min run, and the exploring policy collided ever more (training success
         # 0.42 -> 0.14). Seed 3 side by side (bench/reward_e2e.py, docs/results/reward_e2e.csv), validation
         # success at 10k / 20k / 30k env steps: 0.19 / 0.61 / 0.57 with 10k, 0.53 / 0.67 / 0.90 with 4k
-        # (handcrafted 0.85 / 1.00 / 0.94); test 0.866 vs 0.956.
+        # (handcrafted 0.85 / 1.00 / 0.94); test 0.866 vs 0.956. Not robust across seeds: seeds 0 and 2 with
+        # 4k tested 0.676 and 0.810 (handcrafted 0.984, 0.998), docs/reward_model.md.
         # 60 queries every 2,500 steps spend the 1,400 labels by ~68k steps (18 of 30 min in a run): early
         # labels shape the first r̂, late ones label what the policy does by then, which is where it
         # exploits r̂ (docs/reward_model.md, "Measured"; measured with the MLP encoder, quick-mlp).

@@ -342,8 +342,8 @@ def test_a_run_reports_what_its_router_refused(tmp_path):
             proc.kill()
     text = out.decode()
     assert proc.returncode == 0, text  # the forged stop reached nobody: the run ended on its budget
-    assert "warning: the router refused 1 messages denied by access control (put ingress on navistar/refused/control by " \
-        in text, text
+    forged = "put ingress on navistar/refused/control by actor.actor-remote-0 x1"
+    assert f"warning: the router refused 1 messages denied by access control ({forged})" in text, text
     assert "connection attempts refused (invalid password" in text, text
     assert "the router refused, over the run: 1 messages denied" in text, text
     assert "authorized" not in text  # Zenoh's own lines stay out of the output
