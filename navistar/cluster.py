@@ -126,15 +126,15 @@ class ClusterConfig(Config):
         self._require(self.remote_sources >= 0, "remote_sources", "must be >= 0")
         self._require(self.security == "on" or loopback, "security",
                       f"off would open the run to anyone who reaches {self.listen}; keep it on beyond loopback")
-        self._require(self.count_refusals == "off" or self.security == "on", "count_refusals",
-                      "needs security=on (without access control and credentials nothing is refused)")
+        self._require(self.count_refusals != "on" or self.security == "on", "count_refusals",
+                      "on needs security=on (without access control and credentials nothing is refused)")
 
     @property
     def counts_refusals(self) -> bool:
         """Whether the router's refusals are counted (count_refusals, auto: beyond loopback)."""
         host = self.listen.partition("/")[2].rpartition(":")[0].strip("[]")
         beyond = host not in ("127.0.0.1", "localhost", "::1")
-        return self.count_refusals == "on" or (self.count_refusals == "auto" and beyond)
+        return self.security == "on" and (self.count_refusals == "on" or (self.count_refusals == "auto" and beyond))
 
 
 def learner_loop_config(cfg: TrainConfig) -> LearnerLoopConfig:
