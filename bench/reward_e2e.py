@@ -25,8 +25,10 @@ timeout, F_SC, and the machine's reference GFLOP/s measured before the run), so
 seeds accumulate across invocations and sessions. With ``--load N``, N busy
 processes compete for the cores during each run (the learner deliberately
 slowed, as on a shared machine). With ``--together`` the pair trains at the
-same time, each the other's load: both learners slowed to about half their
-updates per second, measured at the same moments on the same machine.
+same time: one comparison at the same moments on the same machine. On a 2-core
+machine one run leaves about a core idle (its learner is single-threaded, its
+actors wait on the replay ratio): each of the pair ran 12.1-12.4 updates/s
+where a run alone ran 12.7, so this is not a slowed learner (``--load`` is).
 """
 
 from __future__ import annotations
@@ -100,10 +102,16 @@ def train(kinds: list[str], args: argparse.Namespace, out: Path, seed: int) -> d
     busy = [subprocess.Popen([sys.executable, "-c", BUSY]) for _ in range(args.load)]
     results: dict[str, dict] = {}
     try:
-        if args.together:  # each run is the other's load: same machine, same moments, half the cores each
+        if args.together:  # both at the same moments on the same machine
             started = time.monotonic()
             procs = {kind: start(kind, args, out / kind, seed) for kind in kinds}
-            results = {kind: finish(kind, proc, out / kind, started) for kind, proc in procs.items()}
+            try:
+                results = {kind: finish(kind, proc, out / kind, started) for kind, proc in procs.items()}
+            finally:  # one failed: the other is not left training on its own
+                for proc in procs.values():
+                    if proc.poll() is None:
+                        proc.kill()
+                        proc.wait()
         else:
             for kind in kinds:
                 started = time.monotonic()
@@ -258,8 +266,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="N busy processes beside each run (a shared machine: the learner gets fewer "
                              "updates per second); recorded in the results' load column")
     parser.add_argument("--together", action="store_true",
-                        help="train the pair at the same time, each the other's load (half the cores each: "
-                             "a slowed learner, compared under the same conditions); results' together column")
+                        help="train the pair at the same moments on the same machine (on 2 cores, where one run "
+                             "leaves a core idle, each kept about its solo speed); results' together column")
     args = parser.parse_args(argv)
     out = Path(args.out or time.strftime("runs/reward_e2e-%Y%m%d-%H%M%S"))
     summaries = [run_pair(args, seed, out / f"seed{seed}" if len(args.seeds) > 1 else out) for seed in args.seeds]

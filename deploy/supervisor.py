@@ -335,6 +335,8 @@ class Supervisor:
             return
         self._refusals_reported = now
         if final:
+            time.sleep(0.3)  # the log reader's last lines (the router has just closed)
+            now = self.refused()
             line = describe(*now)
             if line:
                 log.warning("the router refused, over the run: %s", line)

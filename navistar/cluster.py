@@ -260,7 +260,10 @@ def launch(cfg: TrainConfig, run_dir: Path, run_id: str, resume: bool = False,
     if cfg.cluster.counts_refusals:
         from runtime.refusals import RouterRefusals
 
-        refusals = RouterRefusals.install()  # before the router's session opens
+        try:
+            refusals = RouterRefusals.install()  # before the router's session opens
+        except OSError as err:  # e.g. this process has no stdout to pass Zenoh's log through
+            print(f"cluster {run_id}: warning: the router's refusals are not counted ({err})", file=sys.stderr)
     supervisor = Supervisor(keys, endpoint, processes, restart_delay_s=cfg.cluster.restart_delay_s,
                             max_restarts=cfg.cluster.max_restarts, progress=progress,
                             curve_path=run_dir / "cluster_curve.csv", tb_dir=run_dir / "tb" / "cluster",

@@ -26,6 +26,7 @@ import os
 import re
 import sys
 import threading
+import time
 from collections import Counter
 
 # The log directive this needs: everything else at error, the two modules that report refusals.
@@ -38,7 +39,15 @@ _THREAD = re.compile(rb"ThreadId\((\d+)\)")
 _DROPPED = b"Msg intercepted!"
 _AUTH = {b"Invalid password": "invalid password", b"Invalid user": "unknown user",
          b"Expected extension": "no credentials"}
-_F_SETPIPE_SZ = 1031  # Linux: a larger pipe, so Zenoh's log writes never wait on the reading thread
+_F_SETPIPE_SZ = 1031  # Linux: a larger pipe, so a briefly busy reading thread does not hold Zenoh's log writes
+# Where a Zenoh log line starts (colours on: an escape; off: its timestamp), or a read cut inside that start.
+_LINE_START = re.compile(rb"\d{4}-\d\d-\d\dT|[\d-]{1,10}$")
+
+
+def _may_start_zenoh_line(piece: bytes) -> bool:
+    """Whether an unterminated piece may be (the beginning of) a Zenoh log line, so it waits for the rest
+    instead of passing through as the process's own output (which it then only delays)."""
+    return piece.startswith(b"\x1b") or bool(_LINE_START.match(piece))
 
 
 class RouterRefusals:
@@ -81,6 +90,7 @@ class RouterRefusals:
     # ------------------------------------------------------------ the log reader
     def _redirect_stdout(self) -> None:
         sys.stdout.flush()
+        os.fstat(1)  # a closed stdout would make the pipe's own ends fd 1: refuse (OSError) instead
         read_fd, write_fd = os.pipe()
         with contextlib.suppress(OSError):  # not Linux, or above the system's limit: the default pipe size
             fcntl.fcntl(write_fd, _F_SETPIPE_SZ, 1 << 20)
@@ -99,26 +109,38 @@ class RouterRefusals:
         self._pump_thread.join(timeout=2.0)
 
     def _pump(self, read_fd: int) -> None:
+        try:
+            self._pump_lines(read_fd)
+        finally:  # whatever stopped the reading, nothing may be left writing into a pipe no one drains
+            with contextlib.suppress(OSError):
+                os.dup2(self._stdout, 1)
+
+    def _pump_lines(self, read_fd: int) -> None:
         carry = b""
         while True:
-            try:
-                chunk = os.read(read_fd, 1 << 16)
-            except OSError:
-                return
+            chunk = os.read(read_fd, 1 << 16)
             if not chunk:
                 return
             data, carry = carry + chunk, b""
             out = []
-            for piece in data.splitlines(keepends=True):
-                if not any(module in piece for module in _ZENOH_MODULES):
-                    out.append(piece)  # the process's own output (progress bars too): through, at once
-                elif not piece.endswith(b"\n"):
-                    carry = piece  # the rest of Zenoh's line comes with the next read
-                else:
+            pieces = data.splitlines(keepends=True)
+            if pieces and not pieces[-1].endswith((b"\n", b"\r")) and _may_start_zenoh_line(pieces[-1]):
+                carry = pieces.pop()  # the rest of that line comes with the next read
+            for piece in pieces:
+                if any(module in piece for module in _ZENOH_MODULES) and piece.endswith(b"\n"):
                     self._count(_ANSI.sub(b"", piece))
-            if out:
-                with contextlib.suppress(OSError):
-                    os.write(self._stdout, b"".join(out))
+                else:
+                    out.append(piece)  # the process's own output (progress bars too): through, at once
+            self._write(b"".join(out))
+
+    def _write(self, data: bytes) -> None:
+        while data:
+            try:
+                data = data[os.write(self._stdout, data):]
+            except BlockingIOError:
+                time.sleep(0.01)
+            except OSError:  # stdout gone (a closed pipe): what the process prints is lost, the run goes on
+                return
 
     def _count(self, line: bytes) -> None:
         denied = _DENIED.search(line)

@@ -296,6 +296,6 @@ def test_torchrl_gym_wrapper_takes_the_env_as_it_is():
 
     env = GymWrapper(CrowdNavEnv(EnvConfig(num_humans=3)))
     check_env_specs(env, seed=0)
-    rollout = env.rollout(4)
+    rollout = env.rollout(4, break_when_any_done=False)  # 4 steps even if a random action ends an episode
     assert rollout["visible"].shape == (4, 4, 4) and rollout["visible"].dtype == torch.int8
     assert rollout["next", "agents"].shape == (4, 4, 4, 5)

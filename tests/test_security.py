@@ -300,7 +300,7 @@ print(json.dumps({"messages": messages, "connections": connections, "heard": hea
 """
 
 
-def test_the_routers_refusals_are_counted_and_other_stderr_passes_through(tmp_path):
+def test_the_routers_refusals_are_counted_and_other_output_passes_through(tmp_path):
     """Zenoh has no API for them: runtime/refusals.py counts them from Zenoh's own log (a process of its own:
     the redirection is process-wide)."""
     users = tmp_path / "users.txt"
