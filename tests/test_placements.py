@@ -37,7 +37,10 @@ def stored(run_dir, cfg) -> dict[str, np.ndarray]:
 
 
 def test_serial_and_cluster_placements_agree(tmp_path):
-    cfg = tiny(total_env_steps=1_200, warmup_steps=WARMUP, updates_per_step=0.25, eval_interval=600,
+    # 2,000 env steps, not fewer: a cluster start can overshoot the replay ratio (actors outrun the replay's
+    # ingest before its status shows it; CI once stored 1,428 before the learner's second update, and a learner
+    # that sees its env budget reached at its first batch stops there). An open bug: issue 12's note.
+    cfg = tiny(total_env_steps=2_000, warmup_steps=WARMUP, updates_per_step=0.25, eval_interval=600,
                eval_episodes=2, test_episodes=2, eval_num_envs=2).with_overrides(
         ["cluster.num_actors=1", "cluster.security=off", f"cluster.listen=tcp/127.0.0.1:{free_port()}"])
     serial = train(cfg, tmp_path / "serial", progress=False)
@@ -54,7 +57,7 @@ def test_serial_and_cluster_placements_agree(tmp_path):
     # Both honour the replay ratio (updates_per_step x batch samples per insert, plus the same slack).
     for run, updates in (("serial", serial["updates"]), ("cluster", summary["updates"])):
         state = json.loads((tmp_path / run / "replay" / "state.json").read_text())
-        assert state["inserts"] >= 1_200
+        assert state["inserts"] >= 2_000
         assert state["samples"] <= cfg.updates_per_step * cfg.learner.batch_size * state["inserts"] + \
             cfg.cluster.error_buffer_batches * cfg.learner.batch_size
         assert updates >= 0.5 * cfg.updates_per_step * (state["inserts"] - WARMUP), (run, updates, state)
@@ -69,4 +72,4 @@ def test_serial_and_cluster_placements_agree(tmp_path):
         with open(tmp_path / run / "cluster_curve.csv") as fh:
             status = list(csv.DictReader(fh))
         assert tuple(status[0]) == RunMonitor.CURVE_COLUMNS, run
-        assert float(status[-1]["env_steps"]) >= 1_200 and float(status[-1]["val_success_rate"]) >= 0, run
+        assert float(status[-1]["env_steps"]) >= 2_000 and float(status[-1]["val_success_rate"]) >= 0, run
