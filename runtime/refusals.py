@@ -119,7 +119,9 @@ class RouterRefusals:
         carry = b""
         while True:
             chunk = os.read(read_fd, 1 << 16)
-            if not chunk:
+            if not chunk:  # the end: an unfinished last piece of the process's own is still its output
+                if carry and not any(module in carry for module in _ZENOH_MODULES):
+                    self._write(carry)
                 return
             data, carry = carry + chunk, b""
             out = []
