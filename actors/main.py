@@ -60,9 +60,11 @@ def run_actor(env: EnvConfig, encoder: EncoderConfig, actor_hidden: tuple[int, .
 
     torch.set_num_threads(cfg.torch_threads)
     node = Node("actor", actor_id, keys, zenoh_cfg)
-    worker = ActorWorker(actor_id, env, cfg, NetworkPolicy(env, encoder, actor_hidden),
-                         ZenohExperienceSink(node, actor_id), ZenohWeightsSource(node), seed=seed)
-    loop = ActorLoop(worker, ZenohReplayPace(node, consumers=wait_for), node.report, node.rejections.reject)
+    sink = ZenohExperienceSink(node, actor_id)
+    worker = ActorWorker(actor_id, env, cfg, NetworkPolicy(env, encoder, actor_hidden), sink,
+                         ZenohWeightsSource(node), seed=seed)
+    loop = ActorLoop(worker, ZenohReplayPace(node, consumers=wait_for, sent=sink.sent), node.report,
+                     node.rejections.reject)
     try:
         while not node.stop.is_set():
             if not loop.step():

@@ -41,6 +41,8 @@ from runtime.files import atomic_write_text
 
 log = logging.getLogger("navistar.replay")
 STATE_FILE = "state.json"
+# acked/<actor_id> entries in the status: at most this many actors, ids of at most this many characters.
+MAX_ACKED, MAX_ACKED_ID = 100, 58
 
 
 @dataclass(frozen=True)
@@ -85,6 +87,9 @@ class ReplayStore:
         self.episodes = 0  # episodes whose last transition was inserted (terminated or truncated)
         self.samples = 0
         self.refusals = 0
+        # Per actor, the seq of its newest stored message (and when): in the status as acked/<actor_id>, so each
+        # actor can tell what it sent that is not stored yet (runtime.transport.ZenohReplayPace).
+        self.acked: dict[str, tuple[int, float]] = {}
         self._lock = threading.Lock()
         self._generator = torch.Generator().manual_seed(seed)
         self._started = time.monotonic()
@@ -194,6 +199,9 @@ class ReplayStore:
             self.inserts += td.batch_size[0]
             self.episodes += int(np.count_nonzero(np.logical_or(message.arrays["terminated"],
                                                                 message.arrays["truncated"])))
+            actor_id = message.meta["actor_id"]
+            self.acked.pop(actor_id, None)  # re-inserted last: the dict stays ordered by recency
+            self.acked[actor_id] = (int(message.meta["seq"]), time.monotonic())
             if not self._reserved:  # the lazy storage's files exist from the first extend on
                 self._reserve_storage()
         return td.batch_size[0]
@@ -236,9 +244,15 @@ class ReplayStore:
 
     def stats(self) -> dict[str, float]:
         elapsed = max(time.monotonic() - self._started, 1e-9)
-        return {
-            "ahead": self.ahead(),
-            "size": float(len(self.buffer)), "inserts": float(self.inserts), "samples": float(self.samples),
-            "episodes": float(self.episodes), "refusals": float(self.refusals), "inserts_per_s": self.inserts / elapsed,
-            "samples_per_insert": self.samples / max(self.inserts, 1),
-        }
+        with self._lock:  # ahead and the acknowledgements from the same moment
+            stats = {
+                "ahead": self.ahead(),
+                "size": float(len(self.buffer)), "inserts": float(self.inserts), "samples": float(self.samples),
+                "episodes": float(self.episodes), "refusals": float(self.refusals),
+                "inserts_per_s": self.inserts / elapsed, "samples_per_insert": self.samples / max(self.inserts, 1),
+            }
+            # The most recently heard actors (a status holds <= 128 entries of <= 64-character keys); one left
+            # out paces itself on its own send times instead (runtime.transport.SentLedger).
+            recent = [(a, seq) for a, (seq, _) in reversed(self.acked.items()) if len(a) <= MAX_ACKED_ID][:MAX_ACKED]
+        stats.update({f"acked/{actor_id}": float(seq) for actor_id, seq in recent})
+        return stats

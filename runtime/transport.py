@@ -6,6 +6,7 @@ import logging
 import queue
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 
 import zenoh
@@ -76,15 +77,50 @@ class InProcessWeightsSource:
 
 
 # ------------------------------------------------------------------------ zenoh
+class SentLedger:
+    """An actor's ``transitions`` messages the replay has not acknowledged yet (seq, transitions, sent at).
+
+    The replay's status acknowledges, per actor, the seq of its newest stored message
+    (``acked/<actor_id>``); everything up to it is stored. A message never acknowledged
+    within ``lost_after_s`` counts as lost (a replay restart, a dropped message): it must
+    not hold its actor back for ever.
+    """
+
+    def __init__(self, lost_after_s: float = 5.0) -> None:
+        self.lost_after_s = lost_after_s
+        self._open: deque[tuple[int, int, float]] = deque()
+        self._lock = threading.Lock()
+
+    def record(self, seq: int, transitions: int) -> None:
+        with self._lock:
+            self._open.append((seq, transitions, time.monotonic()))
+
+    def unacknowledged(self, acked: int | None) -> int:
+        """Transitions sent after message ``acked`` (None: the replay has acknowledged none of this actor's)."""
+        # seqs restart at 0 with the actor; a replay still naming an earlier life's seq acknowledges all we
+        # sent until our own messages reach it (one status period), a bounded overshoot.
+        oldest = time.monotonic() - self.lost_after_s
+        with self._lock:
+            while self._open and ((acked is not None and self._open[0][0] <= acked) or self._open[0][2] < oldest):
+                self._open.popleft()
+            return sum(n for _, n, _ in self._open)
+
+
 class ZenohExperienceSink:
-    """Publishes an actor's ``transitions`` and ``episodes`` messages (BLOCK: never dropped)."""
+    """Publishes an actor's ``transitions`` and ``episodes`` messages (BLOCK: never dropped); ``sent`` keeps the
+    transitions the replay has not acknowledged yet, for :class:`ZenohReplayPace`."""
 
     def __init__(self, node: Node, actor_id: str) -> None:
         self._transitions = node.publisher(node.keys.transitions(actor_id))
         self._episodes = node.publisher(node.keys.episodes(actor_id))
+        self.sent = SentLedger()
 
     def add(self, message: Message) -> None:
-        (self._transitions if message.type == "transitions" else self._episodes).put(encode(message))
+        if message.type == "transitions":
+            self._transitions.put(encode(message))
+            self.sent.record(int(message.meta["seq"]), len(message.arrays["reward"]))
+        else:
+            self._episodes.put(encode(message))
 
 
 class ZenohWeightsSink:
@@ -133,22 +169,40 @@ class ZenohReplayPace:
     replay's status is older than ``stale_after_s`` (it reports every 0.05 s): a
     killed replay's last figure must not let actors stream while it restarts
     (measured with bench/chaos.py: 10,400 of 20,712 env steps lost that way).
+
+    With ``sent`` (the actor's :class:`SentLedger`) the figure also counts what this
+    actor sent that the replay has not stored yet, against its share of the room left
+    (``-ahead`` / the actors heard in the last ``peers_window_s``): a replay that falls
+    behind its inbox, e.g. starved of CPU while a cluster starts, no longer lets every
+    actor stream on a figure that does not yet include what is queued for it (a learned
+    run's start stored 9,544 transitions where 2,000 were due). Each actor overshoots
+    by at most the message it is filling.
     """
 
-    def __init__(self, node: Node, consumers: tuple[str, ...] = (), stale_after_s: float = 2.0) -> None:
+    def __init__(self, node: Node, consumers: tuple[str, ...] = (), stale_after_s: float = 2.0,
+                 sent: SentLedger | None = None, peers_window_s: float = 10.0) -> None:
         self._node = node
         self._ahead = float("inf")
+        self._acked: int | None = None
         self._heard = float("-inf")  # monotonic time of the replay's last status
         self.stale_after_s = stale_after_s
+        self._sent = sent
+        self._acked_key = f"acked/{node.id}"
         self._waiting_for = set(consumers)
+        self._peers: dict[str, float] = {}  # other actors: monotonic time of their last status (not stopped)
+        self.peers_window_s = peers_window_s
         node.subscribe(node.keys.status("replay", "*"), self._on_status)
         for role in consumers:
             node.subscribe(node.keys.status(role, "*"), self._on_consumer_status)
+        if sent is not None:
+            node.subscribe(node.keys.status("actor", "*"), self._on_actor_status)
 
     def _on_status(self, sample: zenoh.Sample) -> None:
         message = self._node.status_from(sample)
         if message is not None:
-            self._ahead = float(message.meta.get("stats", {}).get("ahead", 0.0))
+            stats = message.meta.get("stats", {})
+            acked = stats.get(self._acked_key)
+            self._ahead, self._acked = float(stats.get("ahead", 0.0)), None if acked is None else int(acked)
             self._heard = time.monotonic()
 
     def _on_consumer_status(self, sample: zenoh.Sample) -> None:
@@ -156,10 +210,26 @@ class ZenohReplayPace:
         if message is not None:
             self._waiting_for.discard(message.meta["role"])
 
+    def _on_actor_status(self, sample: zenoh.Sample) -> None:
+        message = self._node.status_from(sample)
+        if message is not None and message.meta["id"] != self._node.id:
+            if message.meta["state"] == "stopped":
+                self._peers.pop(message.meta["id"], None)
+            else:
+                self._peers[message.meta["id"]] = time.monotonic()
+
+    def actors(self) -> int:
+        """Actors sharing the replay's room: this one and those heard from in the last ``peers_window_s``."""
+        since = time.monotonic() - self.peers_window_s
+        return 1 + sum(1 for heard in list(self._peers.values()) if heard >= since)
+
     def ahead(self) -> float:
         if self._waiting_for or time.monotonic() - self._heard > self.stale_after_s:
             return float("inf")
-        return self._ahead
+        if self._sent is None:
+            return self._ahead
+        # Room left (ahead < 0): this actor's share of it; none left (ahead >= 0): the figure itself says pause.
+        return self._sent.unacknowledged(self._acked) + max(self._ahead / self.actors(), self._ahead)
 
 
 class ZenohBatchSource:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 import time
 
@@ -172,3 +173,90 @@ def test_actors_pause_once_the_replay_falls_silent(zenoh_pair, tmp_path):
         assert poll(lambda: pace.ahead() == float("inf"), 5.0)
     finally:
         actor.close()
+
+
+def test_status_acknowledges_each_actors_newest_stored_message():
+    store = ReplayStore(ReplayConfig(capacity=100, min_size_to_sample=1, samples_per_insert=0))
+    for actor_id, seq in (("actor-0", 0), ("actor-1", 0), ("actor-0", 1), ("actor-0", 2)):
+        message = batch(2)
+        message.meta.update(actor_id=actor_id, seq=seq)
+        store.insert(message)
+    stats = store.stats()
+    assert stats["acked/actor-0"] == 2.0 and stats["acked/actor-1"] == 0.0
+    restarted = batch(2)  # an actor's restart starts its seqs at 0 again: the newest stored message counts
+    restarted.meta.update(actor_id="actor-0", seq=0)
+    store.insert(restarted)
+    assert store.stats()["acked/actor-0"] == 0.0
+    for i in range(150):  # a status holds at most 128 entries: the most recently heard actors are kept
+        message = batch(1)
+        message.meta.update(actor_id=f"a{i}", seq=i)
+        store.insert(message)
+    stats = store.stats()
+    acked = [k for k in stats if k.startswith("acked/")]
+    assert len(acked) == 100 and "acked/a149" in stats and "acked/a49" not in stats and len(stats) <= 128
+
+
+def test_sent_ledger_counts_what_the_replay_has_not_stored():
+    from runtime.transport import SentLedger
+
+    ledger = SentLedger(lost_after_s=0.5)
+    for seq in range(3):
+        ledger.record(seq, 10)
+    assert ledger.unacknowledged(None) == 30  # the replay has stored none of ours
+    assert ledger.unacknowledged(0) == 20
+    assert ledger.unacknowledged(2) == 0
+    ledger.record(3, 10)
+    ledger.record(4, 10)
+    assert ledger.unacknowledged(2) == 20
+    time.sleep(0.6)  # never acknowledged (lost on the way, or the replay restarted): it does not hold us for ever
+    assert ledger.unacknowledged(2) == 0
+
+
+class SlowStore(ReplayStore):
+    """A replay that falls behind its inbox (as one starved of CPU while a cluster starts)."""
+
+    def insert(self, message: Message) -> int:
+        time.sleep(0.1)
+        return super().insert(message)
+
+
+def test_actors_keep_the_ratio_while_the_replay_falls_behind(zenoh_pair, tmp_path):
+    """What the replay has not stored yet counts against the room its status reports; the actors' shares of
+    it add up to the room (a learned run's start once stored 9,544 transitions where 2,000 were due)."""
+    listen, connect = zenoh_pair
+    keys = Keys("slowreplay")
+    store = SlowStore(ReplayConfig(capacity=10_000, min_size_to_sample=200, samples_per_insert=1.0, error_buffer=0))
+    # The replay's session routes (as the supervisor's router does in a cluster): the actors hear each other.
+    server = ReplayServer(store, Node("replay", "replay-0", keys, dataclasses.replace(listen, mode="router")))
+    serving = threading.Thread(target=server.serve, daemon=True)
+    serving.start()
+    actors = [Node("actor", f"actor-{i}", keys, dataclasses.replace(connect, mode="client")) for i in range(2)]
+    sinks = [ZenohExperienceSink(node, node.id) for node in actors]
+    paces = [ZenohReplayPace(node, sent=sink.sent) for node, sink in zip(actors, sinks, strict=True)]
+    sent = [0, 0]
+    try:
+        def heard_each_other() -> bool:
+            for node in actors:
+                node.report("running", {}, force=True)
+            return all(p.actors() == 2 for p in paces)
+
+        assert poll(heard_each_other, 10.0), "the actors never heard each other"
+        deadline = time.monotonic() + 4.0
+        while time.monotonic() < deadline:
+            for i, (node, sink, pace) in enumerate(zip(actors, sinks, paces, strict=True)):
+                if pace.ahead() <= 0:
+                    message = batch(10)
+                    message.meta.update(actor_id=node.id, seq=sent[i] // 10)
+                    sink.add(message)
+                    sent[i] += 10
+            time.sleep(0.005)
+        assert 200 <= sum(sent) <= 200 + 2 * 10, sent  # the room, plus at most one message per actor
+        assert poll(lambda: store.inserts == sum(sent), 10.0)
+        assert poll(lambda: all(p.ahead() > 0 for p in paces), 5.0)  # all stored, no room: paused
+        store.samples = store.inserts + 100  # the learner caught up and beyond: room for 100 more, they go on
+        assert poll(lambda: all(p.ahead() <= 0 for p in paces), 5.0)
+    finally:
+        for node in actors:
+            node.close()
+        server.node.stop.set()
+        serving.join(timeout=10)
