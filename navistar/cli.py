@@ -163,6 +163,29 @@ def cmd_train(args: argparse.Namespace) -> int:
         raise
 
 
+def cmd_prepare(args: argparse.Namespace) -> int:
+    from navistar.cluster import prepare
+
+    run_dir = Path(args.run_dir)
+    cfg = train_config_from_args(args)
+    if args.kubernetes and not (cfg.cluster.listen.startswith("tls/") and cfg.cluster.remote_actors > 0):
+        raise ConfigError("--kubernetes: the actors' pods reach the head over the network, so the run needs "
+                          "--set cluster.listen=tls/0.0.0.0:PORT and cluster.remote_actors > 0 "
+                          f"(got listen={cfg.cluster.listen}, remote_actors={cfg.cluster.remote_actors})")
+    written = prepare(cfg, run_dir)
+    print(f"prepared {run_dir}: " + ", ".join(str(p.relative_to(run_dir)) for p in written))
+    if len(written) > 1:
+        print("the secrets/ files are passwords (mode 0600): give each machine only its own file")
+    if args.kubernetes:
+        from deploy.kubernetes import write_run_objects
+
+        path = write_run_objects(run_dir, Path(args.kubernetes))
+        print(f"Kubernetes: `kubectl apply -f {path}` (ConfigMap navistar-config, Secrets navistar-head and "
+              f"navistar-actors), then `kubectl apply -f deploy/k8s/navistar.yaml` with the actors Job's "
+              f"completions and parallelism set to {cfg.cluster.remote_actors}")
+    return 0
+
+
 def _remove_empty_tree(folder: Path) -> None:
     """Remove ``folder`` if it holds nothing but empty folders."""
     if not folder.is_dir():
@@ -382,6 +405,21 @@ def _positive_float(text: str) -> float:
     return value
 
 
+def _add_config_arguments(parser: argparse.ArgumentParser) -> None:
+    """The run config's arguments, shared by train and prepare."""
+    parser.add_argument("--preset", default="quick",
+                        help="training preset: quick (default; STAR encoder at CPU sizes, CrowdNav scenario, ~30 min "
+                             "on 2 CPU cores), quick-mlp (the same with the MLP encoder: the paper's ablation), "
+                             "navistar (the paper: STAR at official sizes, learned reward, paper scenario; wants a GPU "
+                             "learner) or default (every field's default)")
+    parser.add_argument("--config", metavar="FILE", help="training config JSON (e.g. a run's config.json)")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a field, e.g. --set env.num_humans=10 --set encoder.kind=star")
+    parser.add_argument("--actors", type=int,
+                        help="actors (cluster.num_actors): processes, or with --serial actors in this process")
+    parser.add_argument("--minutes", type=float, help="wall-clock budget (time_budget_s = 60 x minutes)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     from navistar.metrics import DEFAULT_FSC_READING, FSC_READINGS
 
@@ -403,22 +441,28 @@ def build_parser() -> argparse.ArgumentParser:
                     "environment's reward; the ablation). See all fields: navistar config --section train.")
     tr.add_argument("--serial", action="store_true",
                     help="one process: the same roles over the in-process transport (no Zenoh, no child processes)")
-    tr.add_argument("--preset", default="quick",
-                    help="training preset: quick (default; STAR encoder at CPU sizes, CrowdNav scenario, ~30 min on "
-                         "2 CPU cores), quick-mlp (the same with the MLP encoder: the paper's ablation), navistar "
-                         "(the paper: STAR at official sizes, learned reward, paper scenario; wants a GPU learner) "
-                         "or default (every field's default)")
-    tr.add_argument("--config", metavar="FILE", help="training config JSON (e.g. a run's config.json)")
-    tr.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                    help="override a field, e.g. --set env.num_humans=10 --set encoder.kind=star")
-    tr.add_argument("--actors", type=int,
-                    help="actors (cluster.num_actors): processes, or with --serial actors in this process")
-    tr.add_argument("--minutes", type=float, help="wall-clock budget (time_budget_s = 60 x minutes)")
+    _add_config_arguments(tr)
     tr.add_argument("--run-dir", help="run folder (default runs/navistar-DATE-TIME)")
     tr.add_argument("--run-id", help="Zenoh run id (default: the run folder's name)")
     tr.add_argument("--resume", action="store_true", help="continue the run in --run-dir from its checkpoint")
     tr.add_argument("--no-progress", action="store_true", help="hide progress bars")
     tr.set_defaults(func=cmd_train)
+
+    pp = sub.add_parser(
+        "prepare", help="write a run folder's config.json and credentials without starting it (Kubernetes, Slurm)",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Write RUN_DIR/config.json and, in a secured run (the default), RUN_DIR/secrets/: one\n"
+                    "credentials file per member (the local roles, cluster.remote_actors remote actors\n"
+                    "actor-remote-0..., cluster.remote_sources preference sources human-0...) and, when\n"
+                    "cluster.listen is tls/HOST:PORT, the run's certificates. Nothing starts. An orchestrator\n"
+                    "hands these files to its machines before they start (deploy/k8s/README.md); the head\n"
+                    "then runs `navistar train --config RUN_DIR/config.json` and reuses the credentials.")
+    _add_config_arguments(pp)
+    pp.add_argument("--run-dir", required=True, help="the run folder to write (must not hold a run yet)")
+    pp.add_argument("--kubernetes", metavar="FILE",
+                    help="also write the run's ConfigMap and Secrets for deploy/k8s/navistar.yaml to FILE (JSON, "
+                         "for kubectl apply -f; needs a tls/ cluster.listen and cluster.remote_actors > 0)")
+    pp.set_defaults(func=cmd_prepare)
 
     for role, text in (("replay", "the replay service (stores transitions, serves sample batches)"),
                        ("learner", "the SAC learner (samples from replay, publishes policy weights)"),

@@ -23,7 +23,7 @@ from dataclasses import field
 from pathlib import Path
 from typing import TYPE_CHECKING, Literal
 
-from runtime.config import Config, doc
+from runtime.config import Config, ConfigError, doc
 
 if TYPE_CHECKING:
     from actors.worker import ActorConfig
@@ -190,24 +190,61 @@ def resolve_listen(endpoint: str) -> str:
         return f"{proto}/{host}:{s.getsockname()[1]}"
 
 
+def run_members(cfg: TrainConfig) -> list[tuple[str, str]]:
+    """Every (protocol role, id) that may join the run: the local roles ``launch`` starts, then the slots for
+    remote actors and preference sources (each gets a credentials file in a secured run)."""
+    members = [("replay", "replay-0"), ("learner", "learner-0")]
+    members += [("actor", f"actor-{i}") for i in range(cfg.cluster.num_actors)]
+    if cfg.reward.kind == "learned":
+        members.append(("reward", "reward-0"))
+        if cfg.reward.scripted_teacher:
+            members.append(("source", "teacher-0"))
+    members += [("actor", f"actor-remote-{i}") for i in range(cfg.cluster.remote_actors)]
+    members += [("source", f"human-{i}") for i in range(cfg.cluster.remote_sources)]
+    return members
+
+
+def provision_run(cfg: TrainConfig, run_dir: Path, tls: bool) -> tuple[Path, tuple[Path, Path] | None]:
+    """Make (or reuse) the run's credentials in ``RUN_DIR/secrets/`` and, with ``tls``, its certificates;
+    returns the router's user dictionary and (certificate, key) when TLS."""
+    from deploy.credentials import provision, router_certificates
+
+    if tls:
+        certificate, key, root_ca = router_certificates(run_dir)
+        return provision(run_dir, run_members(cfg), root_ca), (certificate, key)
+    return provision(run_dir, run_members(cfg)), None
+
+
+def prepare(cfg: TrainConfig, run_dir: Path) -> list[Path]:
+    """Write a run folder without starting it: ``config.json`` and, when secured, the credentials (and with a
+    tls/ listen endpoint the certificates) that ``navistar train --config RUN_DIR/config.json`` will use and
+    that an orchestrator hands to the machines beforehand (deploy/k8s/). Returns the files written."""
+    if (run_dir / "config.json").exists():
+        raise ConfigError(f"--run-dir: {str(run_dir)!r} already holds a run (config.json); prepare a new folder")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    cfg.save(run_dir / "config.json")
+    if cfg.cluster.security != "on":
+        return [run_dir / "config.json"]
+    provision_run(cfg, run_dir, tls=cfg.cluster.listen.startswith("tls/"))
+    return [run_dir / "config.json", *sorted(p for p in (run_dir / "secrets").rglob("*") if p.is_file())]
+
+
 def secure_router(router: ZenohConfig, cfg: TrainConfig, run_dir: Path, keys: Keys,
                   processes: list[RoleProcess]) -> ZenohConfig:
     """Provision credentials for the local roles and the remote slots; pass each local role its file; return
     the router's config with the user dictionary and the run's ACL (protocol/access.py)."""
     import json
 
-    from deploy.credentials import credentials_path, provision, router_certificates
+    from deploy.credentials import credentials_path
     from protocol.access import access_control
 
-    members = [(proc.role, proc.id) for proc in processes]
-    members += [("actor", f"actor-remote-{i}") for i in range(cfg.cluster.remote_actors)]
-    members += [("source", f"human-{i}") for i in range(cfg.cluster.remote_sources)]
-    if any(endpoint.startswith("tls/") for endpoint in router.listen):
-        certificate, key, root_ca = router_certificates(run_dir)
-        router = router.replace(tls_certificate=str(certificate), tls_private_key=str(key))
-    else:
-        root_ca = ""
-    users = provision(run_dir, members, root_ca)
+    members = run_members(cfg)
+    strangers = [(proc.role, proc.id) for proc in processes if (proc.role, proc.id) not in members]
+    if strangers:  # a role launched without credentials would be refused by its own router
+        raise RuntimeError(f"run_members lacks the local roles {strangers}")
+    users, tls = provision_run(cfg, run_dir, tls=any(e.startswith("tls/") for e in router.listen))
+    if tls is not None:
+        router = router.replace(tls_certificate=str(tls[0]), tls_private_key=str(tls[1]))
     for proc in processes:
         credentials = ["--credentials", str(credentials_path(run_dir, proc.role, proc.id))]
         proc.argv = [*proc.argv, *credentials]
