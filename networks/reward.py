@@ -300,7 +300,8 @@ class LearnedReward:
 
     def __init__(self, num_agents: int, members: int = 3, hidden: Sequence[int] = (256, 256, 256),
                  step_cost: float | None = None, exploration=None, step_clip: float | None = None,
-                 outcome_bound: float | None = None, sac_scale: float = 1.0) -> None:
+                 outcome_bound: float | None = None, sac_scale: float = 1.0, outcome_scaling: str = "clamp",
+                 outcome_ratio_cap: float = 4.0) -> None:
         self.model = RewardEnsemble(feature_dim(num_agents), members, hidden).eval()
         # PEBBLE pre-training: until the first weights, SAC gets this reward (e.g. a
         # networks.exploration.StateEntropyReward) instead of zero.
@@ -318,7 +319,14 @@ class LearnedReward:
         # presets' SAC settings were tuned on; standardised r̂ is in std units).
         if (step_clip is None) != (outcome_bound is None):
             raise ValueError("step_clip and outcome_bound go together")
+        if outcome_scaling not in ("clamp", "ratio"):
+            raise ValueError(f"outcome_scaling must be clamp or ratio, got {outcome_scaling!r}")
         self.step_clip, self.outcome_bound, self.sac_scale = step_clip, outcome_bound, sac_scale
+        # clamp: each outcome at least the bound (the learned values, far inside it, both become +-bound);
+        # ratio: both scaled by one factor until the smaller reaches the bound, keeping how much worse the
+        # model found a collision than an arrival good (the larger capped at outcome_ratio_cap x the bound).
+        self.outcome_scaling, self.outcome_ratio_cap = outcome_scaling, outcome_ratio_cap
+        self._outcomes: tuple[float, float] | None = None  # (arrival, collision) SAC gets, per version
 
     @property
     def fingerprint(self) -> str:
@@ -341,7 +349,29 @@ class LearnedReward:
                 return False
             self.model.load_numpy_parameters(message.arrays)
             self.version = version
+            self._outcomes = self._dominant_outcomes()
         return True
+
+    def outcome_values(self) -> tuple[float, float] | None:
+        """(arrival, collision) as SAC gets them from the current weights (before ``sac_scale``); None
+        without outcome dominance or weights."""
+        with self._lock:
+            return self._outcomes
+
+    @torch.no_grad()
+    def _dominant_outcomes(self) -> tuple[float, float] | None:
+        if self.outcome_bound is None:
+            return None
+        bound = self.outcome_bound
+        model = self.model
+        standardised = (model.outcome.mean(0) - model.baseline.mean()) / model.scale - (self.step_cost or 0.0)
+        arrival, collision = standardised.tolist()
+        if self.outcome_scaling == "clamp" or arrival <= 0.0 or collision >= 0.0:
+            # (ratio with a sign error, which the outcome prior rules out after training: no ratio to keep)
+            return max(arrival, bound), min(collision, -bound)
+        factor = max(1.0, bound / min(arrival, -collision))
+        cap = self.outcome_ratio_cap * bound
+        return min(arrival * factor, max(cap, arrival)), max(collision * factor, min(-cap, collision))
 
     def __call__(self, batch) -> torch.Tensor:
         """r̂ (B, 1) of a learner batch; before the first weights (version 0) the exploration reward or zeros."""
@@ -357,8 +387,8 @@ class LearnedReward:
             if self.outcome_bound is not None:
                 terminal = features[..., -1:] > 0.5
                 arrived = terminal & (features[..., -2:-1] < 1.0)
-                bound = self.outcome_bound
-                r = torch.where(terminal, torch.where(arrived, r.clamp(min=bound), r.clamp(max=-bound)),
+                arrival, collision = self._outcomes
+                r = torch.where(terminal, torch.where(arrived, arrival, collision),
                                 r.clamp(-self.step_clip, self.step_clip))
             return r * self.sac_scale
 

@@ -76,6 +76,16 @@ class RewardModelConfig(Config):
                      "is; docs/reward_model.md, 'Outcome dominance')"),
     )
     step_clip: float = field(default=3.0, metadata=doc("outcome_dominance: clip of an ordinary step's r̂ (std)"))
+    outcome_scaling: Literal["clamp", "ratio"] = field(
+        default="clamp",
+        metadata=doc("outcome_dominance: clamp = an arrival and a collision each at least the bound (the learned "
+                     "values, well inside it, both become +-bound); ratio = both scaled by one factor until the "
+                     "smaller reaches the bound, keeping the learned ratio of a collision's cost to an arrival's "
+                     "worth (the larger at most outcome_ratio_cap x the bound); docs/reward_model.md"),
+    )
+    outcome_ratio_cap: float = field(
+        default=4.0, metadata=doc("outcome_scaling=ratio: the larger outcome at most this x the bound")
+    )
     sac_scale: float = field(
         default=1.0 / 3.0,
         metadata=doc("learner side: SAC gets this x the (standardised, dominance-bounded) r̂; 1/3 puts a step of "
@@ -155,6 +165,8 @@ class RewardModelConfig(Config):
         self._require(math.isfinite(self.output_scale) and self.output_scale > 0, "output_scale", "must be > 0")
         self._require(math.isfinite(self.step_clip) and self.step_clip > 0, "step_clip", "must be > 0")
         self._require(math.isfinite(self.sac_scale) and self.sac_scale > 0, "sac_scale", "must be > 0")
+        self._require(math.isfinite(self.outcome_ratio_cap) and self.outcome_ratio_cap >= 1, "outcome_ratio_cap",
+                      "must be >= 1")
         self._require(math.isfinite(self.outcome_prior_margin) and self.outcome_prior_margin >= 0,
                       "outcome_prior_margin", "must be >= 0")
         self._require(self.step_cost is None or (math.isfinite(self.step_cost) and self.step_cost >= 0),
@@ -199,7 +211,8 @@ class RewardModelConfig(Config):
                              exploration=exploration,
                              step_clip=self.step_clip if dominant else None,
                              outcome_bound=self.step_clip * discounted_horizon + 1.0 if dominant else None,
-                             sac_scale=self.sac_scale)
+                             sac_scale=self.sac_scale, outcome_scaling=self.outcome_scaling,
+                             outcome_ratio_cap=self.outcome_ratio_cap)
 
     def resets_critic_on(self, previous_version: int, version: int) -> bool:
         """Whether the learner re-initialises its Q heads when the reward goes from one version to the next."""

@@ -697,3 +697,38 @@ def test_outcome_dominance_makes_colliding_worse_and_arriving_better_than_any_co
     arrived = feats[..., -2:-1] < 1.0
     terminal = reward(batch)
     assert (terminal[arrived] >= outcome - 1e-4).all() and (terminal[~arrived] <= -outcome + 1e-4).all()
+
+
+def test_outcome_scaling_ratio_keeps_the_learned_ratio_of_collision_to_arrival_beyond_the_bound():
+    """clamp hands SAC +-bound for any learned outcomes inside it; ratio scales both by one factor, so a
+    collision the model found 1.5x as bad as an arrival is good stays 1.5x; a sign error falls back to clamp."""
+    from navistar.training import TrainConfig
+
+    cfg = TrainConfig.quick().with_overrides(["env.num_humans=3", "reward.kind=learned", "reward.hidden=[16]"])
+    horizon = cfg.discounted_horizon
+    bound = cfg.reward.step_clip * horizon + 1.0
+
+    def sac_outcomes(scaling: str, arrival: float, collision: float) -> tuple[float, float]:
+        reward = cfg.reward.replace(outcome_scaling=scaling).learned_reward(4, discounted_horizon=horizon)
+        source = RewardEnsemble(feature_dim(4), 3, (16,), output_scale=10.0)
+        with torch.no_grad():
+            source.outcome.copy_(torch.tensor([[arrival, collision]] * 3))  # baseline 0, scale 1: std units
+        assert reward.load(decode(encode(weights_message("reward", 1, source.numpy_parameters()))))
+        batch = learner_batch(rollout(8)[0])
+        batch.set(("next", "terminated"), torch.ones(len(batch), 1, dtype=torch.bool))
+        next_robot = batch.get(("next", "robot")).clone()
+        next_robot[::2, :2] = 0.0  # every other step ends at its goal (the goal is at the robot's frame origin)
+        batch.set(("next", "robot"), next_robot)
+        arrived = (batch_features(batch)[..., -2:-1] < 1.0).squeeze(-1)
+        assert arrived.any() and (~arrived).any()
+        terminal = reward(batch).squeeze(-1) / cfg.reward.sac_scale
+        assert torch.allclose(terminal[arrived], terminal[arrived][0]), "one arrival value per version"
+        assert (float(terminal[arrived][0]), float(terminal[~arrived][0])) == pytest.approx(reward.outcome_values())
+        return float(terminal[arrived][0]), float(terminal[~arrived][0])
+
+    assert sac_outcomes("clamp", 24.0, -36.0) == pytest.approx((bound, -bound), rel=1e-5)
+    assert sac_outcomes("ratio", 24.0, -36.0) == pytest.approx((bound, -1.5 * bound), rel=1e-5)
+    assert sac_outcomes("ratio", 36.0, -24.0) == pytest.approx((1.5 * bound, -bound), rel=1e-5)
+    assert sac_outcomes("ratio", 1.0, -100.0) == pytest.approx((bound, -4.0 * bound), rel=1e-5)  # the cap
+    assert sac_outcomes("ratio", 2.0 * bound, -3.0 * bound) == pytest.approx((2 * bound, -3 * bound), rel=1e-5)
+    assert sac_outcomes("ratio", 24.0, 5.0) == pytest.approx((bound, -bound), rel=1e-5)  # a sign error: clamp
