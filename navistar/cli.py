@@ -172,6 +172,9 @@ def cmd_prepare(args: argparse.Namespace) -> int:
         raise ConfigError("--kubernetes: the actors' pods reach the head over the network, so the run needs "
                           "--set cluster.listen=tls/0.0.0.0:PORT and cluster.remote_actors > 0 "
                           f"(got listen={cfg.cluster.listen}, remote_actors={cfg.cluster.remote_actors})")
+    if args.kubernetes and not cfg.cluster.listen.endswith(":7447"):
+        print(f"navistar prepare: warning: deploy/k8s/navistar.yaml's Service and the actors' ROUTER use port 7447, "
+              f"this run listens on {cfg.cluster.listen}: change the port there too", file=sys.stderr)
     written = prepare(cfg, run_dir)
     print(f"prepared {run_dir}: " + ", ".join(str(p.relative_to(run_dir)) for p in written))
     if len(written) > 1:

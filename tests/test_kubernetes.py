@@ -116,6 +116,10 @@ def test_the_runs_objects_hold_its_files_and_an_actors_pod_only_actors_credentia
     refused = prepare(tmp_path / "plain", "cluster.remote_actors=2", kubernetes=tmp_path / "x.json")
     assert refused.returncode == 2 and "--kubernetes" in refused.stderr and "tls/0.0.0.0" in refused.stderr
     assert not (tmp_path / "x.json").exists() and not (tmp_path / "plain").exists()
+    other_port = prepare(tmp_path / "port", "cluster.listen=tls/0.0.0.0:9000", "cluster.remote_actors=1",
+                         kubernetes=tmp_path / "port.json")
+    assert other_port.returncode == 0 and "warning" in other_port.stderr and "port 7447" in other_port.stderr
+    assert "warning" not in done.stderr  # 7447: the manifests' port
     again = prepare(run_dir, "cluster.listen=tls/0.0.0.0:7447")
     assert again.returncode == 2 and "already holds a run" in again.stderr
 
