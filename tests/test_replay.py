@@ -250,7 +250,10 @@ def test_actors_keep_the_ratio_while_the_replay_falls_behind(zenoh_pair, tmp_pat
                     sink.add(message)
                     sent[i] += 10
             time.sleep(0.005)
-        assert 200 <= sum(sent) <= 200 + 2 * 10, sent  # the room, plus at most one message per actor
+        # The room, plus half of it, plus one message per actor: each actor takes its share of the room that is
+        # left, so one whose messages were stored first gets more than half of the whole (CI saw 110 + 120 = 230;
+        # a per-actor budget would be exact: issue 12's note). Without the ledger: 8,800.
+        assert 200 <= sum(sent) <= 200 + 100 + 2 * 10, sent
         assert poll(lambda: store.inserts == sum(sent), 10.0)
         assert poll(lambda: all(p.ahead() > 0 for p in paces), 5.0)  # all stored, no room: paused
         store.samples = store.inserts + 100  # the learner caught up and beyond: room for 100 more, they go on
