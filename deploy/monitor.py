@@ -45,6 +45,7 @@ class RunMonitor:
                      "learner_cpu", "replay_cpu", "actors_cpu", "reward_model_cpu", "sources_cpu",
                      "reward_version", "reward_holdout_accuracy", "reward_labels", "arrival_value", "collision_value",
                      "learner_reward_version", "learner_waiting_for_reward", "reward_teacher_agreement",
+                     "sac_arrival", "sac_collision",
                      "val_success_rate", "learner_updates_lost")
 
     def __init__(self, curve_path: Path | None = None, curve_every_s: float = 10.0, tb_dir: Path | None = None,
@@ -153,6 +154,9 @@ class RunMonitor:
             "collision_value": reward.get("collision_value", float("nan")),
             # How often r̂ orders the newest policy's segments as the scripted teacher's ground truth does.
             "reward_teacher_agreement": reward.get("teacher_agreement", float("nan")),
+            # What SAC gets for those outcomes after outcome dominance (clamp or ratio; learner status).
+            "sac_arrival": learner.get("sac_arrival", float("nan")),
+            "sac_collision": learner.get("sac_collision", float("nan")),
             # The learner's newest validation (navistar.runners.hooks.Validation), NaN before the first.
             "val_success_rate": learner.get("val_success_rate", float("nan")),
         }
@@ -186,7 +190,9 @@ class RunMonitor:
         acc, agreement = s["reward_holdout_accuracy"], s["reward_teacher_agreement"]
         return (f" r̂ v{int(s['reward_version'])} acc {'-' if acc != acc else f'{acc:.2f}'} "
                 f"agr {'-' if agreement != agreement else f'{agreement:.2f}'} "
-                f"arr {s['arrival_value']:+.1f} col {s['collision_value']:+.1f}")
+                f"arr {s['arrival_value']:+.1f} col {s['collision_value']:+.1f}"
+                + ("" if s["sac_arrival"] != s["sac_arrival"]
+                   else f" (SAC gets {s['sac_arrival']:+.0f}/{s['sac_collision']:+.0f})"))
 
     def check_reward_signs(self, s: dict[str, float] | None = None) -> None:
         """Warn once per reward version whose terminal values contradict the teacher (arrival good, collision bad)."""

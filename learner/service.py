@@ -80,4 +80,14 @@ class LearnerWorker:
             "episodes": float(self.episodes),
             # The reward-model version the learner relabels batches with (0: none yet / handcrafted reward).
             "reward_version": float(getattr(self.agent.reward_fn, "version", 0)),
+            **self._outcome_stats(),
         }
+
+    def _outcome_stats(self) -> dict[str, float]:
+        # What SAC is paid for arriving / colliding under the current learned reward (after outcome
+        # dominance, before sac_scale); the reward model's own values are its status' arrival/collision_value.
+        outcome_values = getattr(self.agent.reward_fn, "outcome_values", None)
+        values = outcome_values() if outcome_values is not None else None
+        if values is None:
+            return {}
+        return {"sac_arrival": float(values[0]), "sac_collision": float(values[1])}

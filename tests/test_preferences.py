@@ -234,6 +234,9 @@ def test_learned_reward_cluster_launch_advances_the_learners_reward_version(tmp_
         final = list(csv.DictReader(fh))[-1]
     assert float(final["reward_version"]) >= 1 and 0.0 <= float(final["reward_teacher_agreement"]) <= 1.0, final
     assert float(final["arrival_value"]) > 0 > float(final["collision_value"]), final
+    # ...and what SAC gets for them after outcome dominance (the learner's status): at least the bound.
+    assert float(final["sac_arrival"]) >= float(final["arrival_value"]) > 0, final
+    assert float(final["sac_collision"]) <= float(final["collision_value"]) < 0, final
 
     # Resume: the reward model reloads its labels and republishes; the learner (trained on r̂ already)
     # neither explores nor resets its critic again, and its reward version keeps counting.
