@@ -10,7 +10,7 @@ from collections.abc import Callable
 
 import torch
 
-from actors.policy import NetworkPolicy
+from actors.policy import build_policy
 from actors.worker import ActorConfig, ActorWorker
 from crowd_env.config import EnvConfig
 from networks.config import EncoderConfig
@@ -52,16 +52,17 @@ def actor_seed(run_seed: int, index: int, restarts: int) -> int:
 
 def run_actor(env: EnvConfig, encoder: EncoderConfig, actor_hidden: tuple[int, ...], cfg: ActorConfig,
               keys: Keys, zenoh_cfg: ZenohConfig, actor_id: str, seed: int,
-              wait_for: tuple[str, ...] = ()) -> int:
+              wait_for: tuple[str, ...] = (), gamma: float = 0.99) -> int:
     """``navistar actor``: until the supervisor's stop. ``wait_for``: roles that must be up before streaming
-    (the reward model of a learned-reward run cuts its segments from the same stream)."""
+    (the reward model of a learned-reward run cuts its segments from the same stream); ``gamma``: the
+    value-network baselines' lookahead discount (the learner's)."""
     from runtime.node import Node
     from runtime.transport import ZenohExperienceSink, ZenohReplayPace, ZenohWeightsSource
 
     torch.set_num_threads(cfg.torch_threads)
     node = Node("actor", actor_id, keys, zenoh_cfg)
     sink = ZenohExperienceSink(node, actor_id)
-    worker = ActorWorker(actor_id, env, cfg, NetworkPolicy(env, encoder, actor_hidden), sink,
+    worker = ActorWorker(actor_id, env, cfg, build_policy(env, encoder, actor_hidden, gamma, seed=seed), sink,
                          ZenohWeightsSource(node), seed=seed)
     loop = ActorLoop(worker, ZenohReplayPace(node, consumers=wait_for, sent=sink.sent), node.report,
                      node.rejections.reject)

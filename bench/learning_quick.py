@@ -1,10 +1,11 @@
 """Learning benchmark: a quick training preset for a wall-clock budget, against ORCA on the same test cases.
 
-Usage: python bench/learning_quick.py [--encoder mlp|star] [--minutes 30] [--seed 0 ...] [--serial]
+Usage: python bench/learning_quick.py [--encoder mlp|star|sarl|cadrl] [--minutes 30] [--seed 0 ...] [--serial]
                                       [--out DIR] [--set key=value ...]
 
 ``--encoder star`` trains the ``quick`` preset (the STAR encoder at CPU sizes), ``--encoder mlp``
-the ``quick-mlp`` preset (MLP encoder, the ablation); both on the CrowdNav default scenario (5 humans,
+the ``quick-mlp`` preset (MLP encoder, the ablation), ``--encoder sarl`` / ``cadrl`` the value-network
+baselines (``quick-sarl`` / ``quick-cadrl``, docs/baselines.md); all on the CrowdNav default scenario (5 humans,
 circle radius 4 m, FOV 360 deg). By default each run goes through the local cluster (``navistar
 train``: replay, learner and 2 actor processes over Zenoh), which ends with the 500-case test
 evaluation; ``--serial`` trains in one process instead (``navistar.training.train``). The ORCA
@@ -35,7 +36,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # run from a checkout without reinstalling
 
 KEYS = ("success_rate", "collision_rate", "timeout_rate", "nav_time", "discomfort_frequency", "social_score")
-PRESET_OF = {"mlp": "quick-mlp", "star": "quick"}
+PRESET_OF = {"mlp": "quick-mlp", "star": "quick", "sarl": "quick-sarl", "cadrl": "quick-cadrl"}
 RESULTS = ROOT / "docs" / "results" / "learning_quick.csv"
 RESULT_COLUMNS = ("date", "encoder", "preset", "placement", "seed", "minutes", "overrides", "reference_gflops",
                   "updates", "env_steps", "updates_per_s", "success_rate", "collision_rate", "timeout_rate",
@@ -118,7 +119,8 @@ def main(argv: list[str] | None = None) -> int:
                                      formatter_class=argparse.RawDescriptionHelpFormatter,
                                      epilog="\n".join(__doc__.splitlines()[4:]))
     parser.add_argument("--encoder", choices=sorted(PRESET_OF), default="star",
-                        help="star: the quick preset (default); mlp: the quick-mlp preset (ablation)")
+                        help="star: the quick preset (default); mlp: the quick-mlp preset (ablation); sarl / cadrl: "
+                             "the quick-sarl / quick-cadrl presets (CrowdNav's value-network baselines)")
     parser.add_argument("--minutes", type=float, default=30.0, help="training wall-clock budget per run (default 30)")
     parser.add_argument("--seed", type=int, nargs="+", default=[0], help="run seeds, one run each (default 0)")
     parser.add_argument("--serial", action="store_true", help="train in one process instead of the local cluster")

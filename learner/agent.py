@@ -26,7 +26,101 @@ from networks.config import EncoderConfig, build_encoder
 Policy = Callable[[dict[str, np.ndarray]], np.ndarray]
 
 
-class SacAgent:
+class AgentBase:
+    """What every learner agent shares (SAC here, the value-network baselines in learner.value): the reward
+    function it relabels batches with, acting as a policy, and checkpoints of configs + state.
+
+    A subclass sets ``env_config``, ``encoder_config``, ``config`` (LearnerConfig), ``reward_fn``,
+    ``num_updates`` and ``loaded_reward_version``, and implements ``update``, ``act``, ``reset_critic``,
+    ``state_dict`` and ``load_state_dict``.
+    """
+
+    env_config: EnvConfig
+    encoder_config: EncoderConfig
+    config: LearnerConfig
+    reward_fn: RewardFunction
+    num_updates: int
+    loaded_reward_version: int
+
+    def __init__(self, env_config: EnvConfig, encoder_config: EncoderConfig | None = None,
+                 learner_config: LearnerConfig | None = None, reward_fn: RewardFunction | None = None) -> None:
+        raise NotImplementedError
+
+    def act(self, obs: dict[str, np.ndarray], deterministic: bool = False) -> np.ndarray:
+        raise NotImplementedError
+
+    def state_dict(self) -> dict[str, Any]:
+        raise NotImplementedError
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        raise NotImplementedError
+
+    def set_reward_function(self, reward_fn: RewardFunction) -> None:
+        """Use ``reward_fn`` for every later update (no replay relabelling needed)."""
+        if not isinstance(reward_fn, RewardFunction):
+            raise TypeError(f"reward_fn: expected a RewardFunction (callable with .version), got {reward_fn!r}")
+        self.reward_fn = reward_fn
+
+    def policy(self, deterministic: bool = True) -> Policy:
+        """A batched ``obs -> actions`` callable (for ``navistar.evaluation.evaluate_policy``)."""
+        return lambda obs: self.act(obs, deterministic=deterministic)
+
+    def save_checkpoint(self, path: str | Path, extra: dict[str, Any] | None = None) -> Path:
+        """Atomically write configs, weights, optimisers, temperature and counters (+ ``extra``)."""
+        return _write_checkpoint(
+            {
+                "env_config": self.env_config.to_dict(),
+                "encoder_config": self.encoder_config.to_dict(),
+                "learner_config": self.config.to_dict(),
+                "agent": self.state_dict(),
+                # A resumed learner still waiting for reward weights keeps the version it was trained with.
+                "reward_version": max(int(self.reward_fn.version), self.loaded_reward_version),
+                "extra": extra or {},
+            },
+            path,
+        )
+
+    def load_checkpoint(self, path: str | Path) -> dict[str, Any]:
+        """Restore this agent from ``path`` (same configs required).
+
+        Returns the ``extra`` dict, with ``reward_version``: the reward version it was trained with last.
+        """
+        payload = _read_checkpoint(path)
+        placement = LearnerConfig.PLACEMENT_FIELDS  # another device or precision resumes the same run
+        theirs_learner = {k: v for k, v in payload["learner_config"].items() if k not in placement}
+        mine_learner = {k: v for k, v in self.config.to_dict().items() if k not in placement}
+        for key, theirs, mine in (("env_config", payload["env_config"], self.env_config.to_dict()),
+                                  ("encoder_config", payload["encoder_config"], self.encoder_config.to_dict()),
+                                  ("learner_config", theirs_learner, mine_learner)):
+            if theirs != mine:
+                raise ValueError(f"checkpoint {str(path)!r}: {key} differs from this agent's")
+        self.load_state_dict(payload["agent"])
+        self.loaded_reward_version = int(payload.get("reward_version", 0))
+        return {**payload["extra"], "reward_version": self.loaded_reward_version}
+
+    @classmethod
+    def from_checkpoint(
+        cls, path: str | Path, reward_fn: RewardFunction | None = None, device: str | None = None
+    ) -> tuple[AgentBase, dict[str, Any]]:
+        """Rebuild the agent a checkpoint describes; returns ``(agent, extra)``.
+
+        ``device`` places it elsewhere than the checkpoint's ``learner.device`` (e.g. a GPU-trained
+        policy evaluated on a laptop).
+        """
+        payload = _read_checkpoint(path)
+        learner_config = LearnerConfig.from_dict(payload["learner_config"])
+        if device is not None:
+            learner_config = learner_config.replace(device=device)
+        encoder_config = EncoderConfig.from_dict(payload["encoder_config"])
+        agent_cls = agent_class(encoder_config) if cls is AgentBase else cls
+        agent = agent_cls(EnvConfig.from_dict(payload["env_config"]), encoder_config, learner_config,
+                          reward_fn=reward_fn)
+        agent.load_state_dict(payload["agent"])
+        return agent, payload["extra"]
+
+
+
+class SacAgent(AgentBase):
     """Soft actor-critic with one observation encoder shared by actor and critics.
 
     The encoder is trained by the critic loss only; the actor reads detached
@@ -71,13 +165,6 @@ class SacAgent:
         self.num_updates = 0
         self.loaded_reward_version = 0  # of the checkpoint this agent resumed; kept in later checkpoints
 
-    # ------------------------------------------------------------------ reward
-    def set_reward_function(self, reward_fn: RewardFunction) -> None:
-        """Use ``reward_fn`` for every later update (no replay relabelling needed)."""
-        if not isinstance(reward_fn, RewardFunction):
-            raise TypeError(f"reward_fn: expected a RewardFunction (callable with .version), got {reward_fn!r}")
-        self.reward_fn = reward_fn
-
     # ------------------------------------------------------------------ acting
     def _maybe_compile(self, encoder: torch.nn.Module) -> Callable[..., torch.Tensor]:
         if self.config.compile == "off":
@@ -114,10 +201,6 @@ class SacAgent:
         with set_exploration_type(mode):
             action = self.actor(td).get("action").cpu().numpy()
         return action[0] if single else action
-
-    def policy(self, deterministic: bool = True) -> Policy:
-        """A batched ``obs -> actions`` callable (for ``navistar.evaluation.evaluate_policy``)."""
-        return lambda obs: self.act(obs, deterministic=deterministic)
 
     @torch.no_grad()
     def q_values(self, batch: TensorDictBase) -> torch.Tensor:
@@ -263,63 +346,17 @@ class SacAgent:
         self.alpha_optim.load_state_dict(state["alpha_optim"])
         self.num_updates = int(state["num_updates"])
 
-    def save_checkpoint(self, path: str | Path, extra: dict[str, Any] | None = None) -> Path:
-        """Atomically write configs, weights, optimisers, temperature and counters (+ ``extra``)."""
-        return _write_checkpoint(
-            {
-                "env_config": self.env_config.to_dict(),
-                "encoder_config": self.encoder_config.to_dict(),
-                "learner_config": self.config.to_dict(),
-                "agent": self.state_dict(),
-                # A resumed learner still waiting for reward weights keeps the version it was trained with.
-                "reward_version": max(int(self.reward_fn.version), self.loaded_reward_version),
-                "extra": extra or {},
-            },
-            path,
-        )
 
-    def load_checkpoint(self, path: str | Path) -> dict[str, Any]:
-        """Restore this agent from ``path`` (same configs required).
+def agent_class(encoder_config: EncoderConfig) -> type[AgentBase]:
+    """The agent that trains ``encoder_config``: SAC, or value learning for the CADRL / SARL value networks."""
+    if encoder_config.is_value_network:
+        from learner.value import ValueAgent
 
-        Returns the ``extra`` dict, with ``reward_version``: the reward version it was trained with last.
-        """
-        payload = _read_checkpoint(path)
-        placement = LearnerConfig.PLACEMENT_FIELDS  # another device or precision resumes the same run
-        theirs_learner = {k: v for k, v in payload["learner_config"].items() if k not in placement}
-        mine_learner = {k: v for k, v in self.config.to_dict().items() if k not in placement}
-        for key, theirs, mine in (("env_config", payload["env_config"], self.env_config.to_dict()),
-                                  ("encoder_config", payload["encoder_config"], self.encoder_config.to_dict()),
-                                  ("learner_config", theirs_learner, mine_learner)):
-            if theirs != mine:
-                raise ValueError(f"checkpoint {str(path)!r}: {key} differs from this agent's")
-        self.load_state_dict(payload["agent"])
-        self.loaded_reward_version = int(payload.get("reward_version", 0))
-        return {**payload["extra"], "reward_version": self.loaded_reward_version}
-
-    @classmethod
-    def from_checkpoint(
-        cls, path: str | Path, reward_fn: RewardFunction | None = None, device: str | None = None
-    ) -> tuple[SacAgent, dict[str, Any]]:
-        """Rebuild the agent a checkpoint describes; returns ``(agent, extra)``.
-
-        ``device`` places it elsewhere than the checkpoint's ``learner.device`` (e.g. a GPU-trained
-        policy evaluated on a laptop).
-        """
-        payload = _read_checkpoint(path)
-        learner_config = LearnerConfig.from_dict(payload["learner_config"])
-        if device is not None:
-            learner_config = learner_config.replace(device=device)
-        agent = cls(
-            EnvConfig.from_dict(payload["env_config"]),
-            EncoderConfig.from_dict(payload["encoder_config"]),
-            learner_config,
-            reward_fn=reward_fn,
-        )
-        agent.load_state_dict(payload["agent"])
-        return agent, payload["extra"]
+        return ValueAgent
+    return SacAgent
 
 
 def load_policy(checkpoint: str | Path, deterministic: bool = True) -> tuple[Policy, EnvConfig]:
-    """``(policy, env_config)`` from a checkpoint: a batched obs -> actions callable, CPU, eval mode."""
-    agent, _ = SacAgent.from_checkpoint(checkpoint, device="cpu")
+    """``(policy, env_config)`` from a checkpoint (any agent): a batched obs -> actions callable, CPU, eval mode."""
+    agent, _ = AgentBase.from_checkpoint(checkpoint, device="cpu")
     return agent.policy(deterministic=deterministic), agent.env_config

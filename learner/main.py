@@ -19,7 +19,7 @@ from typing import Any
 import torch
 
 from crowd_env.config import EnvConfig
-from learner.agent import SacAgent
+from learner.agent import AgentBase, agent_class
 from learner.config import LearnerConfig, LearnerLoopConfig
 from learner.service import LearnerWorker
 from networks.config import EncoderConfig
@@ -54,7 +54,7 @@ class LearnerLoop:
     the first step) resumes the agent, the run's clock and the reward version from it.
     """
 
-    def __init__(self, agent: SacAgent, worker: LearnerWorker, cfg: LearnerLoopConfig, checkpoint_path: Path,
+    def __init__(self, agent: AgentBase, worker: LearnerWorker, cfg: LearnerLoopConfig, checkpoint_path: Path,
                  report: Report, reject: Callable[[str, str], None], reward: RewardPlan | None = None,
                  reward_weights: WeightsSource | None = None, writer=None,
                  hooks: tuple[Callable[[LearnerLoop], None], ...] = ()) -> None:
@@ -172,10 +172,10 @@ class LearnerLoop:
         log.info("learner done: %d updates, %d env steps", self.agent.num_updates, self.worker.env_steps)
 
 
-def make_agent(env: EnvConfig, encoder: EncoderConfig, learner: LearnerConfig, seed: int) -> SacAgent:
-    """The run's SAC agent, its initial weights drawn from ``seed``."""
+def make_agent(env: EnvConfig, encoder: EncoderConfig, learner: LearnerConfig, seed: int) -> AgentBase:
+    """The run's agent (SAC, or value learning for the CADRL / SARL baselines), its initial weights from ``seed``."""
     torch.manual_seed(seed)
-    return SacAgent(env, encoder, learner)
+    return agent_class(encoder)(env, encoder, learner)
 
 
 def run_learner(env: EnvConfig, encoder: EncoderConfig, learner: LearnerConfig, cfg: LearnerLoopConfig,

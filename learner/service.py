@@ -10,16 +10,20 @@ import time
 
 import numpy as np
 
-from learner.agent import SacAgent
+from learner.agent import AgentBase
 from learner.batches import batch_from_message
 from protocol.messages import weights_message
 from runtime.interfaces import BatchSource, WeightsSink
 
 
-def policy_parameters(agent: SacAgent) -> dict[str, np.ndarray]:
-    """The parameters an actor needs (encoder + actor head), named ``encoder.*`` / ``actor.*``."""
-    params = {f"encoder.{k}": v for k, v in agent.encoder.state_dict().items()}
-    params.update({f"actor.{k}": v for k, v in agent.actor.state_dict().items()})
+def policy_parameters(agent: AgentBase) -> dict[str, np.ndarray]:
+    """The parameters an actor needs: SAC's encoder + actor head (``encoder.*`` / ``actor.*``), or a
+    value-network baseline's network (``value.*``)."""
+    if agent.encoder_config.is_value_network:
+        params = {f"value.{k}": v for k, v in agent.value.state_dict().items()}
+    else:
+        params = {f"encoder.{k}": v for k, v in agent.encoder.state_dict().items()}
+        params.update({f"actor.{k}": v for k, v in agent.actor.state_dict().items()})
     return {k: v.detach().cpu().numpy().astype(np.float32, copy=False) for k, v in params.items()
             if v.dtype.is_floating_point}
 
@@ -27,7 +31,7 @@ def policy_parameters(agent: SacAgent) -> dict[str, np.ndarray]:
 class LearnerWorker:
     """Pulls batches, updates the agent, publishes policy weights every ``publish_every`` updates."""
 
-    def __init__(self, agent: SacAgent, source: BatchSource, weights: WeightsSink, publish_every: int = 50,
+    def __init__(self, agent: AgentBase, source: BatchSource, weights: WeightsSink, publish_every: int = 50,
                  sample_timeout_s: float = 1.0) -> None:
         self.agent, self.source, self.weights = agent, source, weights
         self.publish_every = publish_every

@@ -11,11 +11,11 @@ first ``episodes`` (500) test cases of each, and writes into ``out``::
 
 Methods: ``ORCA`` (no training) and every trained run found under ``runs`` whose environment is one
 of the settings (its ``config.json`` names the method: STAR + learned reward is NaviSTAR, DSRNN's
-structural RNN + learned reward is NaviSRNN; the handcrafted-reward, SRNN+SAC and MLP-encoder ablations
-by their own names), or trained on the spot for the settings that have none (``train``: a list of
-methods, each trained ``minutes`` per setting through the local cluster). The paper's other rows
-(CADRL, SARL, RGL, SRNN as DSRNN trains it with PPO, STAR+PPO) are printed with the paper's values
-only: those baselines are not implemented here.
+structural RNN + learned reward is NaviSRNN, CrowdNav's value networks are CADRL and SARL; the
+handcrafted-reward, SRNN+SAC and MLP-encoder ablations by their own names), or trained on the spot for
+the settings that have none (``train``: a list of methods, each trained ``minutes`` per setting through
+the local cluster). The paper's other rows (RGL, SRNN as DSRNN trains it with PPO, STAR+PPO) are printed
+with the paper's values only: those baselines are not implemented here.
 
 Resumable: a cell already in ``table1.csv`` is not evaluated again, a finished training run is
 reused, and an interrupted one resumes from its checkpoint.
@@ -73,11 +73,15 @@ PAPER_FSC: dict[str, tuple[float, ...]] = {
 # which is not here: SRNN's encoder under SAC and the handcrafted reward is its own row.
 METHOD_OF_RUN = {("star", "learned"): "NaviSTAR", ("star", "handcrafted"): "STAR+SAC (handcrafted reward)",
                  ("srnn", "learned"): "NaviSRNN", ("srnn", "handcrafted"): "SRNN+SAC (handcrafted reward)",
-                 ("mlp", "learned"): "MLP+SAC (learned reward)", ("mlp", "handcrafted"): "MLP+SAC (handcrafted reward)"}
+                 ("mlp", "learned"): "MLP+SAC (learned reward)", ("mlp", "handcrafted"): "MLP+SAC (handcrafted reward)",
+                 ("cadrl", "handcrafted"): "CADRL", ("sarl", "handcrafted"): "SARL"}
 # Methods `train` can make, and the config changes that make them.
 TRAINABLE = {"navistar": ("star", "learned"), "star-handcrafted": ("star", "handcrafted"),
              "navisrnn": ("srnn", "learned"), "srnn-handcrafted": ("srnn", "handcrafted"),
-             "mlp-handcrafted": ("mlp", "handcrafted")}
+             "mlp-handcrafted": ("mlp", "handcrafted"), "cadrl": ("cadrl", "handcrafted"),
+             "sarl": ("sarl", "handcrafted")}
+# A method's own training settings beyond its encoder and reward: the value baselines' presets' learner.
+METHOD_PRESET = {"cadrl": "quick-cadrl", "sarl": "quick-sarl"}
 # The environment fields that make a setting (a run trained elsewhere does not belong in its cell).
 SETTING_FIELDS = ("scenario", "num_humans", "circle_radius", "goal_distance", "arena_size", "time_limit", "fov_deg",
                   "robot_visible", "time_step", "human_radius", "robot_radius", "human_v_pref", "robot_v_pref",
@@ -163,7 +167,11 @@ def train_missing(methods: Sequence[str], settings: Sequence[Setting], out: Path
             run_dir = out / "runs" / f"{method}-{setting.name}"
             done = run_dir / "trained.json"
             if not done.exists():
-                base = TrainConfig.preset(preset_name).with_overrides(list(overrides))
+                base = TrainConfig.preset(preset_name)
+                if method in METHOD_PRESET:  # CrowdNav's value-learning settings (docs/baselines.md)
+                    own = TrainConfig.preset(METHOD_PRESET[method])
+                    base = base.replace(learner=own.learner, updates_per_step=own.updates_per_step)
+                base = base.with_overrides(list(overrides))
                 env = {**base.env.to_dict(), **{k: v for k, v in setting.env().to_dict().items()
                                                 if k in SETTING_FIELDS}}
                 cfg = base.with_overrides([f"encoder.kind={encoder}", f"reward.kind={reward}", "test_episodes=0"])

@@ -353,7 +353,7 @@ def _run_role(args: argparse.Namespace) -> int:
     index = int(args.id.rsplit("-", 1)[-1]) if args.id.rsplit("-", 1)[-1].isdigit() else 0
     seed = actor_seed(cfg.seed, index, int(os.environ.get("NAVISTAR_RESTARTS", "0")))
     return run_actor(cfg.env, cfg.encoder, cfg.learner.actor_hidden, cluster.actor_config(cfg), keys, zcfg, args.id,
-                     seed, wait_for=("reward",) if cfg.reward.kind == "learned" else ())
+                     seed, wait_for=("reward",) if cfg.reward.kind == "learned" else (), gamma=cfg.learner.gamma)
 
 
 def cmd_label(args: argparse.Namespace) -> int:
@@ -412,9 +412,10 @@ def _add_config_arguments(parser: argparse.ArgumentParser) -> None:
     """The run config's arguments, shared by train and prepare."""
     parser.add_argument("--preset", default="quick",
                         help="training preset: quick (default; STAR encoder at CPU sizes, CrowdNav scenario, ~30 min "
-                             "on 2 CPU cores), quick-mlp (the same with the MLP encoder: the paper's ablation), "
-                             "navistar (the paper: STAR at official sizes, learned reward, paper scenario; wants a GPU "
-                             "learner) or default (every field's default)")
+                             "on 2 CPU cores; SAC on the learned reward: NaviSTAR), quick-mlp (the same with the MLP "
+                             "encoder: the paper's ablation), quick-sarl / quick-cadrl (CrowdNav's value-network "
+                             "baselines, handcrafted reward), navistar (the paper: STAR at official sizes, learned "
+                             "reward, paper scenario; wants a GPU learner) or default (every field's default)")
     parser.add_argument("--config", metavar="FILE", help="training config JSON (e.g. a run's config.json)")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="override a field, e.g. --set env.num_humans=10 --set encoder.kind=star")

@@ -96,6 +96,12 @@ class TrainConfig(Config):
         for name in ("eval_episodes", "eval_num_envs"):
             self._require(getattr(self, name) >= 1, name, "must be >= 1")
         self._require(self.seed >= 0, "seed", "must be >= 0")
+        # The value-network baselines choose actions by the environment's reward of a foreseen step; a learned
+        # r̂ in their TD targets would value states by another reward than the one they act on.
+        if self.encoder.is_value_network and self.reward.kind != "handcrafted":
+            raise ConfigError(f"reward.kind: encoder.kind={self.encoder.kind} (a value-network baseline) trains "
+                              f"on the handcrafted reward only, got {self.reward.kind!r}; add "
+                              "--set reward.kind=handcrafted")
         self._check_protocol_limits()
 
     def _check_protocol_limits(self) -> None:
@@ -199,6 +205,22 @@ TRAIN_PRESETS: dict[str, dict[str, Any]] = {
         "encoder": EncoderConfig(kind="mlp", mlp_width=64).to_dict(),
         "learner": {"batch_size": 256},
     },
+    # The value-network baselines of Table I on quick's scenario and budget, trained CrowdNav's way where it
+    # fits the runner (docs/baselines.md): V(s) by TD(0), SGD lr 1e-3 (momentum 0.9), batch 100, gamma 0.9 per
+    # second of v_pref-speed travel (crowd_nav/configs: gamma 0.9 ** (dt * v_pref) per step), epsilon-greedy
+    # lookahead 0.5 -> 0.1; the ORCA warm-up stands in for CrowdNav's imitation stage. Handcrafted reward.
+    "quick-sarl": {
+        "encoder": {"kind": "sarl"},
+        "reward": {"kind": "handcrafted"},
+        "learner": {"batch_size": 100, "critic_lr": 1e-3, "gamma": 0.9 ** 0.25},
+        "updates_per_step": 1.0,
+    },
+    "quick-cadrl": {
+        "encoder": {"kind": "cadrl"},
+        "reward": {"kind": "handcrafted"},
+        "learner": {"batch_size": 100, "critic_lr": 1e-3, "gamma": 0.9 ** 0.25},
+        "updates_per_step": 1.0,
+    },
     # NaviSTAR as the paper trains it: STAR encoder at the official sizes, SAC on the learned
     # (preference) reward with the scripted teacher, the paper's open space (10 humans, 8 m circle,
     # 18 m goal, 4-step history). Sized for many cores: STAR-paper runs ~0.1 updates/s on one CPU core
@@ -230,7 +252,7 @@ TRAIN_PRESETS: dict[str, dict[str, Any]] = {
 
 
 # Presets that refine another one (applied over it).
-PRESET_BASES: dict[str, str] = {"quick-mlp": "quick"}
+PRESET_BASES: dict[str, str] = {"quick-mlp": "quick", "quick-sarl": "quick", "quick-cadrl": "quick"}
 
 
 def _preset_dict(name: str) -> dict[str, Any]:

@@ -27,10 +27,12 @@ if TYPE_CHECKING:
 class EncoderConfig(Config):
     """Observation encoder: the STAR transformer (paper §III-C), DSRNN's structural RNN or the MLP baseline."""
 
-    kind: Literal["star", "srnn", "mlp"] = field(
+    kind: Literal["star", "srnn", "mlp", "cadrl", "sarl"] = field(
         default="star",
         metadata=doc("encoder: 'star' (spatio-temporal transformer), 'srnn' (DSRNN's structural RNN: the SRNN "
-                     "and NaviSRNN baselines) or 'mlp' baseline"),
+                     "and NaviSRNN baselines) or 'mlp' baseline, all under SAC; 'cadrl' / 'sarl': CrowdNav's "
+                     "value networks, trained by value learning and acting by one-step lookahead instead "
+                     "(the CADRL and SARL baselines; networks/value.py, docs/baselines.md)"),
     )
     d_model: int = field(default=64, metadata=doc("star: token width d (also the output feature size)"))
     num_heads: int = field(default=4, metadata=doc("star: attention heads per attention layer"))
@@ -60,7 +62,14 @@ class EncoderConfig(Config):
     srnn_embedding: int = field(default=64, metadata=doc("srnn: width of the node and edge embeddings (DSRNN: 64)"))
     srnn_attention: int = field(default=64, metadata=doc("srnn: width of the edge attention's embeddings (DSRNN: 64)"))
     srnn_output: int = field(default=256, metadata=doc("srnn: output feature size (DSRNN's node output: 256)"))
-
+    epsilon_start: float = field(
+        default=0.5, metadata=doc("cadrl/sarl: the actors' epsilon-greedy exploration at policy version 0 (CrowdNav)")
+    )
+    epsilon_end: float = field(default=0.1, metadata=doc("cadrl/sarl: ... after epsilon_decay_updates (CrowdNav)"))
+    epsilon_decay_updates: int = field(
+        default=20_000, metadata=doc("cadrl/sarl: learner updates over which epsilon falls linearly (CrowdNav: "
+                                     "4,000 episodes of 100 updates)")
+    )
     def validate(self) -> None:
         self._require(self.d_model > 0, "d_model", "must be > 0")
         self._require(self.num_heads > 0, "num_heads", "must be > 0")
@@ -80,6 +89,19 @@ class EncoderConfig(Config):
         self._require(self.mlp_width > 0, "mlp_width", "must be > 0")
         for name in ("srnn_node_rnn", "srnn_edge_rnn", "srnn_embedding", "srnn_attention", "srnn_output"):
             self._require(getattr(self, name) > 0, name, "must be > 0")
+        for name in ("epsilon_start", "epsilon_end"):
+            self._require(0.0 <= getattr(self, name) <= 1.0, name, "must be in [0, 1]")
+        self._require(self.epsilon_decay_updates >= 1, "epsilon_decay_updates", "must be >= 1")
+
+    @property
+    def is_value_network(self) -> bool:
+        """CADRL / SARL: a value network acting by lookahead (not an encoder under SAC's actor and critics)."""
+        return self.kind in ("cadrl", "sarl")
+
+    def epsilon(self, policy_version: int) -> float:
+        """cadrl/sarl: the exploration rate of actors holding ``policy_version``."""
+        done = min(policy_version / self.epsilon_decay_updates, 1.0)
+        return self.epsilon_start + (self.epsilon_end - self.epsilon_start) * done
 
     # -- presets ---------------------------------------------------------------
     @classmethod
@@ -132,4 +154,6 @@ def build_encoder(cfg: EncoderConfig, history_length: int, num_agents: int) -> O
         from networks.srnn import SrnnEncoder
 
         return SrnnEncoder(cfg, history_length)
-    raise ConfigError(f"kind: must be one of ['star', 'srnn', 'mlp'], got {cfg.kind!r}")
+    if cfg.is_value_network:
+        raise ConfigError(f"kind: {cfg.kind!r} is a value network, not an encoder (networks.value)")
+    raise ConfigError(f"kind: must be one of ['star', 'srnn', 'mlp', 'cadrl', 'sarl'], got {cfg.kind!r}")

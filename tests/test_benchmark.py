@@ -7,7 +7,7 @@ import subprocess
 import sys
 
 from crowd_env.config import preset
-from learner.agent import SacAgent
+from learner.agent import agent_class
 from learner.config import LearnerConfig
 from navistar.benchmark import PAPER_FSC, run_benchmark, setting_of
 from navistar.training import TrainConfig
@@ -23,7 +23,7 @@ def trained_run(run_dir, env, encoder=SMALL_MLP, reward="handcrafted") -> None:
     cfg = cfg.with_overrides([f"reward.kind={reward}"])
     run_dir.mkdir(parents=True)
     cfg.save(run_dir / "config.json")
-    SacAgent(cfg.env, cfg.encoder, cfg.learner).save_checkpoint(run_dir / "checkpoints" / "last.pt")
+    agent_class(cfg.encoder)(cfg.env, cfg.encoder, cfg.learner).save_checkpoint(run_dir / "checkpoints" / "last.pt")
 
 
 def test_setting_of_names_the_paper_settings_only():
@@ -41,12 +41,13 @@ def test_benchmark_fills_cells_from_orca_and_found_runs_and_resumes(tmp_path, ca
     small_srnn = EncoderConfig(kind="srnn", srnn_node_rnn=8, srnn_edge_rnn=8, srnn_embedding=8, srnn_attention=8,
                                srnn_output=8)
     trained_run(runs / "fov90-navisrnn", preset("paper", fov_deg=90.0, history_length=2), small_srnn, "learned")
+    trained_run(runs / "fov90-sarl", preset("paper", fov_deg=90.0, history_length=1), EncoderConfig(kind="sarl"))
     out = tmp_path / "bench"
     rows = run_benchmark(out, settings=("fov90", "fov360", "humans10"), runs=runs, episodes=3, num_envs=3,
                          progress=False)
     cells = {(r["method"], r["setting"]) for r in rows}
     assert cells == {("ORCA", "fov90"), ("ORCA", "fov360"), ("ORCA", "humans10"),
-                     ("MLP+SAC (handcrafted reward)", "fov90"), ("NaviSRNN", "fov90")}
+                     ("MLP+SAC (handcrafted reward)", "fov90"), ("NaviSRNN", "fov90"), ("SARL", "fov90")}
     orca = {r["setting"]: r for r in rows if r["method"] == "ORCA"}
     assert float(orca["fov90"]["paper_social_score"]) == PAPER_FSC["ORCA"][0]
     # fov360 and humans10 are one evaluation shown under both halves' paper values
@@ -57,24 +58,26 @@ def test_benchmark_fills_cells_from_orca_and_found_runs_and_resumes(tmp_path, ca
     assert "MLP+SAC (handcrafted reward)" in table and (out / "table1.png").stat().st_size > 0
     navisrnn = next(r for r in rows if r["method"] == "NaviSRNN")  # the paper's NaviSRNN row, ours beside it
     assert f"| NaviSRNN | {float(navisrnn['social_score']):.1f} / 89.3 |" in table, table
+    sarl = next(r for r in rows if r["method"] == "SARL")  # CrowdNav's value network, by lookahead
+    assert f"| SARL | {float(sarl['social_score']):.1f} / 31.3 |" in table, table
     with open(out / "table1.csv") as fh:
         stored = list(csv.DictReader(fh))
-    assert len(stored) == 4 and {r["episodes"] for r in stored} == {"3"}
+    assert len(stored) == 5 and {r["episodes"] for r in stored} == {"3"}
 
     capsys.readouterr()
     again = run_benchmark(out, settings=("fov90", "fov360", "humans10"), runs=runs, episodes=3, num_envs=3,
                           progress=False)
     printed = capsys.readouterr().out
-    assert "4 cells already in" in printed and "0 to evaluate" in printed, printed
+    assert "5 cells already in" in printed and "0 to evaluate" in printed, printed
     with open(out / "table1.csv") as fh:
-        assert len(list(csv.DictReader(fh))) == 4  # nothing evaluated twice
+        assert len(list(csv.DictReader(fh))) == 5  # nothing evaluated twice
     assert {(r["method"], r["setting"]) for r in again} == cells
 
 
 def test_benchmark_refuses_bad_arguments_in_one_line():
     for argv, text in ((["--settings", "fov45"], "invalid choice: 'fov45'"),
                        (["--episodes", "0"], "--episodes: must be >= 1, got 0"),
-                       (["--train", "sarl"], "invalid choice: 'sarl'")):
+                       (["--train", "rgl"], "invalid choice: 'rgl'")):
         done = subprocess.run([sys.executable, "-m", "navistar.cli", "benchmark", *argv], capture_output=True,
                               text=True, timeout=60)
         assert done.returncode == 2 and text in done.stderr and "Traceback" not in done.stderr, done.stderr

@@ -31,7 +31,7 @@ import numpy as np
 import torch
 
 from actors.main import ActorLoop, actor_seed
-from actors.policy import NetworkPolicy
+from actors.policy import build_policy
 from actors.worker import ActorWorker
 from deploy.monitor import RunMonitor
 from learner.main import LearnerLoop, make_agent
@@ -112,10 +112,11 @@ def train(config: TrainConfig, run_dir: str | Path | None = None, resume: bool =
     # training cases than the first part did (as restarted actors do).
     actors = []
     for index in range(config.cluster.num_actors):
+        seed = actor_seed(config.seed, index, int(learner.resumed.get("env_steps", 0)))
         worker = ActorWorker(f"actor-{index}", config.env, actor_config(config),
-                             NetworkPolicy(config.env, config.encoder, config.learner.actor_hidden), hub,
-                             hub.weights_source("policy"),
-                             seed=actor_seed(config.seed, index, int(learner.resumed.get("env_steps", 0))))
+                             build_policy(config.env, config.encoder, config.learner.actor_hidden,
+                                          config.learner.gamma, seed=seed), hub, hub.weights_source("policy"),
+                             seed=seed)
         actors.append(ActorLoop(worker, hub, reporter("actor", f"actor-{index}"), rejections.reject))
         monitor.set_alive(f"actor/actor-{index}", True)
 
