@@ -61,13 +61,19 @@ class Validation:
 
         cfg = self.cfg
         result = evaluate_policy(loop.agent.policy(deterministic=True), cfg.env, episodes=cfg.eval_episodes,
-                                 stream="val", num_envs=cfg.eval_num_envs, progress=False, name="SAC")
+                                 stream="val", num_envs=cfg.eval_num_envs, progress=False,
+                                 name=policy_name(cfg))
         writer = self.writer if self.writer is not None else loop.writer
         if writer is not None:
             for key in ("success_rate", "collision_rate", "timeout_rate", "nav_time", "social_score", "return"):
                 if result.metrics.get(key) is not None:
                     writer.add_scalar(f"val/{key}", result.metrics[key], loop.worker.env_steps)
         return result.metrics
+
+
+def policy_name(cfg: TrainConfig) -> str:
+    """What the tables call the trained policy: SAC's, or the value-network baseline's (CADRL / SARL)."""
+    return cfg.encoder.kind.upper() if cfg.encoder.is_value_network else "SAC"
 
 
 def final_test(cfg: TrainConfig, run_dir: Path, progress: bool) -> dict[str, Any] | None:
@@ -87,7 +93,7 @@ def final_test(cfg: TrainConfig, run_dir: Path, progress: bool) -> dict[str, Any
         return None
     policy, env_cfg = load_policy(checkpoint)
     result = evaluate_policy(policy, env_cfg, episodes=cfg.test_episodes, stream="test", num_envs=cfg.eval_num_envs,
-                             progress=progress, name="SAC")
+                             progress=progress, name=policy_name(cfg))
     result.save_json(run_dir / "test.json")
     print(result.table())
     return {**result.metrics, "table": result.table()}
