@@ -561,9 +561,9 @@ def build_parser() -> argparse.ArgumentParser:
                                     "with 10 humans; 10/15/20 humans at FOV 360) on the same test cases; write "
                                     "OUT/table1.csv, table1.md and table1.png with the paper's values beside ours. "
                                     "Resumable: cells already in table1.csv are kept. NaviSRNN is DSRNN's structural "
-                                    "RNN under SAC and the learned reward; the paper's CADRL, SARL, RGL, SRNN (DSRNN "
-                                    "with PPO) and STAR+PPO rows are shown with the paper's values only (not "
-                                    "implemented here).")
+                                    "RNN under SAC and the learned reward; CADRL and SARL are CrowdNav's value "
+                                    "networks (docs/baselines.md); the paper's RGL, SRNN (DSRNN with PPO) and "
+                                    "STAR+PPO rows are shown with the paper's values only (not implemented here).")
     bm.add_argument("--out", default="runs/benchmark", help="output folder (default runs/benchmark)")
     bm.add_argument("--settings", nargs="+", default=list(SETTING_NAMES), choices=SETTING_NAMES, metavar="SETTING",
                     help=f"which columns (default all: {' '.join(SETTING_NAMES)})")
