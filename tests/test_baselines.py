@@ -71,25 +71,16 @@ def test_value_baselines_train_on_the_handcrafted_reward_only():
         assert cfg.learner.gamma == pytest.approx(0.9 ** (cfg.env.time_step * cfg.env.robot_v_pref))
 
 
-@pytest.mark.parametrize("kind, placement", [("sarl", "serial"),
-                                             pytest.param("cadrl", "cluster", marks=pytest.mark.cluster)])
-def test_a_value_baseline_trains_through_the_runner_and_evaluates(tmp_path, kind, placement):
-    """One runner, two placements: the value baselines' actors get the learner's weights over the in-process
-    transport or over Zenoh (real role processes), and the checkpoint evaluates."""
+@pytest.mark.parametrize("kind", ["sarl", "cadrl"])
+def test_a_value_baseline_trains_through_the_runner_and_evaluates(tmp_path, kind):
+    """The serial placement (the cluster one: the benchmark test below); the checkpoint evaluates."""
     config = TrainConfig.preset(f"quick-{kind}").with_overrides([
         "env.num_humans=3", "env.time_limit=5.0", "num_envs=4", "warmup_steps=64", "total_env_steps=320",
         "updates_per_step=1.0", "eval_interval=0", "test_episodes=0", "learner.batch_size=32",
         "learner.replay_capacity=2000", "cluster.publish_every=10", "cluster.num_actors=1",
         "encoder.epsilon_decay_updates=50", "cluster.warm_spares=0"]).replace(time_budget_s=None)
-    if placement == "serial":
-        summary = train(config, tmp_path / "run", progress=False)
-    else:
-        from navistar.cluster import launch
-
-        code, summary = launch(config, tmp_path / "run", run_id=f"value-{kind}", progress=False)
-        assert code == 0
-        assert summary["actor_policy_version"] > 0  # the actors loaded value weights from the learner
-    assert summary["env_steps"] >= 320 and summary["updates"] >= 100
+    summary = train(config, tmp_path / "run", progress=False)
+    assert summary["env_steps"] == 320 and summary["updates"] >= 100
     policy, env = load_policy(tmp_path / "run" / "checkpoints" / "last.pt")
     assert env == config.env
     result = evaluate_policy(policy, env, episodes=4, stream="test", progress=False, name=kind)
@@ -107,3 +98,28 @@ def _observation(env: EnvConfig) -> dict:
 
     sim = CrowdSimBatch(env, 2, autoreset=False)
     return sim.reset([Case("test", 0), Case("test", 1)])
+
+
+@pytest.mark.cluster
+def test_the_benchmark_trains_a_value_baseline_through_the_cluster_and_fills_its_cell(tmp_path):
+    """navistar benchmark --train cadrl: CrowdNav's settings (quick-cadrl's learner) in a Table I setting,
+    trained by the local cluster (actors load the value weights over Zenoh), evaluated into table1."""
+    import csv
+
+    from navistar.benchmark import run_benchmark
+
+    out = tmp_path / "bench"
+    rows = run_benchmark(out, settings=("fov90",), train=("cadrl",), minutes=0.15, episodes=2, num_envs=2,
+                         overrides=["num_envs=4", "warmup_steps=64", "learner.batch_size=32",
+                                    "learner.replay_capacity=5000", "cluster.publish_every=10",
+                                    "cluster.warm_spares=0", "encoder.epsilon_decay_updates=50"], progress=False)
+    cell = next(r for r in rows if r["method"] == "CADRL")
+    assert cell["setting"] == "fov90" and int(cell["episodes"]) == 2
+    run = out / "runs" / "cadrl-fov90"
+    cfg = TrainConfig.load(run / "config.json")
+    assert (cfg.encoder.kind, cfg.reward.kind, cfg.learner.batch_size) == ("cadrl", "handcrafted", 32)
+    assert cfg.learner.gamma == pytest.approx(0.9 ** 0.25) and cfg.env.fov_deg == 90.0
+    with open(run / "cluster_curve.csv") as fh:
+        last = list(csv.DictReader(fh))[-1]
+    assert float(last["updates"]) > 0 and float(last["policy_lag"]) < float(last["updates"])  # weights arrived
+    assert "| CADRL |" in (out / "table1.md").read_text()
