@@ -1,4 +1,5 @@
-"""The SAC agent: shared encoder, actor/critic heads, update step, acting and checkpoints."""
+"""Learner agents: the shared base (reward function, acting, checkpoints) and the SAC agent (shared encoder,
+actor/critic heads, update step); the value-network baselines' agent is learner.value."""
 
 from __future__ import annotations
 
@@ -46,7 +47,13 @@ class AgentBase:
                  learner_config: LearnerConfig | None = None, reward_fn: RewardFunction | None = None) -> None:
         raise NotImplementedError
 
+    def update(self, batch: TensorDictBase) -> dict[str, float]:
+        raise NotImplementedError
+
     def act(self, obs: dict[str, np.ndarray], deterministic: bool = False) -> np.ndarray:
+        raise NotImplementedError
+
+    def reset_critic(self) -> None:
         raise NotImplementedError
 
     def state_dict(self) -> dict[str, Any]:
@@ -117,7 +124,6 @@ class AgentBase:
                           reward_fn=reward_fn)
         agent.load_state_dict(payload["agent"])
         return agent, payload["extra"]
-
 
 
 class SacAgent(AgentBase):
