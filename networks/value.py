@@ -193,11 +193,12 @@ class LookaheadPolicy:
 
     def act(self, agents: torch.Tensor, visible: torch.Tensor, robot: torch.Tensor, epsilon: float = 0.0
             ) -> torch.Tensor:
-        values = lookahead_values(self.net, agents, visible, robot, self.actions, self.env_config.reward,
+        actions = self.actions.to(agents.device)  # a learner on a GPU evaluates there
+        values = lookahead_values(self.net, agents, visible, robot, actions, self.env_config.reward,
                                   self.env_config.time_step, self.gamma)
         choice = values.argmax(-1)
         if epsilon > 0:
             explore = torch.rand(choice.shape, generator=self.rng) < epsilon
-            random = torch.randint(len(self.actions), choice.shape, generator=self.rng)
-            choice = torch.where(explore, random, choice)
-        return self.actions[choice]
+            random = torch.randint(len(actions), choice.shape, generator=self.rng)
+            choice = torch.where(explore.to(choice.device), random.to(choice.device), choice)
+        return actions[choice]
