@@ -76,6 +76,12 @@ class RewardModelConfig(Config):
                      "is; docs/reward_model.md, 'Outcome dominance')"),
     )
     step_clip: float = field(default=3.0, metadata=doc("outcome_dominance: clip of an ordinary step's r̂ (std)"))
+    outcome_bound: float | None = field(
+        default=None,
+        metadata=doc("outcome_dominance: the least an arrival is worth and a collision costs (std of a step); "
+                     "null = step_clip x the discounted horizon + 1, so no sum of clipped steps reaches it "
+                     "(docs/reward_model.md, 'How large the outcomes are')"),
+    )
     outcome_scaling: Literal["clamp", "ratio"] = field(
         default="clamp",
         metadata=doc("outcome_dominance: clamp = an arrival and a collision each at least the bound (the learned "
@@ -165,6 +171,8 @@ class RewardModelConfig(Config):
         self._require(math.isfinite(self.output_scale) and self.output_scale > 0, "output_scale", "must be > 0")
         self._require(math.isfinite(self.step_clip) and self.step_clip > 0, "step_clip", "must be > 0")
         self._require(math.isfinite(self.sac_scale) and self.sac_scale > 0, "sac_scale", "must be > 0")
+        self._require(self.outcome_bound is None or (math.isfinite(self.outcome_bound) and self.outcome_bound > 0),
+                      "outcome_bound", "must be > 0 or null")
         self._require(math.isfinite(self.outcome_ratio_cap) and self.outcome_ratio_cap >= 1, "outcome_ratio_cap",
                       "must be >= 1")
         self._require(math.isfinite(self.outcome_prior_margin) and self.outcome_prior_margin >= 0,
@@ -210,9 +218,15 @@ class RewardModelConfig(Config):
         return LearnedReward(num_agents, self.members, self.hidden, step_cost=self.step_cost,
                              exploration=exploration,
                              step_clip=self.step_clip if dominant else None,
-                             outcome_bound=self.step_clip * discounted_horizon + 1.0 if dominant else None,
+                             outcome_bound=self.dominance_bound(discounted_horizon) if dominant else None,
                              sac_scale=self.sac_scale, outcome_scaling=self.outcome_scaling,
                              outcome_ratio_cap=self.outcome_ratio_cap)
+
+    def dominance_bound(self, discounted_horizon: float) -> float:
+        """The outcome-dominance bound in std of a step: ``outcome_bound`` or, unset, the worst case."""
+        if self.outcome_bound is not None:
+            return self.outcome_bound
+        return self.step_clip * discounted_horizon + 1.0
 
     def resets_critic_on(self, previous_version: int, version: int) -> bool:
         """Whether the learner re-initialises its Q heads when the reward goes from one version to the next."""

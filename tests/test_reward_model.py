@@ -31,6 +31,7 @@ from reward_model.segments import SegmentBuilder
 from reward_model.selection import score_pairs, select_pairs
 from reward_model.service import RewardModel
 from reward_model.teacher import ScriptedTeacher, segment_returns, step_rewards
+from runtime.config import ConfigError
 
 ENV = EnvConfig(num_humans=3, history_length=1)
 
@@ -708,8 +709,8 @@ def test_outcome_scaling_ratio_keeps_the_learned_ratio_of_collision_to_arrival_b
     horizon = cfg.discounted_horizon
     bound = cfg.reward.step_clip * horizon + 1.0
 
-    def sac_outcomes(scaling: str, arrival: float, collision: float) -> tuple[float, float]:
-        reward = cfg.reward.replace(outcome_scaling=scaling).learned_reward(4, discounted_horizon=horizon)
+    def sac_outcomes(scaling: str, arrival: float, collision: float, **changes) -> tuple[float, float]:
+        reward = cfg.reward.replace(outcome_scaling=scaling, **changes).learned_reward(4, discounted_horizon=horizon)
         source = RewardEnsemble(feature_dim(4), 3, (16,), output_scale=10.0)
         with torch.no_grad():
             source.outcome.copy_(torch.tensor([[arrival, collision]] * 3))  # baseline 0, scale 1: std units
@@ -732,3 +733,9 @@ def test_outcome_scaling_ratio_keeps_the_learned_ratio_of_collision_to_arrival_b
     assert sac_outcomes("ratio", 1.0, -100.0) == pytest.approx((bound, -4.0 * bound), rel=1e-5)  # the cap
     assert sac_outcomes("ratio", 2.0 * bound, -3.0 * bound) == pytest.approx((2 * bound, -3 * bound), rel=1e-5)
     assert sac_outcomes("ratio", 24.0, 5.0) == pytest.approx((bound, -bound), rel=1e-5)  # a sign error: clamp
+    # An explicit outcome_bound replaces the worst-case one; the learned values beyond it are kept.
+    assert sac_outcomes("clamp", 24.0, -36.0, outcome_bound=30.0) == pytest.approx((30.0, -36.0), rel=1e-5)
+    assert sac_outcomes("ratio", 12.0, -18.0, outcome_bound=30.0) == pytest.approx((30.0, -45.0), rel=1e-5)
+    assert sac_outcomes("ratio", 1.0, -100.0, outcome_bound=30.0) == pytest.approx((30.0, -120.0), rel=1e-5)
+    with pytest.raises(ConfigError, match="outcome_bound"):
+        cfg.with_overrides(["reward.outcome_bound=-1"])
