@@ -16,7 +16,8 @@ chain) so that runs on a faster or busier machine can be compared. Every run app
 ``docs/results/learning_quick.csv`` (seed, encoder, placement, budget, updates, env steps, test
 success / collision / timeout, social score, ORCA's) so seeds accumulate across sessions; the run
 folder receives ``learning_curve.png`` (training success of the newest episodes vs time, and the
-test results) and ``learning_quick.json``.
+test results) and ``learning_quick.json``. Training uses the handcrafted reward (the encoder's
+bench; ``bench/reward_e2e.py`` compares the learned one).
 """
 
 from __future__ import annotations
@@ -131,6 +132,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-results", action="store_true", help=f"do not append to {RESULTS.relative_to(ROOT)}")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     args = parser.parse_args(argv)
+    # The encoder's bench: on the handcrafted reward, as its rows before the quick preset's default became the
+    # learned reward (bench/reward_e2e.py measures that); a --set reward.kind=learned still wins (applied later).
+    args.overrides = ["reward.kind=handcrafted", *args.overrides]
     warnings.filterwarnings("ignore")
 
     from crowd_env.orca_policy import OrcaPolicy

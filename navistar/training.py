@@ -196,7 +196,9 @@ TRAIN_PRESETS: dict[str, dict[str, Any]] = {
         # A new r̂ after every round (train_every_labels = queries_per_round): with the default 100, a wrong
         # first r̂ (v1 paid colliding +0.6 std, seed 0) stayed for two rounds while training collisions
         # rose to 0.95.
-        "reward": {"hidden": [128, 128, 128], "train_epochs": 20, "unsupervised_steps": 4_000,
+        # NaviSTAR by default: the learned reward with the scripted teacher (reward.kind=handcrafted is the
+        # paper's handcrafted-reward ablation); docs/reward_model.md, "Measured", for the seeds behind it.
+        "reward": {"kind": "learned", "hidden": [128, 128, 128], "train_epochs": 20, "unsupervised_steps": 4_000,
                    "round_every_steps": 2500, "queries_per_round": 60, "train_every_labels": 60},
     },
     # The paper's MLP-encoder ablation of quick (what quick was before STAR learned on a CPU): MLP width 64,

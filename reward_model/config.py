@@ -83,7 +83,7 @@ class RewardModelConfig(Config):
                      "(docs/reward_model.md, 'How large the outcomes are')"),
     )
     outcome_scaling: Literal["clamp", "ratio"] = field(
-        default="clamp",
+        default="ratio",
         metadata=doc("outcome_dominance: clamp = an arrival and a collision each at least the bound (the learned "
                      "values, well inside it, both become +-bound); ratio = both scaled by one factor until the "
                      "smaller reaches the bound, keeping the learned ratio of a collision's cost to an arrival's "

@@ -38,6 +38,7 @@ TINY = [
     "learner.critic_hidden=[32,32]", "learner.batch_size=32", "warmup_steps=200", "num_envs=4",
     "test_episodes=0", "eval_interval=0", "cluster.publish_every=10", "cluster.restart_delay_s=0.5",
     "cluster.warm_spares=0",  # a spare's imports would cost each short test run seconds of CPU (test below)
+    "reward.kind=handcrafted",  # the quick preset's learned reward adds two roles; tests that want it say so
 ]
 
 

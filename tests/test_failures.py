@@ -110,7 +110,8 @@ def test_supervisor_survives_a_curve_it_cannot_write(small_disk, caplog):
 def test_a_run_without_actors_that_trains_nothing_fails(tmp_path):
     run_dir = tmp_path / "run"
     cmd = [sys.executable, "-m", "navistar.cli", "train", "--actors", "0", "--minutes", "0.15", "--run-dir",
-           str(run_dir), "--no-progress", "--set", "encoder.kind=mlp", "--set", "test_episodes=0"]
+           str(run_dir), "--no-progress", "--set", "encoder.kind=mlp", "--set", "reward.kind=handcrafted",
+           "--set", "test_episodes=0"]
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     assert done.returncode == 1, done.stdout + done.stderr
     assert "the run trained nothing (0 updates, 0 env steps)" in done.stderr
@@ -130,7 +131,7 @@ def test_a_crash_looping_role_ends_the_run_with_its_reason(small_disk):
     """The replay cannot get its storage on a 2 MiB disk: after 3 quick exits the supervisor stops, says why."""
     run_dir = small_disk / "run"
     cmd = [sys.executable, "-m", "navistar.cli", "train", "--minutes", "1", "--run-dir", str(run_dir),
-           "--no-progress", "--set", "encoder.kind=mlp", "--set", "test_episodes=0",
+           "--no-progress", "--set", "encoder.kind=mlp", "--set", "reward.kind=handcrafted", "--set", "test_episodes=0",
            "--set", "cluster.restart_delay_s=0.2", "--set", "learner.replay_capacity=100000"]
     started = time.monotonic()
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
@@ -153,7 +154,8 @@ def test_learner_stops_cleanly_when_its_checkpoint_can_no_longer_be_written(smal
 
     run_dir = small_disk / "run"
     cmd = [sys.executable, "-m", "navistar.cli", "train", "--minutes", "2", "--run-dir", str(run_dir), "--no-progress",
-           "--set", "encoder.kind=mlp", "--set", "encoder.mlp_width=16", "--set", "learner.actor_hidden=[64]",
+           "--set", "encoder.kind=mlp", "--set", "reward.kind=handcrafted", "--set", "encoder.mlp_width=16",
+           "--set", "learner.actor_hidden=[64]",
            "--set", "learner.critic_hidden=[64]", "--set", "learner.batch_size=32", "--set", "warmup_steps=200",
            "--set", "learner.replay_capacity=1000", "--set", "cluster.checkpoint_every_updates=20",
            "--set", "test_episodes=0", "--set", "cluster.num_actors=1"]

@@ -106,6 +106,13 @@ def test_presets_and_validation():
     assert set(TRAIN_PRESETS) >= {"default", "quick", "quick-mlp"}
     # The default training is STAR (the method); the MLP encoder is the named ablation on the same settings.
     assert quick.encoder.kind == "star" and quick.encoder.spatial_layers == 1 and quick.encoder.cross_layers == 1
+    # ...on NaviSTAR's learned reward with the scripted teacher (the handcrafted reward is the ablation switch),
+    # its outcomes scaled by their learned ratio (docs/reward_model.md, "Measured").
+    assert (quick.reward.kind, quick.reward.scripted_teacher, quick.reward.outcome_scaling) == (
+        "learned", True, "ratio")
+    from navistar.cli import build_parser
+
+    assert build_parser().parse_args(["train"]).preset == "quick"  # what `navistar train` trains
     ablation = TrainConfig.preset("quick-mlp")
     assert ablation.encoder.kind == "mlp" and ablation.env == quick.env and ablation.reward == quick.reward
     assert ablation.updates_per_step == quick.updates_per_step and ablation.time_budget_s == quick.time_budget_s
