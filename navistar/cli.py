@@ -440,9 +440,9 @@ def build_parser() -> argparse.ArgumentParser:
                     "final checkpoint. --serial steps the same roles in this one process (same\n"
                     "config, same run folder). The run folder receives config.json,\n"
                     "checkpoints/, tb/ (TensorBoard), logs/ and test.json (final test evaluation).\n"
-                    "The reward: --set reward.kind=learned (NaviSTAR: a preference reward model trained on\n"
-                    "a scripted teacher's labels, two more processes) or reward.kind=handcrafted (the\n"
-                    "environment's reward; the ablation). See all fields: navistar config --section train.")
+                    "The reward: the learned one by default (NaviSTAR: a preference reward model trained on\n"
+                    "a scripted teacher's labels, two more processes); --set reward.kind=handcrafted trains\n"
+                    "on the environment's reward (the ablation). See all fields: navistar config --section train.")
     tr.add_argument("--serial", action="store_true",
                     help="one process: the same roles over the in-process transport (no Zenoh, no child processes)")
     _add_config_arguments(tr)

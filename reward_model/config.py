@@ -77,10 +77,11 @@ class RewardModelConfig(Config):
     )
     step_clip: float = field(default=3.0, metadata=doc("outcome_dominance: clip of an ordinary step's r̂ (std)"))
     outcome_bound: float | None = field(
-        default=None,
-        metadata=doc("outcome_dominance: the least an arrival is worth and a collision costs (std of a step); "
-                     "null = step_clip x the discounted horizon + 1, so no sum of clipped steps reaches it "
-                     "(docs/reward_model.md, 'How large the outcomes are')"),
+        default=30.0,
+        metadata=doc("outcome_dominance: the least an arrival is worth and a collision costs (std of a step); 30 "
+                     "x sac_scale 1/3 = the handcrafted reward's arrival (10); null = step_clip x the discounted "
+                     "horizon + 1, so no sum of clipped steps reaches it (docs/reward_model.md, 'How large the "
+                     "outcomes are')"),
     )
     outcome_scaling: Literal["clamp", "ratio"] = field(
         default="ratio",

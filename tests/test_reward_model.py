@@ -672,7 +672,9 @@ def test_outcome_dominance_makes_colliding_worse_and_arriving_better_than_any_co
     sum of them over an episode reaches a collision's or an arrival's value."""
     from navistar.training import TrainConfig
 
-    cfg = TrainConfig.quick().with_overrides(["env.num_humans=3", "reward.kind=learned", "reward.hidden=[16]"])
+    # the worst-case bound (outcome_bound null): the guarantee holds for any r̂
+    cfg = TrainConfig.quick().with_overrides(["env.num_humans=3", "reward.kind=learned", "reward.hidden=[16]",
+                                              "reward.outcome_bound=null"])
     horizon = cfg.discounted_horizon
     reward = cfg.reward.learned_reward(4, discounted_horizon=horizon)
     source = RewardEnsemble(feature_dim(4), 3, (16,), output_scale=10.0)
@@ -705,7 +707,9 @@ def test_outcome_scaling_ratio_keeps_the_learned_ratio_of_collision_to_arrival_b
     collision the model found 1.5x as bad as an arrival is good stays 1.5x; a sign error falls back to clamp."""
     from navistar.training import TrainConfig
 
-    cfg = TrainConfig.quick().with_overrides(["env.num_humans=3", "reward.kind=learned", "reward.hidden=[16]"])
+    # the worst-case bound (outcome_bound null): the guarantee holds for any r̂
+    cfg = TrainConfig.quick().with_overrides(["env.num_humans=3", "reward.kind=learned", "reward.hidden=[16]",
+                                              "reward.outcome_bound=null"])
     horizon = cfg.discounted_horizon
     bound = cfg.reward.step_clip * horizon + 1.0
 

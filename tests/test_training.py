@@ -107,9 +107,10 @@ def test_presets_and_validation():
     # The default training is STAR (the method); the MLP encoder is the named ablation on the same settings.
     assert quick.encoder.kind == "star" and quick.encoder.spatial_layers == 1 and quick.encoder.cross_layers == 1
     # ...on NaviSTAR's learned reward with the scripted teacher (the handcrafted reward is the ablation switch),
-    # its outcomes scaled by their learned ratio (docs/reward_model.md, "Measured").
-    assert (quick.reward.kind, quick.reward.scripted_teacher, quick.reward.outcome_scaling) == (
-        "learned", True, "ratio")
+    # its outcomes scaled by their learned ratio from the handcrafted reward's scale (docs/reward_model.md,
+    # "How large the outcomes are").
+    assert (quick.reward.kind, quick.reward.scripted_teacher, quick.reward.outcome_scaling,
+            quick.reward.outcome_bound) == ("learned", True, "ratio", 30.0)
     from navistar.cli import build_parser
 
     assert build_parser().parse_args(["train"]).preset == "quick"  # what `navistar train` trains
