@@ -9,7 +9,7 @@
    learner updates/s, the fraction of learner wall time spent waiting for a batch,
    env steps/s, policy lag, and the cores each role uses in steady state (its status reports).
 
-    python bench/cluster_e2e.py [--seconds 30] [--preset quick] [--set reward.kind=learned] [--skip-collection]
+    python bench/cluster_e2e.py [--seconds 30] [--preset quick] [--set reward.kind=handcrafted] [--skip-collection]
 """
 
 from __future__ import annotations
@@ -117,7 +117,7 @@ def main() -> None:
     parser.add_argument("--preset", default="quick", help="training preset (default quick)")
     parser.add_argument("--actors", type=int, nargs="+", default=[1, 2], help="actor counts (default 1 2)")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                        help="config override, e.g. --set reward.kind=learned (repeatable)")
+                        help="config override, e.g. --set reward.kind=handcrafted (repeatable)")
     parser.add_argument("--skip-collection", action="store_true", help="only the full-cluster table")
     parser.add_argument("--null-actor", nargs=3, help=argparse.SUPPRESS)
     args = parser.parse_args()

@@ -227,8 +227,9 @@ class Supervisor:
             self.interrupted = True
             self.stop_requested.set()
 
-        previous = signal.signal(signal.SIGINT, interrupt)
-        signal.signal(signal.SIGTERM, interrupt)
+        # Restored on the way out: a handler left behind would swallow the SIGTERM of whatever this
+        # process does next (navistar benchmark evaluates after training and ignored kill).
+        previous = {sig: signal.signal(sig, interrupt) for sig in (signal.SIGINT, signal.SIGTERM)}
         self._run_started = time.monotonic()
         for proc in self.processes:
             proc.start()
@@ -252,7 +253,8 @@ class Supervisor:
                     code = 1
         finally:
             self.shutdown()
-            signal.signal(signal.SIGINT, previous)
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
         return code
 
     def _check_processes(self, done_role: str) -> int | None:

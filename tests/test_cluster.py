@@ -300,6 +300,24 @@ def test_supervisor_curve_reports_outcome_rates_and_keeps_a_resumed_files_column
     assert lines[2].split(",")[1:] == ["0", "0.6"] == lines[3].split(",")[1:]
 
 
+def test_supervisor_run_gives_back_the_signal_handlers_it_took():
+    """run() handles SIGINT/SIGTERM while the cluster runs, then restores the caller's handlers: a handler
+    left behind made `navistar benchmark` (which evaluates after training) ignore SIGTERM."""
+    def callers(*_) -> None:
+        pass
+
+    signals = (signal.SIGINT, signal.SIGTERM)
+    before = {sig: signal.signal(sig, callers) for sig in signals}
+    try:
+        sup = Supervisor(Keys("signals"), f"tcp/127.0.0.1:{free_port()}", [], progress=False)
+        sup.stop_requested.set()  # nothing to supervise: run() goes straight to its shutdown
+        sup.run()
+        assert [signal.getsignal(sig) for sig in signals] == [callers, callers]
+    finally:
+        for sig, handler in before.items():
+            signal.signal(sig, handler)
+
+
 def test_status_reports_the_process_cpu_share(zenoh_pair):
     """Node.report adds the cores the process used since its previous report: busy ~1, idle ~0."""
     listen, connect = zenoh_pair
