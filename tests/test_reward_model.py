@@ -707,7 +707,7 @@ def test_outcome_scaling_ratio_keeps_the_learned_ratio_of_collision_to_arrival_b
     collision the model found 1.5x as bad as an arrival is good stays 1.5x; a sign error falls back to clamp."""
     from navistar.training import TrainConfig
 
-    # the worst-case bound (outcome_bound null): the guarantee holds for any r̂
+    # first with the worst-case bound (outcome_bound null), then with an explicit one (below)
     cfg = TrainConfig.quick().with_overrides(["env.num_humans=3", "reward.kind=learned", "reward.hidden=[16]",
                                               "reward.outcome_bound=null"])
     horizon = cfg.discounted_horizon
