@@ -128,14 +128,18 @@ def cmd_config(args: argparse.Namespace) -> int:
     from crowd_env.config import EnvConfig
     from navistar.training import TrainConfig
 
+    train = TrainConfig.preset(args.preset) if args.preset else TrainConfig()
+    config = train if args.section == "train" else (train.env if args.preset else EnvConfig())
     if args.json:
-        print((TrainConfig() if args.section == "train" else EnvConfig()).to_json())
-    elif args.section == "train":
+        print(config.to_json())
+        return 0
+    if args.section == "train":
         print("# training run (TrainConfig); override with navistar train --set KEY=VALUE or --config FILE")
-        print("\n".join(describe(TrainConfig)))
     else:
         print("# environment (EnvConfig); override with --set KEY=VALUE or --env-config FILE")
-        print("\n".join(describe(EnvConfig)))
+    print(f"# the {args.preset} preset's values" if args.preset else
+          "# every field's default (navistar train starts from the quick preset: navistar config --preset quick)")
+    print("\n".join(describe(config)))
     return 0
 
 
@@ -426,6 +430,7 @@ def _add_config_arguments(parser: argparse.ArgumentParser) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     from navistar.metrics import DEFAULT_FSC_READING, FSC_READINGS
+    from navistar.training import TRAIN_PRESETS
 
     parser = argparse.ArgumentParser(prog="navistar", description=DESCRIPTION,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -591,7 +596,10 @@ def build_parser() -> argparse.ArgumentParser:
     cf = sub.add_parser("config", help="list configuration fields, defaults and docs")
     cf.add_argument("--section", choices=["env", "train"], default="train",
                     help="train (the whole training run, default) or env (the environment alone)")
-    cf.add_argument("--json", action="store_true", help="print the defaults as JSON instead")
+    cf.add_argument("--preset", choices=sorted(TRAIN_PRESETS),
+                    help="the values of this training preset (navistar train's default is quick) instead of "
+                         "every field's default")
+    cf.add_argument("--json", action="store_true", help="print the values as JSON instead")
     cf.set_defaults(func=cmd_config)
     return parser
 

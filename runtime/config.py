@@ -206,15 +206,16 @@ class Config:
         return type(self).from_dict(data)
 
 
-def describe(cls: type[Config], prefix: str = "") -> list[str]:
-    """One line per field, ``dotted.name = default  # doc``, recursing into sections."""
+def describe(config: type[Config] | Config, prefix: str = "") -> list[str]:
+    """One line per field, ``dotted.name = value  # doc``, recursing into sections: a class's defaults, or an
+    instance's values (e.g. a preset's)."""
     lines = []
-    instance = cls()
-    for f in dataclasses.fields(cls):
+    instance = config() if isinstance(config, type) else config
+    for f in dataclasses.fields(instance):
         value = getattr(instance, f.name)
         name = f"{prefix}{f.name}"
         if isinstance(value, Config):
-            lines.extend(describe(type(value), prefix=f"{name}."))
+            lines.extend(describe(value, prefix=f"{name}."))
         else:
             lines.append(f"{name} = {json.dumps(value if not isinstance(value, tuple) else list(value))}"
                          f"  # {f.metadata.get('doc', '')}")

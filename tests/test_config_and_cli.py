@@ -39,6 +39,20 @@ def test_describe_documents_every_field():
     assert all("  # " in line and not line.endswith("# ") for line in lines)
 
 
+def test_config_lists_a_presets_values_beside_the_fields_defaults(capsys):
+    """`navistar config` prints every field's default and points at the preset navistar train starts from;
+    --preset prints that preset's values (the quick preset trains the learned reward, the default is handcrafted)."""
+    assert main(["config"]) == 0
+    defaults = capsys.readouterr().out
+    assert 'reward.kind = "handcrafted"  # ' in defaults and "navistar config --preset quick" in defaults
+    assert main(["config", "--preset", "quick"]) == 0
+    quick = capsys.readouterr().out
+    assert 'reward.kind = "learned"  # ' in quick and "reward.outcome_bound = 30.0  # " in quick
+    assert quick.count("\n") == defaults.count("\n")  # the same fields, other values
+    assert main(["config", "--preset", "quick", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["reward"]["kind"] == "learned"
+
+
 def test_help_lists_commands(capsys):
     with pytest.raises(SystemExit):
         main(["--help"])
