@@ -125,11 +125,10 @@ def cmd_render(args: argparse.Namespace) -> int:
 
 
 def cmd_config(args: argparse.Namespace) -> int:
-    from crowd_env.config import EnvConfig
     from navistar.training import TrainConfig
 
     train = TrainConfig.preset(args.preset) if args.preset else TrainConfig()
-    config = train if args.section == "train" else (train.env if args.preset else EnvConfig())
+    config = train if args.section == "train" else train.env
     if args.json:
         print(config.to_json())
         return 0
@@ -447,7 +446,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "checkpoints/, tb/ (TensorBoard), logs/ and test.json (final test evaluation).\n"
                     "The reward: the learned one by default (NaviSTAR: a preference reward model trained on\n"
                     "a scripted teacher's labels, two more processes); --set reward.kind=handcrafted trains\n"
-                    "on the environment's reward (the ablation). See all fields: navistar config --section train.")
+                    "on the environment's reward (the ablation). See all fields: navistar config --preset quick.")
     tr.add_argument("--serial", action="store_true",
                     help="one process: the same roles over the in-process transport (no Zenoh, no child processes)")
     _add_config_arguments(tr)
