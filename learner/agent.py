@@ -119,14 +119,72 @@ class AgentBase:
         if device is not None:
             learner_config = learner_config.replace(device=device)
         encoder_config = EncoderConfig.from_dict(payload["encoder_config"])
-        agent_cls = agent_class(encoder_config) if cls is AgentBase else cls
+        agent_cls = agent_class(encoder_config, learner_config) if cls is AgentBase else cls
         agent = agent_cls(EnvConfig.from_dict(payload["env_config"]), encoder_config, learner_config,
                           reward_fn=reward_fn)
         agent.load_state_dict(payload["agent"])
         return agent, payload["extra"]
 
 
-class SacAgent(AgentBase):
+class EncoderActorAgent(AgentBase):
+    """An agent that acts with an observation encoder and the tanh-normal actor head (SAC, PPO): its encoder
+    passes (compiled and autocast as ``learner.compile`` / ``learner.precision`` say) and acting.
+
+    A subclass sets ``device``, ``encoder``, ``actor``, ``_encode_online`` and ``_encode_target``."""
+
+    device: torch.device
+    encoder: torch.nn.Module
+    actor: torch.nn.Module
+    _encode_online: Callable[..., torch.Tensor]
+    _encode_target: Callable[..., torch.Tensor] | None
+
+    def _maybe_compile(self, encoder: torch.nn.Module) -> Callable[..., torch.Tensor]:
+        if self.config.compile == "off":
+            return encoder
+        return torch.compile(encoder, mode=self.config.compile, dynamic=False)
+
+    def _autocast(self) -> contextlib.AbstractContextManager:
+        if self.config.precision != "bf16":
+            return contextlib.nullcontext()
+        return torch.autocast(self.device.type, dtype=torch.bfloat16)
+
+    def encode(self, td: TensorDictBase, target: bool = False) -> torch.Tensor:
+        """Features (float32) of the observations in ``td`` (on this agent's device)."""
+        encoder = self._encode_target if target else self._encode_online
+        with self._autocast():
+            features = encoder(td.get("agents"), td.get("visible"), td.get("robot"))
+        return features.float()
+
+    @torch.no_grad()
+    def act(self, obs: dict[str, np.ndarray], deterministic: bool = False) -> np.ndarray:
+        """Actions (B, 2) float32 for a batched observation dict (or (2,) for a single one)."""
+        single = np.ndim(obs["robot"]) == 1
+        if single:
+            obs = {k: np.asarray(obs[k])[None] for k in OBS_KEYS}
+        tensors = TensorDict(obs_to_tensors(obs), batch_size=[np.shape(obs["robot"])[0]]).to(self.device)
+        was_training = self.encoder.training
+        self.encoder.eval()
+        try:
+            features = self.encode(tensors)
+        finally:
+            self.encoder.train(was_training)
+        td = TensorDict({ACTOR_FEATURES: features}, batch_size=[features.shape[0]])
+        mode = ExplorationType.DETERMINISTIC if deterministic else ExplorationType.RANDOM
+        with set_exploration_type(mode):
+            action = self.actor(td).get("action").cpu().numpy()
+        return action[0] if single else action
+
+    def _clip(self, params: list[torch.Tensor]) -> torch.Tensor:
+        """Clip (if configured) and return the gradient norm, as a tensor (read back with the stats)."""
+        if self.config.max_grad_norm > 0:
+            return torch.nn.utils.clip_grad_norm_(params, self.config.max_grad_norm)
+        grads = [p.grad for p in params if p.grad is not None]
+        if not grads:
+            return torch.zeros((), device=self.device)
+        return torch.linalg.vector_norm(torch.stack([g.norm() for g in grads]))
+
+
+class SacAgent(EncoderActorAgent):
     """Soft actor-critic with one observation encoder shared by actor and critics.
 
     The encoder is trained by the critic loss only; the actor reads detached
@@ -170,43 +228,6 @@ class SacAgent(AgentBase):
         self.reward_fn: RewardFunction = reward_fn or EnvironmentReward()
         self.num_updates = 0
         self.loaded_reward_version = 0  # of the checkpoint this agent resumed; kept in later checkpoints
-
-    # ------------------------------------------------------------------ acting
-    def _maybe_compile(self, encoder: torch.nn.Module) -> Callable[..., torch.Tensor]:
-        if self.config.compile == "off":
-            return encoder
-        return torch.compile(encoder, mode=self.config.compile, dynamic=False)
-
-    def _autocast(self) -> contextlib.AbstractContextManager:
-        if self.config.precision != "bf16":
-            return contextlib.nullcontext()
-        return torch.autocast(self.device.type, dtype=torch.bfloat16)
-
-    def encode(self, td: TensorDictBase, target: bool = False) -> torch.Tensor:
-        """Features (float32) of the observations in ``td`` (on this agent's device)."""
-        encoder = self._encode_target if target else self._encode_online
-        with self._autocast():
-            features = encoder(td.get("agents"), td.get("visible"), td.get("robot"))
-        return features.float()
-
-    @torch.no_grad()
-    def act(self, obs: dict[str, np.ndarray], deterministic: bool = False) -> np.ndarray:
-        """Actions (B, 2) float32 for a batched observation dict (or (2,) for a single one)."""
-        single = np.ndim(obs["robot"]) == 1
-        if single:
-            obs = {k: np.asarray(obs[k])[None] for k in OBS_KEYS}
-        tensors = TensorDict(obs_to_tensors(obs), batch_size=[np.shape(obs["robot"])[0]]).to(self.device)
-        was_training = self.encoder.training
-        self.encoder.eval()
-        try:
-            features = self.encode(tensors)
-        finally:
-            self.encoder.train(was_training)
-        td = TensorDict({ACTOR_FEATURES: features}, batch_size=[features.shape[0]])
-        mode = ExplorationType.DETERMINISTIC if deterministic else ExplorationType.RANDOM
-        with set_exploration_type(mode):
-            action = self.actor(td).get("action").cpu().numpy()
-        return action[0] if single else action
 
     @torch.no_grad()
     def q_values(self, batch: TensorDictBase) -> torch.Tensor:
@@ -313,15 +334,6 @@ class SacAgent(AgentBase):
         values = torch.stack([v.float().reshape(()) for v in stats.values()]).tolist()  # one device sync
         return {**dict(zip(stats, values, strict=True)), "reward_version": float(self.reward_fn.version)}
 
-    def _clip(self, params: list[torch.Tensor]) -> torch.Tensor:
-        """Clip (if configured) and return the gradient norm, as a tensor (read back with the stats)."""
-        if self.config.max_grad_norm > 0:
-            return torch.nn.utils.clip_grad_norm_(params, self.config.max_grad_norm)
-        grads = [p.grad for p in params if p.grad is not None]
-        if not grads:
-            return torch.zeros((), device=self.device)
-        return torch.linalg.vector_norm(torch.stack([g.norm() for g in grads]))
-
     @torch.no_grad()
     def _update_target_encoder(self) -> None:
         target = list(self.target_encoder.parameters())
@@ -353,12 +365,17 @@ class SacAgent(AgentBase):
         self.num_updates = int(state["num_updates"])
 
 
-def agent_class(encoder_config: EncoderConfig) -> type[AgentBase]:
-    """The agent that trains ``encoder_config``: SAC, or value learning for the CADRL / SARL value networks."""
+def agent_class(encoder_config: EncoderConfig, learner_config: LearnerConfig | None = None) -> type[AgentBase]:
+    """The agent that trains ``encoder_config``: SAC (or PPO, ``learner.algorithm``), or value learning for the
+    CADRL / SARL value networks."""
     if encoder_config.is_value_network:
         from learner.value import ValueAgent
 
         return ValueAgent
+    if learner_config is not None and learner_config.algorithm == "ppo":
+        from learner.ppo import PpoAgent
+
+        return PpoAgent
     return SacAgent
 
 

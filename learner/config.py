@@ -1,4 +1,4 @@
-"""Hyper-parameters of the SAC learner (networks heads, optimisers, targets, replay)."""
+"""Hyper-parameters of the learner: SAC (heads, optimisers, targets, replay), or PPO for the STAR+PPO baseline."""
 
 from __future__ import annotations
 
@@ -16,8 +16,13 @@ if TYPE_CHECKING:
 
 @dataclasses.dataclass(frozen=True)
 class LearnerConfig(Config):
-    """Soft actor-critic on top of a shared observation encoder (see docs/learner.md)."""
+    """Soft actor-critic on top of a shared observation encoder (see docs/learner.md); ``algorithm=ppo``: PPO."""
 
+    algorithm: Literal["sac", "ppo"] = field(
+        default="sac",
+        metadata=doc("sac (NaviSTAR's learner) or ppo (Table I's STAR+PPO baseline: TorchRL's ClipPPOLoss on "
+                     "on-policy rollouts; docs/baselines.md)"),
+    )
     actor_hidden: tuple[int, ...] = field(
         default=(256, 256), metadata=doc("hidden widths of the actor head (features -> tanh-normal)")
     )
@@ -55,6 +60,14 @@ class LearnerConfig(Config):
         default=1.0, metadata=doc("multiplies the reward function's output in the TD target")
     )
     replay_capacity: int = field(default=200_000, metadata=doc("replay buffer size (transitions)"))
+    ppo_rollout: int = field(
+        default=2048, metadata=doc("ppo: transitions of the current policy per iteration (then they are dropped)")
+    )
+    ppo_epochs: int = field(default=4, metadata=doc("ppo: passes over each rollout, in minibatches of batch_size"))
+    ppo_clip: float = field(default=0.2, metadata=doc("ppo: clip range of the probability ratio"))
+    gae_lambda: float = field(default=0.95, metadata=doc("ppo: lambda of the generalised advantage estimate"))
+    ppo_entropy_coeff: float = field(default=0.0, metadata=doc("ppo: weight of the entropy bonus"))
+    ppo_critic_coeff: float = field(default=0.5, metadata=doc("ppo: weight of the value loss"))
     device: str = field(
         default="auto",
         metadata=doc("where the learner's networks and batches live: auto (cuda if present, else cpu), cpu, "
@@ -100,6 +113,15 @@ class LearnerConfig(Config):
         self._require(
             self.replay_capacity >= self.batch_size, "replay_capacity", "must be >= batch_size"
         )
+        if self.algorithm == "ppo":
+            self._require(self.ppo_rollout >= self.batch_size, "ppo_rollout", "must be >= batch_size (a minibatch)")
+            self._require(self.replay_capacity >= self.ppo_rollout, "replay_capacity", "must be >= ppo_rollout")
+        self._require(self.ppo_epochs >= 1, "ppo_epochs", "must be >= 1")
+        self._require(0.0 < self.ppo_clip < 1.0, "ppo_clip", "must be in (0, 1)")
+        self._require(0.0 <= self.gae_lambda <= 1.0, "gae_lambda", "must be in [0, 1]")
+        for name in ("ppo_entropy_coeff", "ppo_critic_coeff"):
+            value = getattr(self, name)
+            self._require(math.isfinite(value) and value >= 0, name, "must be >= 0")
         self._require(
             self.device in ("auto", "cpu", "cuda") or re.fullmatch(r"cuda:\d+", self.device) is not None,
             "device", "must be auto, cpu, cuda or cuda:N",

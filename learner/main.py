@@ -1,4 +1,4 @@
-"""The learner role: SAC updates on replay batches, policy weights out, checkpoints.
+"""The learner role: SAC (or PPO) updates on replay batches, policy weights out, checkpoints.
 
 :class:`LearnerLoop` is the role itself, placement-free: the serial runner steps it in one process
 beside the other roles (in-process transport), :func:`run_learner` is its process main in a
@@ -21,7 +21,7 @@ import torch
 from crowd_env.config import EnvConfig
 from learner.agent import AgentBase, agent_class
 from learner.config import LearnerConfig, LearnerLoopConfig
-from learner.service import LearnerWorker
+from learner.service import LearnerWorker, OnPolicyWorker
 from networks.config import EncoderConfig
 from protocol import Keys
 from runtime.files import WriteError
@@ -54,9 +54,9 @@ class LearnerLoop:
     the first step) resumes the agent, the run's clock and the reward version from it.
     """
 
-    def __init__(self, agent: AgentBase, worker: LearnerWorker, cfg: LearnerLoopConfig, checkpoint_path: Path,
-                 report: Report, reject: Callable[[str, str], None], reward: RewardPlan | None = None,
-                 reward_weights: WeightsSource | None = None, writer=None,
+    def __init__(self, agent: AgentBase, worker: LearnerWorker | OnPolicyWorker, cfg: LearnerLoopConfig,
+                 checkpoint_path: Path, report: Report, reject: Callable[[str, str], None],
+                 reward: RewardPlan | None = None, reward_weights: WeightsSource | None = None, writer=None,
                  hooks: tuple[Callable[[LearnerLoop], None], ...] = ()) -> None:
         self.agent, self.worker, self.cfg = agent, worker, cfg
         self.checkpoint_path, self.report, self.reject, self.writer = checkpoint_path, report, reject, writer
@@ -175,7 +175,7 @@ class LearnerLoop:
 def make_agent(env: EnvConfig, encoder: EncoderConfig, learner: LearnerConfig, seed: int) -> AgentBase:
     """The run's agent (SAC, or value learning for the CADRL / SARL baselines), its initial weights from ``seed``."""
     torch.manual_seed(seed)
-    return agent_class(encoder)(env, encoder, learner)
+    return agent_class(encoder, learner)(env, encoder, learner)
 
 
 def run_learner(env: EnvConfig, encoder: EncoderConfig, learner: LearnerConfig, cfg: LearnerLoopConfig,
@@ -186,15 +186,19 @@ def run_learner(env: EnvConfig, encoder: EncoderConfig, learner: LearnerConfig, 
     from torch.utils.tensorboard import SummaryWriter
 
     from runtime.node import Node
-    from runtime.transport import ZenohBatchSource, ZenohWeightsSink, ZenohWeightsSource
+    from runtime.transport import ZenohBatchSource, ZenohRolloutSource, ZenohWeightsSink, ZenohWeightsSource
 
     if torch_threads:
         torch.set_num_threads(torch_threads)
     last = run_dir / "checkpoints" / "last.pt"
     agent = make_agent(env, encoder, learner, cfg.seed)
     node = Node("learner", node_id, keys, zenoh_cfg)
-    source = ZenohBatchSource(node, node_id, learner.batch_size, prefetch=prefetch)
-    worker = LearnerWorker(agent, source, ZenohWeightsSink(node), publish_every=cfg.publish_every)
+    if learner.algorithm == "ppo":
+        source = ZenohRolloutSource(node, node_id)
+        worker = OnPolicyWorker(agent, source, ZenohWeightsSink(node))
+    else:
+        source = ZenohBatchSource(node, node_id, learner.batch_size, prefetch=prefetch)
+        worker = LearnerWorker(agent, source, ZenohWeightsSink(node), publish_every=cfg.publish_every)
     writer = SummaryWriter(str(run_dir / "tb"))
     loop = LearnerLoop(agent, worker, cfg, last, node.report, node.rejections.reject, reward=reward,
                        reward_weights=ZenohWeightsSource(node, "reward") if reward is not None else None,

@@ -1,4 +1,5 @@
-"""The learner role: SAC updates on batches from a BatchSource, versioned weights to a WeightsSink.
+"""The learner role: SAC updates on batches from a BatchSource (PPO: on rollouts from a RolloutSource),
+versioned weights to a WeightsSink.
 
 Transport-free like the other roles; :mod:`learner.process` runs it over Zenoh
 and the serial runner in-process.
@@ -9,11 +10,14 @@ from __future__ import annotations
 import time
 
 import numpy as np
+import torch
 
 from learner.agent import AgentBase
 from learner.batches import batch_from_message
+from protocol.codec import Message
 from protocol.messages import weights_message
-from runtime.interfaces import BatchSource, WeightsSink
+from protocol.schemas import max_transitions
+from runtime.interfaces import BatchSource, RolloutSource, WeightsSink
 
 
 def policy_parameters(agent: AgentBase) -> dict[str, np.ndarray]:
@@ -95,3 +99,101 @@ class LearnerWorker:
         if values is None:
             return {}
         return {"sac_arrival": float(values[0]), "sac_collision": float(values[1])}
+
+
+class OnPolicyWorker:
+    """PPO's side of the learner role (learner.ppo): collects a rollout of the current policy's transitions, then
+    steps through its minibatches; the same interface as :class:`LearnerWorker` (one update per :meth:`step`).
+
+    Versions: the policy after n updates is version n + 1, published before the first rollout (version 0 is the
+    actors' warm-up policy). While a rollout is collected the current weights are re-sent every
+    ``republish_s``, so an actor that joins (or restarts) then gets them; receivers ignore a version they have.
+    """
+
+    def __init__(self, agent: AgentBase, source: RolloutSource, weights: WeightsSink, read_timeout_s: float = 0.5,
+                 republish_s: float = 2.0) -> None:
+        self.agent, self.source, self.weights = agent, source, weights
+        self.read_timeout_s, self.republish_s = read_timeout_s, republish_s
+        cfg, env = agent.config, agent.env_config
+        self.rollout_size = cfg.ppo_rollout
+        self.max_read = max_transitions("sample", env.history_length, env.num_humans + 1)
+        self.policy_version = 0
+        self.env_steps = 0
+        self.episodes = 0
+        self.dropped = 0  # transitions the reads skipped: made by an older policy (or the warm-up) than the current
+        self.last_stats: dict[str, float] = {}
+        self.wait_s = 0.0
+        self._cursor = 0
+        self._parts: list[dict[str, np.ndarray]] = []
+        self._collected = 0
+        self._minibatches: list | None = None
+        self._rollout = None
+        self._published_at = float("-inf")
+        self._started = time.monotonic()
+        self._updates_at_start = agent.num_updates
+
+    def count_rate_from_now(self) -> None:
+        self._started, self._updates_at_start = time.monotonic(), self.agent.num_updates
+
+    def step(self) -> bool:
+        """One minibatch update if a rollout is ready; otherwise read more of it (False: no update)."""
+        if self._minibatches is None:
+            if self.policy_version != self.agent.num_updates + 1 \
+                    or time.monotonic() - self._published_at >= self.republish_s:
+                self.publish()
+            if not self._read():
+                return False
+        index = self._minibatches.pop()
+        self.last_stats = self.agent.update(self._rollout[index])
+        if not self._minibatches:  # the rollout is spent: the next policy collects the next one
+            self._minibatches = self._rollout = None
+            self.publish()
+        return True
+
+    def _read(self) -> bool:
+        """Read what the actors made with the current version; True once the rollout is complete and prepared."""
+        start = time.monotonic()
+        message = self.source.recent(self._cursor, self.policy_version, min(self.max_read,
+                                     self.rollout_size - self._collected), self.read_timeout_s)
+        self.wait_s += time.monotonic() - start
+        if message is None:
+            return False
+        meta = message.meta
+        self.env_steps = max(self.env_steps, int(meta["inserts"]))
+        self.episodes = max(self.episodes, int(meta.get("episodes", 0)))
+        got = len(message.arrays["reward"])
+        self.dropped += max(0, int(meta.get("cursor", self._cursor + got)) - self._cursor - got)
+        self._cursor = int(meta.get("cursor", self._cursor + got))
+        self._parts.append(message.arrays)
+        self._collected += got
+        if self._collected < self.rollout_size:
+            return False
+        arrays = {name: np.concatenate([part[name] for part in self._parts]) for name in self._parts[0]}
+        self._parts, self._collected = [], 0
+        self._rollout = self.agent.prepare(batch_from_message(Message("sample", {}, arrays)), arrays)
+        size, batch = len(arrays["reward"]), self.agent.config.batch_size
+        order = [torch.randperm(size) for _ in range(self.agent.config.ppo_epochs)]
+        # popped from the end: epoch by epoch, minibatches of batch_size (a last partial one is left out)
+        self._minibatches = [perm[i:i + batch] for perm in order for i in range(0, size - batch + 1, batch)][::-1]
+        return True
+
+    def publish(self) -> None:
+        self.policy_version = self.agent.num_updates + 1
+        self._published_at = time.monotonic()
+        self.weights.publish(weights_message("policy", self.policy_version, policy_parameters(self.agent)))
+
+    def stats(self) -> dict[str, float]:
+        elapsed = max(time.monotonic() - self._started, 1e-9)
+        return {
+            **{k: float(v) for k, v in self.last_stats.items()},
+            "updates": float(self.agent.num_updates),
+            "updates_per_s": (self.agent.num_updates - self._updates_at_start) / elapsed,
+            "wait_fraction": self.wait_s / elapsed,
+            "policy_version": float(self.policy_version),
+            "sample_age": 0.0,  # on-policy: every transition learned from was made by the policy being updated
+            "env_steps": float(self.env_steps),
+            "episodes": float(self.episodes),
+            "offpolicy_dropped": float(self.dropped),
+            "rollout_collected": float(self._collected),
+            "reward_version": float(getattr(self.agent.reward_fn, "version", 0)),
+        }

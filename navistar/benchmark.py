@@ -69,19 +69,29 @@ PAPER_FSC: dict[str, tuple[float, ...]] = {
 }
 
 # What a trained run is, from its config: (encoder kind, reward kind) -> method name.
-# NaviSRNN is the paper's own (SRNN + SAC + learned reward); the paper's SRNN row is DSRNN, trained with PPO,
-# which is not here: SRNN's encoder under SAC and the handcrafted reward is its own row.
+# NaviSRNN is the paper's own (SRNN + SAC + learned reward); the paper's SRNN row is DSRNN, trained with PPO
+# (PPO_METHOD_OF_ENCODER): SRNN's encoder under SAC and the handcrafted reward is a row of its own.
 METHOD_OF_RUN = {("star", "learned"): "NaviSTAR", ("star", "handcrafted"): "STAR+SAC (handcrafted reward)",
                  ("srnn", "learned"): "NaviSRNN", ("srnn", "handcrafted"): "SRNN+SAC (handcrafted reward)",
                  ("mlp", "learned"): "MLP+SAC (learned reward)", ("mlp", "handcrafted"): "MLP+SAC (handcrafted reward)",
                  ("cadrl", "handcrafted"): "CADRL", ("sarl", "handcrafted"): "SARL"}
+# Runs trained by PPO (learner.algorithm=ppo), by encoder kind: the paper's STAR+PPO, and its SRNN row (DSRNN,
+# whose structural RNN is trained by PPO on the handcrafted reward).
+PPO_METHOD_OF_ENCODER = {"star": "STAR+PPO", "srnn": "SRNN", "mlp": "MLP+PPO"}
 # Methods `train` can make, and the config changes that make them.
 TRAINABLE = {"navistar": ("star", "learned"), "star-handcrafted": ("star", "handcrafted"),
              "navisrnn": ("srnn", "learned"), "srnn-handcrafted": ("srnn", "handcrafted"),
              "mlp-handcrafted": ("mlp", "handcrafted"), "cadrl": ("cadrl", "handcrafted"),
-             "sarl": ("sarl", "handcrafted")}
-# A method's own training settings beyond its encoder and reward: the value baselines' presets' learner.
-METHOD_PRESET = {"cadrl": "quick-cadrl", "sarl": "quick-sarl"}
+             "sarl": ("sarl", "handcrafted"), "star-ppo": ("star", "handcrafted"), "srnn-ppo": ("srnn", "handcrafted")}
+# A method's own training settings beyond its encoder and reward: the value baselines' presets' learner, PPO's.
+METHOD_PRESET = {"cadrl": "quick-cadrl", "sarl": "quick-sarl", "star-ppo": "quick-ppo", "srnn-ppo": "quick-ppo"}
+
+
+def method_of(cfg: Any) -> str:
+    """The Table I row a trained run (its TrainConfig) belongs to."""
+    if cfg.learner.algorithm == "ppo":
+        return PPO_METHOD_OF_ENCODER[cfg.encoder.kind]
+    return METHOD_OF_RUN[(cfg.encoder.kind, cfg.reward.kind)]
 # The environment fields that make a setting (a run trained elsewhere does not belong in its cell).
 SETTING_FIELDS = ("scenario", "num_humans", "circle_radius", "goal_distance", "arena_size", "time_limit", "fov_deg",
                   "robot_visible", "time_step", "human_radius", "robot_radius", "human_v_pref", "robot_v_pref",
@@ -144,7 +154,7 @@ def find_runs(runs: Path) -> list[Entry]:
         setting = setting_of(cfg.env)
         if not checkpoint.is_file() or setting is None:
             continue
-        method = METHOD_OF_RUN[(cfg.encoder.kind, cfg.reward.kind)]
+        method = method_of(cfg)
         found.append(Entry(method, setting, str(checkpoint)))
     # One run of a method in a setting is its cell; several are told apart by their run folder.
     counts: dict[tuple[str, str], int] = {}
@@ -168,9 +178,10 @@ def train_missing(methods: Sequence[str], settings: Sequence[Setting], out: Path
             done = run_dir / "trained.json"
             if not done.exists():
                 base = TrainConfig.preset(preset_name)
-                if method in METHOD_PRESET:  # CrowdNav's value-learning settings (docs/baselines.md)
+                if method in METHOD_PRESET:  # CrowdNav's value learning, PPO's settings (docs/baselines.md)
                     own = TrainConfig.preset(METHOD_PRESET[method])
-                    base = base.replace(learner=own.learner, updates_per_step=own.updates_per_step)
+                    base = base.replace(learner=own.learner, updates_per_step=own.updates_per_step,
+                                        warmup_steps=own.warmup_steps)
                 base = base.with_overrides(list(overrides))
                 env = {**base.env.to_dict(), **{k: v for k, v in setting.env().to_dict().items()
                                                 if k in SETTING_FIELDS}}
@@ -188,7 +199,7 @@ def train_missing(methods: Sequence[str], settings: Sequence[Setting], out: Path
             cfg = TrainConfig.load(run_dir / "config.json")
             best = run_dir / "checkpoints" / f"{cfg.test_checkpoint}.pt"
             checkpoint = best if best.is_file() else run_dir / "checkpoints" / "last.pt"
-            entries.append(Entry(METHOD_OF_RUN[(encoder, reward)], setting, str(checkpoint)))
+            entries.append(Entry(method_of(cfg), setting, str(checkpoint)))
     return entries
 
 

@@ -71,9 +71,11 @@ def env_config_from_args(args: argparse.Namespace):
 def _policy_from_args(args: argparse.Namespace, env_cfg) -> tuple[Callable, str]:
     if getattr(args, "checkpoint", None):
         from learner.agent import load_policy
+        from learner.checkpoint import load_checkpoint
 
         policy, _ = load_policy(args.checkpoint)
-        return policy, f"SAC ({Path(args.checkpoint).name})"
+        learner = load_checkpoint(args.checkpoint)["learner_config"]
+        return policy, f"{learner.get('algorithm', 'sac').upper()} ({Path(args.checkpoint).name})"
     if args.policy == "orca":
         from crowd_env.orca_policy import OrcaPolicy
 

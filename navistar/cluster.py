@@ -170,6 +170,15 @@ def replay_config(cfg: TrainConfig) -> ReplayConfig:
     from replay.store import ReplayConfig
 
     batch = cfg.learner.batch_size
+    if cfg.learner.algorithm == "ppo":
+        # On-policy: what the learner reads counts as consumed (ReplayStore.recent), and the actors may run two
+        # messages each past it, so that they pause soon while it trains on a rollout (what they would collect
+        # then is of the old version, dropped).
+        return ReplayConfig(
+            capacity=cfg.learner.replay_capacity, min_size_to_sample=1, samples_per_insert=1.0,
+            error_buffer=2.0 * cfg.num_envs * cfg.cluster.send_every * max(cfg.cluster.num_actors, 1),
+            snapshot_interval_s=cfg.cluster.snapshot_interval_s,
+        )
     return ReplayConfig(
         capacity=cfg.learner.replay_capacity,
         min_size_to_sample=min(max(batch, cfg.warmup_steps), cfg.learner.replay_capacity),

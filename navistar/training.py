@@ -102,6 +102,17 @@ class TrainConfig(Config):
             raise ConfigError(f"reward.kind: encoder.kind={self.encoder.kind} (a value-network baseline) trains "
                               f"on the handcrafted reward only, got {self.reward.kind!r}; add "
                               "--set reward.kind=handcrafted")
+        if self.learner.algorithm == "ppo":
+            if self.encoder.is_value_network:
+                raise ConfigError(f"learner.algorithm: ppo trains a policy over an encoder (star, srnn, mlp); "
+                                  f"encoder.kind={self.encoder.kind} is a value-network baseline with its own "
+                                  "learner")
+            # Table I's STAR+PPO is the handcrafted-reward baseline; the learned reward's PEBBLE schedule (state-
+            # entropy exploration, critic reset) is SAC's.
+            if self.reward.kind != "handcrafted":
+                raise ConfigError(f"reward.kind: learner.algorithm=ppo (the STAR+PPO baseline) trains on the "
+                                  f"handcrafted reward only, got {self.reward.kind!r}; add "
+                                  "--set reward.kind=handcrafted")
         self._check_protocol_limits()
 
     def _check_protocol_limits(self) -> None:
@@ -223,6 +234,17 @@ TRAIN_PRESETS: dict[str, dict[str, Any]] = {
         "learner": {"batch_size": 100, "critic_lr": 1e-3, "gamma": 0.9 ** 0.25},
         "updates_per_step": 1.0,
     },
+    # Table I's STAR+PPO (and, with --set encoder.kind=srnn, DSRNN's SRNN+PPO) on quick's scenario, encoder and
+    # budget: TorchRL's ClipPPOLoss on rollouts of 2,048 transitions of the current policy, 4 epochs of
+    # minibatches of 256, clip 0.2, GAE lambda 0.95, gamma 0.99, value loss 0.5, no entropy bonus (DSRNN's
+    # ppo settings where they fit; its rate 4e-5 is for 2e7 steps, 3e-4 here for a 30-min run), handcrafted
+    # reward. The ORCA warm-up has no place in it: PPO learns from its own policy's transitions only.
+    "quick-ppo": {
+        "learner": {"algorithm": "ppo", "batch_size": 256, "ppo_rollout": 2048, "ppo_epochs": 4,
+                    "actor_lr": 3e-4, "critic_lr": 3e-4, "max_grad_norm": 0.5},
+        "reward": {"kind": "handcrafted"},
+        "warmup_steps": 0,
+    },
     # NaviSTAR as the paper trains it: STAR encoder at the official sizes, SAC on the learned
     # (preference) reward with the scripted teacher, the paper's open space (10 humans, 8 m circle,
     # 18 m goal, 4-step history). Sized for many cores: STAR-paper runs ~0.1 updates/s on one CPU core
@@ -254,7 +276,8 @@ TRAIN_PRESETS: dict[str, dict[str, Any]] = {
 
 
 # Presets that refine another one (applied over it).
-PRESET_BASES: dict[str, str] = {"quick-mlp": "quick", "quick-sarl": "quick", "quick-cadrl": "quick"}
+PRESET_BASES: dict[str, str] = {"quick-mlp": "quick", "quick-sarl": "quick", "quick-cadrl": "quick",
+                                "quick-ppo": "quick"}
 
 
 def _preset_dict(name: str) -> dict[str, Any]:

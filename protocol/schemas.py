@@ -132,11 +132,18 @@ SCHEMAS: dict[str, Schema] = {
     for s in [
         Schema("transitions", {"actor_id": ID, "seq": VERSION, "sent_at": Field(float, min=0)},
                TRANSITION_ARRAYS, about="a batch of B transitions from one actor"),
-        Schema("sample_request", {"learner_id": ID, "batch_size": Field(int, min=1, max=DIM_LIMITS["B"])},
+        Schema("sample_request", {"learner_id": ID, "batch_size": Field(int, min=1, max=DIM_LIMITS["B"]),
+                                  # on-policy (PPO): the transitions of insert numbers >= `after` (0-based) whose
+                                  # policy_version >= `min_version`, in insertion order, instead of a uniform draw
+                                  "after": Field(int, required=False, min=0, max=2**62),
+                                  "min_version": Field(int, required=False, min=0, max=2**62)},
                max_bytes=4096, about="query payload asking the replay service for a batch"),
         Schema("sample", {"replay_size": Field(int, min=0), "inserts": Field(int, min=0),
-                          "samples": Field(int, min=0), "episodes": Field(int, required=False, min=0)},
-               TRANSITION_ARRAYS, about="reply to sample_request: B transitions drawn uniformly"),
+                          "samples": Field(int, min=0), "episodes": Field(int, required=False, min=0),
+                          # on-policy replies: the insert number the scan reached (the next request's `after`)
+                          "cursor": Field(int, required=False, min=0)},
+               TRANSITION_ARRAYS, about="reply to sample_request: B transitions drawn uniformly (or the recent "
+                                        "ones asked for)"),
         Schema("sample_refused", {"reason": Field(str), "retry_after": Field(float, min=0, max=60)},
                max_bytes=8192, about="reply to sample_request when the rate limiter or an empty buffer says no"),
         Schema("episodes", {"actor_id": ID}, {

@@ -46,7 +46,10 @@ class ReplayServer:
         request = self.node.rejections.decode(payload, "sample_request")
         if request is None:
             return self.node.bad_request("sample_refused")
-        return self.store.sample(request.meta["batch_size"])
+        meta = request.meta
+        if "after" in meta or "min_version" in meta:  # an on-policy learner's read (PPO)
+            return self.store.recent(meta.get("after", 0), meta.get("min_version", 0), meta["batch_size"])
+        return self.store.sample(meta["batch_size"])
 
     def serve(self, until: float | None = None) -> None:
         """Block, reporting status every second and snapshotting, until stopped or ``until`` (monotonic)."""

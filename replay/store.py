@@ -97,6 +97,10 @@ class ReplayStore:
         # A new generation of files: restore() copies the previous one's transitions in before removing it.
         self._generation = (previous["generation"] + 1) if previous else 0
         self.buffer = ReplayBuffer(storage=self._make_storage(), batch_size=1)
+        # On-policy reads (recent()): insert number k sits at storage position (k - _offset) % capacity, and
+        # its policy_version is kept here too, so a scan for fresh transitions reads 8 bytes per transition.
+        self._offset = 0
+        self._versions = np.zeros(config.capacity, np.int64)
 
     # ---------------------------------------------------------------- storage
     def _generation_dir(self, generation: int) -> Path:
@@ -170,8 +174,11 @@ class ReplayStore:
             # Oldest first, so the ring buffer keeps the same eviction order.
             order = (np.r_[cursor:size, 0:cursor] if size == old.batch_size[0] else np.arange(size))
             keep = order[-self.config.capacity:]
-            self.buffer.extend(old[torch.as_tensor(keep)].clone())
+            kept = old[torch.as_tensor(keep)].clone()
+            self.buffer.extend(kept)
+            self._versions[:len(keep)] = kept["policy_version"].numpy()
         self.inserts, self.samples = int(state["inserts"]), int(state["samples"])
+        self._offset = self.inserts - len(self.buffer)  # the reloaded transitions fill positions 0..size-1
         self.episodes = int(state.get("episodes", 0))  # a state file from before episodes were counted: 0
         log.info("replay reloaded %d transitions from %s", len(self.buffer), old_dir)
         self.save()
@@ -196,6 +203,8 @@ class ReplayStore:
                         batch_size=[len(message.arrays["reward"])])
         with self._lock:
             self.buffer.extend(td)
+            positions = (np.arange(self.inserts, self.inserts + td.batch_size[0]) - self._offset) % self.config.capacity
+            self._versions[positions] = message.arrays["policy_version"]
             self.inserts += td.batch_size[0]
             self.episodes += int(np.count_nonzero(np.logical_or(message.arrays["terminated"],
                                                                 message.arrays["truncated"])))
@@ -228,6 +237,36 @@ class ReplayStore:
             self.samples += batch_size
             meta = {"replay_size": len(self.buffer), "inserts": self.inserts, "samples": self.samples,
                     "episodes": self.episodes}
+        return Message("sample", meta, {name: batch[name].numpy() for name in TRANSITION_ARRAYS})
+
+    def recent(self, after: int, min_version: int, max_count: int) -> Message:
+        """An on-policy read (PPO): up to ``max_count`` of the transitions of insert numbers ``after``,
+        ``after`` + 1, ... (the first transition ever inserted is number 0) whose ``policy_version`` >=
+        ``min_version``, oldest first, as a ``sample`` whose ``cursor`` is the insert number the scan reached
+        (the next read's ``after``); ``sample_refused`` if there is none (yet).
+
+        What a read scans counts as consumed, matched or not (``samples`` grows to ``samples_per_insert`` x the
+        cursor): ahead() then holds actors back once they are ``error_buffer`` transitions past what the learner
+        has read, e.g. while it trains on a rollout and everything they would collect is of the old version.
+        Transitions overwritten before they were read are skipped.
+        """
+        with self._lock:
+            start, end = max(after, self.inserts - len(self.buffer)), self.inserts
+            if start < end:
+                positions = (np.arange(start, end) - self._offset) % self.config.capacity
+                fresh = np.flatnonzero(self._versions[positions] >= min_version)
+                taken = fresh[:max_count]
+                cursor = start + int(taken[-1]) + 1 if len(fresh) > max_count else end
+                if self.config.samples_per_insert > 0:
+                    self.samples = max(self.samples, int(cursor * self.config.samples_per_insert))
+            if start >= end or not len(taken):
+                self.refusals += 1
+                return Message("sample_refused", {"reason": f"no_recent: no transition of policy version >= "
+                                                            f"{min_version} after insert {after} yet",
+                                                  "retry_after": 0.02})
+            batch = self.buffer.storage[torch.as_tensor(positions[taken])]
+            meta = {"replay_size": len(self.buffer), "inserts": self.inserts, "samples": self.samples,
+                    "episodes": self.episodes, "cursor": cursor}
         return Message("sample", meta, {name: batch[name].numpy() for name in TRANSITION_ARRAYS})
 
     def ahead(self) -> float:

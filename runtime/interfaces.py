@@ -33,6 +33,14 @@ class BatchSource(Protocol):
 
 
 @runtime_checkable
+class RolloutSource(Protocol):
+    def recent(self, after: int, min_version: int, max_count: int, timeout: float) -> Message | None:
+        """An on-policy read (PPO): a ``sample`` of up to ``max_count`` transitions of insert numbers >= ``after``
+        (0-based) with ``policy_version`` >= ``min_version`` (its meta ``cursor``: the next ``after``), or None if
+        none came within ``timeout``."""
+
+
+@runtime_checkable
 class WeightsSink(Protocol):
     def publish(self, message: Message) -> None:
         """Make a ``weights`` message available to every consumer."""

@@ -49,6 +49,11 @@ class InProcessHub:
         reply = self.store.sample(batch_size)
         return reply if reply.type == "sample" else None
 
+    # RolloutSource
+    def recent(self, after: int, min_version: int, max_count: int, timeout: float = 0.0) -> Message | None:
+        reply = self.store.recent(after, min_version, max_count)
+        return reply if reply.type == "sample" else None
+
     # WeightsSink
     def publish(self, message: Message) -> None:
         self._weights[message.meta["model"]] = message
@@ -230,6 +235,42 @@ class ZenohReplayPace:
             return self._ahead
         # Room left (ahead < 0): this actor's share of it; none left (ahead >= 0): the figure itself says pause.
         return self._sent.unacknowledged(self._acked) + max(self._ahead / self.actors(), self._ahead)
+
+
+class ZenohRolloutSource:
+    """On-policy reads from the replay queryable (``sample_request`` with ``after`` / ``min_version``), one query
+    per call: the learner asks for exactly what it still needs, so nothing is prefetched."""
+
+    def __init__(self, node: Node, learner_id: str, query_timeout_s: float = 5.0) -> None:
+        self._node, self._learner_id, self._timeout = node, learner_id, query_timeout_s
+        self.refusals = 0
+        self.last_refusal = ""
+
+    def recent(self, after: int, min_version: int, max_count: int, timeout: float) -> Message | None:
+        request = encode(Message("sample_request", {"learner_id": self._learner_id, "batch_size": max_count,
+                                                    "after": after, "min_version": min_version}))
+        deadline = time.monotonic() + timeout
+        replied = False
+        for reply in self._node.session.get(self._node.keys.replay_sample, payload=request, timeout=self._timeout):
+            replied = True
+            if reply.ok is None:
+                self.refusals += 1
+                self.last_refusal = (reply.err.payload.to_bytes().decode(errors="replace") if reply.err
+                                     else "no reply")[:512]
+                continue
+            message = self._node.rejections.decode(reply.ok.payload.to_bytes())
+            if message is not None and message.type == "sample":
+                return message
+            if message is not None and message.type == "sample_refused":
+                self.refusals += 1
+                self.last_refusal = message.meta["reason"]
+                time.sleep(max(0.0, min(message.meta["retry_after"], deadline - time.monotonic())))
+        if not replied:  # no replay service reachable (yet): wait out the timeout rather than re-ask at once
+            time.sleep(max(0.0, min(0.2, deadline - time.monotonic())))
+        return None
+
+    def close(self) -> None:
+        pass
 
 
 class ZenohBatchSource:

@@ -72,8 +72,8 @@ class Validation:
 
 
 def policy_name(cfg: TrainConfig) -> str:
-    """What the tables call the trained policy: SAC's, or the value-network baseline's (CADRL / SARL)."""
-    return cfg.encoder.kind.upper() if cfg.encoder.is_value_network else "SAC"
+    """What the tables call the trained policy: SAC's or PPO's, or the value-network baseline's (CADRL / SARL)."""
+    return cfg.encoder.kind.upper() if cfg.encoder.is_value_network else cfg.learner.algorithm.upper()
 
 
 def final_test(cfg: TrainConfig, run_dir: Path, progress: bool) -> dict[str, Any] | None:

@@ -35,7 +35,7 @@ from actors.policy import build_policy
 from actors.worker import ActorWorker
 from deploy.monitor import RunMonitor
 from learner.main import LearnerLoop, make_agent
-from learner.service import LearnerWorker
+from learner.service import LearnerWorker, OnPolicyWorker
 from navistar.cluster import actor_config, learner_loop_config, replay_config, reward_plan
 from navistar.runners.hooks import Validation, final_test
 from navistar.training import TrainConfig
@@ -98,7 +98,9 @@ def train(config: TrainConfig, run_dir: str | Path | None = None, resume: bool =
     agent = make_agent(config.env, config.encoder, config.learner, config.seed)
     writer = SummaryWriter(str(run_dir / "tb"))
     validation = Validation(config, run_dir, writer)
-    learner = LearnerLoop(agent, LearnerWorker(agent, hub, hub, publish_every=config.cluster.publish_every),
+    worker = (OnPolicyWorker(agent, hub, hub, read_timeout_s=0.0) if config.learner.algorithm == "ppo"
+              else LearnerWorker(agent, hub, hub, publish_every=config.cluster.publish_every))
+    learner = LearnerLoop(agent, worker,
                           learner_loop_config(config), last, reporter("learner", "learner-0"), rejections.reject,
                           reward=reward_plan(config), reward_weights=hub.weights_source("reward"), writer=writer,
                           hooks=(validation,))
@@ -126,6 +128,7 @@ def train(config: TrainConfig, run_dir: str | Path | None = None, resume: bool =
     next_tick = 0.0
     try:
         while not learner.done():
+            consumed = store.samples  # an on-policy learner's read consumes what it scans (ReplayStore.recent)
             acted = sum(actor.step() for actor in actors) > 0
             if preferences is not None:
                 preferences.step(store.inserts)
@@ -135,7 +138,7 @@ def train(config: TrainConfig, run_dir: str | Path | None = None, resume: bool =
                 monitor.record_outcomes(message.arrays["outcome"].tolist())
                 recent.extend((message.arrays["outcome"] == OUTCOME_CODES["success"]).astype(float))
                 returns.extend(message.arrays["episode_return"].astype(float))
-            if not acted and not learned and learner.reward is None:
+            if not acted and not learned and learner.reward is None and store.samples == consumed:
                 raise RuntimeError("serial run stalled: the actor is throttled and the learner gets no batch "
                                    f"(replay {store.stats()})")
             if time.monotonic() >= next_tick:  # as often as the supervisor's loop
