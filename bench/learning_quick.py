@@ -1,11 +1,12 @@
 """Learning benchmark: a quick training preset for a wall-clock budget, against ORCA on the same test cases.
 
-Usage: python bench/learning_quick.py [--encoder mlp|star|sarl|cadrl] [--minutes 30] [--seed 0 ...] [--serial]
+Usage: python bench/learning_quick.py [--encoder mlp|star|sarl|cadrl|star-ppo] [--minutes 30] [--seed 0 ...] [--serial]
                                       [--out DIR] [--set key=value ...]
 
 ``--encoder star`` trains the ``quick`` preset (the STAR encoder at CPU sizes), ``--encoder mlp``
 the ``quick-mlp`` preset (MLP encoder, the ablation), ``--encoder sarl`` / ``cadrl`` the value-network
-baselines (``quick-sarl`` / ``quick-cadrl``, docs/baselines.md); all on the CrowdNav default scenario (5 humans,
+baselines (``quick-sarl`` / ``quick-cadrl``, docs/baselines.md), ``--encoder star-ppo`` the STAR+PPO baseline
+(``quick-ppo``; with ``--set encoder.kind=srnn``, DSRNN's SRNN+PPO); all on the CrowdNav default scenario (5 humans,
 circle radius 4 m, FOV 360 deg). By default each run goes through the local cluster (``navistar
 train``: replay, learner and 2 actor processes over Zenoh), which ends with the 500-case test
 evaluation; ``--serial`` trains in one process instead (``navistar.training.train``). The ORCA
@@ -37,7 +38,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # run from a checkout without reinstalling
 
 KEYS = ("success_rate", "collision_rate", "timeout_rate", "nav_time", "discomfort_frequency", "social_score")
-PRESET_OF = {"mlp": "quick-mlp", "star": "quick", "sarl": "quick-sarl", "cadrl": "quick-cadrl"}
+PRESET_OF = {"mlp": "quick-mlp", "star": "quick", "sarl": "quick-sarl", "cadrl": "quick-cadrl",
+             "star-ppo": "quick-ppo"}
 RESULTS = ROOT / "docs" / "results" / "learning_quick.csv"
 RESULT_COLUMNS = ("date", "encoder", "preset", "placement", "seed", "minutes", "overrides", "reference_gflops",
                   "updates", "env_steps", "updates_per_s", "success_rate", "collision_rate", "timeout_rate",

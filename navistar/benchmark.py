@@ -181,7 +181,7 @@ def train_missing(methods: Sequence[str], settings: Sequence[Setting], out: Path
                 if method in METHOD_PRESET:  # CrowdNav's value learning, PPO's settings (docs/baselines.md)
                     own = TrainConfig.preset(METHOD_PRESET[method])
                     base = base.replace(learner=own.learner, updates_per_step=own.updates_per_step,
-                                        warmup_steps=own.warmup_steps)
+                                        warmup_steps=own.warmup_steps, reward=own.reward)
                 base = base.with_overrides(list(overrides))
                 env = {**base.env.to_dict(), **{k: v for k, v in setting.env().to_dict().items()
                                                 if k in SETTING_FIELDS}}
