@@ -236,9 +236,11 @@ TRAIN_PRESETS: dict[str, dict[str, Any]] = {
     },
     # Table I's STAR+PPO (and, with --set encoder.kind=srnn, DSRNN's SRNN+PPO) on quick's scenario, encoder and
     # budget: TorchRL's ClipPPOLoss on rollouts of 2,048 transitions of the current policy, 4 epochs of
-    # minibatches of 256, clip 0.2, GAE lambda 0.95, gamma 0.99, value loss 0.5, no entropy bonus (DSRNN's
-    # ppo settings where they fit; its rate 4e-5 is for 2e7 steps, 3e-4 here for a 30-min run), handcrafted
-    # reward. The ORCA warm-up has no place in it: PPO learns from its own policy's transitions only.
+    # minibatches of 256, handcrafted reward. From DSRNN's crowd_nav/configs/config.py: clip 0.2, GAE lambda
+    # 0.95, gamma 0.99, value loss 0.5, no entropy bonus, gradient norm 0.5. Not from it: its rollouts are
+    # 12 processes x 30 steps in 2 minibatches, 5 epochs, RMSprop at 4e-5 for 10^7 env steps; here Adam at 3e-4
+    # and longer rollouts (fewer, larger updates per second on a 2-core CPU; docs/baselines.md). The ORCA
+    # warm-up has no place in it: PPO learns from its own policy's transitions only.
     "quick-ppo": {
         "learner": {"algorithm": "ppo", "batch_size": 256, "ppo_rollout": 2048, "ppo_epochs": 4,
                     "actor_lr": 3e-4, "critic_lr": 3e-4, "max_grad_norm": 0.5},
