@@ -211,7 +211,7 @@ def test_the_benchmark_trains_srnn_with_ppo_through_the_cluster_into_the_papers_
     from navistar.benchmark import run_benchmark
 
     out = tmp_path / "bench"
-    rows = run_benchmark(out, settings=("fov90",), train=("srnn-ppo",), minutes=0.25, episodes=2, num_envs=2,
+    rows = run_benchmark(out, settings=("fov90",), train=("srnn-ppo",), minutes=0.15, episodes=2, num_envs=2,
                          overrides=["num_envs=4", "learner.batch_size=32", "learner.ppo_rollout=64",
                                     "learner.ppo_epochs=2", "learner.replay_capacity=5000", "cluster.warm_spares=0"],
                          progress=False)
