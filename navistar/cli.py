@@ -419,7 +419,8 @@ def _add_config_arguments(parser: argparse.ArgumentParser) -> None:
                         help="training preset: quick (default; STAR encoder at CPU sizes, CrowdNav scenario, ~30 min "
                              "on 2 CPU cores; SAC on the learned reward: NaviSTAR), quick-mlp (the same with the MLP "
                              "encoder: the paper's ablation), quick-sarl / quick-cadrl (CrowdNav's value-network "
-                             "baselines, handcrafted reward), navistar (the paper: STAR at official sizes, learned "
+                             "baselines, handcrafted reward), quick-ppo (STAR+PPO; with --set encoder.kind=srnn "
+                             "DSRNN's SRNN), navistar (the paper: STAR at official sizes, learned "
                              "reward, paper scenario; wants a GPU learner) or default (every field's default)")
     parser.add_argument("--config", metavar="FILE", help="training config JSON (e.g. a run's config.json)")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
@@ -567,9 +568,10 @@ def build_parser() -> argparse.ArgumentParser:
                                     "with 10 humans; 10/15/20 humans at FOV 360) on the same test cases; write "
                                     "OUT/table1.csv, table1.md and table1.png with the paper's values beside ours. "
                                     "Resumable: cells already in table1.csv are kept. NaviSRNN is DSRNN's structural "
-                                    "RNN under SAC and the learned reward; CADRL and SARL are CrowdNav's value "
-                                    "networks (docs/baselines.md); the paper's RGL, SRNN (DSRNN with PPO) and "
-                                    "STAR+PPO rows are shown with the paper's values only (not implemented here).")
+                                    "RNN under SAC and the learned reward; SRNN (DSRNN) and STAR+PPO are those "
+                                    "encoders under PPO and the handcrafted reward; CADRL and SARL are CrowdNav's "
+                                    "value networks (docs/baselines.md); the paper's RGL row is shown with the "
+                                    "paper's values only (not implemented here).")
     bm.add_argument("--out", default="runs/benchmark", help="output folder (default runs/benchmark)")
     bm.add_argument("--settings", nargs="+", default=list(SETTING_NAMES), choices=SETTING_NAMES, metavar="SETTING",
                     help=f"which columns (default all: {' '.join(SETTING_NAMES)})")
