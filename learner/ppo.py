@@ -135,7 +135,7 @@ class PpoAgent(EncoderActorAgent):
         self.optimizer.zero_grad(set_to_none=True)
         total.backward()
         stats = {k: out[k].detach() for k in ("loss_objective", "loss_critic", "entropy", "kl_approx",
-                                              "clip_fraction") if k in present}
+                                              "clip_fraction", "explained_variance") if k in present}
         stats["grad_norm"] = self._clip(self.params)
         self.optimizer.step()
         self.num_updates += 1
