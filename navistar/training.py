@@ -238,14 +238,19 @@ TRAIN_PRESETS: dict[str, dict[str, Any]] = {
     # budget: TorchRL's ClipPPOLoss on rollouts of 2,048 transitions of the current policy, 4 epochs of
     # minibatches of 256, handcrafted reward. From DSRNN's crowd_nav/configs/config.py: clip 0.2, GAE lambda
     # 0.95, gamma 0.99, value loss 0.5, no entropy bonus, gradient norm 0.5. Not from it: its rollouts are
-    # 12 processes x 30 steps in 2 minibatches, 5 epochs, RMSprop at 4e-5 for 10^7 env steps; here Adam at 3e-4
+    # 12 processes x 30 steps in 2 minibatches, 5 epochs, RMSprop at 4e-5 for 10^7 env steps; here Adam at 1e-4
     # and longer rollouts (fewer, larger updates per second on a 2-core CPU; docs/baselines.md). The ORCA
     # warm-up has no place in it: PPO learns from its own policy's transitions only.
+    # At 3e-4 (seed 0, 2026-12-21) the updates moved the policy too far (approximate KL 0.07-0.16 per
+    # iteration, a quarter to half of the ratios clipped): validation success peaked at 0.93 after 360k env
+    # steps and fell to 0.24-0.68 after 480k; hence 1e-4. PPO collects ~900 env steps/s here: the 10^7-step
+    # budget keeps the wall clock (time_budget_s) the binding one.
     "quick-ppo": {
         "learner": {"algorithm": "ppo", "batch_size": 256, "ppo_rollout": 2048, "ppo_epochs": 4,
-                    "actor_lr": 3e-4, "critic_lr": 3e-4, "max_grad_norm": 0.5},
+                    "actor_lr": 1e-4, "critic_lr": 1e-4, "max_grad_norm": 0.5},
         "reward": {"kind": "handcrafted"},
         "warmup_steps": 0,
+        "total_env_steps": 10_000_000,
     },
     # NaviSTAR as the paper trains it: STAR encoder at the official sizes, SAC on the learned
     # (preference) reward with the scripted teacher, the paper's open space (10 humans, 8 m circle,
