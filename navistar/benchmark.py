@@ -190,8 +190,11 @@ def train_missing(methods: Sequence[str], settings: Sequence[Setting], out: Path
                 resume = (run_dir / "checkpoints" / "last.pt").is_file()
                 print(f"benchmark: {'resuming' if resume else 'training'} {method} in {setting.name} "
                       f"({minutes:g} min) in {run_dir}", flush=True)
-                code, _ = launch(cfg, run_dir, run_id=f"bench-{method}-{setting.name}", resume=resume,
-                                 progress=progress)
+                code, summary = launch(cfg, run_dir, run_id=f"bench-{method}-{setting.name}", resume=resume,
+                                       progress=progress)
+                if summary["interrupted"]:  # Ctrl-C / SIGTERM: stop the benchmark; the run resumes next time
+                    raise KeyboardInterrupt(f"benchmark: interrupted while training {method} in {setting.name}; "
+                                            "run the same command again to resume")
                 if code != 0:
                     raise RuntimeError(f"benchmark: training {method} in {setting.name} failed (exit {code}); "
                                        f"see {run_dir / 'logs'}")

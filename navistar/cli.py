@@ -671,8 +671,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except WriteError as err:  # disk full, read-only: one line, and what could not be written is named
         print(f"navistar {args.command}: error: {err}", file=sys.stderr)
         return 1
-    except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
+    except KeyboardInterrupt as err:
+        print(f"interrupted{f': {err}' if str(err) else ''}", file=sys.stderr)
         return 130
 
 

@@ -81,3 +81,24 @@ def test_benchmark_refuses_bad_arguments_in_one_line():
         done = subprocess.run([sys.executable, "-m", "navistar.cli", "benchmark", *argv], capture_output=True,
                               text=True, timeout=60)
         assert done.returncode == 2 and text in done.stderr and "Traceback" not in done.stderr, done.stderr
+
+
+def test_a_training_run_the_user_interrupts_stops_the_benchmark_and_is_not_marked_trained(tmp_path, monkeypatch):
+    """Ctrl-C / SIGTERM reaches the run's supervisor, which stops the cluster and reports it interrupted (tested
+    in test_cluster.py); the benchmark then stops too, and the run is trained again (resumed) next time."""
+    import pytest
+
+    import navistar.cluster
+
+    launched = []
+
+    def interrupted_launch(cfg, run_dir, **kwargs):
+        launched.append(run_dir.name)
+        return 0, {"interrupted": True, "updates": 0, "env_steps": 0}
+
+    monkeypatch.setattr(navistar.cluster, "launch", interrupted_launch)
+    with pytest.raises(KeyboardInterrupt, match="interrupted while training cadrl in fov90"):
+        run_benchmark(tmp_path, settings=("fov90", "fov180"), train=("cadrl",), minutes=0.1, episodes=1,
+                      progress=False)
+    assert launched == ["cadrl-fov90"]  # not the next setting
+    assert not (tmp_path / "runs" / "cadrl-fov90" / "trained.json").exists()
