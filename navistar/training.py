@@ -241,9 +241,9 @@ TRAIN_PRESETS: dict[str, dict[str, Any]] = {
     # 12 processes x 30 steps in 2 minibatches, 5 epochs, RMSprop at 4e-5 for 10^7 env steps; here Adam at 1e-4
     # and longer rollouts (fewer, larger updates per second on a 2-core CPU; docs/baselines.md). The ORCA
     # warm-up has no place in it: PPO learns from its own policy's transitions only.
-    # At 3e-4 (seed 0, 2026-12-21) the updates moved the policy too far (approximate KL 0.07-0.16 per
-    # iteration, a quarter to half of the ratios clipped): validation success peaked at 0.93 after 360k env
-    # steps and fell to 0.24-0.68 after 480k; hence 1e-4. PPO collects ~900 env steps/s here: the 10^7-step
+    # At 3e-4 (seed 0, 2026-12-21) the updates moved the policy too far (approximate KL up to 0.16, often over a
+    # quarter of the ratios clipped): validation success peaked at 0.93 after 360k env steps and fell to
+    # 0.24-0.68 after 480k; hence 1e-4. PPO collects ~900 env steps/s here: the 10^7-step
     # budget keeps the wall clock (time_budget_s) the binding one.
     "quick-ppo": {
         "learner": {"algorithm": "ppo", "batch_size": 256, "ppo_rollout": 2048, "ppo_epochs": 4,
