@@ -32,26 +32,49 @@ def policy_parameters(agent: AgentBase) -> dict[str, np.ndarray]:
             if v.dtype.is_floating_point}
 
 
-class LearnerWorker:
-    """Pulls batches, updates the agent, publishes policy weights every ``publish_every`` updates."""
+class _Worker:
+    """What both workers count: updates and their rate, time waiting for data, the run's progress."""
 
-    def __init__(self, agent: AgentBase, source: BatchSource, weights: WeightsSink, publish_every: int = 50,
-                 sample_timeout_s: float = 1.0) -> None:
-        self.agent, self.source, self.weights = agent, source, weights
-        self.publish_every = publish_every
-        self.sample_timeout_s = sample_timeout_s
+    def __init__(self, agent: AgentBase) -> None:
+        self.agent = agent
         self.policy_version = 0
         self.env_steps = 0  # transitions the replay service has received (from sample replies)
         self.episodes = 0  # episodes the replay service has received the end of (idem)
         self.last_stats: dict[str, float] = {}
         self.wait_s = 0.0
-        self._age: list[float] = []
         self._started = time.monotonic()
         self._updates_at_start = agent.num_updates
 
     def count_rate_from_now(self) -> None:
         """updates_per_s counts from here (after the agent was restored from a checkpoint)."""
         self._started, self._updates_at_start = time.monotonic(), self.agent.num_updates
+
+    def _stats(self, sample_age: float) -> dict[str, float]:
+        elapsed = max(time.monotonic() - self._started, 1e-9)
+        return {
+            **{k: float(v) for k, v in self.last_stats.items()},
+            "updates": float(self.agent.num_updates),
+            "updates_per_s": (self.agent.num_updates - self._updates_at_start) / elapsed,
+            "wait_fraction": self.wait_s / elapsed,
+            "policy_version": float(self.policy_version),
+            "sample_age": sample_age,
+            "env_steps": float(self.env_steps),
+            "episodes": float(self.episodes),
+            # The reward-model version the learner relabels batches with (0: none yet / handcrafted reward).
+            "reward_version": float(getattr(self.agent.reward_fn, "version", 0)),
+        }
+
+
+class LearnerWorker(_Worker):
+    """Pulls batches, updates the agent, publishes policy weights every ``publish_every`` updates."""
+
+    def __init__(self, agent: AgentBase, source: BatchSource, weights: WeightsSink, publish_every: int = 50,
+                 sample_timeout_s: float = 1.0) -> None:
+        super().__init__(agent)
+        self.source, self.weights = source, weights
+        self.publish_every = publish_every
+        self.sample_timeout_s = sample_timeout_s
+        self._age: list[float] = []
 
     def step(self) -> bool:
         """One update if a batch arrives within the timeout; returns whether it updated."""
@@ -76,20 +99,7 @@ class LearnerWorker:
         self.weights.publish(weights_message("policy", self.policy_version, policy_parameters(self.agent)))
 
     def stats(self) -> dict[str, float]:
-        elapsed = max(time.monotonic() - self._started, 1e-9)
-        return {
-            **{k: float(v) for k, v in self.last_stats.items()},
-            "updates": float(self.agent.num_updates),
-            "updates_per_s": (self.agent.num_updates - self._updates_at_start) / elapsed,
-            "wait_fraction": self.wait_s / elapsed,
-            "policy_version": float(self.policy_version),
-            "sample_age": float(np.mean(self._age)) if self._age else 0.0,
-            "env_steps": float(self.env_steps),
-            "episodes": float(self.episodes),
-            # The reward-model version the learner relabels batches with (0: none yet / handcrafted reward).
-            "reward_version": float(getattr(self.agent.reward_fn, "version", 0)),
-            **self._outcome_stats(),
-        }
+        return {**self._stats(float(np.mean(self._age)) if self._age else 0.0), **self._outcome_stats()}
 
     def _outcome_stats(self) -> dict[str, float]:
         # What SAC is paid for arriving / colliding under the current learned reward (after outcome
@@ -101,7 +111,7 @@ class LearnerWorker:
         return {"sac_arrival": float(values[0]), "sac_collision": float(values[1])}
 
 
-class OnPolicyWorker:
+class OnPolicyWorker(_Worker):
     """PPO's side of the learner role (learner.ppo): collects a rollout of the current policy's transitions, then
     steps through its minibatches; the same interface as :class:`LearnerWorker` (one update per :meth:`step`).
 
@@ -112,28 +122,19 @@ class OnPolicyWorker:
 
     def __init__(self, agent: AgentBase, source: RolloutSource, weights: WeightsSink, read_timeout_s: float = 0.5,
                  republish_s: float = 2.0) -> None:
-        self.agent, self.source, self.weights = agent, source, weights
+        super().__init__(agent)
+        self.source, self.weights = source, weights
         self.read_timeout_s, self.republish_s = read_timeout_s, republish_s
         cfg, env = agent.config, agent.env_config
         self.rollout_size = cfg.ppo_rollout
         self.max_read = max_transitions("sample", env.history_length, env.num_humans + 1)
-        self.policy_version = 0
-        self.env_steps = 0
-        self.episodes = 0
         self.dropped = 0  # transitions the reads skipped: made by an older policy (or the warm-up) than the current
-        self.last_stats: dict[str, float] = {}
-        self.wait_s = 0.0
         self._cursor = 0
         self._parts: list[dict[str, np.ndarray]] = []
         self._collected = 0
         self._minibatches: list | None = None
         self._rollout = None
         self._published_at = float("-inf")
-        self._started = time.monotonic()
-        self._updates_at_start = agent.num_updates
-
-    def count_rate_from_now(self) -> None:
-        self._started, self._updates_at_start = time.monotonic(), self.agent.num_updates
 
     def step(self) -> bool:
         """One minibatch update if a rollout is ready; otherwise read more of it (False: no update)."""
@@ -183,17 +184,6 @@ class OnPolicyWorker:
         self.weights.publish(weights_message("policy", self.policy_version, policy_parameters(self.agent)))
 
     def stats(self) -> dict[str, float]:
-        elapsed = max(time.monotonic() - self._started, 1e-9)
-        return {
-            **{k: float(v) for k, v in self.last_stats.items()},
-            "updates": float(self.agent.num_updates),
-            "updates_per_s": (self.agent.num_updates - self._updates_at_start) / elapsed,
-            "wait_fraction": self.wait_s / elapsed,
-            "policy_version": float(self.policy_version),
-            "sample_age": 0.0,  # on-policy: every transition learned from was made by the policy being updated
-            "env_steps": float(self.env_steps),
-            "episodes": float(self.episodes),
-            "offpolicy_dropped": float(self.dropped),
-            "rollout_collected": float(self._collected),
-            "reward_version": float(getattr(self.agent.reward_fn, "version", 0)),
-        }
+        # sample age 0: every transition learned from was made by the policy being updated
+        return {**self._stats(0.0), "offpolicy_dropped": float(self.dropped),
+                "rollout_collected": float(self._collected)}
