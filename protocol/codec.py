@@ -35,6 +35,7 @@ import json.encoder
 import json.scanner
 import math
 import operator
+import os
 import struct
 from dataclasses import dataclass, field
 from typing import Any
@@ -106,6 +107,7 @@ class _Layout:
     given: tuple  # (shape, dtype) of each array in message order (encoding: the arrays it fits)
     names: tuple[str, ...]  # of the arrays, in header order
     padded: bool  # some array is followed by padding
+    compiled: Any  # a protocol._fastcodec.Layout of the same checks (and arrays, to encode), or None
 
     @staticmethod
     def make(kind: str, arrays: list[tuple[str, tuple[int, ...], np.dtype, int]], suffix: bytes,
@@ -122,9 +124,61 @@ class _Layout:
             except (TypeError, ValueError):  # one view per array instead
                 record = None
         schema = _schemas.SCHEMAS.get(kind)  # None: not a valid message (validate() was switched off)
-        return _Layout(kind, schema.max_bytes if schema else 0, tuple(arrays), end,
-                       _schemas.value_plan(kind, placed), suffix, pads, head, record, given,
-                       tuple(name for name, _, _, _ in arrays), any(pads))
+        checks = _schemas.value_plan(kind, placed)
+        return _Layout(kind, schema.max_bytes if schema else 0, tuple(arrays), end, checks, suffix, pads, head,
+                       record, given, tuple(name for name, _, _, _ in arrays), any(pads),
+                       _compiled_layout(kind, checks, arrays, head, suffix))
+
+
+# The compiled fast path (protocol/_fastcodec.c, built at install where a C compiler is found): the same checks
+# as the Python code below, in one pass each; NAVISTAR_PURE_PYTHON_CODEC=1 switches it off.
+try:
+    from protocol import _fastcodec
+except ImportError:  # built without a compiler: the pure-Python path
+    _fastcodec = None
+_COMPILED = _fastcodec is not None and os.environ.get("NAVISTAR_PURE_PYTHON_CODEC", "") != "1"
+_COMPILED_TYPES = {np.dtype(name): name for name in ("float32", "float64", "int8", "uint8", "int32", "int64")}
+
+
+def compiled_path() -> bool:
+    """Whether the codec runs its compiled fast path (False: pure Python, same results)."""
+    return _COMPILED
+
+
+def use_compiled_path(enabled: bool) -> None:
+    """Switch the compiled fast path on or off (for tests and benchmarks); forgets every remembered layout."""
+    global _COMPILED
+    if enabled and _fastcodec is None:
+        raise RuntimeError("protocol._fastcodec is not built (no C compiler at install?): reinstall with gcc")
+    _COMPILED = enabled
+    _ENCODING.clear()
+    _DECODING.clear()
+
+
+def _compiled_layout(kind: str, checks: tuple, arrays, head: bytes, suffix: bytes) -> Any:
+    if not _COMPILED or kind not in _schemas.SCHEMAS:
+        return None
+    try:
+        compiled_checks = tuple((getattr(_fastcodec, _COMPILED_TYPES[dtype]), offset, count, finite, low,
+                                 high.tobytes() if type(high) is np.ndarray else high)
+                                for dtype, offset, count, finite, low, high in checks)
+        slots = tuple((name, dtype, tuple(shape), offset) for name, shape, dtype, offset in arrays)
+        return _fastcodec.Layout(_compiled_fields(kind), compiled_checks, slots, head, suffix,
+                                 _schemas.SCHEMAS[kind].max_bytes, SCHEMA_VERSION)
+    except (KeyError, ValueError, TypeError, OverflowError):  # a check or an array it does not handle
+        return None
+
+
+def _compiled_fields(kind: str) -> tuple:
+    """The meta fields of ``kind`` as protocol._fastcodec takes them (KeyError: a kind of field it lacks)."""
+    kinds = {int: _fastcodec.INT, float: _fastcodec.FLOAT, str: _fastcodec.STR, dict: _fastcodec.DICT,
+             bool: _fastcodec.BOOL}
+    fields = []
+    for name, spec in _schemas.SCHEMAS[kind].meta.items():
+        check = (_fastcodec.NO_CHECK if spec.check is None else
+                 _fastcodec.ID_CHECK if spec.check is _schemas.is_id else _fastcodec.CALL_CHECK)
+        fields.append((name, kinds[spec.kind], spec.required, spec.min, spec.max, check, spec.check))
+    return tuple(fields)
 
 
 _ENCODING: dict[tuple, list[_Layout]] = {}  # (type, array names in message order) -> layouts, newest first
@@ -146,6 +200,13 @@ def encode(message: Message) -> bytes:
     kind, meta, arrays = message.type, message.meta, message.arrays
     if type(arrays) is dict and type(meta) is dict and type(kind) is str:
         known = _ENCODING.get((kind, *arrays))
+        if known is not None and known[0].compiled is not None:
+            for layout in known:  # each checks meta, every array's type, dtype, shape and contiguity, the values
+                frame = layout.compiled.encode(meta, arrays) if layout.compiled is not None else None
+                if frame is not None:
+                    return frame
+        # else (also when no compiled layout took it: an array is not C-contiguous, meta holds a non-ASCII string,
+        # a check failed...)
         if known is not None and set(map(type, arrays.values())) <= _NDARRAY:
             given = tuple(map(_SHAPE_DTYPE, arrays.values()))
             layout = next((layout for layout in known if layout.given == given), None)
@@ -279,6 +340,14 @@ def _decode_known_layout(payload: bytes, header_end: int, expected_type: str | N
     layouts = _DECODING.get(payload[at:header_end]) if at >= 0 and header_end - at <= _MAX_LAYOUT_SUFFIX else None
     if layouts is None:
         return None
+    if layouts[0].compiled is not None:  # each checks its header, size and values, and reads meta's usual JSON
+        for layout in layouts:
+            decoded = layout.compiled.decode(payload, header_end) if layout.compiled is not None else None
+            if decoded is not None:
+                if expected_type is not None and layout.kind != expected_type:
+                    return None
+                return Message(layout.kind, *decoded)
+    # else (also when no compiled layout took it: meta with whitespace or escapes, a value check failed, ...)
     head = _split_header(payload, header_end, at)
     if head is None:
         return None
@@ -289,7 +358,10 @@ def _decode_known_layout(payload: bytes, header_end: int, expected_type: str | N
     data_start = header_end + _pad(header_end)
     if not data_start + layout.end <= len(payload) <= layout.max_bytes:
         return None
-    if not _schemas.meta_ok(kind, meta) or not _schemas.values_ok(payload, data_start, layout.checks):
+    if not _schemas.meta_ok(kind, meta):
+        return None
+    if not (layout.compiled.values_ok(payload, data_start) if layout.compiled is not None
+            else _schemas.values_ok(payload, data_start, layout.checks)):
         return None
     if layout.record is None:
         arrays = {name: np.ndarray(shape, dtype, payload, data_start + offset)

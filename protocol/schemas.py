@@ -19,8 +19,9 @@ import numpy as np
 
 from protocol.codec import ProtocolError
 
-ID_PATTERN = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
-PARAM_NAME = re.compile(r"^[A-Za-z0-9_.]{1,200}$")
+# \Z, not $: "$" also matches before a final newline, so "a1\n" would pass
+ID_PATTERN = re.compile(r"^[A-Za-z0-9_.-]{1,64}\Z")
+PARAM_NAME = re.compile(r"^[A-Za-z0-9_.]{1,200}\Z")
 DIM_LIMITS = {"B": 1 << 16, "T": 64, "A": 201, "E": 1 << 12, "L": 1000, "P": 1 << 24}
 MIB = 1 << 20
 
@@ -53,7 +54,7 @@ class Field:
             raise ProtocolError("schema", f"meta.{name}: invalid value {str(value)[:80]!r} ({self.about})")
 
 
-def _is_id(v: str) -> bool:
+def is_id(v: str) -> bool:
     return bool(ID_PATTERN.match(v))
 
 
@@ -72,7 +73,7 @@ def _is_float_map(v: dict) -> bool:
     )
 
 
-ID = Field(str, check=_is_id, about="1-64 characters of A-Z a-z 0-9 _ . -")
+ID = Field(str, check=is_id, about="1-64 characters of A-Z a-z 0-9 _ . -")
 VERSION = Field(int, min=0, max=2**62)
 STATS = Field(dict, required=False, check=_is_float_map, about="up to 128 string -> finite number entries")
 

@@ -13,6 +13,19 @@ from protocol.codec import PREFIX
 from runtime.session import ZenohConfig
 
 
+@pytest.fixture(autouse=True, params=["compiled", "python"])
+def codec_path(request):
+    """Every test here runs on the codec's compiled fast path and on its pure-Python path."""
+    from protocol import codec
+
+    if request.param == "compiled" and codec._fastcodec is None:
+        pytest.skip("protocol._fastcodec is not built (tests/test_fastcodec.py says why)")
+    before = codec.compiled_path()
+    codec.use_compiled_path(request.param == "compiled")
+    yield request.param
+    codec.use_compiled_path(before)
+
+
 def transitions(b=4, t=3, a=6, seed=0) -> Message:
     rng = np.random.default_rng(seed)
 
