@@ -1,24 +1,30 @@
 """Transport: transitions/s from an actor process to a replay process, codec vs raw Zenoh, in one run.
 
-A receiver subprocess subscribes on loopback; this process sends the same transition
-batches (B transitions of the given scenario per message) four ways:
+A receiver subprocess subscribes on loopback; a sender process sends the same transition
+batches (B transitions of the given scenario per message) six ways:
 
   raw zenoh      pre-built payloads of the same bytes, received and counted without decoding
   raw, copies    the same, but a fresh copy of the payload per message (what any encoder hands Zenoh)
-  codec only     encode + decode with full validation in this process, no Zenoh (the codec's own ceiling)
+  codec only     encode + decode with full validation in the sender, no Zenoh (the codec's own ceiling)
+  codec, Python  the same on the codec's pure-Python path (no protocol/_fastcodec: what a machine without a
+                 C compiler at install time runs)
   codec+zenoh    encoded per message, sent, received, decoded and fully validated (protocol.decode)
   codec+replay   as codec+zenoh, then inserted into a ReplayStore (the real replay path)
 
-for each B of --batch, in --rounds interleaved rounds (the machine's speed drifts: compare
-figures of one run only). It prints the best transitions/s and MB/s of each mode over the
-rounds, with its ratio to raw zenoh's best, and the median of the ratios within a round.
+for each B of --batch, under each --allocator setting of both processes: ``tuned`` (what every role
+sets, runtime/allocator.py) and ``glibc`` (glibc's defaults). Each (round, allocator) is a fresh
+sender + receiver pair, rounds interleaved (the machine's speed drifts: compare figures of one run
+only). It prints the best msgs/s, transitions/s and MB/s of each mode over the rounds, its ratio to
+raw zenoh's best under the same allocator, and the median of the ratios within a round.
 
-    python bench/transport.py [--batch 32,256] [--transitions 128000] [--rounds 3] [--humans 5]
+    python bench/transport.py [--batch 32,256] [--transitions 512000] [--rounds 3] [--humans 5]
+                              [--allocator tuned,glibc]
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import socket
 import statistics
 import subprocess
@@ -28,11 +34,12 @@ import time
 import numpy as np
 import zenoh
 
-from protocol import Message, decode, encode
+from protocol import Message, codec, decode, encode
 from protocol.messages import transitions_message
+from runtime.allocator import tune_allocator
 from runtime.session import ZenohConfig, open_session
 
-MODES = ("raw zenoh", "raw, copies", "codec only", "codec+zenoh", "codec+replay")
+MODES = ("raw zenoh", "raw, copies", "codec only", "codec, Python", "codec+zenoh", "codec+replay")
 # modes that go through Zenoh: the receiver's work per topic
 TOPICS = {"raw zenoh": "raw", "raw, copies": "raw", "codec+zenoh": "codec", "codec+replay": "replay"}
 
@@ -54,10 +61,16 @@ def make_batch(batch: int, humans: int, history: int) -> Message:
     return transitions_message("bench", 0, arrays)
 
 
-def receiver(endpoint: str) -> None:
+def set_allocator(name: str) -> None:
+    if name == "tuned" and not tune_allocator():
+        raise SystemExit("--allocator tuned: this is not glibc (mallopt refused or missing)")
+
+
+def receiver(endpoint: str, allocator: str) -> None:
     """Count messages per key ``bench/<topic>/<tag>/<count>``; report ``<key>`` on bench/done after <count>."""
     import torch
 
+    set_allocator(allocator)
     from replay.store import ReplayConfig, ReplayStore
 
     torch.set_num_threads(1)  # as the replay service does
@@ -92,17 +105,70 @@ def receiver(endpoint: str) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--batch", default="32,256", help="transitions per message, comma-separated (32,256)")
-    parser.add_argument("--transitions", type=int, default=128_000,
-                        help="transitions per mode and round (default 128000; codec+replay sends a quarter)")
+    parser.add_argument("--transitions", type=int, default=512_000,
+                        help="transitions per mode and round (default 512000; codec+replay sends a quarter)")
     parser.add_argument("--rounds", type=int, default=3, help="interleaved rounds of all modes (default 3)")
     parser.add_argument("--humans", type=int, default=5, help="humans in the scenario (default 5)")
     parser.add_argument("--history", type=int, default=4, help="observation history T (default 4)")
+    parser.add_argument("--allocator", default="tuned,glibc",
+                        help="malloc settings of both processes, comma-separated: tuned (runtime/allocator.py, what "
+                             "the roles set), glibc (its defaults); default tuned,glibc")
+    parser.add_argument("--one-round", help=argparse.SUPPRESS)  # a sender for one (round, allocator): JSON out
     parser.add_argument("--receiver", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.receiver:
-        receiver(args.receiver)
+        receiver(args.receiver, args.allocator)
         return
+    if args.one_round is not None:
+        print(json.dumps(one_round(args, int(args.one_round))))
+        return
+    batches = [int(b) for b in args.batch.split(",")]
+    allocators = args.allocator.split(",")
+    if not set(allocators) <= {"tuned", "glibc"}:
+        parser.error(f"--allocator: {args.allocator!r}: each must be tuned or glibc")
+    print(f"compiled codec: {'yes' if codec.compiled_path() else 'no (pure Python)'}; allocators: {allocators}")
+    results: dict[str, list[dict]] = {name: [] for name in allocators}
+    for round_ in range(args.rounds):
+        for name in allocators:
+            command = [sys.executable, __file__, "--one-round", str(round_), "--allocator", name, "--batch", args.batch,
+                       "--transitions", str(args.transitions), "--humans", str(args.humans),
+                       "--history", str(args.history)]
+            done = subprocess.run(command, capture_output=True, text=True, check=False)
+            if done.returncode:
+                raise SystemExit(f"round {round_}, allocator {name} failed:\n{done.stderr[-3000:]}")
+            results[name].append(json.loads(done.stdout.strip().splitlines()[-1]))
+            print(f"round {round_ + 1}/{args.rounds}, allocator {name}: done", flush=True)
+    for batch in batches:
+        report(batch, {name: [r[str(batch)] for r in rounds] for name, rounds in results.items()})
 
+
+def report(batch: int, runs: dict[str, list[dict]]) -> None:
+    """Tables of one B: per allocator, each mode's best over the rounds and its ratios to raw zenoh."""
+    first = next(iter(runs.values()))[0]
+    print(f"\nB={batch}: {first['bytes'] / 1024:.1f} KiB per message; encode + decode + validate "
+          f"{first['codec_us']:.1f} us compiled, {first['python_us']:.1f} us pure Python (sender, 200 each)")
+    for name, rounds in runs.items():
+        rates = {mode: [r["rates"][mode] for r in rounds] for mode in MODES}
+        raw = max(rates["raw zenoh"])
+        print(f"allocator {name}:")
+        print(f"  {'mode':<14} {'msgs/s':>9} {'transitions/s':>14} {'MB/s':>8} {'vs raw':>7} {'median of rounds':>17}")
+        for mode, per_round in rates.items():
+            best = max(per_round)
+            median = statistics.median(r / q for r, q in zip(per_round, rates["raw zenoh"], strict=True))
+            print(f"  {mode:<14} {best:>9.0f} {best * batch:>14.0f} {best * first['bytes'] / 1e6:>8.1f} "
+                  f"{best / raw:>7.2f} {median:>17.2f}")
+    if {"tuned", "glibc"} <= runs.keys():
+        def best(name: str, mode: str) -> float:
+            return max(r["rates"][mode] for r in runs[name])
+
+        line = ", ".join(f"{mode} {best('tuned', mode) / best('glibc', mode):.2f}x"
+                         for mode in ("raw, copies", "codec+zenoh", "codec+replay"))
+        print(f"tuned / glibc allocator (best msgs/s): {line}")
+
+
+def one_round(args: argparse.Namespace, round_: int) -> dict:
+    """One round of every mode and batch size, this process and its receiver under ``args.allocator``."""
+    set_allocator(args.allocator)
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         endpoint = f"tcp/127.0.0.1:{s.getsockname()[1]}"
@@ -112,68 +178,75 @@ def main() -> None:
     session.declare_subscriber("bench/done", lambda s: finished.__setitem__(s.payload.to_bytes().decode(),
                                                                             time.perf_counter()))
     session.declare_subscriber("bench/ready", lambda s: ready.append(True))
-    child = subprocess.Popen([sys.executable, __file__, "--receiver", endpoint])
+    child = subprocess.Popen([sys.executable, __file__, "--receiver", endpoint, "--allocator", args.allocator],
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         deadline = time.monotonic() + 60
         while not ready and time.monotonic() < deadline:
             time.sleep(0.05)
         if not ready:
             raise SystemExit("receiver did not come up")
-        for batch in (int(b) for b in args.batch.split(",")):
-            run_batch(session, finished, batch, args)
+        return {str(batch): run_batch(session, finished, batch, round_, args)
+                for batch in (int(b) for b in args.batch.split(","))}
     finally:
         session.put("bench/stop", b"1")
         child.wait(timeout=10)
         session.close()
 
 
-def run_batch(session: zenoh.Session, finished: dict[str, float], batch: int, args: argparse.Namespace) -> None:
+def _per_message(fn, count: int = 200) -> float:
+    start = time.perf_counter()
+    for _ in range(count):
+        fn()
+    return (time.perf_counter() - start) / count
+
+
+def run_batch(session: zenoh.Session, finished: dict[str, float], batch: int, round_: int,
+              args: argparse.Namespace) -> dict:
+    """msgs/s of each mode for messages of ``batch`` transitions, and the codec's cost per message."""
     message = make_batch(batch, args.humans, args.history)
     payload = encode(message)
-    decode(payload, "transitions")
-    timings = {}
-    for name, fn in (("encode", lambda: encode(message)), ("decode+validate", lambda: decode(payload))):
-        t0 = time.perf_counter()
-        for _ in range(200):
-            fn()
-        timings[name] = (time.perf_counter() - t0) / 200
-    print(f"\nB={batch}: {len(payload) / 1024:.1f} KiB per message; encode {timings['encode'] * 1e6:.0f} us, "
-          f"decode+validate {timings['decode+validate'] * 1e6:.0f} us (this process, 200 each)")
-    rates: dict[str, list[float]] = {mode: [] for mode in MODES}  # messages/s per round
-    for round_ in range(args.rounds):
-        for mode in MODES:
-            count = max(50, args.transitions // batch // (4 if mode == "codec+replay" else 1))
-            if mode == "codec only":
-                start = time.perf_counter()
-                for _ in range(count):
-                    decode(encode(message), "transitions")
-                rates[mode].append(count / (time.perf_counter() - start))
-                continue
-            key = f"bench/{TOPICS[mode]}/b{batch}r{round_}m{MODES.index(mode)}/{count}"
-            pub = session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
-            time.sleep(0.2)
+    compiled = codec.compiled_path()
+    costs = {}
+    for path in (True, False):
+        if path and not compiled:
+            continue
+        codec.use_compiled_path(path)
+        decode(encode(message), "transitions")
+        costs[path] = _per_message(lambda: decode(encode(message), "transitions"))
+    codec.use_compiled_path(compiled)
+    rates: dict[str, float] = {}
+    for mode in ("warm-up", *MODES):  # warm-up: raw zenoh, not counted (a fresh link's first messages are slow)
+        count = max(50, args.transitions // batch // (4 if mode == "codec+replay" else 1))
+        if mode in ("codec only", "codec, Python"):
+            codec.use_compiled_path(compiled and mode == "codec only")
             start = time.perf_counter()
             for _ in range(count):
-                # Encode every message in the codec modes: the sender's cost is part of the transport.
-                if mode == "raw zenoh":
-                    pub.put(payload)
-                elif mode == "raw, copies":
-                    pub.put(b"".join((payload, b"")))  # a new bytes object of the same content
-                else:
-                    pub.put(encode(message))
-            while key not in finished:
-                if time.perf_counter() - start > 300:
-                    raise SystemExit(f"{mode}: receiver did not get all messages")
-                time.sleep(0.0005)
-            rates[mode].append(count / (finished[key] - start))
-            pub.undeclare()
-    raw = max(rates["raw zenoh"])
-    print(f"{'mode':<13} {'msgs/s':>9} {'transitions/s':>14} {'MB/s':>8} {'vs raw':>7} {'median of rounds':>17}")
-    for mode, per_round in rates.items():
-        best = max(per_round)
-        median = statistics.median(r / q for r, q in zip(per_round, rates["raw zenoh"], strict=True))
-        print(f"{mode:<13} {best:>9.0f} {best * batch:>14.0f} {best * len(payload) / 1e6:>8.1f} {best / raw:>7.2f} "
-              f"{median:>17.2f}")
+                decode(encode(message), "transitions")
+            rates[mode] = count / (time.perf_counter() - start)
+            codec.use_compiled_path(compiled)
+            continue
+        key = f"bench/{TOPICS.get(mode, 'raw')}/b{batch}r{round_}m{(*MODES, mode).index(mode)}/{count}"
+        pub = session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+        time.sleep(0.2)
+        start = time.perf_counter()
+        for _ in range(count):
+            # Encode every message in the codec modes: the sender's cost is part of the transport.
+            if mode in ("raw zenoh", "warm-up"):
+                pub.put(payload)
+            elif mode == "raw, copies":
+                pub.put(b"".join((payload, b"")))  # a new bytes object of the same content
+            else:
+                pub.put(encode(message))
+        while key not in finished:
+            if time.perf_counter() - start > 300:
+                raise SystemExit(f"{mode}: receiver did not get all messages")
+            time.sleep(0.0005)
+        if mode != "warm-up":
+            rates[mode] = count / (finished[key] - start)
+        pub.undeclare()
+    return {"bytes": len(payload), "rates": rates, "codec_us": costs.get(True, float("nan")) * 1e6,
+            "python_us": costs[False] * 1e6}
 
 
 if __name__ == "__main__":

@@ -11,6 +11,7 @@ from collections.abc import Callable
 import zenoh
 
 from protocol import Keys, Message, ProtocolError, RejectionCounter, encode
+from runtime.allocator import tune_allocator
 from runtime.config import ConfigError
 from runtime.session import ZenohConfig, open_session
 
@@ -30,6 +31,7 @@ class Node:
 
     def __init__(self, role: str, node_id: str, keys: Keys, zenoh_config: ZenohConfig) -> None:
         self.role, self.id, self.keys = role, node_id, keys
+        tune_allocator()  # every message in or out is a fresh buffer: keep their memory mapped (runtime/allocator.py)
         self.session = open_session(zenoh_config, say=lambda text: log.warning("%s/%s: %s", role, node_id, text))
         try:
             self._refuse_a_taken_id()

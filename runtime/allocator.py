@@ -1,0 +1,43 @@
+"""glibc malloc settings for processes that send and receive large messages.
+
+Every message a role sends is a fresh ``bytes`` of its frame, and every one it receives is another (Zenoh's
+payload copied out). With glibc's defaults, blocks above the mmap threshold (128 KiB, raised on the fly up to
+32 MiB) and free memory at the heap's top beyond the trim threshold go back to the kernel when freed, so the
+next message of that size page-faults its memory in again: about 70 faults for a 282 KiB frame of 256
+transitions, which made a fresh copy of a payload 5x slower to send than the payload itself
+(bench/transport.py, "raw, copies"). Fixed thresholds keep that memory in the process instead.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import logging
+import sys
+
+log = logging.getLogger("runtime.allocator")
+
+_M_TRIM_THRESHOLD = -1  # glibc's mallopt parameters (malloc.h)
+_M_MMAP_THRESHOLD = -3
+MMAP_THRESHOLD = 32 << 20  # glibc's largest (HEAP_MAX_SIZE / 2 on 64-bit): a larger one is refused
+TRIM_THRESHOLD = 128 << 20  # free memory at the heap's top kept for reuse before it goes back to the kernel
+
+
+def tune_allocator(mmap_threshold: int = MMAP_THRESHOLD, trim_threshold: int = TRIM_THRESHOLD) -> bool:
+    """Set glibc's mmap and trim thresholds for this process; False where this is not glibc (nothing changed).
+
+    Costs up to ``trim_threshold`` bytes of resident memory that the defaults would have returned.
+    """
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):  # musl and others: no mallopt
+        return False
+    mallopt.argtypes, mallopt.restype = (ctypes.c_int, ctypes.c_int), ctypes.c_int
+    ok = mallopt(_M_MMAP_THRESHOLD, mmap_threshold) == 1 and mallopt(_M_TRIM_THRESHOLD, trim_threshold) == 1
+    if not ok:
+        log.warning("mallopt refused the thresholds (mmap %d, trim %d): glibc's defaults stay", mmap_threshold,
+                    trim_threshold)
+    return ok
