@@ -10,7 +10,8 @@ on its own ``transitions/<id>`` key, unpaced (real actors also follow the replay
 Per N it prints transitions/s sent and stored, refused (the replay's rejection count), lost (sent -
 stored - refused after a drain), the replay's CPU share and its RSS (peak), and the knee: the N beyond
 which stored/s grows less than 10 %. Rows go to docs/results/ingest.csv with the machine's
-reference figure. On a 2-core machine the publishers take cores from the replay: the knee there is
+reference figure and whether the codec ran compiled (NAVISTAR_PURE_PYTHON_CODEC=1: its pure-Python
+path, in every process). On a 2-core machine the publishers take cores from the replay: the knee there is
 the machine's, not the replay's alone. "Sent" counts the puts Zenoh accepted: a put with no route
 (a publisher whose link to the router dropped) returns at once and counts as sent and lost.
 """
@@ -30,8 +31,8 @@ from results import append_row, reference_gflops
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "docs" / "results" / "ingest.csv"
-COLUMNS = ("date", "commit", "reference_gflops", "publishers", "batch", "seconds", "sent_per_s", "stored_per_s",
-           "refused", "lost", "replay_cpu", "replay_rss_mb")
+COLUMNS = ("date", "commit", "reference_gflops", "compiled_codec", "publishers", "batch", "seconds", "sent_per_s",
+           "stored_per_s", "refused", "lost", "replay_cpu", "replay_rss_mb")
 
 PUBLISHER = """
 import sys, time, zenoh
@@ -81,6 +82,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-results", action="store_true", help=f"do not append to {RESULTS.relative_to(ROOT)}")
     args = p.parse_args(argv)
     counts = [int(n) for n in args.publishers.split(",")]
+    from protocol import codec
+
+    compiled = codec.compiled_path()  # the replay process inherits the setting (NAVISTAR_PURE_PYTHON_CODEC)
     gflops = reference_gflops()
     print(f"machine reference: {gflops:.1f} GFLOP/s (1 thread, 256x256 matmuls)", flush=True)
 
@@ -166,7 +170,7 @@ def main(argv: list[str] | None = None) -> int:
                                 text=True).stdout.strip()
         for row in rows:
             append_row(RESULTS, COLUMNS, {"date": time.strftime("%Y-%m-%d %H:%M"), "commit": commit,
-                                          "reference_gflops": round(gflops, 1), **row})
+                                          "reference_gflops": round(gflops, 1), "compiled_codec": compiled, **row})
         print(f"appended {len(rows)} rows to {RESULTS.relative_to(ROOT)}")
     print(json.dumps({"knee_publishers": knee, "best_stored_per_s": best["stored_per_s"]}))
     return 0

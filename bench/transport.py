@@ -30,15 +30,21 @@ import statistics
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import zenoh
+from results import append_row, reference_gflops
 
 from protocol import Message, codec, decode, encode
 from protocol.messages import transitions_message
 from runtime.allocator import tune_allocator
 from runtime.session import ZenohConfig, open_session
 
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "docs" / "results" / "transport.csv"
+COLUMNS = ("date", "commit", "reference_gflops", "compiled_codec", "allocator", "batch", "mode", "msgs_per_s",
+           "transitions_per_s", "vs_raw", "median_vs_raw", "rounds", "codec_us", "python_codec_us")
 MODES = ("raw zenoh", "raw, copies", "codec only", "codec, Python", "codec+zenoh", "codec+replay")
 # modes that go through Zenoh: the receiver's work per topic
 TOPICS = {"raw zenoh": "raw", "raw, copies": "raw", "codec+zenoh": "codec", "codec+replay": "replay"}
@@ -63,7 +69,7 @@ def make_batch(batch: int, humans: int, history: int) -> Message:
 
 def set_allocator(name: str) -> None:
     if name == "tuned" and not tune_allocator():
-        raise SystemExit("--allocator tuned: this is not glibc (mallopt refused or missing)")
+        raise SystemExit("--allocator tuned: mallopt refused, missing (not glibc) or NAVISTAR_MALLOC_DEFAULTS=1 is set")
 
 
 def receiver(endpoint: str, allocator: str) -> None:
@@ -113,6 +119,8 @@ def main() -> None:
     parser.add_argument("--allocator", default="tuned,glibc",
                         help="malloc settings of both processes, comma-separated: tuned (runtime/allocator.py, what "
                              "the roles set), glibc (its defaults); default tuned,glibc")
+    parser.add_argument("--no-results", action="store_true",
+                        help="do not append the figures to docs/results/transport.csv")
     parser.add_argument("--one-round", help=argparse.SUPPRESS)  # a sender for one (round, allocator): JSON out
     parser.add_argument("--receiver", help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -126,7 +134,9 @@ def main() -> None:
     allocators = args.allocator.split(",")
     if not set(allocators) <= {"tuned", "glibc"}:
         parser.error(f"--allocator: {args.allocator!r}: each must be tuned or glibc")
-    print(f"compiled codec: {'yes' if codec.compiled_path() else 'no (pure Python)'}; allocators: {allocators}")
+    gflops = reference_gflops()  # the machine's speed, before the run loads it
+    print(f"compiled codec: {'yes' if codec.compiled_path() else 'no (pure Python)'}; allocators: {allocators}; "
+          f"machine reference {gflops:.1f} GFLOP/s")
     results: dict[str, list[dict]] = {name: [] for name in allocators}
     for round_ in range(args.rounds):
         for name in allocators:
@@ -138,12 +148,22 @@ def main() -> None:
                 raise SystemExit(f"round {round_}, allocator {name} failed:\n{done.stderr[-3000:]}")
             results[name].append(json.loads(done.stdout.strip().splitlines()[-1]))
             print(f"round {round_ + 1}/{args.rounds}, allocator {name}: done", flush=True)
+    rows = []
     for batch in batches:
-        report(batch, {name: [r[str(batch)] for r in rounds] for name, rounds in results.items()})
+        rows += report(batch, {name: [r[str(batch)] for r in rounds] for name, rounds in results.items()})
+    if not args.no_results:
+        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True,
+                                text=True, check=False).stdout.strip()
+        for row in rows:
+            append_row(RESULTS, COLUMNS, {"date": time.strftime("%Y-%m-%d %H:%M"), "commit": commit,
+                                          "reference_gflops": round(gflops, 1), "compiled_codec": codec.compiled_path(),
+                                          "rounds": args.rounds, **row})
+        print(f"appended {len(rows)} rows to {RESULTS.relative_to(ROOT)}")
 
 
-def report(batch: int, runs: dict[str, list[dict]]) -> None:
-    """Tables of one B: per allocator, each mode's best over the rounds and its ratios to raw zenoh."""
+def report(batch: int, runs: dict[str, list[dict]]) -> list[dict]:
+    """Tables of one B: per allocator, each mode's best over the rounds and its ratios to raw zenoh (the rows)."""
+    rows = []
     first = next(iter(runs.values()))[0]
     print(f"\nB={batch}: {first['bytes'] / 1024:.1f} KiB per message; encode + decode + validate "
           f"{first['codec_us']:.1f} us compiled, {first['python_us']:.1f} us pure Python (sender, 200 each)")
@@ -157,6 +177,10 @@ def report(batch: int, runs: dict[str, list[dict]]) -> None:
             median = statistics.median(r / q for r, q in zip(per_round, rates["raw zenoh"], strict=True))
             print(f"  {mode:<14} {best:>9.0f} {best * batch:>14.0f} {best * first['bytes'] / 1e6:>8.1f} "
                   f"{best / raw:>7.2f} {median:>17.2f}")
+            rows.append({"allocator": name, "batch": batch, "mode": mode, "msgs_per_s": round(best),
+                         "transitions_per_s": round(best * batch), "vs_raw": best / raw, "median_vs_raw": median,
+                         "codec_us": min(r["codec_us"] for r in rounds),
+                         "python_codec_us": min(r["python_us"] for r in rounds)})
     if {"tuned", "glibc"} <= runs.keys():
         def best(name: str, mode: str) -> float:
             return max(r["rates"][mode] for r in runs[name])
@@ -164,6 +188,7 @@ def report(batch: int, runs: dict[str, list[dict]]) -> None:
         line = ", ".join(f"{mode} {best('tuned', mode) / best('glibc', mode):.2f}x"
                          for mode in ("raw, copies", "codec+zenoh", "codec+replay"))
         print(f"tuned / glibc allocator (best msgs/s): {line}")
+    return rows
 
 
 def one_round(args: argparse.Namespace, round_: int) -> dict:

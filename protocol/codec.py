@@ -26,6 +26,12 @@ decoding). A message with a known table then gets its meta checks and its value 
 over whole runs of arrays at once (protocol.schemas.value_plan); anything that fails there, or any table
 not seen before, goes through the full checks, which give the reason. The decoded arrays are views of
 one structured view of the data section.
+
+Compiled: where protocol/_fastcodec.c was built at install, a known layout's per-message work (meta checks,
+meta JSON written or read, arrays copied, value checks, array views) runs in one C call per message. It only
+ever accepts what the Python checks accept, and answers "not mine" for anything else (meta JSON with spaces
+or escapes, an array that is not C-contiguous, any failed check), which then takes the Python path above.
+tests/test_fastcodec.py holds both paths to the same bytes and the same refusals.
 """
 
 from __future__ import annotations

@@ -13,6 +13,7 @@ from __future__ import annotations
 import ctypes
 import ctypes.util
 import logging
+import os
 import sys
 
 log = logging.getLogger("runtime.allocator")
@@ -24,11 +25,12 @@ TRIM_THRESHOLD = 128 << 20  # free memory at the heap's top kept for reuse befor
 
 
 def tune_allocator(mmap_threshold: int = MMAP_THRESHOLD, trim_threshold: int = TRIM_THRESHOLD) -> bool:
-    """Set glibc's mmap and trim thresholds for this process; False where this is not glibc (nothing changed).
+    """Set glibc's mmap and trim thresholds for this process; False where this is not glibc, or where
+    NAVISTAR_MALLOC_DEFAULTS=1 keeps glibc's defaults (nothing changed then).
 
     Costs up to ``trim_threshold`` bytes of resident memory that the defaults would have returned.
     """
-    if not sys.platform.startswith("linux"):
+    if not sys.platform.startswith("linux") or os.environ.get("NAVISTAR_MALLOC_DEFAULTS", "") == "1":
         return False
     try:
         libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
