@@ -60,7 +60,8 @@ typedef struct {
     Py_ssize_t nchecks;
     Slot *slots;
     Py_ssize_t nslots;
-    Py_ssize_t end;         /* the data section must hold this many bytes (encoding: exactly these) */
+    Py_ssize_t end;         /* decoding: the data section holds at least this many bytes (the arrays' ends) */
+    Py_ssize_t data_len;    /* encoding: the data section's bytes (the arrays and the padding after each) */
     Py_ssize_t max_bytes;   /* decoding: the message type's size limit */
     int packed;             /* the arrays follow each other, each padded to 8 bytes: a layout to encode */
     PyObject *head, *tail;  /* the header before and after the meta JSON (bytes) */
@@ -190,7 +191,7 @@ static int field_ok(const MetaField *f, PyObject *v) {
         case K_FLOAT:
             if (PyFloat_Check(v)) {
                 if (!isfinite(PyFloat_AS_DOUBLE(v))) return 0;
-            } else if (PyLong_Check(v) && !PyBool_Check(v)) {
+            } else if (PyLong_CheckExact(v)) {  /* (an int subclass may define its own __float__: Python decides) */
                 double x = PyLong_AsDouble(v);
                 if (x == -1.0 && PyErr_Occurred()) {  /* beyond a float64: not finite */
                     PyErr_Clear();
@@ -291,7 +292,8 @@ static int parse_check(PyObject *item, Check *c) {
     PyObject *low, *high;
     int type, finite;
     if (!PyArg_ParseTuple(item, "innpOO", &type, &c->offset, &c->count, &finite, &low, &high)) return -1;
-    if (type < 0 || type >= T_COUNT || c->offset < 0 || c->count < 0) {
+    if (type < 0 || type >= T_COUNT || c->offset < 0 || c->count < 0 || c->offset > PY_SSIZE_T_MAX / 4
+        || c->count > PY_SSIZE_T_MAX / 32) {
         PyErr_SetString(PyExc_ValueError, "check: bad type, offset or count");
         return -1;
     }
@@ -380,7 +382,7 @@ static int Layout_init(Layout *self, PyObject *args, PyObject *kwds) {
     static char *keywords[] = {"fields", "checks", "slots", "head", "tail", "max_bytes", "version", NULL};
     PyObject *fields, *checks, *slots, *head, *tail;
     unsigned int version;
-    if (self->checks || self->slots) {
+    if (self->fields || self->checks || self->slots) {
         PyErr_SetString(PyExc_TypeError, "a Layout is initialised once");
         return -1;
     }
@@ -427,7 +429,8 @@ static int Layout_init(Layout *self, PyObject *args, PyObject *kwds) {
         if (s->offset != (self->nslots ? self->slots[self->nslots - 1].offset + self->slots[self->nslots - 1].nbytes
                                               + self->slots[self->nslots - 1].pad : 0))
             self->packed = 0;
-        if (s->offset + s->nbytes + s->pad > self->end) self->end = s->offset + s->nbytes + s->pad;
+        if (s->offset + s->nbytes > self->end) self->end = s->offset + s->nbytes;
+        if (s->offset + s->nbytes + s->pad > self->data_len) self->data_len = s->offset + s->nbytes + s->pad;
     }
     Py_INCREF(head);
     self->head = head;
@@ -488,7 +491,10 @@ static int put_value(Out *o, PyObject *v, int depth) {
     PyObject *text;
     if (PyLong_CheckExact(v)) {
         text = PyObject_Repr(v);  /* json: int.__repr__ */
-        if (!text) return -1;
+        if (!text) {  /* e.g. more digits than int -> str converts: the Python path raises what json raises */
+            PyErr_Clear();
+            return 0;
+        }
     } else if (PyFloat_CheckExact(v)) {
         double x = PyFloat_AS_DOUBLE(v);
         if (!isfinite(x)) return 0;  /* json raises: the Python path says so */
@@ -537,6 +543,11 @@ static PyObject *meta_json(PyObject *module, PyObject *meta) {
 
 /* --------------------------------------------------------------------------------------------- encoding */
 
+static void release(PyArrayObject **held, Py_ssize_t count, PyArrayObject **stack) {
+    for (Py_ssize_t k = 0; k < count; k++) Py_DECREF(held[k]);
+    if (held != stack) PyMem_Free(held);
+}
+
 /* The frame of (meta, arrays), or None when meta fails a check or is outside the JSON subset above, an array
  * does not fit this layout exactly (a numpy array of the same dtype and shape, C-contiguous, not byte-swapped)
  * or a value check fails: protocol.codec then takes its full path, which says what was wrong. */
@@ -544,12 +555,14 @@ static PyObject *Layout_encode(Layout *self, PyObject *args) {
     PyObject *meta_dict, *arrays, *meta = NULL;
     if (!PyArg_ParseTuple(args, "O!O!", &PyDict_Type, &meta_dict, &PyDict_Type, &arrays)) return NULL;
     if (!self->packed || PyDict_GET_SIZE(arrays) != self->nslots || !meta_ok(self, meta_dict)) Py_RETURN_NONE;
-    const char *given[64];
-    const char **data = self->nslots <= 64 ? given : PyMem_Malloc(self->nslots * sizeof(char *));
-    if (!data) return PyErr_NoMemory();
+    /* references to the arrays for as long as their memory is read (a key's __eq__ could change the dict) */
+    PyArrayObject *given[64];
+    PyArrayObject **held = self->nslots <= 64 ? given : PyMem_Malloc(self->nslots * sizeof(PyArrayObject *));
+    if (!held) return PyErr_NoMemory();
+    Py_ssize_t got = 0;
     PyObject *frame = NULL;
-    for (Py_ssize_t k = 0; k < self->nslots; k++) {
-        const Slot *s = &self->slots[k];
+    for (; got < self->nslots; got++) {
+        const Slot *s = &self->slots[got];
         PyObject *array = PyDict_GetItemWithError(arrays, s->name);
         if (!array) {
             if (PyErr_Occurred()) goto error;
@@ -562,7 +575,8 @@ static PyObject *Layout_encode(Layout *self, PyObject *args) {
             goto no;
         for (int d = 0; d < s->ndim; d++)
             if (PyArray_DIMS(a)[d] != s->shape[d]) goto no;
-        data[k] = PyArray_BYTES(a);
+        Py_INCREF(a);
+        held[got] = a;
     }
     meta = meta_json(NULL, meta_dict);
     if (!meta) goto error;
@@ -572,7 +586,7 @@ static PyObject *Layout_encode(Layout *self, PyObject *args) {
     if (meta_len > 0xFFFFFFFFLL - head_len - tail_len) goto no;
     Py_ssize_t header_len = head_len + meta_len + tail_len;
     Py_ssize_t data_start = (12 + header_len + 7) & ~(Py_ssize_t)7;
-    frame = PyBytes_FromStringAndSize(NULL, data_start + self->end);
+    frame = PyBytes_FromStringAndSize(NULL, data_start + self->data_len);
     if (!frame) goto error;
     unsigned char *out = (unsigned char *)PyBytes_AS_STRING(frame);
     uint32_t length = (uint32_t)header_len;
@@ -591,24 +605,24 @@ static PyObject *Layout_encode(Layout *self, PyObject *args) {
     memset(at, 0, out + data_start - at);
     at = out + data_start;
     for (Py_ssize_t k = 0; k < self->nslots; k++) {
-        memcpy(at, data[k], self->slots[k].nbytes);
+        memcpy(at, PyArray_BYTES(held[k]), self->slots[k].nbytes);
         at += self->slots[k].nbytes;
         memset(at, 0, self->slots[k].pad);
         at += self->slots[k].pad;
     }
-    if (!checks_pass(self, out, data_start + self->end, data_start)) {
+    if (!checks_pass(self, out, data_start + self->data_len, data_start)) {
         Py_CLEAR(frame);
         goto no;
     }
-    if (data != given) PyMem_Free(data);
+    release(held, got, given);
     Py_DECREF(meta);
     return frame;
 no:
-    if (data != given) PyMem_Free(data);
+    release(held, got, given);
     Py_XDECREF(meta);
     Py_RETURN_NONE;
 error:
-    if (data != given) PyMem_Free(data);
+    release(held, got, given);
     Py_XDECREF(meta);
     return NULL;
 }

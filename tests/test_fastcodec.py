@@ -292,6 +292,13 @@ def test_compiled_decoder_refuses_what_it_cannot_read_safely():
     for end in (-(2**40), -1, 0, 11, 12, header_end - 1, header_end + 1, len(raw), len(raw) + 1, 2**62):
         assert layout.compiled.decode(raw, end) is None
     assert layout.compiled.decode(raw[:header_end + 8], header_end) is None  # arrays cut off
+    five = encode(transitions(b=5))  # its last array (step, int32) is 20 bytes: 4 bytes of padding follow
+    decode(five)
+    decode(five)
+    five_end = PREFIX.size + PREFIX.unpack_from(five)[3]
+    (layout5,) = codec._DECODING[five[five.rindex(b',"arrays":'):five_end]]
+    assert layout5.compiled.decode(five[:-4], five_end) is not None  # the padding after the last array may go
+    assert layout5.compiled.decode(five[:-5], five_end) is None
     assert layout.compiled.decode(raw + b"\0" * (64 << 20), header_end) is None  # over the size limit
     with pytest.raises(TypeError):
         layout.compiled.decode(bytearray(raw), header_end)  # views need immutable bytes
