@@ -92,6 +92,18 @@ def test_the_containers_command_lines_are_navistar_s():
             assert args.run_id == "navistar"
 
 
+def test_the_container_build_copies_every_package_and_the_build_script():
+    """The image installs what pip installs here: each package of pyproject.toml, and setup.py (the codec's
+    compiled fast path), which a COPY list kept by hand had missed."""
+    tomllib = pytest.importorskip("tomllib")  # Python 3.11+
+    dockerfile = (REPO / "deploy" / "container" / "Dockerfile").read_text()
+    copied = {name for line in re.findall(r"^COPY (.+) \S+$", dockerfile, re.M) for name in line.split()}
+    packages = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"]["find"]
+    wanted = {name.rstrip("*") for name in packages["include"]} | {"pyproject.toml", "setup.py", "constraints.txt"}
+    assert wanted <= copied, sorted(wanted - copied)
+    assert 'python -c "import protocol._fastcodec"' in dockerfile  # the build fails if the extension did not build
+
+
 def test_the_runs_objects_hold_its_files_and_an_actors_pod_only_actors_credentials(tmp_path):
     run_dir = tmp_path / "run"
     done = prepare(run_dir, "cluster.listen=tls/0.0.0.0:7447", "cluster.num_actors=0", "cluster.remote_actors=2",

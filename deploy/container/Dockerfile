@@ -11,7 +11,7 @@ RUN apt-get update && apt-get install -y --no-install-recommends openssl \
 
 ARG TORCH_INDEX=https://download.pytorch.org/whl/cpu
 WORKDIR /opt/navistar
-COPY pyproject.toml constraints.txt README.md ./
+COPY pyproject.toml setup.py constraints.txt README.md ./
 COPY navistar ./navistar
 COPY crowd_env ./crowd_env
 COPY learner ./learner
@@ -22,9 +22,14 @@ COPY protocol ./protocol
 COPY deploy ./deploy
 COPY networks ./networks
 COPY runtime ./runtime
-RUN pip install --no-cache-dir --index-url "$TORCH_INDEX" torch==2.13.0 \
+# gcc only while installing: it compiles the codec's fast path (protocol/_fastcodec.c; without it the codec
+# runs its pure-Python path, 2-4x slower per message), then goes.
+RUN apt-get update && apt-get install -y --no-install-recommends gcc libc6-dev \
+    && pip install --no-cache-dir --index-url "$TORCH_INDEX" torch==2.13.0 \
     && pip install --no-cache-dir -c constraints.txt . \
-    && pip install --no-cache-dir -c constraints.txt --no-deps pyrvo==0.4.3
+    && pip install --no-cache-dir -c constraints.txt --no-deps pyrvo==0.4.3 \
+    && python -c "import protocol._fastcodec" \
+    && apt-get purge -y gcc libc6-dev && apt-get autoremove -y && rm -rf /var/lib/apt/lists/*
 
 # Roles keep nothing in the image (the run folder is a volume: deploy/k8s/navistar.yaml) and run as a
 # user without privileges; the manifests give that uid the volume through fsGroup.
