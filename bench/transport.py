@@ -165,8 +165,10 @@ def report(batch: int, runs: dict[str, list[dict]]) -> list[dict]:
     """Tables of one B: per allocator, each mode's best over the rounds and its ratios to raw zenoh (the rows)."""
     rows = []
     first = next(iter(runs.values()))[0]
+    every = [r for rounds in runs.values() for r in rounds]
     print(f"\nB={batch}: {first['bytes'] / 1024:.1f} KiB per message; encode + decode + validate "
-          f"{first['codec_us']:.1f} us compiled, {first['python_us']:.1f} us pure Python (sender, 200 each)")
+          f"{min(r['codec_us'] for r in every):.1f} us compiled, {min(r['python_us'] for r in every):.1f} us "
+          f"pure Python (the sender, best of 200-message loops)")
     for name, rounds in runs.items():
         rates = {mode: [r["rates"][mode] for r in rounds] for mode in MODES}
         raw = max(rates["raw zenoh"])

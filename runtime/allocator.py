@@ -3,9 +3,9 @@
 Every message a role sends is a fresh ``bytes`` of its frame, and every one it receives is another (Zenoh's
 payload copied out). With glibc's defaults, blocks above the mmap threshold (128 KiB, raised on the fly up to
 32 MiB) and free memory at the heap's top beyond the trim threshold go back to the kernel when freed, so the
-next message of that size page-faults its memory in again: about 70 faults for a 282 KiB frame of 256
-transitions, which made a fresh copy of a payload 5x slower to send than the payload itself
-(bench/transport.py, "raw, copies"). Fixed thresholds keep that memory in the process instead.
+next message of that size page-faults its memory in again: 114 minor faults per 300 kB message sent and
+received (tests/test_allocator.py), which made a fresh copy of a 283 KiB payload 5-7x slower to send than
+the payload itself (bench/transport.py, "raw, copies"). Fixed thresholds keep that memory in the process.
 """
 
 from __future__ import annotations
