@@ -18,6 +18,7 @@ import pytest
 
 from protocol import SCHEMA_VERSION, Message, ProtocolError, codec, decode, encode, schemas
 from protocol.codec import PREFIX
+from protocol.keys import check_id
 
 pytestmark = pytest.mark.skipif(codec._fastcodec is None, reason="protocol._fastcodec is not built")
 
@@ -155,16 +156,17 @@ def test_ids_with_a_trailing_newline_are_refused(both):
     """ID_PATTERN ended in "$", which also matches before a final newline: "a0\\n" passed as an actor id."""
     for result in both(lambda: _encoded(transitions(meta={"actor_id": "a0\n", "seq": 1, "sent_at": 0.0}))):
         assert result == "schema"
-    header = b'{"type":"control","meta":{"command":"stop"},"arrays":[]}'
-    status = json.dumps({"type": "status", "meta": {"role": "actor", "id": "a0\n", "state": "s"}, "arrays": []},
-                        separators=(",", ":")).encode()
-    for raw in (header, status):
-        frame = struct.pack("<4sHHI", b"NVST", SCHEMA_VERSION, 0, len(raw)) + raw + b"\0" * ((-len(raw) - 12) % 8)
-        assert both(lambda frame=frame: _decoded(frame))[0] == both(lambda frame=frame: _decoded(frame))[1]
-    assert both(lambda: _decoded(_frame_of(status)))[0] == "schema"
-    with pytest.raises(ValueError, match="must be 1-64"):
-        from protocol.keys import check_id
+    def status(node_id: str) -> bytes:
+        meta = {"role": "actor", "id": node_id, "state": "s"}
+        return _frame_of(json.dumps({"type": "status", "meta": meta, "arrays": []}, separators=(",", ":")).encode())
 
+    def warm_then_decode():
+        assert isinstance(_decoded(status("a0")), tuple)  # twice: the second one is read with the known layout
+        assert isinstance(_decoded(status("a0")), tuple)
+        return _decoded(status("a0\n"))
+
+    assert both(warm_then_decode) == ["schema", "schema"]
+    with pytest.raises(ValueError, match="must be 1-64"):
         check_id("actor", "a0\n")
 
 
