@@ -138,10 +138,15 @@ class EncoderActorAgent(AgentBase):
     _encode_online: Callable[..., torch.Tensor]
     _encode_target: Callable[..., torch.Tensor] | None
 
-    def _maybe_compile(self, encoder: torch.nn.Module) -> Callable[..., torch.Tensor]:
+    def _maybe_compile(self, fn: Callable[..., Any]) -> Callable[..., Any]:
+        """``fn`` compiled as ``learner.compile`` says (fixed shapes: the update's batch size never changes)."""
         if self.config.compile == "off":
-            return encoder
-        return torch.compile(encoder, mode=self.config.compile, dynamic=False)
+            return fn
+        if self.config.compile == "default" and self.device.type == "cpu":
+            # A C++ wrapper calls the kernels instead of Python: measured 1.38-1.41x over eager where the Python
+            # wrapper gave 1.22x (STAR quick, 1 thread), for a longer first compile (inductor caches it on disk).
+            return torch.compile(fn, dynamic=False, options={"cpp_wrapper": True})
+        return torch.compile(fn, mode=self.config.compile, dynamic=False)
 
     def _autocast(self) -> contextlib.AbstractContextManager:
         if self.config.precision != "bf16":
@@ -213,9 +218,12 @@ class SacAgent(EncoderActorAgent):
         feature_dim = self.encoder.feature_dim
         self.actor = build_actor(feature_dim, cfg.actor_hidden, v_pref)
         self.loss = build_loss(self.actor, build_qvalue(feature_dim, cfg.critic_hidden), cfg, v_pref).to(self.device)
-        # The passes the update and acting run (compiled if the config says so; same modules, same weights).
-        self._encode_online = self._maybe_compile(self.encoder)
-        self._encode_target = self._maybe_compile(self.target_encoder)
+        # Acting and evaluation run the encoders eagerly (any batch size). The update runs as two graphs, the
+        # critic's half and the actor's, which ``learner.compile`` compiles whole: encoder passes, heads and
+        # TorchRL's losses with their backward, so the many small operators of a small model fuse.
+        self._encode_online, self._encode_target = self.encoder, self.target_encoder
+        self._critic_graph = self._maybe_compile(self._critic_pass)
+        self._actor_graph = self._maybe_compile(self._actor_pass)
         self.target_updater = SoftUpdate(self.loss, tau=cfg.tau)
         self.actor_params = list(self.loss.actor_network_params.values(True, True))
         self.critic_params = [
@@ -269,6 +277,50 @@ class SacAgent(EncoderActorAgent):
             self.critic_optim.state.pop(param, None)  # fresh Adam moments for the heads; the encoder's stay
 
     # ------------------------------------------------------------------ update
+    def _features(self, encoder: torch.nn.Module, agents: torch.Tensor, visible: torch.Tensor,
+                  robot: torch.Tensor) -> torch.Tensor:
+        with self._autocast():
+            return encoder(agents, visible, robot).float()
+
+    def _critic_pass(self, obs: tuple[torch.Tensor, ...], next_obs: tuple[torch.Tensor, ...], action: torch.Tensor,
+                     reward: torch.Tensor, done: torch.Tensor, terminated: torch.Tensor
+                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The critic's loss (Q heads + encoder), its mean TD error and the detached features the actor reads.
+
+        ``obs`` / ``next_obs``: (agents, visible, robot). One function so that ``learner.compile`` makes one graph
+        of the three encoder passes, the heads and TorchRL's ``qvalue_v2_loss``.
+        """
+        features = self._features(self.encoder, *obs)
+        with torch.no_grad():
+            next_actor_features = self._features(self.encoder, *next_obs)
+            next_features = self._features(self.target_encoder, *next_obs)
+        td = TensorDict(
+            {
+                FEATURES: features,
+                ACTOR_FEATURES: features.detach(),
+                "action": action,
+                "next": {
+                    FEATURES: next_features,
+                    ACTOR_FEATURES: next_actor_features,
+                    "reward": reward,
+                    "done": done,
+                    "terminated": terminated,
+                },
+            },
+            batch_size=action.shape[:1],
+        )
+        with self._autocast():
+            loss_q, meta = self.loss.qvalue_v2_loss(td)
+        return loss_q, meta["td_error"].detach().mean(), features.detach()
+
+    def _actor_pass(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The actor's loss on detached ``features`` (no gradient into the encoder) and the log-probabilities
+        of its sampled actions (for the temperature)."""
+        td = TensorDict({FEATURES: features, ACTOR_FEATURES: features}, batch_size=features.shape[:1])
+        with self._autocast():
+            loss_actor, meta = self.loss.actor_loss(td)
+        return loss_actor, meta["log_prob"].float()
+
     def update(self, batch: TensorDictBase) -> dict[str, float]:
         """One SAC gradient step on ``batch`` (transitions, see learner.batches); returns stats.
 
@@ -280,46 +332,25 @@ class SacAgent(EncoderActorAgent):
         reward = relabel(self.reward_fn, batch, cfg.reward_scale).to(self.device, non_blocking=True)
         batch = batch.to(self.device, non_blocking=True)
         self.encoder.train()
-        features = self.encode(batch)
         nxt = batch.get("next")
-        with torch.no_grad():
-            next_actor_features = self.encode(nxt)
-            next_features = self.encode(nxt, target=True)
-        td = TensorDict(
-            {
-                FEATURES: features,
-                ACTOR_FEATURES: features.detach(),
-                "action": batch.get("action"),
-                "next": {
-                    FEATURES: next_features,
-                    ACTOR_FEATURES: next_actor_features,
-                    "reward": reward,
-                    "done": nxt.get("done"),
-                    "terminated": nxt.get("terminated"),
-                },
-            },
-            batch_size=batch.batch_size,
-        )
         # Critic (Q heads + encoder).
-        with self._autocast():
-            loss_q, meta = self.loss.qvalue_v2_loss(td)
+        loss_q, td_error, features = self._critic_graph(
+            tuple(batch.get(k) for k in OBS_KEYS), tuple(nxt.get(k) for k in OBS_KEYS), batch.get("action"),
+            reward, nxt.get("done"), nxt.get("terminated"))
         self.critic_optim.zero_grad(set_to_none=True)
         loss_q.backward()
-        stats = {"loss_qvalue": loss_q.detach(), "td_error": meta["td_error"].detach().mean()}
+        stats = {"loss_qvalue": loss_q.detach(), "td_error": td_error}
         stats["grad_norm_critic"] = self._clip(self.critic_params)
         self.critic_optim.step()
 
         # Actor and temperature, on detached features (no gradient into the encoder).
         if self.num_updates % cfg.actor_update_interval == 0:
-            td_actor = td.select(FEATURES, ACTOR_FEATURES).detach()
-            with self._autocast():
-                loss_actor, meta_actor = self.loss.actor_loss(td_actor)
+            loss_actor, log_prob = self._actor_graph(features)
             self.actor_optim.zero_grad(set_to_none=True)
             loss_actor.backward()
             stats["grad_norm_actor"] = self._clip(self.actor_params)
             self.actor_optim.step()
-            log_prob = meta_actor["log_prob"].float()
-            loss_alpha = self.loss.alpha_loss(log_prob).mean()
+            loss_alpha = self.loss.alpha_loss(log_prob.detach()).mean()
             self.alpha_optim.zero_grad(set_to_none=True)
             loss_alpha.backward()
             self.alpha_optim.step()

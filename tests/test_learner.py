@@ -219,6 +219,27 @@ def test_bf16_autocast_update_runs_and_a_placement_change_resumes(batch, tmp_pat
     assert features.dtype == torch.float32  # heads and losses read fp32 features under any precision
 
 
+def test_the_compiled_update_equals_the_eager_one(batch):
+    """learner.compile=default compiles the critic's and the actor's halves of the update whole (encoder, heads,
+    TorchRL's losses, their backward): the same step as eager, to float rounding, stats and weights alike."""
+    import torch._inductor.config as inductor_config
+
+    eager, compiled = make_agent(), make_agent(compile="default")
+    with inductor_config.patch(fallback_random=True):  # the graph samples SAC's actions with torch's generator
+        for step in range(2):
+            torch.manual_seed(step)
+            expected = eager.update(batch)
+            torch.manual_seed(step)
+            got = compiled.update(batch)
+    assert expected.keys() == got.keys()
+    for key in expected:
+        assert got[key] == pytest.approx(expected[key], rel=1e-5, abs=1e-6), key
+    for mine, theirs in zip([*eager.critic_params, *eager.actor_params],
+                            [*compiled.critic_params, *compiled.actor_params], strict=True):
+        torch.testing.assert_close(theirs, mine, rtol=0, atol=1e-6)
+    assert compiled.alpha == pytest.approx(eager.alpha, rel=1e-6)
+
+
 # --------------------------------------------------------------------------- damaged checkpoint files
 @pytest.mark.parametrize(
     ("damage", "message"),
