@@ -8,10 +8,7 @@ values next to the bounds), and require equal results: the same bytes out, or th
 from __future__ import annotations
 
 import json
-import shutil
 import struct
-import sysconfig
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -21,15 +18,6 @@ from protocol.codec import PREFIX
 from protocol.keys import check_id
 
 pytestmark = pytest.mark.skipif(codec._fastcodec is None, reason="protocol._fastcodec is not built")
-
-
-def test_compiled_codec_is_built_where_a_compiler_is():
-    """An optional extension that silently failed to build would leave every role on the slow path."""
-    has_compiler = shutil.which("cc") or shutil.which("gcc")
-    has_headers = (Path(sysconfig.get_paths()["include"]) / "Python.h").exists()
-    if not (has_compiler and has_headers):
-        pytest.skip("no C compiler or no Python headers here: the codec runs its pure-Python path")
-    assert codec._fastcodec is not None, "protocol/_fastcodec.c did not build: run `pip install -e . -v` to see why"
 
 
 @pytest.fixture
