@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import logging
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -25,6 +26,7 @@ from learner.sac import ACTOR_FEATURES, FEATURES, build_actor, build_loss, build
 from networks.config import EncoderConfig, build_encoder
 
 Policy = Callable[[dict[str, np.ndarray]], np.ndarray]
+log = logging.getLogger("navistar.learner")
 
 
 class AgentBase:
@@ -139,14 +141,35 @@ class EncoderActorAgent(AgentBase):
     _encode_target: Callable[..., torch.Tensor] | None
 
     def _maybe_compile(self, fn: Callable[..., Any]) -> Callable[..., Any]:
-        """``fn`` compiled as ``learner.compile`` says (fixed shapes: the update's batch size never changes)."""
+        """``fn`` compiled as ``learner.compile`` says (fixed shapes: the update's batch size never changes).
+
+        The compile happens at the first call. If it fails (no C compiler, an unsupported operator) the learner
+        warns once and goes on with ``fn`` eagerly: the same maths, so a run never dies of its speed-up. The
+        functions compiled here are pure (no state changes), so running the failed call again eagerly is safe.
+        """
         if self.config.compile == "off":
             return fn
         if self.config.compile == "default" and self.device.type == "cpu":
             # A C++ wrapper calls the kernels instead of Python: measured 1.38-1.41x over eager where the Python
             # wrapper gave 1.22x (STAR quick, 1 thread), for a longer first compile (inductor caches it on disk).
-            return torch.compile(fn, dynamic=False, options={"cpp_wrapper": True})
-        return torch.compile(fn, mode=self.config.compile, dynamic=False)
+            compiled = torch.compile(fn, dynamic=False, options={"cpp_wrapper": True})
+        else:
+            compiled = torch.compile(fn, mode=self.config.compile, dynamic=False)
+        state = {"first": True, "fn": compiled}
+
+        def call(*args: Any) -> Any:
+            if not state["first"]:
+                return state["fn"](*args)
+            state["first"] = False
+            try:
+                return compiled(*args)
+            except Exception as err:  # any compile failure: fall back to the same maths, eagerly
+                log.warning("learner.compile=%s: compiling %s failed (%s: %s); running it eagerly instead",
+                            self.config.compile, fn.__name__, type(err).__name__, str(err).splitlines()[0][:200])
+                state["fn"] = fn
+                return fn(*args)
+
+        return call
 
     def _autocast(self) -> contextlib.AbstractContextManager:
         if self.config.precision != "bf16":

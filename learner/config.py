@@ -80,8 +80,10 @@ class LearnerConfig(Config):
     )
     compile: Literal["off", "default", "reduce-overhead"] = field(
         default="off",
-        metadata=doc("torch.compile the encoder passes: off; default; reduce-overhead (CUDA graphs). On a 2-core "
-                     "CPU: 77 s to compile for 1.17x (bench/gpu_learner.py measures it on a GPU)"),
+        metadata=doc("torch.compile each half of the SAC update whole (critic: encoder passes, Q heads, loss and "
+                     "backward; actor: head and loss), PPO's encoder passes: off; default (a C++ wrapper on a CPU); "
+                     "reduce-overhead (CUDA graphs). STAR quick, 1 CPU thread: 1.48x the updates/s after a "
+                     "50-230 s compile (bench/learner_speed.py; bench/gpu_learner.py on a GPU)"),
     )
 
     # Fields that say where and how the same maths runs: a checkpoint resumes under other values.

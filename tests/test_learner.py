@@ -240,6 +240,22 @@ def test_the_compiled_update_equals_the_eager_one(batch):
     assert compiled.alpha == pytest.approx(eager.alpha, rel=1e-6)
 
 
+def test_a_failed_compile_falls_back_to_the_eager_update(batch, caplog):
+    """A machine where inductor cannot build its kernels (here: no C++ compiler) trains on, eagerly, with a
+    warning that names the failure, and the update is the eager one."""
+    import torch._inductor.config as inductor_config
+
+    eager, compiled = make_agent(), make_agent(compile="default")
+    no_compiler = {"cpp.cxx": ("/nonexistent/c++",), "fx_graph_cache": False, "fallback_random": True}
+    with inductor_config.patch(no_compiler), caplog.at_level("WARNING", logger="navistar.learner"):
+        torch.manual_seed(0)
+        got = compiled.update(batch)
+    torch.manual_seed(0)
+    expected = eager.update(batch)
+    assert "running it eagerly instead" in caplog.text and "_critic_pass" in caplog.text, caplog.text
+    assert got == pytest.approx(expected, rel=1e-6, abs=1e-7)
+
+
 # --------------------------------------------------------------------------- damaged checkpoint files
 @pytest.mark.parametrize(
     ("damage", "message"),
