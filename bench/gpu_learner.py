@@ -77,6 +77,8 @@ def speed(args: argparse.Namespace) -> list[dict]:
                     for _ in range(3 if changes.get("compile", "off") == "off" else 10):  # compiles happen here
                         agent.update(buffers[batch].sample())
                     warm_s = time.perf_counter() - started
+                    if agent.compile_failures:  # the agent fell back to eager: not a compiled figure
+                        raise RuntimeError("compile failed: " + "; ".join(agent.compile_failures))
                     ups, n = time_updates(agent, buffers[batch], args.seconds)
                     row = {"encoder": name, "batch": batch, "variant": label, "updates_per_s": ups, "updates": n,
                            "warmup_s": warm_s}

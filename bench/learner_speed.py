@@ -203,6 +203,8 @@ def main(argv: list[str] | None = None) -> int:
             for _ in range(2):  # compiles happen here (and the allocator warms up)
                 agents[variant].update(buffer.sample())
             compile_s[variant] = time.perf_counter() - start
+            if agents[variant].compile_failures:  # it fell back to eager: its figures would not be compiled ones
+                raise SystemExit(f"{name} {variant}: compile failed: {'; '.join(agents[variant].compile_failures)}")
             if path == "compiled":
                 print(f"  {name} {variant}: compiled in {compile_s[variant]:.0f} s", flush=True)
         speeds: dict[str, list[float]] = {v: [] for v in variants}

@@ -139,6 +139,7 @@ class EncoderActorAgent(AgentBase):
     actor: torch.nn.Module
     _encode_online: Callable[..., torch.Tensor]
     _encode_target: Callable[..., torch.Tensor] | None
+    compile_failures: list[str]  # what learner.compile could not compile (and runs eagerly instead)
 
     def _maybe_compile(self, fn: Callable[..., Any]) -> Callable[..., Any]:
         """``fn`` compiled as ``learner.compile`` says (fixed shapes: the update's batch size never changes).
@@ -147,6 +148,8 @@ class EncoderActorAgent(AgentBase):
         warns once and goes on with ``fn`` eagerly: the same maths, so a run never dies of its speed-up. The
         functions compiled here are pure (no state changes), so running the failed call again eagerly is safe.
         """
+        if not hasattr(self, "compile_failures"):
+            self.compile_failures = []
         if self.config.compile == "off":
             return fn
         if self.config.compile == "default" and self.device.type == "cpu":
@@ -161,11 +164,14 @@ class EncoderActorAgent(AgentBase):
             if not state["first"]:
                 return state["fn"](*args)
             state["first"] = False
+            name = getattr(fn, "__name__", type(fn).__name__)  # a method, or an encoder module (PPO)
             try:
                 return compiled(*args)
             except Exception as err:  # any compile failure: fall back to the same maths, eagerly
-                log.warning("learner.compile=%s: compiling %s failed (%s: %s); running it eagerly instead",
-                            self.config.compile, fn.__name__, type(err).__name__, str(err).splitlines()[0][:200])
+                reason = f"{type(err).__name__}: {(str(err).splitlines() or [''])[0][:200]}"
+                log.warning("learner.compile=%s: compiling %s failed (%s); running it eagerly instead",
+                            self.config.compile, name, reason)
+                self.compile_failures.append(f"{name}: {reason}")
                 state["fn"] = fn
                 return fn(*args)
 

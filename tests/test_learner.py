@@ -253,6 +253,7 @@ def test_a_failed_compile_falls_back_to_the_eager_update(batch, caplog):
     torch.manual_seed(0)
     expected = eager.update(batch)
     assert "running it eagerly instead" in caplog.text and "_critic_pass" in caplog.text, caplog.text
+    assert [f.split(":")[0] for f in compiled.compile_failures] == ["_critic_pass", "_actor_pass"]
     assert got == pytest.approx(expected, rel=1e-6, abs=1e-7)
 
 
