@@ -45,3 +45,16 @@ class OrcaPolicy:
             sim.set_agent_max_speed(k, max(float(np.hypot(vx, vy)), 1e-3))
         sim.do_step()
         return np.array(sim.get_agent_velocity(0).to_tuple())
+
+
+class StandStillPolicy:
+    """The robot that never moves: zero velocity every step (a floor for Table I's rows).
+
+    It cannot collide by its own motion (the humans, unaware of it, may still walk into it) and never
+    arrives, so it times out; its social score shows what a reading of F_SC gives to doing nothing."""
+
+    def __init__(self, config: EnvConfig) -> None:
+        self.config = config
+
+    def __call__(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        return np.zeros((len(obs["robot"]), 2), dtype=np.float32)

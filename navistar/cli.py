@@ -80,7 +80,11 @@ def _policy_from_args(args: argparse.Namespace, env_cfg) -> tuple[Callable, str]
         from crowd_env.orca_policy import OrcaPolicy
 
         return OrcaPolicy(env_cfg), "ORCA"
-    raise ConfigError(f"--policy: unknown policy {args.policy!r} (available: orca, or give a CHECKPOINT)")
+    if args.policy == "still":
+        from crowd_env.orca_policy import StandStillPolicy
+
+        return StandStillPolicy(env_cfg), "Stand still"
+    raise ConfigError(f"--policy: unknown policy {args.policy!r} (available: orca, still, or give a CHECKPOINT)")
 
 
 def _checkpoint_env(args: argparse.Namespace):
@@ -526,7 +530,8 @@ def build_parser() -> argparse.ArgumentParser:
                         description="Run a policy on held-out cases (test cases by default, the same 500 "
                                     "for every run) and print the paper's metrics.")
     ev.add_argument("checkpoint", nargs="?", help="a training checkpoint (.pt) to evaluate instead of --policy")
-    ev.add_argument("--policy", default="orca", help="policy to evaluate: orca (the ORCA baseline)")
+    ev.add_argument("--policy", default="orca",
+                    help="policy to evaluate: orca (the ORCA baseline) or still (a robot that never moves)")
     ev.add_argument("--fsc-reading", default=DEFAULT_FSC_READING, choices=FSC_READINGS,
                     help=f"reading of the paper's F_SC formula for social_score (default {DEFAULT_FSC_READING}: "
                          "the one that reproduces the paper's ORCA row; every reading is also reported as "
@@ -541,7 +546,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     rd = sub.add_parser("render", help="write GIFs of a policy playing test cases",
                         description="Play chosen cases with a policy and save one GIF per case.")
-    rd.add_argument("--policy", default="orca", help="policy: orca")
+    rd.add_argument("--policy", default="orca", help="policy: orca or still")
     rd.add_argument("--checkpoint", help="render a trained policy from this checkpoint instead")
     rd.add_argument("--cases", type=_case_index, nargs="+", default=[0], help="case indices (default 0)")
     rd.add_argument("--stream", default="test", choices=["test", "val", "train"], help="case stream")

@@ -161,3 +161,14 @@ def test_a_garbage_config_file_is_one_line(content, message, tmp_path, capsys):
     assert main(["evaluate", "--env-config", str(path), "--episodes", "1", "--no-progress"]) == 2
     err = capsys.readouterr().err.splitlines()
     assert len(err) == 2 and all(message in line for line in err), err
+
+
+def test_evaluate_the_robot_that_stands_still(tmp_path, capsys):
+    """--policy still never moves: it never arrives (so no path length or navigation time is averaged)."""
+    path = tmp_path / "still.json"
+    assert main(["evaluate", "--policy", "still", "--episodes", "4", "--humans", "3", "--no-progress",
+                 "--json", str(path)]) == 0
+    assert "Stand still" in capsys.readouterr().out
+    data = json.loads(path.read_text())
+    assert data["success_rate"] == 0.0 and data["path_length"] is None and data["nav_time"] is None
+    assert data["collision_rate"] + data["timeout_rate"] == pytest.approx(1.0)
