@@ -7,7 +7,7 @@ import math
 from dataclasses import field
 from typing import Literal
 
-from runtime.config import Config, doc
+from runtime.config import Config, ConfigError, doc
 
 
 @dataclasses.dataclass(frozen=True)
@@ -40,6 +40,13 @@ class TeacherConfig(Config):
     )
     seed: int = field(default=0, metadata=doc("teacher RNG seed (noise, mistakes)"))
 
+    @classmethod
+    def named(cls, name: str, **changes: object) -> TeacherConfig:
+        """One of :data:`NAMED_TEACHERS` (B-Pref's simulated teachers, and all their departures at once)."""
+        if name not in NAMED_TEACHERS:
+            raise ConfigError(f"teacher: must be one of {sorted(NAMED_TEACHERS)}, got {name!r}")
+        return cls(**{**NAMED_TEACHERS[name], **changes})  # type: ignore[arg-type]
+
     def validate(self) -> None:
         for name in ("progress_weight", "success_bonus", "collision_penalty", "discomfort_dist",
                      "discomfort_weight", "time_penalty", "skip_threshold", "equal_threshold"):
@@ -49,6 +56,21 @@ class TeacherConfig(Config):
         self._require(0 < self.gamma <= 1, "gamma", "must be in (0, 1]")
         self._require(0 <= self.eps_mistake <= 0.5, "eps_mistake", "must be in [0, 0.5]")
         self._require(self.seed >= 0, "seed", "must be >= 0")
+
+
+# B-Pref's simulated teachers (Lee et al. 2021, github.com/rll-research/BPref): each departs from the perfectly
+# rational oracle in one way, at B-Pref's level. "human" is ours: all five departures at once, the teacher the
+# paper's claims are tested with (a person is stochastic, sometimes wrong, says "equal" or skips close calls,
+# and weighs the end of a clip more than its start).
+NAMED_TEACHERS: dict[str, dict[str, float]] = {
+    "oracle": {},
+    "noisy": {"beta": 1.0},
+    "mistake": {"eps_mistake": 0.1},
+    "skip": {"skip_threshold": 0.1},
+    "equal": {"equal_threshold": 0.1},
+    "myopic": {"gamma": 0.9},
+    "human": {"beta": 1.0, "eps_mistake": 0.1, "skip_threshold": 0.1, "equal_threshold": 0.1, "gamma": 0.9},
+}
 
 
 @dataclasses.dataclass(frozen=True)

@@ -258,6 +258,30 @@ def test_teacher_ground_truth_and_options():
     assert abs(share - 1 / (1 + math.exp(-1))) < 0.04
 
 
+def test_the_named_teachers_are_b_prefs_and_the_human_like_one_departs_in_every_way():
+    """Every named teacher validates; "human" is all of B-Pref's departures from the oracle at once: on pairs
+    whose returns differ clearly it is sometimes wrong, on close calls it says equal, near zero it skips."""
+    from reward_model.config import NAMED_TEACHERS
+
+    assert set(NAMED_TEACHERS) == {"oracle", "noisy", "mistake", "skip", "equal", "myopic", "human"}
+    for name in NAMED_TEACHERS:
+        TeacherConfig.named(name).validate()
+    assert TeacherConfig.named("oracle") == TeacherConfig()
+    assert TeacherConfig.named("noisy", seed=3).beta == 1.0 and TeacherConfig.named("noisy", seed=3).seed == 3
+    with pytest.raises(ConfigError, match=r"^teacher: must be one of .*got 'sloppy'"):
+        TeacherConfig.named("sloppy")
+    human, oracle = ScriptedTeacher(TeacherConfig.named("human", seed=0)), ScriptedTeacher(TeacherConfig())
+    rng = np.random.default_rng(0)
+    pairs = rng.normal(0.0, 5.0, size=(3000, 2))
+    labels = [human.label_returns(a, b) for a, b in pairs]
+    truth = [oracle.label_returns(a, b) for a, b in pairs]
+    decided = [(h, t) for h, t in zip(labels, truth, strict=True) if h in ("left", "right")]
+    wrong = sum(h != t for h, t in decided) / len(decided)
+    assert 0.1 < wrong < 0.4, wrong  # mistakes (10 %) and Bradley-Terry noise on close pairs
+    assert 0.02 < labels.count("equal") / len(labels) < 0.3
+    assert 0.0 < labels.count("skip") / len(labels) < 0.2
+
+
 # ---------------------------------------------------------------- learned reward
 def learner_batch(data: dict[str, np.ndarray]) -> TensorDict:
     """A learner batch (the replay's transitions as the learner samples them) from rollout arrays."""
