@@ -424,8 +424,10 @@ def _add_config_arguments(parser: argparse.ArgumentParser) -> None:
                              "on 2 CPU cores; SAC on the learned reward: NaviSTAR), quick-mlp (the same with the MLP "
                              "encoder: the paper's ablation), quick-sarl / quick-cadrl (CrowdNav's value-network "
                              "baselines, handcrafted reward), quick-ppo (STAR+PPO; with --set encoder.kind=srnn "
-                             "DSRNN's SRNN), navistar (the paper: STAR at official sizes, learned "
-                             "reward, paper scenario; wants a GPU learner) or default (every field's default)")
+                             "DSRNN's SRNN), paper-cpu (NaviSTAR on the paper's open space at quick's sizes, a "
+                             "4-step history, the human-like teacher, 40k env steps), navistar (the paper: STAR at "
+                             "official sizes, learned reward, paper scenario; wants a GPU learner) or default "
+                             "(every field's default)")
     parser.add_argument("--config", metavar="FILE", help="training config JSON (e.g. a run's config.json)")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="override a field, e.g. --set env.num_humans=10 --set encoder.kind=star")

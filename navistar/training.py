@@ -252,6 +252,26 @@ TRAIN_PRESETS: dict[str, dict[str, Any]] = {
         "warmup_steps": 0,
         "total_env_steps": 10_000_000,
     },
+    # The paper's open space on a 2-core CPU (the paper's claims tested at a CPU budget): NaviSTAR (STAR, SAC,
+    # the learned reward) at quick's encoder sizes and schedule, on the paper's scenario (10 humans, 8 m circle,
+    # 18 m goal, FOV 360; change env.num_humans / env.fov_deg for the other settings) with a 4-step history, so
+    # the temporal stage weighs four keys (at history_length 1 it has one key: its softmax is 1 and the stage
+    # reduces to a value projection), taught by the human-like teacher (B-Pref's five departures from the
+    # oracle at once, reward_model/config.py). The budget is in env steps, so a result does not depend on the
+    # machine's speed. Sized from one measurement (2026-12-22, 1 thread, eager update): the 4-step window costs
+    # 5.6x the 1-step one per update (0.84 vs 4.67 updates/s on a host loaded to a 14.6-18.6 GFLOP/s
+    # reference; ~3 updates/s expected at its usual 50), so 40k env steps at 0.25 updates per step, 10k
+    # updates, are about an hour. Whether NaviSTAR learns the open space in 10k updates is not yet measured.
+    # The T = 1 ablation at equal updates: --set env.history_length=1.
+    "paper-cpu": {
+        "env": {**ENV_PRESETS["paper"], "history_length": 4},
+        "reward": {"teacher": {"beta": 1.0, "eps_mistake": 0.1, "skip_threshold": 0.1, "equal_threshold": 0.1,
+                               "gamma": 0.9}},
+        "updates_per_step": 0.25,
+        "total_env_steps": 40_000,
+        "time_budget_s": None,
+        "eval_interval": 10_000,
+    },
     # NaviSTAR as the paper trains it: STAR encoder at the official sizes, SAC on the learned
     # (preference) reward with the scripted teacher, the paper's open space (10 humans, 8 m circle,
     # 18 m goal, 4-step history). Sized for many cores: STAR-paper runs ~0.1 updates/s on one CPU core
@@ -284,7 +304,7 @@ TRAIN_PRESETS: dict[str, dict[str, Any]] = {
 
 # Presets that refine another one (applied over it).
 PRESET_BASES: dict[str, str] = {"quick-mlp": "quick", "quick-sarl": "quick", "quick-cadrl": "quick",
-                                "quick-ppo": "quick"}
+                                "quick-ppo": "quick", "paper-cpu": "quick"}
 
 
 def _preset_dict(name: str) -> dict[str, Any]:

@@ -135,6 +135,21 @@ def test_presets_and_validation():
         TrainConfig.preset("paper")
 
 
+def test_the_paper_cpu_preset_is_the_paper_scenario_with_a_window_a_human_like_teacher_and_a_step_budget():
+    from reward_model.config import TeacherConfig
+
+    cfg, quick = TrainConfig.preset("paper-cpu"), TrainConfig.quick()
+    assert (cfg.env.num_humans, cfg.env.circle_radius, cfg.env.goal_distance, cfg.env.fov_deg) == (10, 8.0, 18.0,
+                                                                                                    360.0)
+    assert cfg.env.history_length >= 4  # the temporal stage has several keys
+    assert cfg.encoder == quick.encoder and cfg.reward.kind == "learned"
+    assert cfg.reward.teacher == TeacherConfig.named("human")
+    # machine-independent: the env-step budget binds, no wall clock
+    assert cfg.time_budget_s is None and cfg.total_env_steps == 40_000
+    t1 = TrainConfig.preset("paper-cpu").with_overrides(["env.history_length=1"])  # the ablation, equal updates
+    assert t1.total_env_steps * t1.updates_per_step == cfg.total_env_steps * cfg.updates_per_step
+
+
 def test_serial_learned_reward_with_pebble_pre_training(tmp_path, caplog):
     """reward.kind=learned in one process: explore on state entropy, then the first r̂ resets the Q heads."""
     from learner.checkpoint import load_checkpoint
