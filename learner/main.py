@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import json
 import logging
 import time
 from collections.abc import Callable
@@ -24,7 +25,7 @@ from learner.config import LearnerConfig, LearnerLoopConfig
 from learner.service import LearnerWorker, OnPolicyWorker
 from networks.config import EncoderConfig
 from protocol import Keys
-from runtime.files import WriteError
+from runtime.files import WriteError, atomic_write_text
 from runtime.interfaces import WeightsSource
 from runtime.session import ZenohConfig
 
@@ -47,6 +48,57 @@ class RewardPlan:
     reset_critic: bool
 
 
+class GuardedWriter:
+    """A TensorBoard writer whose failures (disk full, read-only run folder) cost curve points, never the learner.
+
+    The first failure is warned about once and the broken writer dropped (TensorBoard's writer thread stays dead
+    after an I/O error); every ``retry_s`` a new one is made with ``reopen`` (None: no more TensorBoard writes).
+    """
+
+    def __init__(self, writer: Any, reopen: Callable[[], Any] | None = None, retry_s: float = 60.0) -> None:
+        self.writer, self.reopen, self.retry_s = writer, reopen, retry_s
+        self.failed_at: float | None = None
+        self.failures = 0  # calls that failed or were skipped while the writer was down
+
+    def add_scalar(self, tag: str, value: float, step: int) -> None:
+        self._call("add_scalar", tag, value, step)
+
+    def flush(self) -> None:
+        self._call("flush")
+
+    def close(self) -> None:
+        if self.writer is not None:
+            with contextlib.suppress(Exception):  # a clean stop must not turn into a crash on a broken disk
+                self.writer.close()
+
+    def _call(self, name: str, *args: Any) -> None:
+        if self.writer is None and not self._reopened():
+            self.failures += 1
+            return
+        try:
+            getattr(self.writer, name)(*args)
+        except (OSError, RuntimeError) as err:  # RuntimeError: a writer closed by its own failed thread
+            self.failures += 1
+            if self.failed_at is None:
+                log.warning("learner: TensorBoard write failed (%s); training continues without TensorBoard curves"
+                            "%s", err, f", retrying every {self.retry_s:.0f} s" if self.reopen else "")
+            self.failed_at = time.monotonic()
+            self.close()
+            self.writer = None
+
+    def _reopened(self) -> bool:
+        if self.reopen is None or self.failed_at is None or time.monotonic() - self.failed_at < self.retry_s:
+            return False
+        try:
+            self.writer = self.reopen()
+        except (OSError, RuntimeError):
+            self.failed_at = time.monotonic()
+            return False
+        log.info("learner: TensorBoard writes work again (%d were lost)", self.failures)
+        self.failed_at = None
+        return True
+
+
 class LearnerLoop:
     """One learner, stepped by its placement until :meth:`done`; :meth:`finish` publishes and checkpoints.
 
@@ -59,7 +111,13 @@ class LearnerLoop:
                  reward: RewardPlan | None = None, reward_weights: WeightsSource | None = None, writer=None,
                  hooks: tuple[Callable[[LearnerLoop], None], ...] = ()) -> None:
         self.agent, self.worker, self.cfg = agent, worker, cfg
-        self.checkpoint_path, self.report, self.reject, self.writer = checkpoint_path, report, reject, writer
+        self.checkpoint_path, self.report, self.reject = checkpoint_path, report, reject
+        self.writer = writer if writer is None or isinstance(writer, GuardedWriter) else GuardedWriter(writer)
+        # The highest policy version published so far, written before its weights go out: a learner restarted
+        # from an older checkpoint continues above it (checkpoints/published.json).
+        self.published_path = checkpoint_path.with_name("published.json")
+        self._published_failing = False
+        worker.before_publish = self._record_published
         self.hooks = hooks  # called after every update (e.g. the run's validation; they check their own period)
         self.hook_stats: dict[str, float] = {}  # what hooks add to the learner's status (e.g. val_success_rate)
         self.resumed: dict[str, Any] = {}  # the restored checkpoint's extras (wall_time_s, env_steps, ...)
@@ -76,19 +134,48 @@ class LearnerLoop:
             self.reward = self.plan.make(resumed_version)
             self.agent.set_reward_function(self.reward)
 
+    def _record_published(self, version: int) -> None:
+        try:
+            atomic_write_text(self.published_path, json.dumps({"policy_version": version}) + "\n")
+            self._published_failing = False
+        except WriteError as err:  # the weights still go out; only a restart before the disk is back may go back
+            if not self._published_failing:
+                log.warning("learner: %s; policy versions go out unrecorded (a learner restarted now could "
+                            "publish versions its actors already passed)", err)
+            self._published_failing = True
+
+    def published_before(self) -> int:
+        """The highest policy version a previous learner of this run published (0: none, or no record)."""
+        try:
+            version = json.loads(self.published_path.read_text())["policy_version"]
+        except FileNotFoundError:
+            return 0
+        except (OSError, ValueError, KeyError, TypeError) as err:
+            log.warning("learner: ignoring %s (%s)", self.published_path, err)
+            return 0
+        return version if isinstance(version, int) and version >= 0 else 0
+
     def restore(self) -> bool:
         """Resume from ``checkpoint_path`` (False if there is none): the agent's weights, optimisers and update
         count, the run's wall time, and the learned reward's version (a learner trained on r̂ neither explores
-        nor resets its critic again)."""
-        if self.agent.num_updates or not self.checkpoint_path.is_file():
+        nor resets its critic again). Policy versions continue above every one published before, so the actors,
+        which ignore a version they have passed, take the restarted learner's weights at once."""
+        if self.agent.num_updates:
+            return False
+        published = self.published_before()
+        if not self.checkpoint_path.is_file():
+            self.worker.continue_versions_after(published)
             return False
         self.resumed = self.agent.load_checkpoint(self.checkpoint_path)
+        self.worker.continue_versions_after(max(published, int(self.resumed.get("policy_version", 0))),
+                                            int(self.resumed.get("version_offset", 0)))
         self.elapsed_before = float(self.resumed.get("wall_time_s", 0.0))
         self.resumed_reward = int(self.resumed.get("reward_version", 0))
         self._use_reward(self.resumed_reward)
         self.started = time.monotonic()
         self.worker.count_rate_from_now()
-        log.info("learner resumed from %s at %d updates", self.checkpoint_path, self.agent.num_updates)
+        log.info("learner resumed from %s at %d updates; policy versions continue above v%d", self.checkpoint_path,
+                 self.agent.num_updates, self.worker.policy_version)
         return True
 
     def save(self) -> None:
@@ -162,7 +249,7 @@ class LearnerLoop:
         """Write ``checkpoints/last.pt`` (or ``path``, e.g. the best policy so far)."""
         self.agent.save_checkpoint(path or self.checkpoint_path, extra={
             "wall_time_s": self.elapsed_s(), "env_steps": self.worker.env_steps,
-            "policy_version": self.worker.policy_version})
+            "policy_version": self.worker.policy_version, "version_offset": self.worker.version_offset})
         if path is None:
             self.last_checkpoint = time.monotonic()
 
@@ -199,7 +286,7 @@ def run_learner(env: EnvConfig, encoder: EncoderConfig, learner: LearnerConfig, 
     else:
         source = ZenohBatchSource(node, node_id, learner.batch_size, prefetch=prefetch)
         worker = LearnerWorker(agent, source, ZenohWeightsSink(node), publish_every=cfg.publish_every)
-    writer = SummaryWriter(str(run_dir / "tb"))
+    writer = GuardedWriter(SummaryWriter(str(run_dir / "tb")), reopen=lambda: SummaryWriter(str(run_dir / "tb")))
     loop = LearnerLoop(agent, worker, cfg, last, node.report, node.rejections.reject, reward=reward,
                        reward_weights=ZenohWeightsSource(node, "reward") if reward is not None else None,
                        writer=writer, hooks=hooks)
@@ -216,8 +303,7 @@ def run_learner(env: EnvConfig, encoder: EncoderConfig, learner: LearnerConfig, 
         log.error("learner stopped: %s (the previous checkpoint, if any, is intact)", err)
     finally:
         source.close()
-        with contextlib.suppress(Exception):
-            writer.close()
+        writer.close()
         node.report("stopped", loop.stats(), force=True)
         node.close()
     return 1 if failed else 0

@@ -8,6 +8,7 @@ and the serial runner in-process.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 
 import numpy as np
 import torch
@@ -38,12 +39,32 @@ class _Worker:
     def __init__(self, agent: AgentBase) -> None:
         self.agent = agent
         self.policy_version = 0
+        # Published versions are the update count plus this offset: a learner restarted from a checkpoint older
+        # than the versions its predecessor published continues above them (actors ignore a version they have).
+        self.version_offset = 0
+        # Called with each version before its weights go out (the learner loop records it on disk).
+        self.before_publish: Callable[[int], None] | None = None
         self.env_steps = 0  # transitions the replay service has received (from sample replies)
         self.episodes = 0  # episodes the replay service has received the end of (idem)
         self.last_stats: dict[str, float] = {}
         self.wait_s = 0.0
         self._started = time.monotonic()
         self._updates_at_start = agent.num_updates
+
+    def version_of(self, updates: int) -> int:
+        """The policy version of the weights after ``updates`` updates."""
+        return updates + self.version_offset
+
+    def continue_versions_after(self, published: int, offset: int = 0) -> None:
+        """After a restore: every later version exceeds ``published``, the highest one a predecessor published
+        (``offset``: the checkpoint's own offset, kept when larger)."""
+        self.version_offset = max(self.version_offset, offset, published - self.agent.num_updates)
+        self.policy_version = max(self.policy_version, published)
+
+    def _announce(self, version: int) -> None:
+        if self.before_publish is not None:
+            self.before_publish(version)
+        self.policy_version = version
 
     def count_rate_from_now(self) -> None:
         """updates_per_s counts from here (after the agent was restored from a checkpoint)."""
@@ -88,14 +109,14 @@ class LearnerWorker(_Worker):
         versions = np.asarray(message.arrays["policy_version"])
         acted = versions[versions > 0]
         if acted.size:  # how many updates old the (uniformly sampled) experience is
-            self._age = [*self._age[-99:], float(self.agent.num_updates - acted.mean())]
+            self._age = [*self._age[-99:], float(self.version_of(self.agent.num_updates) - acted.mean())]
         self.last_stats = self.agent.update(batch_from_message(message))
         if self.agent.num_updates % self.publish_every == 0:
             self.publish()
         return True
 
     def publish(self) -> None:
-        self.policy_version = self.agent.num_updates
+        self._announce(self.version_of(self.agent.num_updates))
         self.weights.publish(weights_message("policy", self.policy_version, policy_parameters(self.agent)))
 
     def stats(self) -> dict[str, float]:
@@ -139,7 +160,7 @@ class OnPolicyWorker(_Worker):
     def step(self) -> bool:
         """One minibatch update if a rollout is ready; otherwise read more of it (False: no update)."""
         if self._minibatches is None:
-            if self.policy_version != self.agent.num_updates + 1 \
+            if self.policy_version != self.version_of(self.agent.num_updates + 1) \
                     or time.monotonic() - self._published_at >= self.republish_s:
                 self.publish()
             if not self._read():
@@ -179,7 +200,7 @@ class OnPolicyWorker(_Worker):
         return True
 
     def publish(self) -> None:
-        self.policy_version = self.agent.num_updates + 1
+        self._announce(self.version_of(self.agent.num_updates + 1))
         self._published_at = time.monotonic()
         self.weights.publish(weights_message("policy", self.policy_version, policy_parameters(self.agent)))
 

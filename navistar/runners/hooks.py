@@ -6,7 +6,7 @@ import logging
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from runtime.files import atomic_write_text
+from runtime.files import WriteError, atomic_write_text
 
 if TYPE_CHECKING:
     from learner.main import LearnerLoop
@@ -48,12 +48,19 @@ class Validation:
         self.last = m = self.evaluate(loop)
         row = [loop.elapsed_s(), steps, loop.agent.num_updates, m["success_rate"], m["collision_rate"],
                m["timeout_rate"], m["nav_time"], m.get("social_score")]
-        with open(self.curve_path, "a") as fh:
-            fh.write(",".join("" if v is None else f"{v:.6g}" if isinstance(v, float) else str(v) for v in row) + "\n")
+        line = ",".join("" if v is None else f"{v:.6g}" if isinstance(v, float) else str(v) for v in row) + "\n"
+        try:
+            with open(self.curve_path, "a") as fh:
+                fh.write(line)
+        except OSError as err:  # disk full / read-only: validation's curve has a gap, the learner trains on
+            log.warning("validation: cannot write %s (%s); training continues", self.curve_path, err)
         loop.hook_stats["val_success_rate"] = m["success_rate"]  # the run's progress bar and curve show it
         if m["success_rate"] > self.best:
-            self.best = m["success_rate"]
-            loop.checkpoint(self.best_path)
+            try:
+                loop.checkpoint(self.best_path)
+                self.best = m["success_rate"]
+            except WriteError as err:  # best.pt keeps the previous best; the next better policy tries again
+                log.warning("validation: %s; training continues (best.pt keeps success %.2f)", err, self.best)
         log.info("validation at %d env steps: success %.2f (best %.2f)", steps, m["success_rate"], self.best)
 
     def evaluate(self, loop: LearnerLoop) -> dict[str, Any]:

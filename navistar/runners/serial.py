@@ -34,7 +34,7 @@ from actors.main import ActorLoop, actor_seed
 from actors.policy import build_policy
 from actors.worker import ActorWorker
 from deploy.monitor import RunMonitor
-from learner.main import LearnerLoop, make_agent
+from learner.main import GuardedWriter, LearnerLoop, make_agent
 from learner.service import LearnerWorker, OnPolicyWorker
 from navistar.cluster import actor_config, learner_loop_config, replay_config, reward_plan
 from navistar.runners.hooks import Validation, final_test
@@ -96,7 +96,9 @@ def train(config: TrainConfig, run_dir: str | Path | None = None, resume: bool =
     store = ReplayStore(replay_config(config), run_dir / "replay", transition_bytes=transition_bytes(T, A))
     hub = InProcessHub(store)
     agent = make_agent(config.env, config.encoder, config.learner, config.seed)
-    writer = SummaryWriter(str(run_dir / "tb"))
+    tb_dir = str(run_dir / "tb")
+    # A failing TensorBoard write (disk full, read-only folder) warns and costs curve points, never the run.
+    writer = GuardedWriter(SummaryWriter(tb_dir), reopen=lambda: SummaryWriter(tb_dir))
     validation = Validation(config, run_dir, writer)
     worker = (OnPolicyWorker(agent, hub, hub, read_timeout_s=0.0) if config.learner.algorithm == "ppo"
               else LearnerWorker(agent, hub, hub, publish_every=config.cluster.publish_every))
