@@ -50,9 +50,10 @@ class RunMonitor:
 
     def __init__(self, curve_path: Path | None = None, curve_every_s: float = 10.0, tb_dir: Path | None = None,
                  progress: bool = True, desc: str = "training", waiting_hint: str = "",
-                 name: str = "supervisor") -> None:
+                 name: str = "supervisor", resumed: bool = False) -> None:
         """``waiting_hint``: what the warning says to do while the learner waits for its first learned reward;
-        ``name`` heads the warnings (``[name] warning: ...``)."""
+        ``name`` heads the warnings (``[name] warning: ...``); ``resumed``: the run continues one whose curve is
+        at ``curve_path``, and its wall time, env steps and updates continue from the curve's last row."""
         self.view = ClusterView()
         self.name = name
         self.curve_path, self.curve_every_s, self.tb_dir = curve_path, curve_every_s, tb_dir
@@ -66,6 +67,31 @@ class RunMonitor:
         self._sign_checked_version = 0.0
         self._waiting_since: float | None = None
         self._last_waiting_warning = float("-inf")
+        # What the run had done before this resume (zeros for a new run): the curve's newest whole row.
+        self.before = self._last_curve_row() if resumed else {}
+        self._started -= self.before.get("wall_time_s", 0.0)
+
+    def _last_curve_row(self) -> dict[str, float]:
+        """wall_time_s, env_steps, updates and learner_updates_lost of the curve's newest whole row ({}: none; a
+        row torn by a killed supervisor is skipped)."""
+        wanted = ("wall_time_s", "env_steps", "updates", "learner_updates_lost")
+        try:
+            lines = self.curve_path.read_text().splitlines() if self.curve_path is not None else []
+        except OSError:
+            return {}
+        if not lines:
+            return {}
+        header = lines[0].split(",")
+        for line in reversed(lines[1:]):
+            cells = line.split(",")
+            if len(cells) != len(header):
+                continue
+            try:
+                row = {name: float(cells[header.index(name)]) for name in wanted if name in header}
+            except ValueError:
+                continue
+            return {k: v for k, v in row.items() if v == v}  # NaN (not measured then) counts as nothing
+        return {}
 
     # ---------------------------------------------------------------- inputs
     def record_status(self, role: str, node_id: str, state: str, stats: dict[str, float]) -> None:
@@ -85,7 +111,7 @@ class RunMonitor:
             if role == "learner" and "updates" in stats:
                 # A learner restarted from its checkpoint redoes the updates made since: the run's count stays
                 # at its peak until it passes it again (curves never go back), and what was redone is counted.
-                before = self.view.status.get(key, {})
+                before = self.view.status.get(key) or self._learner_before()
                 peak = max(before.get("_updates_peak", 0.0), before.get("updates", 0.0))
                 lost = before.get("_updates_lost", 0.0)
                 if stats["updates"] < before.get("_updates_seen", 0.0):
@@ -95,6 +121,14 @@ class RunMonitor:
                 stats["_updates_peak"] = max(peak, stats["updates"])
             self.view.status[key] = {**stats, "_at": time.monotonic(), "_stopped": float(state == "stopped"),
                                      "_waiting_for_reward": float(state == "waiting for reward")}
+
+    def _learner_before(self) -> dict[str, float]:
+        """The learner as the resumed run's curve left it: a resumed learner below its count redid updates."""
+        if "updates" not in self.before:
+            return {}
+        updates = self.before["updates"]
+        return {"updates": updates, "_updates_peak": updates, "_updates_seen": updates,
+                "_updates_lost": self.before.get("learner_updates_lost", 0.0)}
 
     def record_outcomes(self, outcomes: Iterable[int]) -> None:
         """Finished episodes' outcome codes (protocol OUTCOME_CODES)."""
@@ -116,9 +150,10 @@ class RunMonitor:
             alive = list(self.view.alive)
             rejected = sum(s.get("rejected", 0.0) for s in self.view.status.values())
         return {
-            "updates": max(learner.get("updates", 0.0), learner.get("_updates_peak", 0.0)),
+            "updates": max(learner.get("updates", 0.0), learner.get("_updates_peak", 0.0),
+                           self.before.get("updates", 0.0)),
             # Updates a restarted learner had to redo (made after its newest checkpoint, before it was killed).
-            "learner_updates_lost": learner.get("_updates_lost", 0.0),
+            "learner_updates_lost": learner.get("_updates_lost", self.before.get("learner_updates_lost", 0.0)),
             "updates_per_s": learner.get("updates_per_s", 0.0),
             "learner_waiting_for_reward": learner.get("_waiting_for_reward", 0.0),
             "learner_wait": learner.get("wait_fraction", 0.0),
@@ -127,7 +162,8 @@ class RunMonitor:
                            / len(actors)) if actors else 0.0,
             "sample_age": learner.get("sample_age", 0.0),
             "policy_version": learner.get("policy_version", 0.0),
-            "env_steps": sum(a.get("env_steps", 0.0) for a in actors),
+            # The actors' steps, after what the run stepped before a resume (its actors count from 0 again).
+            "env_steps": self.before.get("env_steps", 0.0) + sum(a.get("env_steps", 0.0) for a in actors),
             "env_steps_per_s": sum(a.get("env_steps_per_s", 0.0) for a in actors),
             "replay_size": replay.get("size", 0.0),
             # Of the newest 200 episodes (protocol OUTCOME_CODES: 1 success, 2 collision, 3 timeout).

@@ -153,10 +153,12 @@ class Supervisor:
                  crash_loop_exits: int = 3, crash_loop_s: float = 10.0,
                  curve_path: Path | None = None, curve_every_s: float = 10.0, tb_dir: Path | None = None,
                  router_config: ZenohConfig | None = None, spares: SparePool | None = None,
-                 pids_path: Path | None = None, refusals: RouterRefusals | None = None) -> None:
+                 pids_path: Path | None = None, refusals: RouterRefusals | None = None,
+                 resumed: bool = False) -> None:
         """``spares``: warm processes restarts are handed to; ``pids_path``: a JSON file ``{"role/id": pid}``
         rewritten at every (re)start (the process of each role, whichever way it started); ``refusals``: the
-        process's count of what the router refused (installed before this opens the router), reported."""
+        process's count of what the router refused (installed before this opens the router), reported;
+        ``resumed``: the run continues an earlier one (its curve and totals go on from where it stopped)."""
         self.keys = keys
         self.spares, self.pids_path = spares, pids_path
         self.listen = listen
@@ -171,7 +173,7 @@ class Supervisor:
         # The run's status, bar, curve (and its TensorBoard copy, cluster/<column>) and learned-reward warnings.
         self.monitor = RunMonitor(curve_path, curve_every_s, tb_dir, progress, waiting_hint=(
             f" (`navistar teacher --connect {listen} --run-dir RUN_DIR` or `navistar label --connect {listen} "
-            f"--run-id {keys.run}`)"))
+            f"--run-id {keys.run}`)"), resumed=resumed)
         self._run_started = time.monotonic()
         self._last_starved_warning = float("-inf")
         self.rejections = RejectionCounter("supervisor")

@@ -17,6 +17,7 @@ from torchrl.objectives import SoftUpdate
 
 from crowd_env.config import EnvConfig
 from learner.batches import OBS_KEYS, obs_to_tensors
+from learner.checkpoint import CheckpointError
 from learner.checkpoint import load_checkpoint as _read_checkpoint
 from learner.checkpoint import save_checkpoint as _write_checkpoint
 from learner.config import LearnerConfig
@@ -92,15 +93,7 @@ class AgentBase:
 
         Returns the ``extra`` dict, with ``reward_version``: the reward version it was trained with last.
         """
-        payload = _read_checkpoint(path)
-        placement = LearnerConfig.PLACEMENT_FIELDS  # another device or precision resumes the same run
-        theirs_learner = {k: v for k, v in payload["learner_config"].items() if k not in placement}
-        mine_learner = {k: v for k, v in self.config.to_dict().items() if k not in placement}
-        for key, theirs, mine in (("env_config", payload["env_config"], self.env_config.to_dict()),
-                                  ("encoder_config", payload["encoder_config"], self.encoder_config.to_dict()),
-                                  ("learner_config", theirs_learner, mine_learner)):
-            if theirs != mine:
-                raise ValueError(f"checkpoint {str(path)!r}: {key} differs from this agent's")
+        payload = read_resumable(path, self.env_config, self.encoder_config, self.config)
         self.load_state_dict(payload["agent"])
         self.loaded_reward_version = int(payload.get("reward_version", 0))
         return {**payload["extra"], "reward_version": self.loaded_reward_version}
@@ -124,6 +117,27 @@ class AgentBase:
                           reward_fn=reward_fn)
         agent.load_state_dict(payload["agent"])
         return agent, payload["extra"]
+
+
+def read_resumable(path: str | Path, env: EnvConfig, encoder: EncoderConfig, learner: LearnerConfig) -> dict[str, Any]:
+    """The verified checkpoint at ``path`` if a run of these configs can continue it; else a
+    :class:`learner.checkpoint.CheckpointError` naming the fields that differ (e.g. a STAR checkpoint in an MLP run).
+    A learner placement change (device, precision, compile) resumes the same run."""
+    payload = _read_checkpoint(path)
+    placement = LearnerConfig.PLACEMENT_FIELDS
+    for key, section, mine in (("env_config", "env", env.to_dict()), ("encoder_config", "encoder", encoder.to_dict()),
+                               ("learner_config", "learner", learner.to_dict())):
+        theirs = payload.get(key)
+        if not isinstance(theirs, dict):
+            raise CheckpointError(f"checkpoint {str(path)!r}: it has no {key}")
+        differ = sorted(name for name in set(theirs) | set(mine)
+                        if not (key == "learner_config" and name in placement) and theirs.get(name) != mine.get(name))
+        if differ:
+            shown = ", ".join(f"{section}.{name}={theirs.get(name)!r} (run: {mine.get(name)!r})" for name in differ[:3])
+            more = f" and {len(differ) - 3} more" if len(differ) > 3 else ""
+            raise CheckpointError(f"checkpoint {str(path)!r}: another run's, this run cannot continue it: "
+                                  f"{shown}{more}")
+    return payload
 
 
 class EncoderActorAgent(AgentBase):

@@ -8,9 +8,11 @@ leaves the previous checkpoint intact.
 
 Integrity: the file carries ``sha256``, a digest of every value in it (tensor
 bytes, dtypes and shapes, and the plain values, in key order). A flipped bit
-inside a tensor still unpickles fine; the digest is what catches it. Any file
-that is not a whole, unaltered checkpoint is a :class:`CheckpointError` naming
-the file and what is wrong.
+inside a tensor still unpickles fine; the digest is what catches it, so it is
+required. Any file that is not a whole, unaltered checkpoint is a
+:class:`CheckpointError` naming the file and what is wrong. A checkpoint from
+before digests, that its owner trusts, gets one with
+``python -m learner.checkpoint --add-digest FILE``.
 """
 
 from __future__ import annotations
@@ -87,7 +89,46 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
         found = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
         raise CheckpointError(f"checkpoint {str(path)!r}: not a {FORMAT} checkpoint (format {found!r})")
     stored = payload.get(DIGEST_KEY)
-    if stored is not None and stored != digest(payload):
+    if stored is None:  # without it a damaged tensor would load silently
+        raise CheckpointError(f"checkpoint {str(path)!r}: it has no sha256 digest, so its integrity cannot be checked "
+                              "(written before checkpoints carried one, or the entry was removed); if you trust it, "
+                              f"add one with `python -m learner.checkpoint --add-digest {path}`")
+    if stored != digest(payload):
         raise CheckpointError(f"checkpoint {str(path)!r}: its contents do not match its sha256 digest "
                               "(the file was altered or damaged after it was written)")
     return payload
+
+
+def add_digest(path: str | Path) -> Path:
+    """Give a trusted checkpoint without a digest (written before checkpoints carried one) its digest, in place."""
+    path = Path(path)
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:
+        raise CheckpointError(f"checkpoint {str(path)!r}: not a readable checkpoint ({type(err).__name__})") from None
+    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
+        raise CheckpointError(f"checkpoint {str(path)!r}: not a {FORMAT} checkpoint")
+    if DIGEST_KEY in payload:
+        raise CheckpointError(f"checkpoint {str(path)!r}: already has a digest (it is checked, not replaced)")
+    payload[DIGEST_KEY] = digest(payload)
+    return atomic_write(path, lambda fh: torch.save(payload, fh))
+
+
+def main(argv: list[str] | None = None) -> int:
+    import argparse
+    import sys
+
+    parser = argparse.ArgumentParser(prog="python -m learner.checkpoint",
+                                     description="Add the sha256 digest to a trusted checkpoint written without one.")
+    parser.add_argument("--add-digest", metavar="FILE", required=True, help="the checkpoint to give its digest")
+    args = parser.parse_args(argv)
+    try:
+        print(f"added a sha256 digest to {add_digest(args.add_digest)}")
+    except (CheckpointError, OSError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -10,7 +10,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from runtime.config import ConfigError, describe
-from runtime.files import WriteError
+from runtime.files import WriteError, check_writable
 
 DESCRIPTION = """\
 navistar: socially aware robot navigation with a spatio-temporal graph transformer,
@@ -102,6 +102,11 @@ def _checkpoint_env(args: argparse.Namespace):
 def cmd_evaluate(args: argparse.Namespace) -> int:
     from navistar.evaluation import evaluate_policy
 
+    if args.json:  # before the work, not after it: a path that cannot hold the figures is refused now (exit 2)
+        try:
+            check_writable(args.json)
+        except WriteError as err:
+            raise ConfigError(f"--json: {err}") from None
     env_cfg = _checkpoint_env(args) if args.checkpoint else env_config_from_args(args)
     policy, name = _policy_from_args(args, env_cfg)
     result = evaluate_policy(policy, env_cfg, episodes=args.episodes, stream=args.stream,
@@ -159,13 +164,54 @@ def cmd_train(args: argparse.Namespace) -> int:
     import time
 
     run_dir = Path(args.run_dir) if args.run_dir else Path("runs") / time.strftime("navistar-%Y%m%d-%H%M%S")
-    fresh = not run_dir.exists()
+    before = _FolderState(run_dir)
+    started = False
+
+    def now_started() -> None:
+        nonlocal started
+        started = True
+
     try:
-        return _train(args, run_dir)
-    except WriteError:
-        if fresh:  # a run that could not even write its config leaves no folder behind
-            _remove_empty_tree(run_dir)
+        return _train(args, run_dir, now_started)
+    except (ConfigError, WriteError, OSError) as err:
+        if started:
+            raise
+        before.restore()  # nothing ran: the folder is left as it was (a new one is removed again)
+        if isinstance(err, WriteError):  # refused at start, like any bad input: one line, exit 2
+            raise ConfigError(str(err)) from None
+        if not isinstance(err, (ConfigError, FileNotFoundError)):  # e.g. a folder that cannot be made
+            raise ConfigError(f"--run-dir: cannot start a run in {str(run_dir)!r}: {err.strerror or err}") from None
         raise
+
+
+class _FolderState:
+    """What a run folder held before a command that may fail before anything ran: its entries, and config.json's
+    bytes (a --resume may rewrite it). :meth:`restore` removes what was added and puts config.json back."""
+
+    def __init__(self, folder: Path) -> None:
+        self.folder = folder
+        self.existed = folder.is_dir()
+        self.entries = {p.name for p in folder.iterdir()} if self.existed else set()
+        config = folder / "config.json"
+        self.config = config.read_bytes() if config.is_file() else None
+
+    def restore(self) -> None:
+        import contextlib
+        import shutil
+
+        with contextlib.suppress(OSError):  # best effort: on a read-only disk nothing was written anyway
+            if not self.existed:
+                if self.folder.is_dir():
+                    shutil.rmtree(self.folder)
+                return
+            for entry in self.folder.iterdir():
+                if entry.name not in self.entries:
+                    shutil.rmtree(entry) if entry.is_dir() and not entry.is_symlink() else entry.unlink()
+            config = self.folder / "config.json"
+            if self.config is not None and config.read_bytes() != self.config:
+                from runtime.files import atomic_write
+
+                atomic_write(config, lambda fh: fh.write(self.config))
 
 
 def cmd_prepare(args: argparse.Namespace) -> int:
@@ -194,17 +240,6 @@ def cmd_prepare(args: argparse.Namespace) -> int:
     return 0
 
 
-def _remove_empty_tree(folder: Path) -> None:
-    """Remove ``folder`` if it holds nothing but empty folders."""
-    if not folder.is_dir():
-        return
-    if any(p.is_file() or p.is_symlink() for p in folder.rglob("*")):
-        return
-    for sub in sorted(folder.rglob("*"), key=lambda p: len(p.parts), reverse=True):
-        sub.rmdir()
-    folder.rmdir()
-
-
 def _resume_changes(cfg, args: argparse.Namespace, run_dir: Path):
     """--minutes / --actors given with --resume: honoured (said so, and saved in the run's config.json)."""
     changed = cfg
@@ -220,23 +255,46 @@ def _resume_changes(cfg, args: argparse.Namespace, run_dir: Path):
     return changed
 
 
-def _train(args: argparse.Namespace, run_dir: Path) -> int:
+def _run_id(args: argparse.Namespace, run_dir: Path) -> str:
+    """The run's Zenoh id (--run-id, or the folder's name), checked before anything is written."""
+    from protocol.keys import check_id
+
+    run_id = args.run_id or run_dir.name.replace(" ", "-")[:64]
+    try:
+        return check_id("--run-id" if args.run_id else "--run-id (the run folder's name)", run_id)
+    except ValueError as err:
+        raise ConfigError(f"{err}{'' if args.run_id else '; pass --run-id'}") from None
+
+
+def _train(args: argparse.Namespace, run_dir: Path, started: Callable[[], None]) -> int:
+    """``navistar train``; ``started`` is called once the run's work begins (an error before it ran nothing)."""
     from navistar.training import TrainConfig
 
+    last = run_dir / "checkpoints" / "last.pt"
     if args.resume:
         if not (run_dir / "config.json").is_file():
             raise ConfigError(f"--resume: {str(run_dir)!r} holds no run (no config.json); drop --resume to start one")
-        if not (run_dir / "checkpoints" / "last.pt").is_file():
+        if not last.is_file():
             raise ConfigError(f"--resume: {str(run_dir)!r} has no checkpoint yet (checkpoints/last.pt), so there is "
                               "nothing to continue; start a new run in another --run-dir")
         cfg = TrainConfig.load(run_dir / "config.json")
         if args.overrides or args.config:
             raise ConfigError("--resume: the run's saved config.json is used; --set/--config are not allowed")
-        cfg = _resume_changes(cfg, args, run_dir)
     else:
         cfg = train_config_from_args(args)
         if (run_dir / "config.json").exists():
             raise ConfigError(f"--run-dir: {str(run_dir)!r} already holds a run; use --resume or a new folder")
+    # Everything that can be refused is refused here, before a file is written or a process started.
+    run_id = None if args.serial else _run_id(args, run_dir)
+    if not args.serial:
+        from navistar.cluster import check_listen
+
+        check_listen(cfg.cluster.listen)
+    if args.resume:  # a damaged checkpoint, or another run's (a STAR one in an MLP run), continues nothing
+        from learner.agent import read_resumable
+
+        read_resumable(last, cfg.env, cfg.encoder, cfg.learner)
+        cfg = _resume_changes(cfg, args, run_dir)
     if args.serial:
         import logging
 
@@ -246,14 +304,13 @@ def _train(args: argparse.Namespace, run_dir: Path) -> int:
         logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s %(levelname)s %(message)s")
         logging.getLogger("navistar").setLevel(logging.INFO)
 
-        summary = train(cfg, run_dir, resume=args.resume, progress=not args.no_progress)
+        summary = train(cfg, run_dir, resume=args.resume, progress=not args.no_progress, started=started)
         print(f"run folder: {summary['run_dir']}  checkpoint: {summary['checkpoint']}")
         return 0
     from navistar.cluster import launch
 
-    code, summary = launch(cfg, run_dir, run_id=args.run_id or run_dir.name.replace(" ", "-")[:64],
-                           resume=args.resume, progress=not args.no_progress)
-    last = run_dir / "checkpoints" / "last.pt"
+    code, summary = launch(cfg, run_dir, run_id=run_id, resume=args.resume, progress=not args.no_progress,
+                           started=started)
     if summary["interrupted"]:
         if last.is_file():
             print(f"interrupted: final checkpoint {last}; continue with `navistar train --resume --run-dir {run_dir}`, "
@@ -298,7 +355,11 @@ def _role_common(args: argparse.Namespace):
         credentials = default if default.exists() else None
     if credentials is not None:
         zcfg = zcfg.with_credentials(credentials)
-    return cfg, run_dir, Keys(args.run_id or run_dir.name), zcfg
+    try:
+        keys = Keys(args.run_id or run_dir.name)
+    except ValueError as err:
+        raise ConfigError(f"--run-id: {err}") from None
+    return cfg, run_dir, keys, zcfg
 
 
 def cmd_role(args: argparse.Namespace) -> int:

@@ -19,6 +19,7 @@ import logging
 import socket
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import field
 from pathlib import Path
 from typing import TYPE_CHECKING, Literal
@@ -199,6 +200,24 @@ def resolve_listen(endpoint: str) -> str:
         return f"{proto}/{host}:{s.getsockname()[1]}"
 
 
+def check_listen(endpoint: str) -> None:
+    """A :class:`ConfigError` now, before the run folder is written, if the router could not listen on ``endpoint``
+    (its port in use, an address that is not this machine's); port 0 always works (a free one is picked)."""
+    host, _, port = endpoint.partition("/")[2].rpartition(":")
+    if port == "0":
+        return
+    try:
+        infos = socket.getaddrinfo(host.strip("[]"), int(port), type=socket.SOCK_STREAM)
+        family, kind, number, _, where = infos[0]
+        with socket.socket(family, kind, number) as probe:
+            probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as the router binds: TIME_WAIT is fine
+            probe.bind(where)
+    except OSError as err:
+        raise ConfigError(f"cluster.listen: the router cannot listen on {endpoint} "
+                          f"({err.strerror or err}): pick a free port on one of this machine's addresses "
+                          "(port 0 picks a free one)") from None
+
+
 def run_members(cfg: TrainConfig) -> list[tuple[str, str]]:
     """Every (protocol role, id) that may join the run: the local roles ``launch`` starts, then the slots for
     remote actors and preference sources (each gets a credentials file in a secured run)."""
@@ -262,18 +281,21 @@ def secure_router(router: ZenohConfig, cfg: TrainConfig, run_dir: Path, keys: Ke
     return router.replace(users_file=str(users), access_control=json.dumps(access_control(keys, members)))
 
 
-def launch(cfg: TrainConfig, run_dir: Path, run_id: str, resume: bool = False,
-           progress: bool = True) -> tuple[int, dict[str, float]]:
+def launch(cfg: TrainConfig, run_dir: Path, run_id: str, resume: bool = False, progress: bool = True,
+           started: Callable[[], None] | None = None) -> tuple[int, dict[str, float]]:
     """Start the local cluster for ``cfg`` and supervise it to the end.
 
-    Returns the learner's exit code and the supervisor's last summary of the cluster.
+    Returns the learner's exit code and the supervisor's last summary of the cluster. ``started`` is called once
+    the router is up, just before the roles start (an error before it means nothing ran).
     """
+    import zenoh
+
     from deploy.supervisor import RoleProcess, SparePool, Supervisor, role_argv
     from protocol import Keys
     from runtime.session import ZenohConfig
 
-    run_dir.mkdir(parents=True, exist_ok=True)
-    cfg.save(run_dir / "config.json")
+    check_listen(cfg.cluster.listen)
+    cfg.save(run_dir / "config.json")  # makes the folder
     endpoint = resolve_listen(cfg.cluster.listen)
     # A tls/ router is for the other machines; the roles on this one join it on a loopback tcp/ endpoint.
     local = resolve_listen("tcp/127.0.0.1:0") if endpoint.startswith("tls/") else endpoint
@@ -310,10 +332,17 @@ def launch(cfg: TrainConfig, run_dir: Path, run_id: str, resume: bool = False,
             refusals = RouterRefusals.install()  # before the router's session opens
         except OSError as err:  # e.g. this process has no stdout to pass Zenoh's log through
             print(f"cluster {run_id}: warning: the router's refusals are not counted ({err})", file=sys.stderr)
-    supervisor = Supervisor(keys, endpoint, processes, restart_delay_s=cfg.cluster.restart_delay_s,
-                            max_restarts=cfg.cluster.max_restarts, progress=progress,
-                            curve_path=run_dir / "cluster_curve.csv", tb_dir=run_dir / "tb" / "cluster",
-                            router_config=router, spares=spares, pids_path=logs / "pids.json", refusals=refusals)
+    try:
+        supervisor = Supervisor(keys, endpoint, processes, restart_delay_s=cfg.cluster.restart_delay_s,
+                                max_restarts=cfg.cluster.max_restarts, progress=progress,
+                                curve_path=run_dir / "cluster_curve.csv", tb_dir=run_dir / "tb" / "cluster",
+                                router_config=router, spares=spares, pids_path=logs / "pids.json",
+                                refusals=refusals, resumed=resume)
+    except zenoh.ZError as err:  # taken since check_listen, or refused by Zenoh itself: nothing has started
+        reason = str(err).strip().splitlines()[0][:200] if str(err).strip() else type(err).__name__
+        raise ConfigError(f"cluster.listen: the router cannot listen on {endpoint} ({reason})") from None
+    if started is not None:
+        started()  # from here on the run folder is the run's: a failure no longer undoes what was written
     started = time.monotonic()
     where = f"{endpoint} (TLS, for other machines) and {local} (this machine's roles)" if local != endpoint \
         else endpoint

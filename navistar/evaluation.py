@@ -14,6 +14,7 @@ from crowd_env.cases import Case, CaseCounter, Stream
 from crowd_env.config import EnvConfig
 from crowd_env.sim import CrowdSimBatch, EpisodeSummary
 from navistar.metrics import DEFAULT_FSC_READING, summarize
+from runtime.files import atomic_write_text
 
 Policy = Callable[[dict[str, np.ndarray]], np.ndarray]
 
@@ -57,7 +58,8 @@ class EvaluationResult:
         return {"policy": self.name, "stream": self.stream, "env": self.env_config.to_dict(), **self.metrics}
 
     def save_json(self, path: str | Path) -> None:
-        Path(path).write_text(json.dumps(self.to_json(), indent=2) + "\n")
+        """Write the figures atomically (:class:`runtime.files.WriteError`: one line naming the file and why)."""
+        atomic_write_text(path, json.dumps(self.to_json(), indent=2) + "\n")
 
 
 def run_episodes(

@@ -15,7 +15,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import BinaryIO
 
-__all__ = ["WriteError", "atomic_write", "atomic_write_text"]
+__all__ = ["WriteError", "atomic_write", "atomic_write_text", "check_writable"]
 
 
 class WriteError(OSError):
@@ -81,3 +81,29 @@ def _nearly_full(folder: Path, margin: int = 16 << 20) -> bool:
         return shutil.disk_usage(folder).free < margin
     except OSError:
         return False
+
+
+def check_writable(path: str | Path) -> Path:
+    """Raise :class:`WriteError` naming ``path`` now if a file cannot be written there (read-only or full disk, no
+    permission, a file where a folder must be), before work whose result it is meant to hold. It creates no folder:
+    the nearest existing one is probed with a temporary file, removed at once."""
+    path = Path(path)
+    folder = path.parent
+    while not folder.exists() and folder != folder.parent:
+        folder = folder.parent
+    probe = folder / f".{path.name}.probe-{os.getpid()}"
+    try:
+        if path.is_dir():
+            raise IsADirectoryError(errno.EISDIR, "it is a folder")
+        if not folder.is_dir():
+            raise NotADirectoryError(errno.ENOTDIR, f"{folder} is not a folder")
+        with open(probe, "wb") as fh:
+            fh.write(b"\0")
+            fh.flush()
+            os.fsync(fh.fileno())
+    except OSError as err:
+        raise WriteError(path, err) from err
+    finally:
+        with contextlib.suppress(OSError):
+            probe.unlink(missing_ok=True)
+    return path

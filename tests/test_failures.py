@@ -60,7 +60,7 @@ def remount_read_only(disk: Path) -> None:
 def test_train_on_a_full_disk_is_one_line_and_leaves_nothing(small_disk, capsys):
     fill(small_disk)
     run_dir = small_disk / "run"
-    assert main(["train", "--run-dir", str(run_dir), "--no-progress"]) == 1
+    assert main(["train", "--run-dir", str(run_dir), "--no-progress"]) == 2  # refused at start, as bad input is
     err = capsys.readouterr().err
     assert err == f"navistar train: error: disk full writing {run_dir / 'config.json'}\n"
     assert not run_dir.exists()

@@ -150,7 +150,7 @@ def test_resume_restores_counters_and_continues_identically(batch, tmp_path):
     torch.manual_seed(123)
     b = other.update(batch)
     assert a == pytest.approx(b)
-    with pytest.raises(ValueError, match="learner_config"):
+    with pytest.raises(ValueError, match=r"learner\.gamma=0\.99 \(run: 0\.9\)"):
         make_agent(gamma=0.9).load_checkpoint(path)
 
 

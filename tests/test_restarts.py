@@ -120,3 +120,133 @@ def test_a_tensorboard_writer_that_fails_costs_curve_points_not_the_learner(hub,
     assert loop.agent.num_updates == 3 and reopened  # trained on; a new writer replaced the broken one
     writer.close()
     assert any((tmp_path / "tb2").glob("events.out.tfevents.*"))
+
+
+# ------------------------------------------------------------------ start failures: one line, exit 2, folder as it was
+def tree(folder) -> dict[str, bytes]:
+    """Every file under ``folder`` and its bytes (what 'left as it was' compares)."""
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()} \
+        if folder.exists() else {}
+
+
+def refused(capsys, argv: list[str]) -> str:
+    """Run ``navistar ARGV`` in this process: it must exit 2 with one line on stderr (returned)."""
+    from navistar.cli import main
+
+    code = main(argv)
+    err = capsys.readouterr().err
+    assert code == 2 and err.count("\n") == 1 and "Traceback" not in err, (code, err)
+    return err
+
+
+def test_an_invalid_run_id_is_refused_before_the_run_folder_is_written(tmp_path, capsys):
+    run_dir = tmp_path / "run"
+    argv = ["train", "--run-id", "bad id!", "--run-dir", str(run_dir), "--no-progress"]
+    assert "--run-id: 'bad id!' must be 1-64 characters" in refused(capsys, argv)
+    assert not run_dir.exists()
+    assert "--run-id" in refused(capsys, argv)  # the same command again: the same answer, not "already holds a run"
+
+
+@pytest.mark.parametrize("listen", ["busy", "tls/8.8.8.8:7447"])
+def test_a_router_endpoint_that_cannot_be_bound_is_refused_before_anything_is_written(tmp_path, capsys, listen):
+    import socket
+
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        endpoint = f"tcp/127.0.0.1:{busy.getsockname()[1]}" if listen == "busy" else listen
+        run_dir = tmp_path / "run"
+        run_dir.mkdir()
+        (run_dir / "notes.txt").write_text("mine")
+        err = refused(capsys, ["train", "--run-dir", str(run_dir), "--no-progress",
+                               "--set", f"cluster.listen={endpoint}"])
+    assert f"cluster.listen: the router cannot listen on {endpoint}" in err
+    assert tree(run_dir) == {"notes.txt": b"mine"}  # no config.json, no secrets/
+
+
+def star_checkpoint_in_an_mlp_run(run_dir):
+    from learner.main import make_agent
+    from navistar.training import TrainConfig
+
+    star = TrainConfig.quick().with_overrides(["reward.kind=handcrafted"])
+    mlp = star.with_overrides(["encoder.kind=mlp"])
+    mlp.save(run_dir / "config.json")
+    make_agent(star.env, star.encoder, star.learner, 0).save_checkpoint(run_dir / "checkpoints" / "last.pt")
+    return run_dir
+
+
+@pytest.mark.parametrize("placement", ["serial", "cluster"])
+def test_resuming_another_runs_checkpoint_is_refused_before_anything_starts(tmp_path, capsys, placement):
+    import time
+
+    run_dir = star_checkpoint_in_an_mlp_run(tmp_path / "run")
+    before = tree(run_dir)
+    started = time.monotonic()
+    err = refused(capsys, ["train", "--resume", "--run-dir", str(run_dir), "--no-progress", "--minutes", "9",
+                           *(["--serial"] if placement == "serial" else [])])
+    assert "another run's, this run cannot continue it: encoder.kind='star' (run: 'mlp')" in err, err
+    assert tree(run_dir) == before  # no logs/, no replay/, config.json not rewritten by --minutes
+    assert time.monotonic() - started < 10  # refused, not started (the cluster took 12-14 s to refuse it)
+
+
+def test_a_cluster_resume_of_a_damaged_checkpoint_is_refused_before_anything_starts(tmp_path, capsys):
+    run_dir = star_checkpoint_in_an_mlp_run(tmp_path / "run")
+    last = run_dir / "checkpoints" / "last.pt"
+    raw = bytearray(last.read_bytes())
+    raw[len(raw) // 2] ^= 0x01
+    last.write_bytes(bytes(raw))
+    before = tree(run_dir)
+    err = refused(capsys, ["train", "--resume", "--run-dir", str(run_dir), "--no-progress"])
+    assert str(last) in err and ("sha256" in err or "not a readable checkpoint" in err), err
+    assert tree(run_dir) == before
+
+
+def test_a_checkpoint_without_its_digest_is_refused_and_a_trusted_one_can_get_it(tmp_path, capsys):
+    from learner.checkpoint import CheckpointError, load_checkpoint
+    from learner.checkpoint import main as checkpoint_main
+
+    torch.manual_seed(0)
+    path = SacAgent(ENV, ENCODER, LEARNER).save_checkpoint(tmp_path / "last.pt")
+    payload = torch.load(path, weights_only=True)
+    del payload["sha256"]
+    torch.save(payload, path)
+    with pytest.raises(CheckpointError, match="it has no sha256 digest"):
+        load_checkpoint(path)
+    err = refused(capsys, ["evaluate", str(path), "--episodes", "1", "--no-progress"])
+    assert "no sha256 digest" in err and "--add-digest" in err
+    assert checkpoint_main(["--add-digest", str(path)]) == 0
+    assert load_checkpoint(path)["agent"]["num_updates"] == 0
+
+
+@pytest.fixture
+def read_only_folder(tmp_path):
+    """A read-only tmpfs at tmp_path/ro (skipped where this machine does not let the test mount one)."""
+    import subprocess
+
+    mount = tmp_path / "ro"
+    mount.mkdir()
+    done = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m,ro", "tmpfs", str(mount)], capture_output=True,
+                          text=True, timeout=30, check=False)
+    if done.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {done.stderr.strip() or done.returncode}")
+    try:
+        yield mount
+    finally:
+        subprocess.run(["umount", "-l", str(mount)], check=False)
+
+
+def test_evaluate_refuses_a_json_path_it_cannot_write_before_the_work(read_only_folder, capsys):
+    from navistar.cli import main
+
+    out = read_only_folder / "orca.json"
+    assert main(["evaluate", "--policy", "orca", "--episodes", "2", "--no-progress", "--json", str(out)]) == 2
+    captured = capsys.readouterr()
+    assert captured.err == f"navistar evaluate: error: --json: read-only file system: cannot write {out}\n"
+    assert captured.out == ""  # refused before the evaluation, not after printing its table
+
+
+def test_a_new_run_folder_on_a_read_only_disk_is_one_line_and_exit_2(read_only_folder, capsys):
+    for placement in ([], ["--serial"]):
+        err = refused(capsys, ["train", "--run-dir", str(read_only_folder / "run"), "--no-progress", *placement])
+        assert "read-only file system" in err and "run" in err, err
+    assert tree(read_only_folder) == {}

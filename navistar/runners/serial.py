@@ -24,6 +24,7 @@ from __future__ import annotations
 import logging
 import time
 from collections import deque
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -71,14 +72,17 @@ def _check_run_dir(config: TrainConfig, run_dir: Path, resume: bool) -> None:
 
 
 def train(config: TrainConfig, run_dir: str | Path | None = None, resume: bool = False,
-          progress: bool = True) -> dict[str, Any]:
-    """Train in one process as ``config`` says; returns a summary (files: see the module docstring)."""
+          progress: bool = True, started: Callable[[], None] | None = None) -> dict[str, Any]:
+    """Train in one process as ``config`` says; returns a summary (files: see the module docstring).
+
+    ``started`` is called once the run's config is written (an error before it leaves the folder untouched)."""
     from torch.utils.tensorboard import SummaryWriter
 
     run_dir = Path(run_dir) if run_dir is not None else Path("runs") / time.strftime("serial-%Y%m%d-%H%M%S")
     _check_run_dir(config, run_dir, resume)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    config.save(run_dir / "config.json")
+    config.save(run_dir / "config.json")  # makes the folder (a WriteError names a full or read-only disk)
+    if started is not None:
+        started()
     if config.cluster.learner_torch_threads:
         torch.set_num_threads(config.cluster.learner_torch_threads)
     T, A = config.env.history_length, config.env.num_humans + 1
@@ -86,7 +90,7 @@ def train(config: TrainConfig, run_dir: str | Path | None = None, resume: bool =
     rejections = RejectionCounter("serial")  # in one process a rejection is a bug: it is logged and counted
     # What the cluster's supervisor shows, fed from the roles' reports instead of status messages.
     monitor = RunMonitor(run_dir / "cluster_curve.csv", tb_dir=run_dir / "tb" / "cluster", progress=progress,
-                         desc="train (serial)", name="serial")
+                         desc="train (serial)", name="serial", resumed=resume)
 
     def reporter(role: str, node_id: str):
         def report(state: str, stats: dict[str, float]) -> None:
