@@ -276,6 +276,12 @@ class RunMonitor:
                     with open(self.curve_path) as fh:
                         header = fh.readline().strip().split(",")
                     self._curve_columns = tuple(header)
+                    with open(self.curve_path, "rb+") as fh:  # a row torn by a kill stays a line of its own
+                        size = fh.seek(0, 2)
+                        if size:
+                            fh.seek(size - 1)
+                            if fh.read(1) != b"\n":
+                                fh.write(b"\n")
                 else:
                     self.curve_path.write_text(",".join(self.CURVE_COLUMNS) + "\n")
                     self._curve_columns = self.CURVE_COLUMNS

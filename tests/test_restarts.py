@@ -250,3 +250,33 @@ def test_a_new_run_folder_on_a_read_only_disk_is_one_line_and_exit_2(read_only_f
         err = refused(capsys, ["train", "--run-dir", str(read_only_folder / "run"), "--no-progress", *placement])
         assert "read-only file system" in err and "run" in err, err
     assert tree(read_only_folder) == {}
+
+
+# ------------------------------------------------------------------ a resumed run continues its curve and its totals
+def test_a_resumed_run_continues_its_curve_and_its_totals(tmp_path):
+    """The supervisor was killed at 9,288 env steps and 700 updates (the learner's checkpoint at 600) and the run
+    resumed: its actors count from 0 again, the learner from its checkpoint; the curve and summary go on."""
+    import csv
+
+    from deploy.monitor import RunMonitor
+
+    curve = tmp_path / "cluster_curve.csv"
+    first = RunMonitor(curve, curve_every_s=3600.0, progress=False)
+    first.record_status("learner", "learner-0", "running", {"updates": 700.0})
+    first.record_status("actor", "actor-0", "running", {"env_steps": 9288.0})
+    first._started -= 300.0  # five minutes into the run
+    first.log_curve()
+    with open(curve, "a") as fh:
+        fh.write("301,9300,70")  # a row torn by the kill: skipped
+
+    resumed = RunMonitor(curve, curve_every_s=3600.0, progress=False, resumed=True)
+    assert resumed.summary()["env_steps"] == 9288.0 and resumed.summary()["updates"] == 700.0
+    resumed.record_status("learner", "learner-0", "running", {"updates": 600.0})  # from its checkpoint
+    resumed.record_status("actor", "actor-0", "running", {"env_steps": 20224.0})
+    s = resumed.summary()
+    assert (s["env_steps"], s["updates"], s["learner_updates_lost"]) == (29512.0, 700.0, 100.0)
+    resumed.close()
+    with open(curve) as fh:
+        rows = [r for r in csv.DictReader(fh) if r["updates"] and r.get("learner_updates_lost")]
+    assert float(rows[-1]["wall_time_s"]) >= 300.0 and float(rows[-1]["env_steps"]) == 29512.0
+    assert float(rows[-1]["updates"]) == 700.0 and float(rows[-1]["learner_updates_lost"]) == 100.0
