@@ -47,10 +47,38 @@ class Node:
         self._queryables: list = []
         self._last_status = 0.0
         self._cpu_mark = (time.monotonic(), time.process_time())
+        self._closed = threading.Event()
+        if zenoh_config.mode == "client":  # a client without its router only waits: say so, as at start
+            threading.Thread(target=self._watch_router, args=(", ".join(zenoh_config.connect),),
+                             name="router-watch", daemon=True).start()
         if threading.current_thread() is threading.main_thread():
             # SIGTERM (the supervisor's second resort) and Ctrl-C also mean "stop cleanly".
             for sig in (signal.SIGTERM, signal.SIGINT):
                 signal.signal(sig, lambda *_: self.stop.set())
+
+    def _watch_router(self, where: str, check_s: float = 0.5, every_s: float = 10.0) -> None:
+        """Log when the router is lost, every ``every_s`` while it stays away, and when it is back (Zenoh
+        reconnects on its own, silently)."""
+        lost_at: float | None = None
+        said = 0.0
+        while not self._closed.wait(check_s):
+            try:
+                connected = any(True for _ in self.session.info.routers_zid())
+            except Exception:  # the session is closing
+                return
+            now = time.monotonic()
+            if connected and lost_at is not None:
+                log.warning("%s/%s: rejoined the Zenoh router at %s after %.0f s", self.role, self.id, where,
+                            now - lost_at)
+                lost_at = None
+            elif not connected and lost_at is None:
+                lost_at = said = now
+                log.warning("%s/%s: lost the Zenoh router at %s; waiting for it to come back",
+                            self.role, self.id, where)
+            elif not connected and now - said >= every_s:
+                said = now
+                log.warning("%s/%s: still waiting for the Zenoh router at %s (gone for %.0f s)", self.role, self.id,
+                            where, now - lost_at)
 
     def _refuse_a_taken_id(self, grace_s: float = 3.0) -> None:
         """RoleIdTakenError if another live process holds ``alive/<role>/<id>`` in this run.
@@ -156,6 +184,7 @@ class Node:
         return (cpu - cpu_before) / max(now - wall_before, 1e-6)
 
     def close(self) -> None:
+        self._closed.set()
         self.stop_serving()
         for sub in self._subscribers:
             sub.undeclare()

@@ -280,3 +280,32 @@ def test_a_resumed_run_continues_its_curve_and_its_totals(tmp_path):
         rows = [r for r in csv.DictReader(fh) if r["updates"] and r.get("learner_updates_lost")]
     assert float(rows[-1]["wall_time_s"]) >= 300.0 and float(rows[-1]["env_steps"]) == 29512.0
     assert float(rows[-1]["updates"]) == 700.0 and float(rows[-1]["learner_updates_lost"]) == 100.0
+
+
+# ------------------------------------------------------------------ no silent member
+@pytest.mark.cluster
+def test_a_client_role_says_when_its_router_is_gone_and_when_it_is_back(caplog):
+    import time
+
+    from protocol import Keys
+    from runtime.node import Node
+    from runtime.session import ZenohConfig, open_session
+    from runtime.transport import poll
+    from tests.conftest import free_port
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = open_session(ZenohConfig(mode="router", listen=(endpoint,)))
+    node = Node("actor", "actor-remote-0", Keys("watch"), ZenohConfig(mode="client", connect=(endpoint,)))
+    said = lambda text: [r.getMessage() for r in caplog.records if text in r.getMessage()]  # noqa: E731
+    try:
+        with caplog.at_level(logging.WARNING, logger="runtime.node"):
+            time.sleep(1.0)
+            assert not said("lost the Zenoh router")  # connected: nothing to say
+            router.close()
+            assert poll(lambda: said(f"actor/actor-remote-0: lost the Zenoh router at {endpoint}"), 10), caplog.text
+            router = open_session(ZenohConfig(mode="router", listen=(endpoint,)))
+            assert poll(lambda: said(f"actor/actor-remote-0: rejoined the Zenoh router at {endpoint}"), 30), \
+                caplog.text
+    finally:
+        node.close()
+        router.close()
