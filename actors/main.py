@@ -31,15 +31,20 @@ class ActorLoop:
     def step(self) -> bool:
         """One batched env step; False when throttled (the learner is behind: keep the replay ratio)."""
         if self.pace.ahead() > 0:
-            self.worker.flush()
-            self.report("throttled", self.worker.stats())
+            if self.pace.receiving():  # held back by the learner: send what is pending; by a silent replay: hold it
+                self.worker.flush()
+            self.report("throttled", self.stats())
             return False
         try:
             self.worker.step()
         except ValueError as err:  # weights for another architecture: keep acting with what we have
             self.reject("schema", str(err))
-        self.report("running", self.worker.stats())
+        self.report("running", self.stats())
         return True
+
+    def stats(self) -> dict[str, float]:
+        pace_stats = getattr(self.pace, "stats", None)
+        return {**self.worker.stats(), **(pace_stats() if pace_stats is not None else {})}
 
     def close(self) -> None:
         self.worker.flush()

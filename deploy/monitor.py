@@ -166,6 +166,11 @@ class RunMonitor:
             "env_steps": self.before.get("env_steps", 0.0) + sum(a.get("env_steps", 0.0) for a in actors),
             "env_steps_per_s": sum(a.get("env_steps_per_s", 0.0) for a in actors),
             "replay_size": replay.get("size", 0.0),
+            # Transitions lost on the way to the replay: what it counted from the actors' skipped message numbers
+            # (sent while it was down, or stored after its last snapshot), and what the actors sent after its last
+            # status before it fell silent (the share of that at risk).
+            "replay_missed_transitions": replay.get("missed_transitions", 0.0),
+            "actors_sent_while_replay_silent": sum(a.get("sent_while_replay_silent", 0.0) for a in actors),
             # Of the newest 200 episodes (protocol OUTCOME_CODES: 1 success, 2 collision, 3 timeout).
             "success_rate": (outcomes.count(1) / len(outcomes)) if outcomes else 0.0,
             "collision_rate": (outcomes.count(2) / len(outcomes)) if outcomes else 0.0,

@@ -365,6 +365,11 @@ def launch(cfg: TrainConfig, run_dir: Path, run_id: str, resume: bool = False, p
     print(f"cluster {run_id}: finished in {time.monotonic() - started:.0f} s with exit code {code}; "
           f"{int(summary['updates'])} updates, {int(summary['env_steps'])} env steps, "
           f"{int(summary['restarts'])} restarts", flush=True)
+    if summary["replay_missed_transitions"] or summary["actors_sent_while_replay_silent"]:
+        print(f"cluster {run_id}: about {int(summary['replay_missed_transitions'])} transitions never reached the "
+              f"replay (counted by it from the actors' message numbers: sent while it was down, or stored after its "
+              f"last snapshot); the actors sent {int(summary['actors_sent_while_replay_silent'])} after its last "
+              "status before it fell silent", flush=True)
     if cfg.reward.kind == "learned" and code == 0 and summary["learner_reward_version"] == 0:
         print(f"cluster {run_id}: warning: the learner never received a learned reward (no labels came in time); "
               "this policy was trained on the exploration reward only", file=sys.stderr, flush=True)

@@ -90,6 +90,11 @@ class ReplayStore:
         # Per actor, the seq of its newest stored message (and when): in the status as acked/<actor_id>, so each
         # actor can tell what it sent that is not stored yet (runtime.transport.ZenohReplayPace).
         self.acked: dict[str, tuple[int, float]] = {}
+        # Messages an actor numbered but that never arrived (a seq skipped: sent while this replay was down, or
+        # stored after its last snapshot and lost with it), and their transitions (estimated: each missing
+        # message taken as large as the one that revealed the gap). acked persists, so a restart sees the gap.
+        self.missed_messages = 0
+        self.missed_transitions = 0
         self._lock = threading.Lock()
         self._generator = torch.Generator().manual_seed(seed)
         self._started = time.monotonic()
@@ -180,6 +185,12 @@ class ReplayStore:
         self.inserts, self.samples = int(state["inserts"]), int(state["samples"])
         self._offset = self.inserts - len(self.buffer)  # the reloaded transitions fill positions 0..size-1
         self.episodes = int(state.get("episodes", 0))  # a state file from before episodes were counted: 0
+        # What each actor had stored by the snapshot: the next message it sends shows what went missing since.
+        acked = state.get("acked", {})
+        if isinstance(acked, dict):
+            self.acked = {str(a): (int(seq), time.monotonic()) for a, seq in acked.items() if isinstance(seq, int)}
+        self.missed_messages = int(state.get("missed_messages", 0))
+        self.missed_transitions = int(state.get("missed_transitions", 0))
         log.info("replay reloaded %d transitions from %s", len(self.buffer), old_dir)
         self.save()
         shutil.rmtree(old_dir, ignore_errors=True)
@@ -193,6 +204,8 @@ class ReplayStore:
                 "generation": self._generation, "size": len(self.buffer),
                 "cursor": int(self.buffer.writer.state_dict()["_cursor"]) if len(self.buffer) else 0,
                 "inserts": self.inserts, "samples": self.samples, "episodes": self.episodes,
+                "acked": {a: seq for a, (seq, _) in list(self.acked.items())[-MAX_ACKED:]},
+                "missed_messages": self.missed_messages, "missed_transitions": self.missed_transitions,
             }
         atomic_write_text(self.directory / STATE_FILE, json.dumps(state))
 
@@ -208,9 +221,16 @@ class ReplayStore:
             self.inserts += td.batch_size[0]
             self.episodes += int(np.count_nonzero(np.logical_or(message.arrays["terminated"],
                                                                 message.arrays["truncated"])))
-            actor_id = message.meta["actor_id"]
-            self.acked.pop(actor_id, None)  # re-inserted last: the dict stays ordered by recency
-            self.acked[actor_id] = (int(message.meta["seq"]), time.monotonic())
+            actor_id, seq = message.meta["actor_id"], int(message.meta["seq"])
+            previous = self.acked.pop(actor_id, None)  # re-inserted last: the dict stays ordered by recency
+            self.acked[actor_id] = (seq, time.monotonic())
+            if previous is not None and seq > previous[0] + 1:  # (a lower seq: the actor restarted, counts anew)
+                gap = seq - previous[0] - 1
+                self.missed_messages += gap
+                self.missed_transitions += gap * td.batch_size[0]
+                log.warning("replay: %d message(s) of %s never arrived (seq %d-%d: sent while this replay was down, "
+                            "or stored after its last snapshot); about %d transitions lost", gap, actor_id,
+                            previous[0] + 1, seq - 1, gap * td.batch_size[0])
             if not self._reserved:  # the lazy storage's files exist from the first extend on
                 self._reserve_storage()
         return td.batch_size[0]
@@ -288,6 +308,7 @@ class ReplayStore:
                 "ahead": self.ahead(),
                 "size": float(len(self.buffer)), "inserts": float(self.inserts), "samples": float(self.samples),
                 "episodes": float(self.episodes), "refusals": float(self.refusals),
+                "missed_messages": float(self.missed_messages), "missed_transitions": float(self.missed_transitions),
                 "inserts_per_s": self.inserts / elapsed, "samples_per_insert": self.samples / max(self.inserts, 1),
             }
             # The most recently heard actors (a status holds <= 128 entries of <= 64-character keys); one left

@@ -57,6 +57,10 @@ class ReplayPace(Protocol):
     def ahead(self) -> float:
         """How far collection is ahead of what the learner's replay ratio allows; > 0: actors should pause."""
 
+    def receiving(self) -> bool:
+        """Whether the replay (and every other consumer of the stream) is listening now: while it is not, an
+        actor holds what it has instead of sending it into the void."""
+
 
 @runtime_checkable
 class PreferenceChannel(Protocol):

@@ -64,6 +64,9 @@ class InProcessHub:
     def ahead(self) -> float:
         return self.store.ahead()
 
+    def receiving(self) -> bool:
+        return True  # the store is in this process
+
     def drain_episodes(self) -> list[Message]:
         out, self.episodes = self.episodes, []
         return out
@@ -99,6 +102,11 @@ class SentLedger:
     def record(self, seq: int, transitions: int) -> None:
         with self._lock:
             self._open.append((seq, transitions, time.monotonic()))
+
+    def sent_since(self, since: float) -> int:
+        """Transitions of the messages still open that were sent after monotonic time ``since``."""
+        with self._lock:
+            return sum(n for _, n, at in self._open if at > since)
 
     def unacknowledged(self, acked: int | None) -> int:
         """Transitions sent after message ``acked`` (None: the replay has acknowledged none of this actor's)."""
@@ -196,6 +204,8 @@ class ZenohReplayPace:
         self._waiting_for = set(consumers)
         self._peers: dict[str, float] = {}  # other actors: monotonic time of their last status (not stopped)
         self.peers_window_s = peers_window_s
+        self.sent_while_silent = 0
+        self._silence_counted = False
         node.subscribe(node.keys.status("replay", "*"), self._on_status)
         for role in consumers:
             node.subscribe(node.keys.status(role, "*"), self._on_consumer_status)
@@ -228,8 +238,26 @@ class ZenohReplayPace:
         since = time.monotonic() - self.peers_window_s
         return 1 + sum(1 for heard in list(self._peers.values()) if heard >= since)
 
+    def receiving(self) -> bool:
+        """The replay's status is fresh and every consumer has been heard (else :meth:`ahead` is infinite)."""
+        now = time.monotonic()
+        if self._waiting_for or now - self._heard > self.stale_after_s:
+            if self._sent is not None and self._heard > float("-inf") and not self._silence_counted:
+                # What went out after the replay's last word may have gone nowhere: say how much (the replay counts
+                # the messages that never arrived, from their numbers, once it is back).
+                self.sent_while_silent += self._sent.sent_since(self._heard)
+                self._silence_counted = True
+            return False
+        self._silence_counted = False
+        return True
+
+    def stats(self) -> dict[str, float]:
+        """Transitions sent after the replay's last status before it fell silent (at risk; the replay's
+        ``missed_transitions`` says how many really went missing)."""
+        return {"sent_while_replay_silent": float(self.sent_while_silent)}
+
     def ahead(self) -> float:
-        if self._waiting_for or time.monotonic() - self._heard > self.stale_after_s:
+        if not self.receiving():
             return float("inf")
         if self._sent is None:
             return self._ahead

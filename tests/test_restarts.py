@@ -4,6 +4,7 @@ that survives a read-only run folder, resumed accounting."""
 from __future__ import annotations
 
 import logging
+import time
 
 import pytest
 import torch
@@ -309,3 +310,72 @@ def test_a_client_role_says_when_its_router_is_gone_and_when_it_is_back(caplog):
     finally:
         node.close()
         router.close()
+
+
+def test_messages_that_never_reached_the_replay_are_counted_across_its_restart(tmp_path):
+    from protocol.messages import transitions_message
+    from replay.store import ReplayConfig, ReplayStore
+    from tests.test_protocol import transitions
+
+    cfg = ReplayConfig(capacity=100, min_size_to_sample=1, samples_per_insert=0)
+    arrays = transitions(b=4, t=2, a=3).arrays
+    store = ReplayStore(cfg, tmp_path)
+    for seq in (0, 1):
+        store.insert(transitions_message("actor-0", seq, arrays))
+    store.save()  # the snapshot ...
+    store.insert(transitions_message("actor-0", 2, arrays))  # ... and a message stored after it, lost with the kill
+    del store  # SIGKILL; the actor's messages 3 and 4 go out while no replay listens
+    restarted = ReplayStore(cfg, tmp_path)
+    assert restarted.restore() and len(restarted.buffer) == 8
+    restarted.insert(transitions_message("actor-0", 5, arrays))
+    assert (restarted.missed_messages, restarted.missed_transitions) == (3, 12)
+    assert restarted.stats()["missed_transitions"] == 12.0
+    restarted.insert(transitions_message("actor-0", 0, arrays))  # the actor restarted: its numbers start again
+    restarted.insert(transitions_message("actor-0", 1, arrays))
+    assert restarted.missed_messages == 3
+
+
+@pytest.mark.cluster
+def test_an_actor_holds_its_transitions_while_the_replay_is_silent_and_counts_what_it_sent_into_the_silence(
+        zenoh_pair, tmp_path):
+    import threading
+
+    from actors.main import ActorLoop
+    from actors.policy import NetworkPolicy
+    from actors.worker import ActorConfig, ActorWorker
+    from protocol import Keys
+    from replay.server import ReplayServer
+    from replay.store import ReplayConfig, ReplayStore
+    from runtime.node import Node
+    from runtime.transport import ZenohExperienceSink, ZenohReplayPace, ZenohWeightsSource, poll
+
+    listen, connect = zenoh_pair
+    keys = Keys("hold")
+    store = ReplayStore(ReplayConfig(capacity=1000, min_size_to_sample=8, samples_per_insert=0), tmp_path / "replay")
+    server = ReplayServer(store, Node("replay", "replay-0", keys, listen), expected_dims=(ENV.history_length,
+                                                                                           ENV.num_humans + 1))
+    serving = threading.Thread(target=server.serve, daemon=True)
+    serving.start()
+    node = Node("actor", "actor-0", keys, connect)
+    try:
+        sink = ZenohExperienceSink(node, "actor-0")
+        pace = ZenohReplayPace(node, stale_after_s=1.0, sent=sink.sent)
+        worker = ActorWorker("actor-0", ENV, ActorConfig(num_envs=2, send_every=4, warmup_policy="random"),
+                             NetworkPolicy(ENV, ENCODER, (8,)), sink, ZenohWeightsSource(node), seed=0)
+        loop = ActorLoop(worker, pace, node.report, node.rejections.reject)
+        assert poll(lambda: pace.ahead() <= 0, 10.0), "the replay's status never arrived"
+        for _ in range(4):
+            assert loop.step()  # one message: 8 transitions
+        assert poll(lambda: store.inserts == 8, 10.0)
+        server.node.stop.set()  # the replay falls silent (killed)
+        serving.join(timeout=10)
+        time.sleep(0.2)
+        for _ in range(4):
+            worker.step()  # sent before the actor could tell: into the silence
+        worker.step()  # and one step pending
+        assert poll(lambda: not pace.receiving(), 5.0)  # now it knows ...
+        assert not loop.step()  # ... throttled ...
+        assert len(worker._pending) == 1, "the pending transitions went out to no replay"  # ... holding them
+        assert loop.stats()["sent_while_replay_silent"] == 8.0
+    finally:
+        node.close()
