@@ -15,6 +15,7 @@ from actors.worker import ActorConfig, ActorWorker
 from crowd_env.config import EnvConfig
 from networks.config import EncoderConfig
 from protocol import Keys
+from runtime.config import ConfigError
 from runtime.interfaces import ReplayPace
 from runtime.session import ZenohConfig
 
@@ -69,12 +70,14 @@ def run_actor(env: EnvConfig, encoder: EncoderConfig, actor_hidden: tuple[int, .
     sink = ZenohExperienceSink(node, actor_id)
     worker = ActorWorker(actor_id, env, cfg, build_policy(env, encoder, actor_hidden, gamma, seed=seed), sink,
                          ZenohWeightsSource(node), seed=seed)
-    loop = ActorLoop(worker, ZenohReplayPace(node, consumers=wait_for, sent=sink.sent), node.report,
-                     node.rejections.reject)
+    pace = ZenohReplayPace(node, consumers=wait_for, sent=sink.sent)
+    loop = ActorLoop(worker, pace, node.report, node.rejections.reject)
     try:
         while not node.stop.is_set():
             if not loop.step():
                 node.stop.wait(0.02)
+            if (denied := pace.denied()) is not None:  # sending on for ever into a router that drops it all
+                raise ConfigError(f"actor {actor_id}: {denied}")
         loop.close()
     finally:
         node.report("stopped", worker.stats(), force=True)

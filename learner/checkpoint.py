@@ -12,7 +12,7 @@ inside a tensor still unpickles fine; the digest is what catches it, so it is
 required. Any file that is not a whole, unaltered checkpoint is a
 :class:`CheckpointError` naming the file and what is wrong. A checkpoint from
 before digests, that its owner trusts, gets one with
-``python -m learner.checkpoint --add-digest FILE``.
+``navistar add-digest FILE``.
 """
 
 from __future__ import annotations
@@ -92,7 +92,7 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
     if stored is None:  # without it a damaged tensor would load silently
         raise CheckpointError(f"checkpoint {str(path)!r}: it has no sha256 digest, so its integrity cannot be checked "
                               "(written before checkpoints carried one, or the entry was removed); if you trust it, "
-                              f"add one with `python -m learner.checkpoint --add-digest {path}`")
+                              f"add one with `navistar add-digest {path}`")
     if stored != digest(payload):
         raise CheckpointError(f"checkpoint {str(path)!r}: its contents do not match its sha256 digest "
                               "(the file was altered or damaged after it was written)")
@@ -113,22 +113,3 @@ def add_digest(path: str | Path) -> Path:
     payload[DIGEST_KEY] = digest(payload)
     return atomic_write(path, lambda fh: torch.save(payload, fh))
 
-
-def main(argv: list[str] | None = None) -> int:
-    import argparse
-    import sys
-
-    parser = argparse.ArgumentParser(prog="python -m learner.checkpoint",
-                                     description="Add the sha256 digest to a trusted checkpoint written without one.")
-    parser.add_argument("--add-digest", metavar="FILE", required=True, help="the checkpoint to give its digest")
-    args = parser.parse_args(argv)
-    try:
-        print(f"added a sha256 digest to {add_digest(args.add_digest)}")
-    except (CheckpointError, OSError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

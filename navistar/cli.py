@@ -25,6 +25,7 @@ Commands:
   render     write GIFs of a policy playing chosen test cases
   attention  draw the STAR encoder's attention maps at one step of an episode
   config     list every configuration field with its default and meaning
+  add-digest give a trusted checkpoint from before digests its sha256 digest
   replay, learner, actor, reward-model, teacher
              run one role of a distributed training run by hand (e.g. actors on
              another machine): navistar actor --connect tls/HOST:PORT --run-dir DIR
@@ -437,6 +438,13 @@ def cmd_label(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_add_digest(args: argparse.Namespace) -> int:
+    from learner.checkpoint import add_digest
+
+    print(f"added a sha256 digest to {add_digest(args.checkpoint)}")
+    return 0
+
+
 def cmd_attention(args: argparse.Namespace) -> int:
     from navistar.attention import render_attention
 
@@ -656,6 +664,13 @@ def build_parser() -> argparse.ArgumentParser:
                                     "killed role serves again in about a second instead of spending its imports.")
     sp.add_argument("--run-dir", required=True, help="the run folder (names the spare's run in ps)")
     sp.set_defaults(func=cmd_spare)
+
+    ad = sub.add_parser("add-digest", help="give a trusted checkpoint written without a sha256 digest its digest",
+                        description="Checkpoints carry a sha256 digest of their values and are refused without it "
+                                    "(a damaged tensor would otherwise load silently). One written before digests "
+                                    "existed, that you trust, gets its digest here, in place.")
+    ad.add_argument("checkpoint", help="the checkpoint (.pt)")
+    ad.set_defaults(func=cmd_add_digest)
 
     cf = sub.add_parser("config", help="list configuration fields, defaults and docs")
     cf.add_argument("--section", choices=["env", "train"], default="train",

@@ -76,6 +76,9 @@ def _is_float_map(v: dict) -> bool:
 ID = Field(str, check=is_id, about="1-64 characters of A-Z a-z 0-9 _ . -")
 VERSION = Field(int, min=0, max=2**62)
 STATS = Field(dict, required=False, check=_is_float_map, about="up to 128 string -> finite number entries")
+# A replay status acknowledges at most this many actors (acked/<actor_id>, ids of at most MAX_ACKED_ID characters),
+# within the 128 entries of its stats; an actor left out cannot tell its messages are stored.
+MAX_ACKED, MAX_ACKED_ID = 100, 58
 
 
 # ---------------------------------------------------------------------- arrays

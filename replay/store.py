@@ -35,14 +35,12 @@ from tensordict import TensorDict
 from torchrl.data import LazyMemmapStorage, LazyTensorStorage, ReplayBuffer
 
 from protocol.codec import Message
-from protocol.schemas import TRANSITION_ARRAYS
+from protocol.schemas import MAX_ACKED, MAX_ACKED_ID, TRANSITION_ARRAYS
 from runtime.config import Config, doc
 from runtime.files import atomic_write_text
 
 log = logging.getLogger("navistar.replay")
 STATE_FILE = "state.json"
-# acked/<actor_id> entries in the status: at most this many actors, ids of at most this many characters.
-MAX_ACKED, MAX_ACKED_ID = 100, 58
 
 
 @dataclass(frozen=True)

@@ -12,6 +12,7 @@ from collections.abc import Callable
 import zenoh
 
 from protocol import Message, encode
+from protocol.schemas import MAX_ACKED
 from runtime.node import Node
 
 log = logging.getLogger("runtime.transport")
@@ -98,10 +99,12 @@ class SentLedger:
         self.lost_after_s = lost_after_s
         self._open: deque[tuple[int, int, float]] = deque()
         self._lock = threading.Lock()
+        self.messages = 0  # every message recorded
 
     def record(self, seq: int, transitions: int) -> None:
         with self._lock:
             self._open.append((seq, transitions, time.monotonic()))
+            self.messages += 1
 
     def sent_since(self, since: float) -> int:
         """Transitions of the messages still open that were sent after monotonic time ``since``."""
@@ -193,7 +196,7 @@ class ZenohReplayPace:
     """
 
     def __init__(self, node: Node, consumers: tuple[str, ...] = (), stale_after_s: float = 2.0,
-                 sent: SentLedger | None = None, peers_window_s: float = 10.0) -> None:
+                 sent: SentLedger | None = None, peers_window_s: float = 10.0, denied_after_s: float = 60.0) -> None:
         self._node = node
         self._ahead = float("inf")
         self._acked: int | None = None
@@ -206,6 +209,12 @@ class ZenohReplayPace:
         self.peers_window_s = peers_window_s
         self.sent_while_silent = 0
         self._silence_counted = False
+        # Denied: the replay is up, this actor keeps sending, and for denied_after_s none of it is acknowledged
+        # (the router's access control drops what a member sends on another member's keys, silently).
+        self.denied_after_s = denied_after_s
+        self._ack_moved_at = time.monotonic()  # the replay last acknowledged something new of ours, or came back
+        self._messages_at_ack = 0
+        self._acked_listed = 0  # acked/ entries in the replay's status (it lists at most MAX_ACKED actors)
         node.subscribe(node.keys.status("replay", "*"), self._on_status)
         for role in consumers:
             node.subscribe(node.keys.status(role, "*"), self._on_consumer_status)
@@ -217,8 +226,14 @@ class ZenohReplayPace:
         if message is not None:
             stats = message.meta.get("stats", {})
             acked = stats.get(self._acked_key)
-            self._ahead, self._acked = float(stats.get("ahead", 0.0)), None if acked is None else int(acked)
-            self._heard = time.monotonic()
+            acked = None if acked is None else int(acked)
+            now = time.monotonic()
+            if acked != self._acked or now - self._heard > self.stale_after_s:  # news for us, or the replay is back
+                self._ack_moved_at = now
+                self._messages_at_ack = self._sent.messages if self._sent is not None else 0
+            self._acked_listed = sum(1 for key in stats if key.startswith("acked/"))
+            self._ahead, self._acked = float(stats.get("ahead", 0.0)), acked
+            self._heard = now
 
     def _on_consumer_status(self, sample: zenoh.Sample) -> None:
         message = self._node.status_from(sample)
@@ -250,6 +265,19 @@ class ZenohReplayPace:
             return False
         self._silence_counted = False
         return True
+
+    def denied(self) -> str | None:
+        """Why this actor's messages seem to be dropped on the way (None: they are not): the replay has been up for
+        ``denied_after_s`` while this actor sent at least 3 messages, and it acknowledged none of them."""
+        if self._sent is None or not self.receiving() or self._acked_listed >= MAX_ACKED:
+            return None
+        sent = self._sent.messages - self._messages_at_ack
+        waited = time.monotonic() - self._ack_moved_at
+        if sent < 3 or waited < self.denied_after_s:
+            return None
+        return (f"the replay, up all along, stored none of the {sent} messages this actor sent in {waited:.0f} s: "
+                "the router drops them (each member may send only on its own keys); is --credentials this actor's "
+                f"own file (RUN_DIR/secrets/actor.{self._node.id}.json), matching --id {self._node.id}?")
 
     def stats(self) -> dict[str, float]:
         """Transitions sent after the replay's last status before it fell silent (at risk; the replay's

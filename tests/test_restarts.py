@@ -204,7 +204,7 @@ def test_a_cluster_resume_of_a_damaged_checkpoint_is_refused_before_anything_sta
 
 def test_a_checkpoint_without_its_digest_is_refused_and_a_trusted_one_can_get_it(tmp_path, capsys):
     from learner.checkpoint import CheckpointError, load_checkpoint
-    from learner.checkpoint import main as checkpoint_main
+    from navistar.cli import main
 
     torch.manual_seed(0)
     path = SacAgent(ENV, ENCODER, LEARNER).save_checkpoint(tmp_path / "last.pt")
@@ -214,8 +214,8 @@ def test_a_checkpoint_without_its_digest_is_refused_and_a_trusted_one_can_get_it
     with pytest.raises(CheckpointError, match="it has no sha256 digest"):
         load_checkpoint(path)
     err = refused(capsys, ["evaluate", str(path), "--episodes", "1", "--no-progress"])
-    assert "no sha256 digest" in err and "--add-digest" in err
-    assert checkpoint_main(["--add-digest", str(path)]) == 0
+    assert "no sha256 digest" in err and f"navistar add-digest {path}" in err
+    assert main(["add-digest", str(path)]) == 0
     assert load_checkpoint(path)["agent"]["num_updates"] == 0
 
 
@@ -379,3 +379,64 @@ def test_an_actor_holds_its_transitions_while_the_replay_is_silent_and_counts_wh
         assert loop.stats()["sent_while_replay_silent"] == 8.0
     finally:
         node.close()
+
+
+@pytest.mark.cluster
+def test_an_actor_whose_every_message_the_router_denies_learns_it(tmp_path):
+    """An actor started with another member's credentials: the router's access control drops all it sends, so
+    the replay acknowledges none of it; the actor must say so (it ran for ever with an empty log)."""
+    import json
+    import threading
+
+    from actors.main import ActorLoop
+    from actors.policy import NetworkPolicy
+    from actors.worker import ActorConfig, ActorWorker
+    from deploy.credentials import credentials_path, provision
+    from protocol import Keys
+    from protocol.access import access_control
+    from replay.server import ReplayServer
+    from replay.store import ReplayConfig, ReplayStore
+    from runtime.node import Node
+    from runtime.session import ZenohConfig, open_session
+    from runtime.transport import ZenohExperienceSink, ZenohReplayPace, ZenohWeightsSource
+    from tests.conftest import free_port
+
+    keys, endpoint = Keys("denied"), f"tcp/127.0.0.1:{free_port()}"
+    members = [("replay", "replay-0"), ("actor", "actor-remote-0"), ("actor", "actor-remote-1")]
+    users = provision(tmp_path, members)
+    router = open_session(ZenohConfig(mode="router", listen=(endpoint,), users_file=str(users),
+                                      access_control=json.dumps(access_control(keys, members))))
+    client = ZenohConfig(mode="client", connect=(endpoint,))
+    # Room for 2,000 transitions before the learner's first sample: both actors may stream.
+    store = ReplayStore(ReplayConfig(capacity=2000, min_size_to_sample=2000, samples_per_insert=1.0))
+    server = ReplayServer(store, Node("replay", "replay-0", keys, client.with_credentials(
+        credentials_path(tmp_path, "replay", "replay-0"))), expected_dims=(ENV.history_length, ENV.num_humans + 1))
+    serving = threading.Thread(target=server.serve, daemon=True)
+    serving.start()
+    actors = []
+    try:
+        for credentials in ("actor-remote-0", "actor-remote-1"):  # its own file, then another member's
+            node = Node("actor", "actor-remote-0" if credentials == "actor-remote-0" else "actor-remote-0b",
+                        keys, client.with_credentials(credentials_path(tmp_path, "actor", credentials)))
+            sink = ZenohExperienceSink(node, node.id)
+            pace = ZenohReplayPace(node, stale_after_s=1.0, sent=sink.sent, denied_after_s=2.0)
+            worker = ActorWorker(node.id, ENV, ActorConfig(num_envs=2, send_every=1, warmup_policy="random"),
+                                 NetworkPolicy(ENV, ENCODER, (8,)), sink, ZenohWeightsSource(node), seed=0)
+            actors.append((node, pace, ActorLoop(worker, pace, node.report, node.rejections.reject)))
+        deadline = time.monotonic() + 6.0
+        while time.monotonic() < deadline:
+            for _, _, loop in actors:
+                loop.step()
+            time.sleep(0.05)
+        (_, own, _), (_, borrowed, _) = actors
+        assert own.denied() is None and store.acked.get("actor-remote-0") is not None  # stored: acknowledged
+        reason = borrowed.denied()
+        assert reason is not None and "stored none of the" in reason, reason
+        assert "RUN_DIR/secrets/actor.actor-remote-0b.json" in reason
+        assert "actor-remote-0b" not in store.acked
+    finally:
+        for node, _, _ in actors:
+            node.close()
+        server.node.stop.set()
+        serving.join(timeout=10)
+        router.close()
