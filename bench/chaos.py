@@ -24,7 +24,9 @@ kill reports:
 
 At the end: every kill in a table, the restarts the supervisor counted, and
 the final 500-case test success. Goal (issue 13): nothing acknowledged lost,
-every role back in < 5 s, the run finishes.
+every role back in < 5 s, the run finishes; (issue 31) after a learner restart the
+policy lag never negative (the actors take its weights at once), and what never
+reached a replay counted by the replay and the actors.
 """
 
 from __future__ import annotations
@@ -54,7 +56,8 @@ CYCLE = ("replay", "learner", "reward-model", "teacher", "actor")
 RESULTS = ROOT / "docs" / "results" / "chaos.csv"
 COLUMNS = ("date", "commit", "minutes", "kill_every_s", "overrides", "exit_code", "kills", "back_under_5s",
            "back_median_s", "back_max_s", "stepped", "stored", "replay_lost", "labels_lost", "learner_updates_lost",
-           "test_success", "reference_gflops")
+           "test_success", "reference_gflops", "policy_lag_min_after_learner_restart",
+           "actor_adopts_restarted_learner_s", "replay_missed_transitions", "actors_sent_while_replay_silent")
 
 
 def commit() -> str:
@@ -150,6 +153,7 @@ def kill_and_measure(role: str, run_dir: Path, w: Watcher, timeout: float = 120.
     before = {"replay_size": w.stat("replay/replay-0", "size"), "updates": w.stat("learner/learner-0", "updates"),
               "labels_acked": w.stat("source/teacher-0", "accepted"), "labels": w.stat("reward/reward-0", "labels"),
               "env_steps": w.stat("actor/actor-0", "env_steps"),
+              "actor_version": w.stat("actor/actor-0", "policy_version"),
               "reward_version": w.stat("reward/reward-0", "reward_version"),
               "rounds": w.stat("reward/reward-0", "rounds"), "budget_left": w.stat("reward/reward-0", "budget_left")}
     killed = time.monotonic()
@@ -195,7 +199,25 @@ def kill_and_measure(role: str, run_dir: Path, w: Watcher, timeout: float = 120.
     elif role == "learner":
         out["lost"] = max(before["updates"] - first["updates"], 0.0) if first else None
         out["what"] = "updates since the last checkpoint (the first status after the restart)"
+        out.update(policy_lag_after_restart(w, killed, before["actor_version"]))
     return out
+
+
+def policy_lag_after_restart(w: Watcher, killed: float, actor_version: float, window_s: float = 15.0) -> dict:
+    """For ``window_s`` after a learner restart: the lowest policy lag (the restarted learner's newest version minus
+    the one actor-0 acts with; negative: the actors ignore its weights as older than theirs, issue 31) and when
+    actor-0 first acted with a version newer than the one it held at the kill."""
+    lags, adopted = [], None
+    end = time.monotonic() + window_s
+    while time.monotonic() < end:
+        learner = w.fresh_stat("learner/learner-0", "policy_version", killed)
+        actor = w.fresh_stat("actor/actor-0", "policy_version", killed)
+        if learner is not None and actor is not None:
+            lags.append(learner - actor)
+        if adopted is None and actor is not None and actor > actor_version:
+            adopted = time.monotonic() - killed
+        time.sleep(0.1)
+    return {"policy_lag_min": min(lags) if lags else None, "adopt_s": adopted}
 
 
 def curve_regressions(path: Path) -> dict[str, int]:
@@ -245,11 +267,17 @@ def main(argv: list[str] | None = None) -> int:
         while train.poll() is None and time.monotonic() + args.kill_every < deadline:
             role = CYCLE[i % len(CYCLE)]
             i += 1
+            cycle_started = time.monotonic()
             result = kill_and_measure(role, run_dir, watcher)
             kills.append(result)
             print(f"[{time.strftime('%H:%M:%S')}] killed {role}: " + json.dumps(result), flush=True)
-            time.sleep(max(args.kill_every - (result.get("serve_s") or 0.0), 1.0))
+            time.sleep(max(args.kill_every - (time.monotonic() - cycle_started), 1.0))
     finally:
+        missed = watcher.stat("replay/replay-0", "missed_transitions")
+        # Summed over actor ids: a restarted actor counts from 0, so this is a lower bound.
+        with watcher.lock:
+            silent = sum(v.get("sent_while_replay_silent", 0.0) for k, v in watcher.status.items()
+                         if k.startswith("actor/"))
         # A client session still open once the run's router is gone blocks the interpreter's exit for good.
         watcher.session.close()
     code = train.wait()
@@ -273,7 +301,14 @@ def main(argv: list[str] | None = None) -> int:
     stored = float(json.loads(state.read_text())["inserts"]) if state.exists() else float("nan")
     # The curve's last row is up to 10 s old, so stored may exceed it; only a shortfall is a loss.
     print(f"env steps stepped {stepped:.0f} (the supervisor's last curve row), stored {stored:.0f} (the replay's "
-          f"inserts); lost while a replay was down: {max(stepped - stored, 0.0):.0f}")
+          f"inserts); lost while a replay was down: {max(stepped - stored, 0.0):.0f}; the replay counted "
+          f"{missed:.0f} transitions that never reached it, the actors {silent:.0f} sent after its last status")
+    learner_kills = [k for k in kills if k["role"] == "learner"]
+    lag_mins = [k["policy_lag_min"] for k in learner_kills if k.get("policy_lag_min") is not None]
+    adopts = [k["adopt_s"] for k in learner_kills if k.get("adopt_s") is not None]
+    print(f"after {len(learner_kills)} learner restarts: lowest policy lag {min(lag_mins) if lag_mins else '-'} "
+          f"(negative: actors ignore the restarted learner's weights); actor-0 acted with newer weights after "
+          f"{', '.join(f'{a:.1f}' for a in adopts) or '-'} s")
     (run_dir / "chaos.json").write_text(json.dumps({"kills": kills, "exit_code": code, "regressions": regress,
                                                     "test": test, "stepped": stepped, "stored": stored}, indent=2))
     print(f"wrote {run_dir / 'chaos.json'}")
@@ -287,6 +322,9 @@ def main(argv: list[str] | None = None) -> int:
         "back_max_s": backs[-1] if backs else "", "stepped": stepped, "stored": stored,
         "replay_lost": lost["replay"], "labels_lost": lost["reward-model"], "learner_updates_lost": lost["learner"],
         "test_success": test.get("success_rate", ""), "reference_gflops": reference,
+        "policy_lag_min_after_learner_restart": min(lag_mins) if lag_mins else "",
+        "actor_adopts_restarted_learner_s": max(adopts) if adopts else "",
+        "replay_missed_transitions": missed, "actors_sent_while_replay_silent": silent,
     })
     print(f"appended to {RESULTS}")
     return 0 if code == 0 else 1
