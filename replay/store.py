@@ -88,11 +88,19 @@ class ReplayStore:
         # Per actor, the seq of its newest stored message (and when): in the status as acked/<actor_id>, so each
         # actor can tell what it sent that is not stored yet (runtime.transport.ZenohReplayPace).
         self.acked: dict[str, tuple[int, float]] = {}
-        # Messages an actor numbered but that never arrived (a seq skipped: sent while this replay was down, or
-        # stored after its last snapshot and lost with it), and their transitions (estimated: each missing
-        # message taken as large as the one that revealed the gap). acked persists, so a restart sees the gap.
+        # What the status acknowledges: with a snapshot, the acked seqs as of the newest one (what a kill cannot
+        # take back: an actor keeps every message until then, and resends those after it to a restarted replay).
+        self.durable_acked: dict[str, int] = {}
+        # Per actor, the sent_at of its recently stored messages by seq: a resent copy of one is dropped.
+        self._recent: dict[str, dict[int, float]] = {}
+        # Messages an actor numbered but that have not arrived (a seq skipped: sent while this replay was down, or
+        # stored after its last snapshot and lost with it), each with its transitions (estimated as the message
+        # that showed the gap); a resent one fills its gap. All of it persists, so a restart sees the gaps.
+        self._missing: dict[str, dict[int, int]] = {}
         self.missed_messages = 0
         self.missed_transitions = 0
+        self.recovered_messages = 0  # missing messages an actor resent
+        self.duplicates = 0  # resent messages that were stored already (dropped)
         self._lock = threading.Lock()
         self._generator = torch.Generator().manual_seed(seed)
         self._started = time.monotonic()
@@ -184,9 +192,11 @@ class ReplayStore:
         self._offset = self.inserts - len(self.buffer)  # the reloaded transitions fill positions 0..size-1
         self.episodes = int(state.get("episodes", 0))  # a state file from before episodes were counted: 0
         # What each actor had stored by the snapshot: the next message it sends shows what went missing since.
-        acked = state.get("acked", {})
-        if isinstance(acked, dict):
+        acked, missing = state.get("acked", {}), state.get("missing", {})
+        if isinstance(acked, dict) and isinstance(missing, dict):
             self.acked = {str(a): (int(seq), time.monotonic()) for a, seq in acked.items() if isinstance(seq, int)}
+            self._missing = {str(a): {int(seq): int(n) for seq, n in gaps.items()} for a, gaps in missing.items()
+                             if isinstance(gaps, dict)}
         self.missed_messages = int(state.get("missed_messages", 0))
         self.missed_transitions = int(state.get("missed_transitions", 0))
         log.info("replay reloaded %d transitions from %s", len(self.buffer), old_dir)
@@ -202,10 +212,17 @@ class ReplayStore:
                 "generation": self._generation, "size": len(self.buffer),
                 "cursor": int(self.buffer.writer.state_dict()["_cursor"]) if len(self.buffer) else 0,
                 "inserts": self.inserts, "samples": self.samples, "episodes": self.episodes,
-                "acked": {a: seq for a, (seq, _) in list(self.acked.items())[-MAX_ACKED:]},
+                "acked": {a: seq for a, (seq, _) in self.acked.items()},
+                "missing": {a: {str(seq): n for seq, n in gaps.items()} for a, gaps in self._missing.items() if gaps},
                 "missed_messages": self.missed_messages, "missed_transitions": self.missed_transitions,
             }
         atomic_write_text(self.directory / STATE_FILE, json.dumps(state))
+        self.durable_acked = dict(state["acked"])  # a kill from here on keeps these
+
+    @property
+    def persists(self) -> bool:
+        """Whether a restart reloads what this store holds (else its acknowledgements need not wait for a snapshot)."""
+        return self.directory is not None and self.config.memory_mapped and self.config.snapshot_interval_s > 0
 
     # ------------------------------------------------------------ insert/sample
     def insert(self, message: Message) -> int:
@@ -213,25 +230,55 @@ class ReplayStore:
         td = TensorDict({name: torch.from_numpy(np.array(message.arrays[name])) for name in TRANSITION_ARRAYS},
                         batch_size=[len(message.arrays["reward"])])
         with self._lock:
+            if not self._accept(message.meta, td.batch_size[0]):
+                return 0
             self.buffer.extend(td)
             positions = (np.arange(self.inserts, self.inserts + td.batch_size[0]) - self._offset) % self.config.capacity
             self._versions[positions] = message.arrays["policy_version"]
             self.inserts += td.batch_size[0]
             self.episodes += int(np.count_nonzero(np.logical_or(message.arrays["terminated"],
                                                                 message.arrays["truncated"])))
-            actor_id, seq = message.meta["actor_id"], int(message.meta["seq"])
-            previous = self.acked.pop(actor_id, None)  # re-inserted last: the dict stays ordered by recency
-            self.acked[actor_id] = (seq, time.monotonic())
-            if previous is not None and seq > previous[0] + 1:  # (a lower seq: the actor restarted, counts anew)
-                gap = seq - previous[0] - 1
-                self.missed_messages += gap
-                self.missed_transitions += gap * td.batch_size[0]
-                log.warning("replay: %d message(s) of %s never arrived (seq %d-%d: sent while this replay was down, "
-                            "or stored after its last snapshot); about %d transitions lost", gap, actor_id,
-                            previous[0] + 1, seq - 1, gap * td.batch_size[0])
             if not self._reserved:  # the lazy storage's files exist from the first extend on
                 self._reserve_storage()
         return td.batch_size[0]
+
+    def _accept(self, meta: dict, transitions: int, max_gap: int = 10_000, recent: int = 1024) -> bool:
+        """Book an actor's message by its seq (under the lock); False: a resent copy of one stored already.
+
+        A higher seq is the next message (the seqs it skipped are missing until resent); a lower one is a resent
+        missing message, a resent copy of a stored one (the same seq and sent_at: dropped) or the first of an actor
+        that restarted (its seqs start at 0 again)."""
+        actor_id, seq, sent_at = meta["actor_id"], int(meta["seq"]), float(meta["sent_at"])
+        previous = self.acked.get(actor_id)
+        missing = self._missing.setdefault(actor_id, {})
+        stored = self._recent.setdefault(actor_id, {})
+        if previous is not None and seq <= previous[0]:
+            if seq in missing:
+                self.missed_transitions -= missing.pop(seq)
+                self.missed_messages -= 1
+                self.recovered_messages += 1
+                stored[seq] = sent_at
+                return True
+            if stored.get(seq) == sent_at:
+                self.duplicates += 1
+                return False
+            missing.clear()  # a restarted actor: what its previous life never delivered stays counted
+            stored.clear()
+        elif previous is not None and seq > previous[0] + 1:
+            gap = seq - previous[0] - 1
+            self.missed_messages += gap
+            self.missed_transitions += gap * transitions
+            for skipped in range(max(previous[0] + 1, seq - max_gap), seq):  # (a bounded record of which)
+                missing[skipped] = transitions
+            log.warning("replay: %d message(s) of %s have not arrived (seq %d-%d: sent while this replay was down, "
+                        "or stored after its last snapshot); about %d transitions, unless it resends them", gap,
+                        actor_id, previous[0] + 1, seq - 1, gap * transitions)
+        self.acked.pop(actor_id, None)  # re-inserted last: the dict stays ordered by recency
+        self.acked[actor_id] = (seq, time.monotonic())
+        stored[seq] = sent_at
+        if len(stored) > recent:
+            del stored[next(iter(stored))]
+        return True
 
     def refusal(self, batch_size: int) -> tuple[str, float] | None:
         """Why a sample of ``batch_size`` may not be served now (reason, retry-after seconds), or None."""
@@ -307,10 +354,13 @@ class ReplayStore:
                 "size": float(len(self.buffer)), "inserts": float(self.inserts), "samples": float(self.samples),
                 "episodes": float(self.episodes), "refusals": float(self.refusals),
                 "missed_messages": float(self.missed_messages), "missed_transitions": float(self.missed_transitions),
+                "recovered_messages": float(self.recovered_messages), "generation": float(self._generation),
                 "inserts_per_s": self.inserts / elapsed, "samples_per_insert": self.samples / max(self.inserts, 1),
             }
             # The most recently heard actors (a status holds <= 128 entries of <= 64-character keys); one left
-            # out paces itself on its own send times instead (runtime.transport.SentLedger).
-            recent = [(a, seq) for a, (seq, _) in reversed(self.acked.items()) if len(a) <= MAX_ACKED_ID][:MAX_ACKED]
+            # out paces itself on its own send times instead (runtime.transport.SentLedger). A persisting store
+            # acknowledges what its newest snapshot holds: what a kill cannot take back.
+            acked = self.durable_acked if self.persists else {a: seq for a, (seq, _) in self.acked.items()}
+            recent = [(a, seq) for a, seq in reversed(acked.items()) if len(a) <= MAX_ACKED_ID][:MAX_ACKED]
         stats.update({f"acked/{actor_id}": float(seq) for actor_id, seq in recent})
         return stats

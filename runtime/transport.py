@@ -95,16 +95,42 @@ class SentLedger:
     not hold its actor back for ever.
     """
 
-    def __init__(self, lost_after_s: float = 5.0) -> None:
+    def __init__(self, lost_after_s: float = 5.0, hold_s: float = 30.0,
+                 republish: Callable[[bytes], None] | None = None) -> None:
         self.lost_after_s = lost_after_s
         self._open: deque[tuple[int, int, float]] = deque()
         self._lock = threading.Lock()
         self.messages = 0  # every message recorded
+        # Every message's bytes until the replay acknowledges it (from its snapshot: what a kill cannot take back)
+        # or hold_s passes: a restarted replay gets again what it lost (republish), so a replay kill loses nothing.
+        self.hold_s, self.republish = hold_s, republish
+        self._held: deque[tuple[int, bytes, float]] = deque()
+        self.resent = 0  # messages sent again to a restarted replay
 
-    def record(self, seq: int, transitions: int) -> None:
+    def record(self, seq: int, transitions: int, payload: bytes | None = None) -> None:
         with self._lock:
-            self._open.append((seq, transitions, time.monotonic()))
+            now = time.monotonic()
+            self._open.append((seq, transitions, now))
             self.messages += 1
+            if payload is not None and self.republish is not None:
+                self._held.append((seq, payload, now))
+
+    def release(self, acked: int | None) -> None:
+        """Forget the held messages up to ``acked`` (stored for good) and those held past ``hold_s``."""
+        oldest = time.monotonic() - self.hold_s
+        with self._lock:
+            while self._held and ((acked is not None and self._held[0][0] <= acked) or self._held[0][2] < oldest):
+                self._held.popleft()
+
+    def resend_after(self, acked: int | None) -> int:
+        """Send again every held message after ``acked`` (None: all), in order; returns how many."""
+        with self._lock:
+            again = [payload for seq, payload, _ in self._held if acked is None or seq > acked]
+        for payload in again:
+            assert self.republish is not None
+            self.republish(payload)
+        self.resent += len(again)
+        return len(again)
 
     def sent_since(self, since: float) -> int:
         """Transitions of the messages still open that were sent after monotonic time ``since``."""
@@ -129,12 +155,13 @@ class ZenohExperienceSink:
     def __init__(self, node: Node, actor_id: str) -> None:
         self._transitions = node.publisher(node.keys.transitions(actor_id))
         self._episodes = node.publisher(node.keys.episodes(actor_id))
-        self.sent = SentLedger()
+        self.sent = SentLedger(republish=self._transitions.put)
 
     def add(self, message: Message) -> None:
         if message.type == "transitions":
-            self._transitions.put(encode(message))
-            self.sent.record(int(message.meta["seq"]), len(message.arrays["reward"]))
+            payload = encode(message)
+            self._transitions.put(payload)
+            self.sent.record(int(message.meta["seq"]), len(message.arrays["reward"]), payload)
         else:
             self._episodes.put(encode(message))
 
@@ -215,6 +242,10 @@ class ZenohReplayPace:
         self._ack_moved_at = time.monotonic()  # the replay last acknowledged something new of ours, or came back
         self._messages_at_ack = 0
         self._acked_listed = 0  # acked/ entries in the replay's status (it lists at most MAX_ACKED actors)
+        # The replay's generation (one per start): a new one reloaded only what its snapshot held, so what this
+        # actor sent after the acknowledgement it restored is sent again (from the actor's thread, in ahead()).
+        self._generation: float | None = None
+        self._resend_after: tuple[int | None] | None = None
         node.subscribe(node.keys.status("replay", "*"), self._on_status)
         for role in consumers:
             node.subscribe(node.keys.status(role, "*"), self._on_consumer_status)
@@ -232,6 +263,12 @@ class ZenohReplayPace:
                 self._ack_moved_at = now
                 self._messages_at_ack = self._sent.messages if self._sent is not None else 0
             self._acked_listed = sum(1 for key in stats if key.startswith("acked/"))
+            generation = stats.get("generation")
+            if generation is not None and self._generation is not None and generation != self._generation \
+                    and self._resend_after is None:
+                self._resend_after = (acked,)
+            if generation is not None:
+                self._generation = generation
             self._ahead, self._acked = float(stats.get("ahead", 0.0)), acked
             self._heard = now
 
@@ -282,13 +319,22 @@ class ZenohReplayPace:
     def stats(self) -> dict[str, float]:
         """Transitions sent after the replay's last status before it fell silent (at risk; the replay's
         ``missed_transitions`` says how many really went missing)."""
-        return {"sent_while_replay_silent": float(self.sent_while_silent)}
+        return {"sent_while_replay_silent": float(self.sent_while_silent),
+                "resent_messages": float(self._sent.resent if self._sent is not None else 0)}
 
     def ahead(self) -> float:
         if not self.receiving():
             return float("inf")
         if self._sent is None:
             return self._ahead
+        if self._resend_after is not None:  # a restarted replay: what it lost goes again, before anything new
+            (after,) = self._resend_after
+            self._resend_after = None
+            count = self._sent.resend_after(after)
+            if count:
+                log.info("%s: the replay restarted; sent again the %d message(s) after the ones it kept",
+                         self._node.id, count)
+        self._sent.release(self._acked)
         # Room left (ahead < 0): this actor's share of it; none left (ahead >= 0): the figure itself says pause.
         return self._sent.unacknowledged(self._acked) + max(self._ahead / self.actors(), self._ahead)
 

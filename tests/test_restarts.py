@@ -440,3 +440,67 @@ def test_an_actor_whose_every_message_the_router_denies_learns_it(tmp_path):
         server.node.stop.set()
         serving.join(timeout=10)
         router.close()
+
+
+@pytest.mark.cluster
+def test_a_replay_killed_and_restarted_loses_nothing_its_actor_sent(tmp_path):
+    """SIGKILL of the replay process: what it stored after its last snapshot and what the actor sent while it was
+    down come back, because the actor holds every message until a snapshot acknowledges it and resends what a
+    restarted replay did not reload (chaos bench: 64 transitions lost)."""
+    import json
+    import signal
+    import subprocess
+    import sys
+
+    from actors.main import ActorLoop
+    from actors.policy import NetworkPolicy
+    from actors.worker import ActorConfig, ActorWorker
+    from navistar.training import TrainConfig
+    from protocol import Keys
+    from runtime.node import Node
+    from runtime.session import ZenohConfig, open_session
+    from runtime.transport import ZenohExperienceSink, ZenohReplayPace, ZenohWeightsSource, poll
+    from tests.conftest import free_port
+
+    run_dir, endpoint = tmp_path / "kill", f"tcp/127.0.0.1:{free_port()}"
+    cfg = TrainConfig.quick().with_overrides(["reward.kind=handcrafted", "cluster.security=off",
+                                              "learner.replay_capacity=20000", "warmup_steps=10000"])
+    cfg.save(run_dir / "config.json")
+    argv = [sys.executable, "-m", "navistar.cli", "replay", "--connect", endpoint, "--run-dir", str(run_dir)]
+    router = open_session(ZenohConfig(mode="router", listen=(endpoint,)))
+    replay = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    node = Node("actor", "actor-0", Keys(run_dir.name), ZenohConfig(mode="client", connect=(endpoint,)))
+    try:
+        sink = ZenohExperienceSink(node, "actor-0")
+        pace = ZenohReplayPace(node, sent=sink.sent)
+        worker = ActorWorker("actor-0", cfg.env, ActorConfig(num_envs=2, send_every=2, warmup_policy="random"),
+                             NetworkPolicy(cfg.env, ENCODER, (8,)), sink, ZenohWeightsSource(node), seed=0)
+        loop = ActorLoop(worker, pace, node.report, node.rejections.reject)
+
+        def run_for(seconds: float) -> None:
+            end = time.monotonic() + seconds
+            while time.monotonic() < end:
+                loop.step()
+                time.sleep(0.01)
+
+        assert poll(lambda: pace.ahead() <= 0, 60.0), "the replay never came up"
+        run_for(2.5)
+        replay.send_signal(signal.SIGKILL)
+        replay.wait()
+        run_for(3.0)  # sending into the void, then holding
+        replay = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        assert poll(lambda: pace.receiving(), 60.0), "the replay never came back"
+        run_for(2.0)
+        worker.flush()
+        sent = worker.env_steps
+        time.sleep(2.0)
+        replay.send_signal(signal.SIGTERM)  # a clean stop: its final snapshot
+        assert replay.wait(timeout=30) == 0
+    finally:
+        if replay.poll() is None:
+            replay.kill()
+        node.close()
+        router.close()
+    state = json.loads((run_dir / "replay" / "state.json").read_text())
+    assert pace.stats()["resent_messages"] > 0
+    assert (state["inserts"], state["missed_transitions"]) == (sent, 0), state
