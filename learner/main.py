@@ -12,6 +12,7 @@ import contextlib
 import dataclasses
 import json
 import logging
+import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -25,7 +26,7 @@ from learner.config import LearnerConfig, LearnerLoopConfig
 from learner.service import LearnerWorker, OnPolicyWorker
 from networks.config import EncoderConfig
 from protocol import Keys
-from runtime.files import WriteError, atomic_write_text
+from runtime.files import WriteError, atomic_write_text, check_writable
 from runtime.interfaces import WeightsSource
 from runtime.session import ZenohConfig
 
@@ -48,6 +49,26 @@ class RewardPlan:
     reset_critic: bool
 
 
+def tensorboard_writer(folder: Path):
+    """A TensorBoard SummaryWriter on ``folder``; :class:`WriteError` first if nothing can be written there (a
+    writer made there anyway fails later, in its own thread)."""
+    from torch.utils.tensorboard import SummaryWriter
+
+    check_writable(folder / "events.out.tfevents.probe")
+    return SummaryWriter(str(folder))
+
+
+def _quiet_tensorboard_threads(args: threading.ExceptHookArgs) -> None:
+    # TensorBoard's writer thread dies on an I/O error with a traceback, then hands the same error to the next
+    # write, where GuardedWriter warns once: the traceback only buries that warning.
+    if type(args.thread).__name__ == "_AsyncWriterThread" and issubclass(args.exc_type, OSError):
+        return
+    _previous_excepthook(args)
+
+
+_previous_excepthook = threading.excepthook
+
+
 class GuardedWriter:
     """A TensorBoard writer whose failures (disk full, read-only run folder) cost curve points, never the learner.
 
@@ -57,6 +78,7 @@ class GuardedWriter:
 
     def __init__(self, writer: Any, reopen: Callable[[], Any] | None = None, retry_s: float = 60.0) -> None:
         self.writer, self.reopen, self.retry_s = writer, reopen, retry_s
+        threading.excepthook = _quiet_tensorboard_threads
         self.failed_at: float | None = None
         self.failures = 0  # calls that failed or were skipped while the writer was down
 
@@ -286,7 +308,7 @@ def run_learner(env: EnvConfig, encoder: EncoderConfig, learner: LearnerConfig, 
     else:
         source = ZenohBatchSource(node, node_id, learner.batch_size, prefetch=prefetch)
         worker = LearnerWorker(agent, source, ZenohWeightsSink(node), publish_every=cfg.publish_every)
-    writer = GuardedWriter(SummaryWriter(str(run_dir / "tb")), reopen=lambda: SummaryWriter(str(run_dir / "tb")))
+    writer = GuardedWriter(SummaryWriter(str(run_dir / "tb")), reopen=lambda: tensorboard_writer(run_dir / "tb"))
     loop = LearnerLoop(agent, worker, cfg, last, node.report, node.rejections.reject, reward=reward,
                        reward_weights=ZenohWeightsSource(node, "reward") if reward is not None else None,
                        writer=writer, hooks=hooks)

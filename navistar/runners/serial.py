@@ -35,7 +35,7 @@ from actors.main import ActorLoop, actor_seed
 from actors.policy import build_policy
 from actors.worker import ActorWorker
 from deploy.monitor import RunMonitor
-from learner.main import GuardedWriter, LearnerLoop, make_agent
+from learner.main import GuardedWriter, LearnerLoop, make_agent, tensorboard_writer
 from learner.service import LearnerWorker, OnPolicyWorker
 from navistar.cluster import actor_config, learner_loop_config, replay_config, reward_plan
 from navistar.runners.hooks import Validation, final_test
@@ -100,9 +100,8 @@ def train(config: TrainConfig, run_dir: str | Path | None = None, resume: bool =
     store = ReplayStore(replay_config(config), run_dir / "replay", transition_bytes=transition_bytes(T, A))
     hub = InProcessHub(store)
     agent = make_agent(config.env, config.encoder, config.learner, config.seed)
-    tb_dir = str(run_dir / "tb")
     # A failing TensorBoard write (disk full, read-only folder) warns and costs curve points, never the run.
-    writer = GuardedWriter(SummaryWriter(tb_dir), reopen=lambda: SummaryWriter(tb_dir))
+    writer = GuardedWriter(SummaryWriter(str(run_dir / "tb")), reopen=lambda: tensorboard_writer(run_dir / "tb"))
     validation = Validation(config, run_dir, writer)
     worker = (OnPolicyWorker(agent, hub, hub, read_timeout_s=0.0) if config.learner.algorithm == "ppo"
               else LearnerWorker(agent, hub, hub, publish_every=config.cluster.publish_every))
