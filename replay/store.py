@@ -246,8 +246,10 @@ class ReplayStore:
         """Book an actor's message by its seq (under the lock); False: a resent copy of one stored already.
 
         A higher seq is the next message (the seqs it skipped are missing until resent); a lower one is a resent
-        missing message, a resent copy of a stored one (the same seq and sent_at: dropped) or the first of an actor
-        that restarted (its seqs start at 0 again)."""
+        missing message, a resent copy of a stored one (the same seq and sent_at, to a replay that follows an
+        earlier one in its folder: dropped) or the first of an actor that restarted (its seqs start at 0 again);
+        a program that sends one message again and again (bench/ingest.py) is stored every time by a first
+        replay."""
         actor_id, seq, sent_at = meta["actor_id"], int(meta["seq"]), float(meta["sent_at"])
         previous = self.acked.get(actor_id)
         missing = self._missing.setdefault(actor_id, {})
@@ -259,7 +261,7 @@ class ReplayStore:
                 self.recovered_messages += 1
                 stored[seq] = sent_at
                 return True
-            if stored.get(seq) == sent_at:
+            if self._generation > 0 and stored.get(seq) == sent_at:  # only a restarted replay is resent to
                 self.duplicates += 1
                 return False
             missing.clear()  # a restarted actor: what its previous life never delivered stays counted

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import itertools
 import threading
 import time
 
@@ -21,15 +20,9 @@ from tests.test_protocol import transitions
 pytestmark = pytest.mark.cluster  # Zenoh sessions or role processes (run the fast tests with -m 'not cluster')
 
 
-_SEQ = itertools.count()
-
-
 def batch(n: int, first_id: int = 0) -> Message:
-    """An actor's next message: its own seq (the replay drops a copy of a message it stored: same seq, sent_at)."""
     message = transitions(b=n, t=2, a=3, seed=first_id)
     message.arrays["episode_id"] = np.arange(first_id, first_id + n, dtype=np.int64)
-    message.meta["seq"] = seq = next(_SEQ)
-    message.meta["sent_at"] = 1e9 + seq
     return message
 
 
@@ -150,16 +143,13 @@ def test_fuzzed_payloads_are_counted_and_service_survives(replay_service):
     for payload in (b"", b"garbage", valid):
         replies = list(client.session.get(client.keys.replay_sample, payload=payload, timeout=3.0))
         assert replies and decode(replies[0].ok.payload.to_bytes()).type == "sample_refused"
-    pub.put(encode(batch(2)))  # (a copy of a stored message would be dropped as a resend: a new one)
-    # Each is rejected, stored, or dropped as a copy of a stored one (a fuzzed copy of `valid` whose damage missed
-    # its seq and sent_at reads as a resend of it).
-    assert poll(lambda: server.node.rejections.rejected + server.store.inserts // 2 + server.store.duplicates
-                >= sent + 2, 10.0)
+    pub.put(valid)
+    assert poll(lambda: server.node.rejections.rejected + server.store.inserts // 2 >= sent + 2, 10.0)
     assert server.node.rejections.counts["shape"] >= 1
     assert server.node.rejections.rejected >= 1000
     # Still serving.
     for _ in range(5):
-        pub.put(encode(batch(2)))
+        pub.put(valid)
     assert poll(lambda: len(server.store.buffer) >= 8, 5.0)
     replies = list(client.session.get(client.keys.replay_sample, timeout=3.0,
                                       payload=encode(Message("sample_request", {"learner_id": "x", "batch_size": 4}))))

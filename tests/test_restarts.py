@@ -327,12 +327,19 @@ def test_messages_that_never_reached_the_replay_are_counted_across_its_restart(t
     del store  # SIGKILL; the actor's messages 3 and 4 go out while no replay listens
     restarted = ReplayStore(cfg, tmp_path)
     assert restarted.restore() and len(restarted.buffer) == 8
-    restarted.insert(transitions_message("actor-0", 5, arrays))
+    fifth = transitions_message("actor-0", 5, arrays)
+    restarted.insert(fifth)
     assert (restarted.missed_messages, restarted.missed_transitions) == (3, 12)
     assert restarted.stats()["missed_transitions"] == 12.0
+    # The actor resends what it held after the acknowledgement the restarted replay restored (seq 1) ...
+    for seq in (2, 3):
+        assert restarted.insert(transitions_message("actor-0", seq, arrays)) == 4
+    assert restarted.insert(fifth) == 0  # ... a copy of one stored meanwhile is dropped
+    assert (restarted.missed_messages, restarted.recovered_messages, restarted.duplicates) == (1, 2, 1)
+    assert len(restarted.buffer) == 8 + 12 and restarted.stats()["missed_transitions"] == 4.0
     restarted.insert(transitions_message("actor-0", 0, arrays))  # the actor restarted: its numbers start again
     restarted.insert(transitions_message("actor-0", 1, arrays))
-    assert restarted.missed_messages == 3
+    assert restarted.missed_messages == 1
 
 
 @pytest.mark.cluster
