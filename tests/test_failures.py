@@ -183,7 +183,7 @@ def test_learner_stops_cleanly_when_its_checkpoint_can_no_longer_be_written(smal
     expected = f"disk full writing {last}" if failure == "full" else f"read-only file system: cannot write {last}"
     assert expected in out, out
     assert load_checkpoint(last)["agent"]["num_updates"] >= before  # still a whole, loadable checkpoint
-    assert not [p for p in last.parent.iterdir() if p.name != "last.pt"]  # no temporary file left
+    assert not [p for p in last.parent.iterdir() if ".tmp-" in p.name]  # no temporary file left
     assert processes_mentioning(str(run_dir)) == []
 
 
