@@ -191,15 +191,20 @@ class _FolderState:
 
     def __init__(self, folder: Path) -> None:
         self.folder = folder
-        self.existed = folder.is_dir()
-        self.entries = {p.name for p in folder.iterdir()} if self.existed else set()
-        config = folder / "config.json"
-        self.config = config.read_bytes() if config.is_file() else None
+        self.existed = folder.exists()
+        try:
+            self.entries: set[str] | None = {p.name for p in folder.iterdir()} if folder.is_dir() else set()
+            config = folder / "config.json"
+            self.config = config.read_bytes() if config.is_file() else None
+        except OSError:  # a folder this process cannot read: it will not touch it either
+            self.entries, self.config = None, None
 
     def restore(self) -> None:
         import contextlib
         import shutil
 
+        if self.entries is None or (self.existed and not self.folder.is_dir()):
+            return
         with contextlib.suppress(OSError):  # best effort: on a read-only disk nothing was written anyway
             if not self.existed:
                 if self.folder.is_dir():
