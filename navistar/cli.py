@@ -81,7 +81,11 @@ def _policy_from_args(args: argparse.Namespace, env_cfg) -> tuple[Callable, str]
         from crowd_env.orca_policy import OrcaPolicy
 
         return OrcaPolicy(env_cfg), "ORCA"
-    raise ConfigError(f"--policy: unknown policy {args.policy!r} (available: orca, or give a CHECKPOINT)")
+    if args.policy == "still":
+        from crowd_env.orca_policy import StandStillPolicy
+
+        return StandStillPolicy(env_cfg), "Stand still"
+    raise ConfigError(f"--policy: unknown policy {args.policy!r} (available: orca, still, or give a CHECKPOINT)")
 
 
 def _checkpoint_env(args: argparse.Namespace):
@@ -494,8 +498,10 @@ def _add_config_arguments(parser: argparse.ArgumentParser) -> None:
                              "on 2 CPU cores; SAC on the learned reward: NaviSTAR), quick-mlp (the same with the MLP "
                              "encoder: the paper's ablation), quick-sarl / quick-cadrl (CrowdNav's value-network "
                              "baselines, handcrafted reward), quick-ppo (STAR+PPO; with --set encoder.kind=srnn "
-                             "DSRNN's SRNN), navistar (the paper: STAR at official sizes, learned "
-                             "reward, paper scenario; wants a GPU learner) or default (every field's default)")
+                             "DSRNN's SRNN), paper-cpu (NaviSTAR on the paper's open space at quick's sizes, a "
+                             "4-step history, the human-like teacher, 40k env steps), navistar (the paper: STAR at "
+                             "official sizes, learned reward, paper scenario; wants a GPU learner) or default "
+                             "(every field's default)")
     parser.add_argument("--config", metavar="FILE", help="training config JSON (e.g. a run's config.json)")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="override a field, e.g. --set env.num_humans=10 --set encoder.kind=star")
@@ -600,7 +606,8 @@ def build_parser() -> argparse.ArgumentParser:
                         description="Run a policy on held-out cases (test cases by default, the same 500 "
                                     "for every run) and print the paper's metrics.")
     ev.add_argument("checkpoint", nargs="?", help="a training checkpoint (.pt) to evaluate instead of --policy")
-    ev.add_argument("--policy", default="orca", help="policy to evaluate: orca (the ORCA baseline)")
+    ev.add_argument("--policy", default="orca",
+                    help="policy to evaluate: orca (the ORCA baseline) or still (a robot that never moves)")
     ev.add_argument("--fsc-reading", default=DEFAULT_FSC_READING, choices=FSC_READINGS,
                     help=f"reading of the paper's F_SC formula for social_score (default {DEFAULT_FSC_READING}: "
                          "the one that reproduces the paper's ORCA row; every reading is also reported as "
@@ -615,7 +622,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     rd = sub.add_parser("render", help="write GIFs of a policy playing test cases",
                         description="Play chosen cases with a policy and save one GIF per case.")
-    rd.add_argument("--policy", default="orca", help="policy: orca")
+    rd.add_argument("--policy", default="orca", help="policy: orca or still")
     rd.add_argument("--checkpoint", help="render a trained policy from this checkpoint instead")
     rd.add_argument("--cases", type=_case_index, nargs="+", default=[0], help="case indices (default 0)")
     rd.add_argument("--stream", default="test", choices=["test", "val", "train"], help="case stream")
