@@ -15,6 +15,7 @@ from actors.worker import ActorConfig, ActorWorker
 from crowd_env.config import EnvConfig
 from networks.config import EncoderConfig
 from protocol import Keys
+from runtime.config import ConfigError
 from runtime.interfaces import ReplayPace
 from runtime.session import ZenohConfig
 
@@ -31,15 +32,20 @@ class ActorLoop:
     def step(self) -> bool:
         """One batched env step; False when throttled (the learner is behind: keep the replay ratio)."""
         if self.pace.ahead() > 0:
-            self.worker.flush()
-            self.report("throttled", self.worker.stats())
+            if self.pace.receiving():  # held back by the learner: send what is pending; by a silent replay: hold it
+                self.worker.flush()
+            self.report("throttled", self.stats())
             return False
         try:
             self.worker.step()
         except ValueError as err:  # weights for another architecture: keep acting with what we have
             self.reject("schema", str(err))
-        self.report("running", self.worker.stats())
+        self.report("running", self.stats())
         return True
+
+    def stats(self) -> dict[str, float]:
+        pace_stats = getattr(self.pace, "stats", None)
+        return {**self.worker.stats(), **(pace_stats() if pace_stats is not None else {})}
 
     def close(self) -> None:
         self.worker.flush()
@@ -64,12 +70,14 @@ def run_actor(env: EnvConfig, encoder: EncoderConfig, actor_hidden: tuple[int, .
     sink = ZenohExperienceSink(node, actor_id)
     worker = ActorWorker(actor_id, env, cfg, build_policy(env, encoder, actor_hidden, gamma, seed=seed), sink,
                          ZenohWeightsSource(node), seed=seed)
-    loop = ActorLoop(worker, ZenohReplayPace(node, consumers=wait_for, sent=sink.sent), node.report,
-                     node.rejections.reject)
+    pace = ZenohReplayPace(node, consumers=wait_for, sent=sink.sent)
+    loop = ActorLoop(worker, pace, node.report, node.rejections.reject)
     try:
         while not node.stop.is_set():
             if not loop.step():
                 node.stop.wait(0.02)
+            if (denied := pace.denied()) is not None:  # sending on for ever into a router that drops it all
+                raise ConfigError(f"actor {actor_id}: {denied}")
         loop.close()
     finally:
         node.report("stopped", worker.stats(), force=True)

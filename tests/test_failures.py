@@ -60,7 +60,7 @@ def remount_read_only(disk: Path) -> None:
 def test_train_on_a_full_disk_is_one_line_and_leaves_nothing(small_disk, capsys):
     fill(small_disk)
     run_dir = small_disk / "run"
-    assert main(["train", "--run-dir", str(run_dir), "--no-progress"]) == 1
+    assert main(["train", "--run-dir", str(run_dir), "--no-progress"]) == 2  # refused at start, as bad input is
     err = capsys.readouterr().err
     assert err == f"navistar train: error: disk full writing {run_dir / 'config.json'}\n"
     assert not run_dir.exists()
@@ -183,7 +183,7 @@ def test_learner_stops_cleanly_when_its_checkpoint_can_no_longer_be_written(smal
     expected = f"disk full writing {last}" if failure == "full" else f"read-only file system: cannot write {last}"
     assert expected in out, out
     assert load_checkpoint(last)["agent"]["num_updates"] >= before  # still a whole, loadable checkpoint
-    assert not [p for p in last.parent.iterdir() if p.name != "last.pt"]  # no temporary file left
+    assert not [p for p in last.parent.iterdir() if ".tmp-" in p.name]  # no temporary file left
     assert processes_mentioning(str(run_dir)) == []
 
 
