@@ -245,7 +245,10 @@ def test_a_failed_compile_falls_back_to_the_eager_update(batch, caplog):
     warning that names the failure, and the update is the eager one."""
     import torch._inductor.config as inductor_config
 
-    eager, compiled = make_agent(), make_agent(compile="default")
+    # Other sizes than the test above: kernels it compiled in this process would be reused without a compiler.
+    sizes = {"actor_hidden": (24,), "critic_hidden": (24,)}
+    eager, compiled = make_agent(**sizes), make_agent(compile="default", **sizes)
+    torch._dynamo.reset()
     no_compiler = {"cpp.cxx": ("/nonexistent/c++",), "fx_graph_cache": False, "fallback_random": True}
     with inductor_config.patch(no_compiler), caplog.at_level("WARNING", logger="navistar.learner"):
         torch.manual_seed(0)
