@@ -13,8 +13,8 @@ role      may also
 actor     put ``transitions/<id>`` and ``episodes/<id>`` (its own id only)
 learner   put ``weights/policy``; query ``replay/sample``
 replay    answer ``replay/sample``
-reward    put ``weights/reward``; answer ``prefs/query`` and ``prefs/label``
-source    query ``prefs/query`` and ``prefs/label`` (scripted teacher, humans)
+reward    put ``weights/reward``; answer ``prefs/query/*`` and ``prefs/label/*``
+source    query ``prefs/query/<id>`` and ``prefs/label/<id>`` (its own id only: teacher, humans)
 ========  =====================================================================
 
 ``control`` (stop) is written only by the router's own session (the supervisor),
@@ -58,8 +58,9 @@ def _writes(keys: Keys, role: str, node_id: str) -> list[tuple[tuple[str, ...], 
         return [(("declare_queryable", "reply"), [keys.replay_sample])]
     if role == "reward":
         return [(("put",), [keys.weights("reward")]),
-                (("declare_queryable", "reply"), [keys.prefs_query, keys.prefs_label])]
-    return [(("query",), [keys.prefs_query, keys.prefs_label])]  # source
+                (("declare_queryable", "reply"), [keys.prefs_query(), keys.prefs_label()])]
+    # A source asks and labels on keys carrying its own id, so the key a label arrives on is its sender.
+    return [(("query",), [keys.prefs_query(node_id), keys.prefs_label(node_id)])]
 
 
 def access_control(keys: Keys, members: Iterable[tuple[str, str]]) -> dict:

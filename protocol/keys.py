@@ -58,12 +58,12 @@ class Keys:
         """put, message ``control``: supervisor -> all roles."""
         return f"{self.prefix}/control"
 
-    @property
-    def prefs_query(self) -> str:
-        """queryable (reward model): payload ``query_request``, reply ``preference_query`` or ``no_query``."""
-        return f"{self.prefix}/prefs/query"
+    def prefs_query(self, source_id: str = "*") -> str:
+        """queryable (reward model): payload ``query_request``, reply ``preference_query`` or ``no_query``.
+        A source asks on its own ``prefs/query/<source_id>`` (the ACL lets it write no other)."""
+        return f"{self.prefix}/prefs/query/{source_id if source_id == '*' else check_id('source_id', source_id)}"
 
-    @property
-    def prefs_label(self) -> str:
-        """queryable (reward model): payload ``preference_label``, reply ``label_ack`` (after a durable write)."""
-        return f"{self.prefix}/prefs/label"
+    def prefs_label(self, source_id: str = "*") -> str:
+        """queryable (reward model): payload ``preference_label``, reply ``label_ack`` (after a durable write).
+        A source labels on its own ``prefs/label/<source_id>``: the key is its authenticated identity."""
+        return f"{self.prefix}/prefs/label/{source_id if source_id == '*' else check_id('source_id', source_id)}"

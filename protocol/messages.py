@@ -61,8 +61,12 @@ def preference_query_message(query_id: str, offer: int, expires_in: float, time_
     return Message("preference_query", meta, arrays)
 
 
-def preference_label_message(query_id: str, source_id: str, label: str) -> Message:
-    return Message("preference_label", {"query_id": query_id, "source_id": source_id, "label": label})
+def preference_label_message(query_id: str, source_id: str, label: str, labeller: str = "") -> Message:
+    """A source's label; ``labeller``: the person it authenticated, when one source serves several (web)."""
+    meta = {"query_id": query_id, "source_id": source_id, "label": label}
+    if labeller:
+        meta["labeller"] = labeller
+    return Message("preference_label", meta)
 
 
 def label_ack_message(query_id: str, accepted: bool, reason: str, detail: str = "", labels: int = 0) -> Message:

@@ -202,7 +202,9 @@ SCHEMAS.update({
                about="reply to query_request when no query is available"),
         Schema("preference_label", {
             "query_id": ID, "source_id": ID,
-            "label": Field(str, check=lambda v: v in PREF_LABELS, about="left, right, equal or skip")},
+            "label": Field(str, check=lambda v: v in PREF_LABELS, about="left, right, equal or skip"),
+            "labeller": Field(str, required=False, check=is_id,
+                              about="the person behind a source serving several (a web labeller's login)")},
                max_bytes=4096, about="query payload: a source's answer to a preference_query"),
         Schema("label_ack", {
             "query_id": Field(str, check=lambda v: len(v) <= 64, about="<= 64 characters"),

@@ -132,6 +132,12 @@ class RewardModelConfig(Config):
     max_segments: int = field(default=5000, metadata=doc("segment pool size (oldest dropped)"))
     query_timeout_s: float = field(default=30.0, metadata=doc("a handed-out query not answered in this is re-offered"))
     max_offers: int = field(default=3, metadata=doc("offers per query before it expires"))
+    round_deadline_s: float = field(
+        default=30.0,
+        metadata=doc("a feedback round short of labels this long after it was queued trains with the labels it has "
+                     "(the first reward version too, which the learner waits for): no person who walks away holds "
+                     "the run up longer; with people labelling, 5 keeps the learner's wait at 5 s"),
+    )
     reward_batch: int = field(default=128, metadata=doc("labelled pairs per reward-model gradient step"))
     train_epochs: int = field(default=50, metadata=doc("max epochs over the labels per training round"))
     outcome_prior: bool = field(
@@ -194,6 +200,8 @@ class RewardModelConfig(Config):
         # to encode and each source would get an internal error instead of work.
         self._require(0 < self.query_timeout_s <= 86400, "query_timeout_s", "must be in (0, 86400] s")
         self._require(self.max_offers <= 1000, "max_offers", "must be <= 1000")
+        self._require(math.isfinite(self.round_deadline_s) and self.round_deadline_s > 0, "round_deadline_s",
+                      "must be > 0 s")
         self._require(0 < self.early_stop_accuracy <= 1, "early_stop_accuracy", "must be in (0, 1]")
         self._require(0 <= self.holdout_fraction < 1, "holdout_fraction", "must be in [0, 1)")
         self._require(self.seed >= 0, "seed", "must be >= 0")

@@ -1,8 +1,10 @@
 """The reward-model service over Zenoh.
 
 * subscribes ``transitions/*`` (the actors' stream, the same messages the replay service stores);
-* queryable ``prefs/query``: a ``query_request`` gets a ``preference_query`` or ``no_query``;
-* queryable ``prefs/label``: a ``preference_label`` gets a ``label_ack`` once the label is on disk;
+* queryable ``prefs/query/*``: a ``query_request`` gets a ``preference_query`` or ``no_query``;
+* queryable ``prefs/label/*``: a ``preference_label`` gets a ``label_ack`` once the label is on disk. The last
+  part of the key is the sender's source id (the ACL lets a source write only its own): a request naming
+  another source is refused (reason ``key``), so a label is stored under the identity that authenticated;
 * publishes ``weights/reward`` after every training round (and re-publishes the newest every few
   seconds so a learner that joins or restarts late gets it);
 * reports ``status`` as role ``reward`` with labels, version, held-out accuracy, queries.
@@ -72,8 +74,8 @@ class RewardModelServer:
         self.node.subscribe(keys.status("replay", "*"), self._on_replay_status)
         self.loop = RewardModelLoop(self.model, ZenohWeightsSink(self.node, "reward"), self.node.report,
                                     republish_every_s)
-        self.node.serve(keys.prefs_query, self._answer_query_request)
-        self.node.serve(keys.prefs_label, self._answer_label)
+        self.node.serve(keys.prefs_query(), self._answer_query_request, keyed=self._answer_query_request)
+        self.node.serve(keys.prefs_label(), self._answer_label, keyed=self._answer_label)
 
     def _on_transitions(self, sample: zenoh.Sample) -> None:
         message = self.node.rejections.decode(sample.payload.to_bytes(), "transitions")
@@ -90,14 +92,19 @@ class RewardModelServer:
         if message is not None:
             self.model.observe_run_steps(int(message.meta.get("stats", {}).get("inserts", 0)))
 
-    def _answer_query_request(self, payload: bytes) -> Message:
+    def _answer_query_request(self, payload: bytes, key: str = "") -> Message:
         request = self.node.rejections.decode(payload, "query_request")
         if request is None:
             return self.node.bad_request("no_query")
-        return self.model.next_query(request.meta["source_id"])
+        sender = key.rpartition("/")[2]
+        if sender != request.meta["source_id"]:
+            detail = f"a query_request naming source {request.meta['source_id']!r} arrived on {key}"
+            self.node.rejections.reject("key", detail)
+            return Message("no_query", {"reason": f"refused: key: {detail}"[:512], "retry_after": 1.0})
+        return self.model.next_query(sender)
 
-    def _answer_label(self, payload: bytes) -> Message:
-        ack = self.model.submit_label(payload)
+    def _answer_label(self, payload: bytes, key: str = "") -> Message:
+        ack = self.model.submit_label(payload, sender=key.rpartition("/")[2])
         if not ack.meta["accepted"]:
             self.node.rejections.reject(ack.meta["reason"], ack.meta["detail"])
         return ack

@@ -6,11 +6,14 @@ the pool (:mod:`reward_model.selection`) and queues them as *ready* queries.
 A source asking for work (:meth:`RewardModel.next_query`) gets the oldest ready
 query; it is *out* until answered. An out query not answered within
 ``query_timeout_s`` goes back to ready (re-offered, possibly to another
-source); after ``max_offers`` offers it *expires*. Nothing here ever waits for
-a source: training and rounds go on with whatever labels exist.
+source); after ``max_offers`` offers it *expires*. Deadlines are checked on every
+pass of the service loop, not only when a source asks. Nothing here ever waits
+for a source: a round short of labels ``round_deadline_s`` after it was queued
+trains with what it has (the first reward version too, which the learner waits for).
 
-Labels (:meth:`RewardModel.submit_label`) are checked (malformed, unknown,
-expired, duplicate query ids are rejected with that reason), committed to the
+Labels (:meth:`RewardModel.submit_label`) are checked (malformed, forged, unknown,
+expired, duplicate query ids are rejected with that reason; a label whose
+``source_id`` is not the sender the key names is ``key``), committed to the
 :class:`~reward_model.store.LabelStore` and only then acknowledged. Every
 ``train_every_labels`` new labels the ensemble is trained with eq. 19
 (:meth:`RewardModel.train`), its held-out label accuracy measured, and a new
@@ -40,6 +43,9 @@ from reward_model.segments import Segment, SegmentBuilder
 from reward_model.selection import select_pairs
 from reward_model.store import Label, LabelStore
 from reward_model.teacher import segment_returns
+
+OPINIONS_PER_QUERY = 4  # second opinions kept per labelled query (by other labellers than its first)
+PEOPLE_IN_STATUS = 16  # per-labeller figures in the status message, for the first this many labellers
 
 log = logging.getLogger("navistar.reward_model")
 
@@ -96,6 +102,9 @@ class RewardModel:
         self.teacher_agreement = float("nan")
         self.latest_weights: Message | None = None
         self.offered = 0
+        self._round_deadline: float | None = None  # monotonic s: the open round trains with what it has then
+        self._first_who: dict[str, str] = {}  # query id -> who labelled it first (second opinions come from others)
+        self.opinions: list[tuple[str, str, str]] = []  # (query id, who, label) of second opinions
 
     # ----------------------------------------------------------- save/restore
     def save(self) -> None:
@@ -117,6 +126,8 @@ class RewardModel:
                                  f"features, this model reads {self.model.in_dim}); they were written by another "
                                  "version of navistar")
             self.labels, self.answered = labels, self.store.query_ids()
+            self._first_who = {lab.query_id: lab.who for lab in labels}
+            self.opinions = self.store.opinions()
             self.version = int(self.store.get_meta("version", "0"))
             if labels:
                 self._next_round_at = self.cfg.round_every_steps
@@ -173,9 +184,10 @@ class RewardModel:
     def budget_left(self) -> int:
         return max(self.cfg.max_feedback - len(self.labels) - self.live, 0)
 
-    def maybe_start_round(self) -> int:
+    def maybe_start_round(self, now: float | None = None) -> int:
         """Queue a feedback round if it is due; returns the queries added."""
         cfg = self.cfg
+        now = time.monotonic() if now is None else now
         with self._lock:
             if self.env_steps < self._next_round_at or len(self.segments.pool) < 2:
                 return 0
@@ -196,6 +208,7 @@ class RewardModel:
                 self.queries[qid] = Query(qid, pool[int(i)], pool[int(j)])
                 self.ready.append(qid)
             self.rounds += 1
+            self._round_deadline = now + cfg.round_deadline_s
         return len(pairs)
 
     def add_query(self, left: Segment, right: Segment) -> str:
@@ -206,6 +219,11 @@ class RewardModel:
             self.queries[qid] = Query(qid, left, right)
             self.ready.append(qid)
             return qid
+
+    def expire_due(self, now: float | None = None) -> None:
+        """Re-offer or expire every out query past its deadline (the service loop calls this every pass)."""
+        with self._lock:
+            self._expire_due(time.monotonic() if now is None else now)
 
     def _expire_due(self, now: float) -> None:
         again = []
@@ -243,8 +261,14 @@ class RewardModel:
         self.rejected[reason] = self.rejected.get(reason, 0) + 1
         return label_ack_message(query_id, False, reason, detail, len(self.labels))
 
-    def submit_label(self, payload: bytes | Message) -> Message:
-        """Check, durably store and acknowledge a ``preference_label``; always returns a ``label_ack``."""
+    def submit_label(self, payload: bytes | Message, sender: str | None = None) -> Message:
+        """Check, durably store and acknowledge a ``preference_label``; always returns a ``label_ack``.
+
+        ``sender``: the source id the label's key names (``prefs/label/<id>``, which the router's ACL lets only
+        that source write); a label claiming another ``source_id`` is refused as ``key``. None: in-process.
+        A label of an already labelled query by another person is kept as a second opinion (agreement between
+        people; reason ``second_opinion``, never trained on); by the same person it is a ``duplicate``.
+        """
         try:
             message = payload if isinstance(payload, Message) else decode(payload, "preference_label")
             if message.type != "preference_label":
@@ -253,9 +277,24 @@ class RewardModel:
             with self._lock:
                 return self._reject("", "malformed", str(err))
         qid, source, label = message.meta["query_id"], message.meta["source_id"], message.meta["label"]
+        labeller = message.meta.get("labeller", "")
+        who = f"{labeller}@{source}" if labeller else source
         with self._lock:
+            if sender is not None and sender != source:
+                return self._reject(qid, "key", f"a label claiming source {source!r} came from {sender!r} (a "
+                                                "source labels on prefs/label/<its own id>)")
             if qid in self.answered:
-                return self._reject(qid, "duplicate", "this query was already labelled")
+                first = self._first_who.get(qid)
+                if first is None or first == who:
+                    return self._reject(qid, "duplicate", "this query was already labelled")
+                if sum(1 for q, _, _ in self.opinions if q == qid) >= OPINIONS_PER_QUERY:
+                    return self._reject(qid, "duplicate", f"this query already has {OPINIONS_PER_QUERY} second "
+                                                          "opinions")
+                if not self.store.add_opinion(qid, who, label):
+                    return self._reject(qid, "duplicate", "this query was already labelled by this labeller")
+                self.opinions.append((qid, who, label))
+                return label_ack_message(qid, True, "second_opinion", f"stored as {who}'s second opinion (the first "
+                                         f"label, by {first}, is the one trained on)", len(self.labels))
             if qid in self.expired:
                 return self._reject(qid, "expired", "the query expired after its last offer")
             q = self.queries.get(qid)
@@ -263,14 +302,62 @@ class RewardModel:
                 return self._reject(qid, "unknown", "no such query (never issued, or issued before a restart)")
             record = Label(qid, source, label, is_holdout(qid, self.cfg.holdout_fraction),
                            q.left.features.numpy(), q.right.features.numpy(), q.left.valid.numpy(),
-                           q.right.valid.numpy(), time.time())
+                           q.right.valid.numpy(), time.time(), who if labeller else "", self._truth(q))
             if not self.store.add(record):  # durable before the ack
                 self.answered.add(qid)
                 return self._reject(qid, "duplicate", "this query was already labelled")
             self.answered.add(qid)
+            self._first_who[qid] = who
             del self.queries[qid]
             self.labels.append(record)
-            return label_ack_message(qid, True, "ok", f"stored from {source}", len(self.labels))
+            return label_ack_message(qid, True, "ok", f"stored from {who}", len(self.labels))
+
+    def _truth(self, q: Query) -> str:
+        """The scripted teacher's noiseless label of ``q`` (its ground-truth returns): what people's labels are
+        compared with (``teacher_agreement/<who>`` in the status)."""
+        r = segment_returns({k: np.stack([q.left.arrays[k], q.right.arrays[k]]) for k in self._TEACHER_KEYS},
+                            self.cfg.teacher)
+        return "equal" if r[0] == r[1] else ("right" if r[1] > r[0] else "left")
+
+    def people(self) -> dict[str, dict[str, float]]:
+        """Per labeller: ``labels`` stored (first labels), ``opinions`` (second opinions), ``teacher_agreement``
+        (share of their left/right labels the ground truth decides the same way) and ``agreement`` (share of
+        the shared queries, labelled by them and someone else, where both said the same; left/right only)."""
+        with self._lock:
+            firsts = {lab.query_id: (lab.who, lab.label, lab.truth) for lab in self.labels}
+            opinions = list(self.opinions)
+        out: dict[str, dict[str, float]] = {}
+        truth_hits: dict[str, list[bool]] = {}
+        for who, label, truth in firsts.values():
+            out.setdefault(who, {"labels": 0.0, "opinions": 0.0})["labels"] += 1
+            if label in ("left", "right") and truth in ("left", "right"):
+                truth_hits.setdefault(who, []).append(label == truth)
+        shared: dict[str, list[bool]] = {}
+        for qid, who, label in opinions:
+            out.setdefault(who, {"labels": 0.0, "opinions": 0.0})["opinions"] += 1
+            first = firsts.get(qid)
+            if first is None or label not in ("left", "right") or first[1] not in ("left", "right"):
+                continue
+            same = label == first[1]
+            shared.setdefault(who, []).append(same)
+            shared.setdefault(first[0], []).append(same)
+            if first[2] in ("left", "right"):
+                truth_hits.setdefault(who, []).append(label == first[2])
+        for who, hits in truth_hits.items():
+            out[who]["teacher_agreement"] = float(np.mean(hits))
+        for who, hits in shared.items():
+            out[who]["agreement"] = float(np.mean(hits))
+            out[who]["shared"] = float(len(hits))
+        return out
+
+    def agreement_between_people(self) -> tuple[float, int]:
+        """(share of agreeing pairs, pairs) over second opinions whose first label and the opinion are both
+        left/right; NaN with none."""
+        with self._lock:
+            firsts = {lab.query_id: lab.label for lab in self.labels}
+            pairs = [(firsts.get(q), label) for q, _, label in self.opinions]
+        pairs = [(a, b) for a, b in pairs if a in ("left", "right") and b in ("left", "right")]
+        return (float(np.mean([a == b for a, b in pairs])) if pairs else float("nan")), len(pairs)
 
     # --------------------------------------------------------------- training
     def _dataset(self, holdout: bool) -> tuple[torch.Tensor, ...] | None:
@@ -389,7 +476,9 @@ class RewardModel:
         self.teacher_agreement = float(agree[decided].mean())
         return self.teacher_agreement
 
-    def maybe_train(self) -> Message | None:
+    def maybe_train(self, now: float | None = None) -> Message | None:
+        now = time.monotonic() if now is None else now
+        self.expire_due(now)  # on time, whether or not a source asks
         if not self.labels:
             return None
         with self._lock:
@@ -397,7 +486,14 @@ class RewardModel:
             # The first model waits for its round to be answered (a model fit to its first two labels
             # misleads SAC for a whole round); after a restart with stored labels that is at once.
             first = self.latest_weights is None and not self.queries and not self.ready
-        return self.train() if new >= self.cfg.train_every_labels or first else None
+            # ... but no longer than the round's deadline: a person who holds a query back, or labels slowly,
+            # never holds up the learner (which waits for the first version) for more than round_deadline_s.
+            late = self._round_deadline is not None and now >= self._round_deadline and new > 0
+            if late:
+                self._round_deadline = None
+                log.info("reward model: round %d deadline (%.0f s) passed with %d new labels and %d queries open; "
+                         "training with what it has", self.rounds, self.cfg.round_deadline_s, new, self.live)
+        return self.train() if new >= self.cfg.train_every_labels or first or late else None
 
     def stats(self) -> dict[str, float]:
         with self._lock:
@@ -416,4 +512,13 @@ class RewardModel:
                     s[key] = value
             for reason, count in self.rejected.items():
                 s[f"rejected_{reason}"] = float(count)
-            return s
+        people = self.people()
+        s["labellers"] = float(len(people))
+        for who, figures in list(people.items())[:PEOPLE_IN_STATUS]:
+            for name, value in figures.items():
+                s[f"{name}/{who}"[:64]] = value
+        agreement, pairs = self.agreement_between_people()
+        s["shared_queries"] = float(pairs)
+        if pairs:
+            s["people_agreement"] = agreement
+        return s

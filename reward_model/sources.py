@@ -1,8 +1,8 @@
 """Preference sources: the Zenoh client every remote source uses, and the scripted teacher (any placement).
 
 A source declares the liveliness token ``alive/source/<source_id>``, then loops:
-``get prefs/query`` (payload ``query_request``) -> ``preference_query`` or ``no_query``;
-judge the pair; ``get prefs/label`` (payload ``preference_label``) -> ``label_ack``.
+``get prefs/query/<source_id>`` (payload ``query_request``) -> ``preference_query`` or ``no_query``;
+judge the pair; ``get prefs/label/<source_id>`` (payload ``preference_label``) -> ``label_ack``.
 The terminal labeller (:mod:`reward_model.labeller`) is the same loop with a human.
 """
 
@@ -50,15 +50,16 @@ class PreferenceClient:
 
     def fetch(self) -> Message | None:
         """A ``preference_query`` or ``no_query``; None if the reward model did not answer."""
-        return self._get(self.node.keys.prefs_query, self._request, ("preference_query", "no_query"))
+        return self._get(self.node.keys.prefs_query(self.source_id), self._request, ("preference_query", "no_query"))
 
-    def send(self, query_id: str, label: str) -> Message | None:
-        """Submit a label; the ``label_ack`` (None if no answer: the caller may resend, duplicates are safe)."""
-        payload = encode(preference_label_message(query_id, self.source_id, label))
+    def send(self, query_id: str, label: str, labeller: str = "") -> Message | None:
+        """Submit a label; the ``label_ack`` (None if no answer: the caller may resend, duplicates are safe).
+        ``labeller``: the person behind this source, when it serves several (the web labeller)."""
+        payload = encode(preference_label_message(query_id, self.source_id, label, labeller))
         return self.send_raw(payload)
 
-    def send_raw(self, payload: bytes) -> Message | None:
-        return self._get(self.node.keys.prefs_label, payload, ("label_ack",))
+    def send_raw(self, payload: bytes, key: str | None = None) -> Message | None:
+        return self._get(key or self.node.keys.prefs_label(self.source_id), payload, ("label_ack",))
 
 
 def label_with_retry(client: PreferenceChannel, query_id: str, label: str, attempts: int = 3) -> Message | None:
@@ -134,6 +135,6 @@ class InProcessPreferences:
     def fetch(self) -> Message | None:
         return decode(encode(self.model.next_query(self.source_id)))
 
-    def send(self, query_id: str, label: str) -> Message | None:
-        return decode(encode(self.model.submit_label(encode(preference_label_message(query_id, self.source_id,
-                                                                                    label)))))
+    def send(self, query_id: str, label: str, labeller: str = "") -> Message | None:
+        return decode(encode(self.model.submit_label(encode(preference_label_message(
+            query_id, self.source_id, label, labeller)), sender=self.source_id)))

@@ -28,7 +28,16 @@ CREATE TABLE IF NOT EXISTS labels (
     features0 BLOB NOT NULL,
     features1 BLOB NOT NULL,
     valid0 BLOB NOT NULL,
-    valid1 BLOB NOT NULL
+    valid1 BLOB NOT NULL,
+    labeller TEXT NOT NULL DEFAULT '',
+    truth TEXT NOT NULL DEFAULT ''
+);
+CREATE TABLE IF NOT EXISTS opinions (
+    query_id TEXT NOT NULL,
+    labeller TEXT NOT NULL,
+    label TEXT NOT NULL,
+    created REAL NOT NULL,
+    PRIMARY KEY (query_id, labeller)
 );
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
 CREATE TABLE IF NOT EXISTS published (
@@ -38,6 +47,10 @@ CREATE TABLE IF NOT EXISTS published (
     stats TEXT NOT NULL
 );
 """
+
+
+_COLUMNS = ("query_id, source, label, created, holdout, length, dim, features0, features1, valid0, valid1, "
+            "labeller, truth")
 
 
 @dataclass
@@ -51,6 +64,12 @@ class Label:
     valid0: np.ndarray  # (L,) float32 in {0, 1}
     valid1: np.ndarray
     created: float = 0.0
+    labeller: str = ""  # who answered: the source id, or ``person@source`` for a source serving several
+    truth: str = ""  # the scripted teacher's ground-truth label of the pair (agreement, never trained on)
+
+    @property
+    def who(self) -> str:
+        return self.labeller or self.source
 
 
 class LabelStore:
@@ -68,6 +87,10 @@ class LabelStore:
                 self._db.execute("PRAGMA journal_mode=WAL")
             self._db.execute("PRAGMA synchronous=FULL")
             self._db.executescript(SCHEMA)
+            have = {row[1] for row in self._db.execute("PRAGMA table_info(labels)")}
+            for column in ("labeller", "truth"):  # a store written before these columns: add them
+                if column not in have:
+                    self._db.execute(f"ALTER TABLE labels ADD COLUMN {column} TEXT NOT NULL DEFAULT ''")
 
     def add(self, label: Label) -> bool:
         """Durably insert ``label``; False if its query id is already stored (nothing written)."""
@@ -76,11 +99,11 @@ class LabelStore:
         row = (label.query_id, label.source, label.label, label.created or time.time(), int(label.holdout),
                f0.shape[0], f0.shape[1], f0.tobytes(), f1.tobytes(),
                np.ascontiguousarray(label.valid0, dtype="<f4").tobytes(),
-               np.ascontiguousarray(label.valid1, dtype="<f4").tobytes())
+               np.ascontiguousarray(label.valid1, dtype="<f4").tobytes(), label.labeller, label.truth)
         with self._lock:
             try:
                 self._db.execute("BEGIN IMMEDIATE")
-                self._db.execute("INSERT INTO labels VALUES (?,?,?,?,?,?,?,?,?,?,?)", row)
+                self._db.execute(f"INSERT INTO labels ({_COLUMNS}) VALUES ({','.join('?' * len(row))})", row)
                 self._db.execute("COMMIT")
             except sqlite3.IntegrityError:
                 self._db.execute("ROLLBACK")
@@ -89,13 +112,32 @@ class LabelStore:
 
     def labels(self) -> list[Label]:
         with self._lock:
-            rows = self._db.execute("SELECT * FROM labels ORDER BY created, query_id").fetchall()
+            rows = self._db.execute(f"SELECT {_COLUMNS} FROM labels ORDER BY created, query_id").fetchall()
         out = []
-        for qid, source, label, created, holdout, length, dim, f0, f1, v0, v1 in rows:
+        for qid, source, label, created, holdout, length, dim, f0, f1, v0, v1, labeller, truth in rows:
             out.append(Label(qid, source, label, bool(holdout), np.frombuffer(f0, "<f4").reshape(length, dim),
                              np.frombuffer(f1, "<f4").reshape(length, dim), np.frombuffer(v0, "<f4"),
-                             np.frombuffer(v1, "<f4"), created))
+                             np.frombuffer(v1, "<f4"), created, labeller, truth))
         return out
+
+    def add_opinion(self, query_id: str, labeller: str, label: str) -> bool:
+        """Durably keep another person's label of an already labelled query (agreement between people; never
+        trained on); False if this person already gave one."""
+        with self._lock:
+            try:
+                self._db.execute("BEGIN IMMEDIATE")
+                self._db.execute("INSERT INTO opinions VALUES (?,?,?,?)", (query_id, labeller, label, time.time()))
+                self._db.execute("COMMIT")
+            except sqlite3.IntegrityError:
+                self._db.execute("ROLLBACK")
+                return False
+        return True
+
+    def opinions(self) -> list[tuple[str, str, str]]:
+        """(query id, labeller, label) of every second opinion."""
+        with self._lock:
+            return [tuple(r) for r in self._db.execute("SELECT query_id, labeller, label FROM opinions "
+                                                        "ORDER BY created")]
 
     def query_ids(self) -> set[str]:
         with self._lock:

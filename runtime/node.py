@@ -100,13 +100,16 @@ class Node:
     def subscribe(self, key: str, callback: Callable[[zenoh.Sample], None]) -> None:
         self._subscribers.append(self.session.declare_subscriber(key, callback))
 
-    def serve(self, key: str, answer: Callable[[bytes], Message]) -> None:
-        """Answer every Zenoh get on ``key`` with ``answer(payload)``, encoded; until :meth:`stop_serving`."""
+    def serve(self, key: str, answer: Callable[[bytes], Message],
+              keyed: Callable[[bytes, str], Message] | None = None) -> None:
+        """Answer every Zenoh get on ``key`` with ``answer(payload)``, encoded; until :meth:`stop_serving`.
+        ``keyed`` instead gets the get's key expression too (a key that names its sender, as the ACL checked)."""
 
         def on_query(query: zenoh.Query) -> None:
             payload = query.payload.to_bytes() if query.payload is not None else b""
             try:
-                query.reply(query.key_expr, encode(answer(payload)))
+                reply = keyed(payload, str(query.key_expr)) if keyed is not None else answer(payload)
+                query.reply(query.key_expr, encode(reply))
             except (ProtocolError, zenoh.ZError) as err:  # an invalid answer is our bug: log it, keep serving
                 log.error("%s/%s could not reply on %s: %s", self.role, self.id, key, err)
                 self._reply_error(query, f"internal error: {err}")

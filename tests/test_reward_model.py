@@ -30,6 +30,7 @@ from reward_model.config import RewardModelConfig, TeacherConfig
 from reward_model.segments import SegmentBuilder
 from reward_model.selection import score_pairs, select_pairs
 from reward_model.service import RewardModel
+from reward_model.store import LabelStore
 from reward_model.teacher import ScriptedTeacher, segment_returns, step_rewards
 from runtime.config import ConfigError
 
@@ -360,7 +361,10 @@ def test_labels_rejected_with_reasons():
         return model.submit_label(encode(preference_label_message(qid, source, label))).meta
 
     assert submit(id1)["accepted"]
-    assert submit(id1, "right", "s2")["reason"] == "duplicate"
+    assert submit(id1, "right")["reason"] == "duplicate"  # the same labeller again
+    second = submit(id1, "right", "s2")  # another labeller: kept as a second opinion, not trained on
+    assert second["accepted"] and second["reason"] == "second_opinion"
+    assert submit(id1, "left", "s2")["reason"] == "duplicate"
     assert submit("q-never-issued")["reason"] == "unknown"
     bad = model.submit_label(b"this is not a frame").meta
     assert not bad["accepted"] and bad["reason"] == "malformed" and "bad_magic" in bad["detail"]
@@ -370,7 +374,7 @@ def test_labels_rejected_with_reasons():
     assert bad["reason"] == "malformed" and "label" in bad["detail"]
     model.next_query("s5", now=100.0)  # past the deadline with max_offers=1: q2, q3 expire
     assert submit(id2, source="s2")["reason"] == "expired"
-    assert model.stats()["rejected_duplicate"] == 1 and model.stats()["labels"] == 1
+    assert model.stats()["rejected_duplicate"] == 2 and model.stats()["labels"] == 1
     labels = model.store.labels()
     assert [(lab.query_id, lab.source, lab.label) for lab in labels] == [(id1, "s1", "left")]
 
@@ -395,6 +399,91 @@ def test_unanswered_queries_are_reoffered_then_expire_and_budget_holds():
     assert model.stats()["expired_queries"] == 1 and model.live == 0
     model._next_round_at = 0
     assert model.maybe_start_round() == 2 and model.budget_left() == 0  # 1 label + 2 live = max_feedback 3
+
+
+def test_a_walk_away_holds_the_first_version_only_until_the_rounds_deadline():
+    """One person holds a query of the first round and walks away: before, the first version waited until that
+    query had used all its offers (max_offers x query_timeout_s: 90 s by default) while the learner waited for it;
+    now the round trains with what it has at round_deadline_s, and the held query is re-offered on time by the
+    service loop itself (no other source need ask)."""
+    cfg = RewardModelConfig(segment_length=5, first_round_steps=0, queries_per_round=4, query_timeout_s=30.0,
+                            max_offers=3, round_deadline_s=5.0, hidden=(16,), holdout_fraction=0.0,
+                            train_epochs=2, members=1)
+    model = RewardModel(cfg, 4, 0.25)
+    for arrays in rollout(40):
+        model.add_transitions(arrays, "a0")
+    assert model.maybe_start_round(now=0.0) == 4
+    held = model.next_query("walks-away", now=0.0)  # opened, never answered
+    for _ in range(3):
+        q = model.next_query("teacher", now=0.0)
+        assert model.submit_label(encode(preference_label_message(q.meta["query_id"], "teacher", "left"))).meta[
+            "accepted"]
+    assert model.maybe_train(now=4.9) is None  # the round is still open, its deadline not reached
+    weights = model.maybe_train(now=5.0)
+    assert weights is not None and model.version == 1  # trained on the 3 labels it has
+    assert model.maybe_train(now=6.0) is None  # one deadline training per round
+    model.maybe_train(now=30.0)  # the service loop's pass: the held query is back in the queue, on time
+    assert model.stats()["ready_queries"] == 1 and model.stats()["live_queries"] == 1
+    again = model.next_query("someone-else", now=30.5)
+    assert again.meta["query_id"] == held.meta["query_id"] and again.meta["offer"] == 2
+
+
+def test_labels_carry_who_gave_them_and_people_are_compared(tmp_path):
+    """A label is stored under the sender its key names (a forged source_id is refused as ``key``) and the person
+    behind a source serving several; other people's labels of a labelled query are second opinions, and the status
+    reports labels per person, their agreement with each other and with the teacher's ground truth."""
+    cfg = RewardModelConfig(segment_length=5, first_round_steps=0, queries_per_round=6, hidden=(16,))
+    store = LabelStore(tmp_path / "labels.sqlite")
+    model = RewardModel(cfg, 4, 0.25, store)
+    for arrays in rollout(40):
+        model.add_transitions(arrays, "a0")
+    model.maybe_start_round()
+    queries = [model.next_query("web-0") for _ in range(3)]
+    ids = [q.meta["query_id"] for q in queries]
+    truths = [model._truth(model.queries[i]) for i in ids]
+
+    def submit(qid, label, source="web-0", labeller="", sender="web-0"):
+        return model.submit_label(encode(preference_label_message(qid, source, label, labeller)), sender=sender).meta
+
+    forged = submit(ids[0], "left", source="teacher-0")
+    assert not forged["accepted"] and forged["reason"] == "key" and "'teacher-0'" in forged["detail"]
+    flip = {"left": "right", "right": "left", "equal": "left"}
+    assert submit(ids[0], truths[0], labeller="alice")["detail"] == "stored from alice@web-0"
+    assert submit(ids[1], flip[truths[1]], labeller="bob")["accepted"]
+    assert submit(ids[0], truths[0], labeller="bob")["reason"] == "second_opinion"  # bob agrees with alice on 0
+    assert submit(ids[0], "left", labeller="bob")["reason"] == "duplicate"
+    stats = model.stats()
+    assert stats["labels/alice@web-0"] == 1 and stats["labels/bob@web-0"] == 1 and stats["labellers"] == 2
+    assert stats["opinions/bob@web-0"] == 1 and stats["shared_queries"] == (1 if truths[0] != "equal" else 0)
+    if truths[0] != "equal":
+        assert stats["people_agreement"] == 1.0 and stats["agreement/alice@web-0"] == 1.0
+        assert stats["teacher_agreement/alice@web-0"] == 1.0
+    if truths[1] != "equal" and truths[0] != "equal":
+        assert stats["teacher_agreement/bob@web-0"] == 0.5  # wrong on his own, right on the shared one
+    store.close()
+    reloaded = RewardModel(cfg, 4, 0.25, LabelStore(tmp_path / "labels.sqlite"))
+    reloaded.restore()  # who labelled what, and the second opinions, survive a restart
+    assert {lab.who for lab in reloaded.labels} == {"alice@web-0", "bob@web-0"}
+    assert reloaded.people() == model.people()
+    assert reloaded.submit_label(encode(preference_label_message(ids[0], "web-0", "left", "alice")),
+                                 sender="web-0").meta["reason"] == "duplicate"
+
+
+def test_a_label_store_from_before_the_labeller_columns_opens_and_keeps_its_labels(tmp_path):
+    import sqlite3
+
+    path = tmp_path / "old.sqlite"
+    db = sqlite3.connect(path)
+    db.executescript("""CREATE TABLE labels (query_id TEXT PRIMARY KEY, source TEXT NOT NULL, label TEXT NOT NULL,
+        created REAL NOT NULL, holdout INTEGER NOT NULL, length INTEGER NOT NULL, dim INTEGER NOT NULL,
+        features0 BLOB NOT NULL, features1 BLOB NOT NULL, valid0 BLOB NOT NULL, valid1 BLOB NOT NULL);""")
+    f = np.zeros((2, 3), "<f4").tobytes()
+    v = np.ones(2, "<f4").tobytes()
+    db.execute("INSERT INTO labels VALUES ('q1', 'teacher-0', 'left', 1.0, 0, 2, 3, ?, ?, ?, ?)", (f, f, v, v))
+    db.commit()
+    db.close()
+    labels = LabelStore(path).labels()
+    assert [(lab.query_id, lab.who, lab.truth) for lab in labels] == [("q1", "teacher-0", "")]
 
 
 # ------------------------------------------------------------------ PEBBLE pre-training

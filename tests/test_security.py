@@ -347,3 +347,54 @@ def test_a_run_reports_what_its_router_refused(tmp_path):
     assert "connection attempts refused (invalid password" in text, text
     assert "the router refused, over the run: 1 messages denied" in text, text
     assert "authorized" not in text  # Zenoh's own lines stay out of the output
+
+
+def _secured_router(tmp_path: Path, keys: Keys, members: list[tuple[str, str]]):
+    """A router with the run's authentication and ACL (what the supervisor starts), on a free loopback port;
+    returns (router session, client config factory for a member)."""
+    users = provision(tmp_path, members)
+    port = free_port()
+    router = open_session(ZenohConfig(mode="router", listen=(f"tcp/127.0.0.1:{port}",), users_file=str(users),
+                                      access_control=json.dumps(access_control(keys, members))))
+    client = ZenohConfig(mode="client", connect=(f"tcp/127.0.0.1:{port}",))
+    return router, lambda role, node_id: client.with_credentials(credentials_path(tmp_path, role, node_id))
+
+
+def test_a_label_is_stored_under_the_source_that_authenticated(tmp_path):
+    """Logged in as human-0, a label claiming teacher-0 is refused (``key``) whether it is sent on human-0's own
+    key (the reward model compares) or on teacher-0's (the router's ACL drops it: no reply); human-0's own label
+    is stored as human-0's."""
+    from protocol.messages import preference_label_message
+    from reward_model.config import RewardModelConfig
+    from reward_model.server import RewardModelServer
+    from reward_model.service import RewardModel
+    from reward_model.sources import PreferenceClient
+
+    keys = Keys("prov")
+    router, member = _secured_router(tmp_path, keys, [("reward", "reward-0"), ("source", "human-0"),
+                                                      ("source", "teacher-0")])
+    model = RewardModel(RewardModelConfig(segment_length=5, first_round_steps=0, queries_per_round=3,
+                                          hidden=(16,)), 4, 0.25)
+    for arrays in rollout(30):
+        model.add_transitions(arrays, "a0")
+    model.maybe_start_round()
+    server = RewardModelServer(model, Node("reward", "reward-0", keys, member("reward", "reward-0")))
+    human = Node("source", "human-0", keys, member("source", "human-0"))
+    try:
+        client = PreferenceClient(human, "human-0", timeout_s=3.0)
+        assert poll(lambda: (client.fetch() or Message("x", {})).type == "preference_query", 10, 0.2)
+        qid = next(q for q in model.queries.values() if q.out).id
+        forged = encode(preference_label_message(qid, "teacher-0", "left"))
+        ack = client.send_raw(forged)  # on its own key, claiming another source
+        assert ack is not None and not ack.meta["accepted"] and ack.meta["reason"] == "key", ack
+        assert client.send_raw(forged, key=keys.prefs_label("teacher-0")) is None  # the ACL: no such write
+        other = PreferenceClient(human, "teacher-0", timeout_s=2.0)
+        assert other.fetch() is None  # nor may it ask for work as another source
+        ack = client.send(qid, "right")
+        assert ack is not None and ack.meta["accepted"] and ack.meta["detail"] == "stored from human-0"
+        assert [(lab.query_id, lab.source, lab.label) for lab in model.labels] == [(qid, "human-0", "right")]
+        assert model.stats()["rejected_key"] == 1
+    finally:
+        human.close()
+        server.close()
+        router.close()
