@@ -90,7 +90,8 @@ class ClusterConfig(Config):
         default="auto",
         metadata=doc("count the messages the router's access control denies and the peers its authentication "
                      "refuses (from Zenoh's log: a few microseconds per routed message), warn and report them; "
-                     "auto: when it listens beyond loopback"),
+                     "auto: when it speaks TLS or listens beyond loopback (a tls/ run is one meant for other "
+                     "machines: its refusals are worth reporting even while it is tried on 127.0.0.1)"),
     )
     remote_actors: int = field(
         default=4, metadata=doc("credentials made for actors on other machines: ids actor-remote-0 ...")
@@ -131,10 +132,11 @@ class ClusterConfig(Config):
 
     @property
     def counts_refusals(self) -> bool:
-        """Whether the router's refusals are counted (count_refusals, auto: beyond loopback)."""
-        host = self.listen.partition("/")[2].rpartition(":")[0].strip("[]")
-        beyond = host not in ("127.0.0.1", "localhost", "::1")
-        return self.security == "on" and (self.count_refusals == "on" or (self.count_refusals == "auto" and beyond))
+        """Whether the router's refusals are counted (count_refusals, auto: on TLS or beyond loopback)."""
+        proto, _, address = self.listen.partition("/")
+        beyond = address.rpartition(":")[0].strip("[]") not in ("127.0.0.1", "localhost", "::1")
+        auto = beyond or proto == "tls"
+        return self.security == "on" and (self.count_refusals == "on" or (self.count_refusals == "auto" and auto))
 
 
 def learner_loop_config(cfg: TrainConfig) -> LearnerLoopConfig:

@@ -155,13 +155,20 @@ def render_pair_gif(query: Message, path: str | Path, fps: int = 8) -> Path:
 
 def run_labeller(keys: Keys, zenoh_config: ZenohConfig, source_id: str = "human-0", out_dir: str | Path = "labels",
                  read: Callable[[str], str] = input, write: Callable[[str], None] = print,
-                 max_labels: int | None = None, idle_wait_s: float = 1.0, gif: bool = False) -> int:
+                 max_labels: int | None = None, idle_wait_s: float = 1.0, gif: bool = False,
+                 find_run_s: float = 10.0) -> int:
     """Label queries interactively until ``q`` (or ``max_labels``); returns the labels accepted.
 
     ``gif``: also write an animation of the pair (``<query_id>.gif``, ~1 s to render per query).
+    ``find_run_s``: how long to look for the run's reward model before saying the run is unknown.
     """
     node = Node("source", source_id, keys, zenoh_config)
     client = PreferenceClient(node, source_id)
+    try:
+        client.require_reward_model(find_run_s)
+    except BaseException:
+        node.close()
+        raise
     accepted = 0
     waiting_said = False
     try:

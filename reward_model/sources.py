@@ -48,6 +48,25 @@ class PreferenceClient:
             log.warning("%s: query %s failed: %s", self.source_id, key, err)
         return None
 
+    def require_reward_model(self, timeout_s: float = 10.0) -> None:
+        """ConfigError (one line) unless a reward model of this run holds its liveliness token within
+        ``timeout_s``: a wrong ``--run-id`` is named as such instead of waiting for queries forever (the router
+        admits the credentials; its ACL shows a member nothing of another run)."""
+        import time
+
+        from runtime.config import ConfigError
+
+        deadline = time.monotonic() + timeout_s
+        while True:
+            if list(self.node.session.liveliness().get(self.node.keys.alive("reward", "*"), timeout=1.0)):
+                return
+            if time.monotonic() >= deadline or self.node.stop.is_set():
+                break
+            time.sleep(0.25)
+        raise ConfigError(f"unknown run: no reward model of run {self.node.keys.run!r} is serving at this router "
+                          f"(waited {timeout_s:g} s); --run-id is the run folder's name (its config.json), and "
+                          "the run must use a learned reward (reward.kind=learned)")
+
     def fetch(self) -> Message | None:
         """A ``preference_query`` or ``no_query``; None if the reward model did not answer."""
         return self._get(self.node.keys.prefs_query(self.source_id), self._request, ("preference_query", "no_query"))

@@ -132,6 +132,9 @@ def open_session(cfg: ZenohConfig, say: Callable[[str], None] | None = None):
         except zenoh.ZError as err:
             if cfg.mode != "client" or "Unable to connect" not in str(err):
                 raise
+        refused = why_refused(cfg)  # a router that answers and refuses will not change its mind: say why now
+        if refused:
+            raise ConnectError(f"cannot join the Zenoh router at {', '.join(cfg.connect)}: {refused}")
         now = time.monotonic()
         if now >= deadline:
             break
@@ -146,6 +149,53 @@ def open_session(cfg: ZenohConfig, say: Callable[[str], None] | None = None):
         f"cannot join the Zenoh router at {', '.join(cfg.connect)} ({who}){waited}: it is not reachable there, or "
         "it refused this peer; a secured run (cluster.security=on) accepts only the credentials in its "
         "RUN_DIR/secrets/ (pass --credentials FILE)")
+
+
+def _host_port(endpoint: str) -> tuple[str, int] | None:
+    proto, _, address = endpoint.partition("/")
+    host, _, port = address.partition("#")[0].rpartition(":")
+    if proto not in ("tcp", "tls") or not port.isdigit():
+        return None
+    return host.strip("[]"), int(port)
+
+
+def why_refused(cfg: ZenohConfig, timeout_s: float = 2.0) -> str:
+    """Why a router that Zenoh could not join refused this peer, in one sentence; "" if none of its endpoints
+    answers at all (not up yet, or not there: the caller retries). Zenoh's own error says only "Unable to
+    connect", so this asks the endpoint itself: does a TCP connection open, does its TLS certificate chain to the
+    authority this peer trusts (credentials of another run carry another one); if both, the router refused the
+    user and password in its Zenoh handshake."""
+    import socket
+    import ssl
+
+    for endpoint in cfg.connect:
+        target = _host_port(endpoint)
+        if target is None:
+            continue
+        try:
+            raw = socket.create_connection(target, timeout=timeout_s)
+        except OSError:
+            continue  # nothing listens there (yet)
+        with raw:
+            if endpoint.startswith("tls/") and cfg.tls_root_ca:
+                context = ssl.create_default_context(cadata=cfg.tls_root_ca)
+                context.check_hostname = False  # as Zenoh here: the run's own authority is the check
+                try:
+                    with context.wrap_socket(raw, server_hostname=target[0]):
+                        pass
+                except ssl.SSLCertVerificationError:
+                    return (f"wrong authority: the router's TLS certificate is not signed by the authority in "
+                            f"your credentials (credentials of another run, or of a run whose certificates were "
+                            f"made anew?)")
+                except (ssl.SSLError, OSError) as err:
+                    return f"the TLS handshake with {endpoint} failed ({err}); is it a tls/ endpoint?"
+        if not cfg.user:
+            return ("the router requires credentials: a secured run (cluster.security=on) admits only the users in "
+                    "its RUN_DIR/secrets/ (pass --credentials FILE)")
+        return (f"wrong password: the router refused user {cfg.user!r} (a user it does not know, or a password it "
+                "does not accept: credentials of another run, or made anew? Use RUN_DIR/secrets/<role>.<id>.json of "
+                "this run)")
+    return ""
 
 
 def client_config(connect: list[str] | tuple[str, ...]) -> ZenohConfig:

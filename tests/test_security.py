@@ -214,7 +214,8 @@ def test_a_secured_run_admits_only_its_members_and_each_only_for_its_role(tmp_pa
     code, summary = launch(cfg, run_dir, run_id="sec", progress=False)
     thread.join(timeout=10)
     assert outcome.get("attacked"), outcome
-    assert "refused this peer" in outcome["anonymous"] and "refused this peer" in outcome["wrong password"]
+    assert "the router requires credentials" in outcome["anonymous"], outcome
+    assert "wrong password: the router refused user 'actor.actor-remote-0'" in outcome["wrong password"], outcome
     # The forged stop, the forged policy and the transitions on actor-0's key never reached anyone ...
     assert code == 0 and summary["restarts"] == 0, summary
     assert all(meta["version"] < 10**9 for _, meta in seen["weights"]) and seen["weights"]
@@ -398,3 +399,55 @@ def test_a_label_is_stored_under_the_source_that_authenticated(tmp_path):
         human.close()
         server.close()
         router.close()
+
+
+@needs_openssl
+def test_navistar_label_says_which_refusal_at_once(tmp_path):
+    """Wrong password, another run's authority, a wrong run id: each is one line naming which, within seconds,
+    although the labeller would keep trying to reach an absent router for --connect-timeout (60 s)."""
+    keys = Keys("refuse")
+    members = [("reward", "reward-0"), ("source", "human-0")]
+    cert, key, root_ca = router_certificates(tmp_path)
+    users = provision(tmp_path, members, root_ca)
+    port = free_port()
+    router = open_session(ZenohConfig(mode="router", listen=(f"tls/127.0.0.1:{port}",), users_file=str(users),
+                                      access_control=json.dumps(access_control(keys, members)),
+                                      tls_certificate=str(cert), tls_private_key=str(key)))
+    mine = json.loads(credentials_path(tmp_path, "source", "human-0").read_text())
+    reward = Node("reward", "reward-0", keys, ZenohConfig(mode="client", connect=(f"tls/127.0.0.1:{port}",))
+                  .with_credentials(credentials_path(tmp_path, "reward", "reward-0")))
+    _, _, other_ca = router_certificates(tmp_path / "other")
+
+    def label(credentials: dict, run_id: str = "refuse") -> tuple[int, str, float]:
+        path = tmp_path / f"creds-{time.monotonic_ns()}.json"
+        path.write_text(json.dumps(credentials))
+        started = time.monotonic()
+        done = subprocess.run([sys.executable, "-m", "navistar.cli", "label", "--connect", f"tls/127.0.0.1:{port}",
+                               "--run-id", run_id, "--credentials", str(path), "--out", str(tmp_path / "png")],
+                              capture_output=True, text=True, timeout=90, stdin=subprocess.DEVNULL,
+                              cwd=Path(__file__).resolve().parents[1])
+        return done.returncode, done.stderr.strip(), time.monotonic() - started
+
+    try:
+        for credentials, run_id, expected in (
+            ({**mine, "password": "guess"}, "refuse", "wrong password: the router refused user 'source.human-0'"),
+            ({**mine, "tls_root_ca": other_ca}, "refuse", "wrong authority: the router's TLS certificate is not "
+                                                          "signed by the authority in your credentials"),
+            (mine, "another-run", "unknown run: no reward model of run 'another-run' is serving at this router"),
+        ):
+            code, err, took = label(credentials, run_id)
+            assert code == 2 and len(err.splitlines()) == 1 and expected in err, err
+            assert "Traceback" not in err and took < 30, (took, err)
+        code, err, _ = label({"user": "stranger", "password": "x", "tls_root_ca": root_ca})
+        assert code == 2 and "wrong password: the router refused user 'stranger'" in err, err
+    finally:
+        reward.close()
+        router.close()
+
+
+def test_refusals_are_counted_whenever_the_router_speaks_tls():
+    assert tiny().with_overrides(["cluster.listen=tls/127.0.0.1:7447"]).cluster.counts_refusals  # was off: loopback
+    assert tiny().with_overrides(["cluster.listen=tls/0.0.0.0:7447"]).cluster.counts_refusals
+    assert not tiny().with_overrides(["cluster.listen=tcp/127.0.0.1:7447"]).cluster.counts_refusals
+    assert not tiny().with_overrides(["cluster.listen=tls/127.0.0.1:7447",
+                                      "cluster.count_refusals=off"]).cluster.counts_refusals
