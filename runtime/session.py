@@ -184,9 +184,9 @@ def why_refused(cfg: ZenohConfig, timeout_s: float = 2.0) -> str:
                     with context.wrap_socket(raw, server_hostname=target[0]):
                         pass
                 except ssl.SSLCertVerificationError:
-                    return (f"wrong authority: the router's TLS certificate is not signed by the authority in "
-                            f"your credentials (credentials of another run, or of a run whose certificates were "
-                            f"made anew?)")
+                    return ("wrong authority: the router's TLS certificate is not signed by the authority in "
+                            "your credentials (credentials of another run, or of a run whose certificates were "
+                            "made anew?)")
                 except (ssl.SSLError, OSError) as err:
                     return f"the TLS handshake with {endpoint} failed ({err}); is it a tls/ endpoint?"
         if not cfg.user:

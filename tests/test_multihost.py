@@ -120,7 +120,8 @@ def test_remote_actors_train_across_namespaces_survive_a_link_cut_and_strangers_
                          "actor-remote-3", "--credentials", str(forged), "--connect-timeout", "2",
                          log=tmp_path / "stranger.log")
         assert stranger.wait(timeout=60) == 2
-        assert "wrong password: the router refused user 'actor.actor-remote-3'" in (tmp_path / "stranger.log").read_text()
+        refused = (tmp_path / "stranger.log").read_text()
+        assert "wrong password: the router refused user 'actor.actor-remote-3'" in refused, refused
 
         # A watcher in B: the run's status as seen from the remote machine (authenticated, read-only user).
         status_file = tmp_path / "status.json"
