@@ -25,11 +25,14 @@ def _extent(cfg: EnvConfig) -> tuple[float, float]:
     return half, half
 
 
-def _draw(ax, cfg: EnvConfig, frames: list[dict], t: int, goal: np.ndarray, radius: np.ndarray, title: str) -> None:
+def _draw(ax, cfg: EnvConfig, frames: list[dict], t: int, goal: np.ndarray, radius: np.ndarray, title: str,
+          limits: tuple[float, float, float, float] | None = None) -> None:
     ax.clear()
-    hx, hy = _extent(cfg)
-    ax.set_xlim(-hx, hx)
-    ax.set_ylim(-hy, hy)
+    if limits is None:
+        hx, hy = _extent(cfg)
+        limits = (-hx, hx, -hy, hy)
+    ax.set_xlim(*limits[:2])
+    ax.set_ylim(*limits[2:])
     ax.set_aspect("equal")
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
@@ -48,6 +51,14 @@ def _draw(ax, cfg: EnvConfig, frames: list[dict], t: int, goal: np.ndarray, radi
         ax.add_patch(Circle((px, py), radius[i], fc=color, ec="black", alpha=0.8, zorder=2))
         ax.text(px, py, str(i + 1), ha="center", va="center", fontsize=7, zorder=4)
     ax.set_title(f"{title}  t = {frame['time']:.2f} s".strip(), fontsize=9)
+
+
+def draw_frame(ax, cfg: EnvConfig, frames: list[dict], t: int, goal: np.ndarray, radius: np.ndarray,
+               title: str = "", limits: tuple[float, float, float, float] | None = None) -> None:
+    """Draw step ``t`` of a recorded trajectory into ``ax`` (robot, its trail and FOV, humans, goal); ``limits``
+    (x0, x1, y0, y1) instead of the arena's extent, e.g. for a segment drawn in its own frame. Each frame holds
+    ``robot_pos``, ``robot_heading`` (rad), ``human_pos`` (N, 2), ``visible`` (N,) and ``time`` (s)."""
+    _draw(ax, cfg, frames, t, goal, radius, title, limits)
 
 
 def render_frame(cfg: EnvConfig, frames: list[dict], goal: np.ndarray, radius: np.ndarray, t: int = -1,

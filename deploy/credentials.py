@@ -99,3 +99,25 @@ def _make_certificates(folder: Path, days: int) -> None:
             os.replace(work / name, folder / name)
     finally:
         shutil.rmtree(work, ignore_errors=True)  # with ca.key: it has signed the one certificate it ever will
+
+
+def web_certificate(folder: Path, host: str, days: int = 825) -> tuple[Path, Path]:
+    """A self-signed HTTPS certificate and key for the web labeller at ``host`` in ``folder`` (made once with
+    ``openssl``, reused after)."""
+    cert, key = folder / "web.pem", folder / "web.key"
+    if cert.is_file() and key.is_file():
+        return cert, key
+    if shutil.which("openssl") is None:
+        raise ConfigError("--web beyond loopback serves HTTPS only; making its certificate needs the `openssl` "
+                          "command: install it, or give --tls-cert and --tls-key")
+    folder.mkdir(parents=True, exist_ok=True)
+    os.chmod(folder, 0o700)
+    san = f"IP:{host}" if host.replace(".", "").isdigit() or ":" in host else f"DNS:{host}"
+    done = subprocess.run(["openssl", "req", "-x509", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1",
+                           "-nodes", "-keyout", str(key), "-out", str(cert), "-days", str(days),
+                           "-subj", "/CN=navistar labeller", "-addext", f"subjectAltName={san}"],
+                          capture_output=True, text=True)
+    if done.returncode != 0:
+        raise ConfigError(f"--web: `openssl req` failed making the page's certificate: {done.stderr.strip()[-300:]}")
+    os.chmod(key, 0o600)
+    return cert, key

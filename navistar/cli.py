@@ -371,7 +371,56 @@ def cmd_label(args: argparse.Namespace) -> int:
         zcfg = zcfg.replace(connect_timeout_s=args.connect_timeout)
     if args.credentials:
         zcfg = zcfg.with_credentials(args.credentials)
-    accepted = run_labeller(Keys(args.run_id), zcfg, args.id, args.out, gif=args.gif)
+    if args.web:
+        return _label_on_the_web(args, Keys(args.run_id), zcfg)
+    accepted = run_labeller(Keys(args.run_id), zcfg, args.id, args.out, gif=args.gif,
+                            find_run_s=args.connect_timeout)
+    print(f"{accepted} labels stored")
+    return 0
+
+
+def _label_on_the_web(args: argparse.Namespace, keys, zcfg) -> int:
+    """``navistar label --web``: serve the labelling page to the people of --labellers (reward_model/web.py)."""
+    from reward_model.web import load_accounts, serve_web_labeller
+    from runtime.node import Node
+
+    host, _, port = args.web.rpartition(":")
+    if not host or not port.isdigit() or not 0 <= int(port) <= 65535:
+        raise ConfigError(f"--web: {args.web!r} must be HOST:PORT, e.g. 127.0.0.1:8765")
+    host = host.strip("[]")
+    loopback = host in ("127.0.0.1", "localhost", "::1")
+    if bool(args.tls_cert) != bool(args.tls_key):
+        raise ConfigError("--tls-cert/--tls-key: give both (the page's certificate and its key) or neither")
+    tls = (args.tls_cert, args.tls_key) if args.tls_cert else None
+    if tls is None and not loopback:  # tokens and labels must not cross a network in clear text
+        from deploy.credentials import web_certificate
+
+        tls = tuple(str(p) for p in web_certificate(Path(args.out) / "tls", host))
+        print(f"HTTPS with a self-signed certificate made in {Path(args.out) / 'tls'} (give your own with "
+              "--tls-cert/--tls-key); browsers ask once to trust it")
+    accounts_path = Path(args.accounts) if args.accounts else Path(args.out) / "labellers.json"
+    try:
+        accounts = load_accounts(accounts_path, args.labellers)
+    except ValueError as err:
+        raise ConfigError(str(err)) from None
+    if not 0 <= args.share <= 1:
+        raise ConfigError(f"--share: must be in [0, 1], got {args.share}")
+    env_cfg = None
+    if args.run_config:
+        from navistar.training import TrainConfig
+
+        env_cfg = TrainConfig.load(args.run_config).env
+    node = Node("source", args.id, keys, zcfg)
+    scheme = "https" if tls else "http"
+    shown = f"[{host}]" if ":" in host else host
+    for name, token in accounts.items():
+        print(f"{name}: {scheme}://{shown}:{port}/login?token={token}")
+    print(f"accounts (tokens) in {accounts_path}; Ctrl-C stops", flush=True)
+    try:
+        accepted = serve_web_labeller(node, args.id, accounts, host, int(port), env_cfg, tls, args.share,
+                                      find_run_s=args.connect_timeout)
+    finally:
+        node.close()
     print(f"{accepted} labels stored")
     return 0
 
@@ -513,13 +562,28 @@ def build_parser() -> argparse.ArgumentParser:
     lb.add_argument("--run-id", required=True, help="the run's Zenoh id (its run folder's name)")
     lb.add_argument("--id", default="human-0", help="source id recorded with your labels (default human-0)")
     lb.add_argument("--connect-timeout", type=float, default=60.0, metavar="S",
-                    help="keep retrying to reach the run's router this long (default 60 s)")
+                    help="keep retrying to reach the run's router, and then to find its reward model, this long "
+                         "(default 60 s)")
     lb.add_argument("--credentials", metavar="FILE",
                     help="your credentials file, RUN_DIR/secrets/source.<id>.json of the run (user, password, "
                          "the run's TLS authority)")
     lb.add_argument("--out", default="labels", help="folder for the pair images (default labels/)")
     lb.add_argument("--gif", action="store_true",
                     help="also write an animated GIF of each pair, both sides stepping in sync (~1 s per query)")
+    lb.add_argument("--web", metavar="HOST:PORT",
+                    help="serve a labelling page there instead (several people at once, each with a token; HTTPS "
+                         "beyond loopback): navistar label --web 127.0.0.1:8765 --labellers alice bob ...")
+    lb.add_argument("--labellers", nargs="*", default=[], metavar="NAME",
+                    help="--web: people who may log in; a token is made for each new name")
+    lb.add_argument("--accounts", metavar="FILE",
+                    help="--web: the people's tokens, JSON name -> token (default OUT/labellers.json, mode 0600)")
+    lb.add_argument("--tls-cert", metavar="PEM", help="--web: the page's HTTPS certificate (with --tls-key)")
+    lb.add_argument("--tls-key", metavar="PEM", help="--web: its private key")
+    lb.add_argument("--run-config", metavar="FILE",
+                    help="--web: the run's config.json, for the robot's field of view and size in the clips")
+    lb.add_argument("--share", type=float, default=0.2,
+                    help="--web: share of the labelled queries shown to one more person, whose label is kept as "
+                         "a second opinion (agreement between people; default 0.2)")
     lb.set_defaults(func=cmd_label)
 
     ev = sub.add_parser("evaluate", help="evaluate a policy on test cases and print the metrics table",

@@ -165,7 +165,7 @@ def run_labeller(keys: Keys, zenoh_config: ZenohConfig, source_id: str = "human-
     node = Node("source", source_id, keys, zenoh_config)
     client = PreferenceClient(node, source_id)
     try:
-        client.require_reward_model(find_run_s)
+        client.require_reward_model(find_run_s, say=write)
     except BaseException:
         node.close()
         raise

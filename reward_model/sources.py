@@ -48,20 +48,27 @@ class PreferenceClient:
             log.warning("%s: query %s failed: %s", self.source_id, key, err)
         return None
 
-    def require_reward_model(self, timeout_s: float = 10.0) -> None:
+    def require_reward_model(self, timeout_s: float = 10.0, say=None) -> None:
         """ConfigError (one line) unless a reward model of this run holds its liveliness token within
         ``timeout_s``: a wrong ``--run-id`` is named as such instead of waiting for queries forever (the router
-        admits the credentials; its ACL shows a member nothing of another run)."""
+        admits the credentials; its ACL shows a member nothing of another run, so a run not up yet looks the
+        same: ``say`` hears every 10 s that it is waiting)."""
         import time
 
         from runtime.config import ConfigError
 
-        deadline = time.monotonic() + timeout_s
+        started = time.monotonic()
+        said = started
         while True:
             if list(self.node.session.liveliness().get(self.node.keys.alive("reward", "*"), timeout=1.0)):
                 return
-            if time.monotonic() >= deadline or self.node.stop.is_set():
+            now = time.monotonic()
+            if now - started >= timeout_s or self.node.stop.is_set():
                 break
+            if say is not None and now - said >= 10.0:
+                say(f"waiting for the reward model of run {self.node.keys.run!r} (none is serving yet; is --run-id "
+                    f"right?), for another {timeout_s - (now - started):.0f} s")
+                said = now
             time.sleep(0.25)
         raise ConfigError(f"unknown run: no reward model of run {self.node.keys.run!r} is serving at this router "
                           f"(waited {timeout_s:g} s); --run-id is the run folder's name (its config.json), and "

@@ -418,24 +418,28 @@ def test_navistar_label_says_which_refusal_at_once(tmp_path):
                   .with_credentials(credentials_path(tmp_path, "reward", "reward-0")))
     _, _, other_ca = router_certificates(tmp_path / "other")
 
-    def label(credentials: dict, run_id: str = "refuse") -> tuple[int, str, float]:
+    def label(credentials: dict, run_id: str = "refuse", timeout: str = "60") -> tuple[int, str, float]:
         path = tmp_path / f"creds-{time.monotonic_ns()}.json"
         path.write_text(json.dumps(credentials))
         started = time.monotonic()
         done = subprocess.run([sys.executable, "-m", "navistar.cli", "label", "--connect", f"tls/127.0.0.1:{port}",
-                               "--run-id", run_id, "--credentials", str(path), "--out", str(tmp_path / "png")],
+                               "--run-id", run_id, "--credentials", str(path), "--out", str(tmp_path / "png"),
+                               "--connect-timeout", timeout],
                               capture_output=True, text=True, timeout=90, stdin=subprocess.DEVNULL,
                               cwd=Path(__file__).resolve().parents[1])
         return done.returncode, done.stderr.strip(), time.monotonic() - started
 
     try:
-        for credentials, run_id, expected in (
-            ({**mine, "password": "guess"}, "refuse", "wrong password: the router refused user 'source.human-0'"),
-            ({**mine, "tls_root_ca": other_ca}, "refuse", "wrong authority: the router's TLS certificate is not "
-                                                          "signed by the authority in your credentials"),
-            (mine, "another-run", "unknown run: no reward model of run 'another-run' is serving at this router"),
+        for credentials, run_id, timeout, expected in (
+            ({**mine, "password": "guess"}, "refuse", "60", "wrong password: the router refused user "
+                                                            "'source.human-0'"),
+            ({**mine, "tls_root_ca": other_ca}, "refuse", "60", "wrong authority: the router's TLS certificate is "
+                                                                "not signed by the authority in your credentials"),
+            # A run not up yet looks the same as a wrong id: named after --connect-timeout.
+            (mine, "another-run", "3", "unknown run: no reward model of run 'another-run' is serving at this "
+                                       "router (waited 3 s)"),
         ):
-            code, err, took = label(credentials, run_id)
+            code, err, took = label(credentials, run_id, timeout)
             assert code == 2 and len(err.splitlines()) == 1 and expected in err, err
             assert "Traceback" not in err and took < 30, (took, err)
         code, err, _ = label({"user": "stranger", "password": "x", "tls_root_ca": root_ca})

@@ -1,0 +1,256 @@
+"""People label a live run in a real browser: headless Chromium (Debian's package) driven by Selenium.
+
+A secured learned-reward run with no scripted teacher; ``navistar label --web`` joins it as source human-0 and
+serves two people, alice and bob, each in a browser of their own. Checked: every label a browser saw
+acknowledged is in the run's label store under that person; bob walks away holding two queries and the
+learner's wait for its first reward stays within the round's deadline; a label forged as another source is
+refused; bad requests get a clear error. Measured in the browser: page load and the next query shown after an
+answer (targets < 1 s and < 300 ms on loopback).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+import urllib.error
+import urllib.request
+from pathlib import Path
+
+import pytest
+
+from deploy.credentials import credentials_path
+from protocol import Keys, decode, encode
+from protocol.messages import preference_label_message
+from reward_model.store import LabelStore
+from runtime.session import ZenohConfig, open_session
+from runtime.transport import poll
+from tests.conftest import free_port
+from tests.test_cluster import TINY, processes_mentioning
+
+pytestmark = pytest.mark.cluster
+
+ROOT = Path(__file__).resolve().parents[1]
+CHROMIUM, CHROMEDRIVER = Path("/usr/bin/chromium"), Path("/usr/bin/chromedriver")
+CHROMIUM_FLAGS = ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                  "--disable-background-networking", "--disable-component-update", "--disable-sync",
+                  "--window-size=1100,1000")
+
+
+def _why_no_browser() -> str:
+    try:
+        import selenium  # noqa: F401
+    except ImportError:
+        return "the selenium package is missing (scripts/install.sh installs it)"
+    for path in (CHROMIUM, CHROMEDRIVER):
+        if not path.exists():
+            return f"{path} is missing (scripts/install.sh installs Debian's chromium and chromium-driver)"
+    return ""
+
+
+def browser(profile: Path):
+    from selenium import webdriver
+    from selenium.webdriver.chrome.service import Service
+
+    options = webdriver.ChromeOptions()
+    options.binary_location = str(CHROMIUM)
+    for flag in (*CHROMIUM_FLAGS, f"--user-data-dir={profile}"):
+        options.add_argument(flag)
+    return webdriver.Chrome(options=options, service=Service(executable_path=str(CHROMEDRIVER)))
+
+
+def _wait_port(port: int, timeout_s: float) -> bool:
+    def up() -> bool:
+        try:
+            socket.create_connection(("127.0.0.1", port), timeout=0.5).close()
+            return True
+        except OSError:
+            return False
+    return poll(up, timeout_s, 0.2)
+
+
+def _http(url: str, data: bytes | None = None, cookie: str = "") -> tuple[int, dict]:
+    request = urllib.request.Request(url, data=data, headers={"Content-Type": "application/json",
+                                                              **({"Cookie": cookie} if cookie else {})})
+    try:
+        with urllib.request.urlopen(request, timeout=10) as response:
+            return response.status, json.loads(response.read())
+    except urllib.error.HTTPError as err:
+        return err.code, json.loads(err.read())
+
+
+def _status(url: str) -> int:
+    try:
+        with urllib.request.urlopen(url, timeout=10) as response:
+            return response.status
+    except urllib.error.HTTPError as err:
+        return err.code
+
+
+class Labeller(threading.Thread):
+    """One person in one browser: logs in, then answers ``labels`` queries ``every_s`` apart with the keys
+    (``walk_after``: stops answering after that many, leaving the queries it holds open)."""
+
+    def __init__(self, url: str, profile: Path, labels: int, every_s: float, keys: str) -> None:
+        super().__init__(daemon=True)
+        self.url, self.profile, self.labels, self.every_s, self.keys = url, profile, labels, every_s, keys
+        self.page_load_ms: list[float] = []
+        self.timings: list[float] = []
+        self.acks: list[dict] = []
+        self.error: BaseException | None = None
+        self.driver = None
+
+    def run(self) -> None:
+        from selenium.webdriver.common.by import By
+        from selenium.webdriver.support.ui import WebDriverWait
+
+        try:
+            self.driver = driver = browser(self.profile)
+            driver.get(self.url)  # the login link: sets the session cookie, redirects to the page
+            for _ in range(3):  # a fresh load of the page itself, as a person reloading it
+                driver.refresh()
+                self.page_load_ms.append(driver.execute_script(
+                    "const n = performance.getEntriesByType('navigation')[0]; return n.loadEventEnd - n.startTime"))
+            body = driver.find_element(By.TAG_NAME, "body")
+            for i in range(self.labels):
+                shown = WebDriverWait(driver, 60, 0.05).until(lambda d: d.find_element(By.TAG_NAME, "body")
+                                                              .get_attribute("data-query"))
+                time.sleep(self.every_s)  # deciding
+                body.send_keys(self.keys[i % len(self.keys)])
+                WebDriverWait(driver, 30, 0.05).until(
+                    lambda d, q=shown: d.execute_script("return window.navistar.acks.some(a => a.query_id === "
+                                                        "arguments[0])", q))
+            self.acks = driver.execute_script("return window.navistar.acks")
+            self.timings = driver.execute_script("return window.navistar.timings")
+        except BaseException as err:  # reported by the test
+            self.error = err
+
+
+@pytest.mark.skipif(bool(_why_no_browser()), reason=_why_no_browser() or "browser present")
+def test_people_label_a_live_run_in_a_browser(tmp_path):
+    run_dir, port, web_port = tmp_path / "webrun", free_port(), free_port()
+    deadline_s = 5.0
+    overrides = [*TINY, "reward.kind=learned", "reward.scripted_teacher=false", "reward.first_round_steps=300",
+                 "reward.unsupervised_steps=0", "reward.hidden=[32,32]", "reward.segment_length=12",
+                 "reward.queries_per_round=12", "reward.train_every_labels=6", f"reward.round_deadline_s={deadline_s}",
+                 "reward.query_timeout_s=8", "reward.max_offers=2", "reward.round_every_steps=1500",
+                 "total_env_steps=1000000000", f"cluster.listen=tcp/127.0.0.1:{port}"]
+    train = subprocess.Popen([sys.executable, "-m", "navistar.cli", "train", "--run-dir", str(run_dir), "--minutes",
+                              "3", "--no-progress", *[a for o in overrides for a in ("--set", o)]],
+                             stdout=open(tmp_path / "train.log", "w"), stderr=subprocess.STDOUT, cwd=ROOT)  # noqa: SIM115
+    web = None
+    people: list[Labeller] = []
+    learner_states: list[tuple[float, str, float]] = []
+    try:
+        mine = credentials_path(run_dir, "source", "human-0")
+        assert poll(lambda: mine.exists() and (run_dir / "config.json").exists(), 60, 0.2), \
+            (tmp_path / "train.log").read_text()
+        web = subprocess.Popen([sys.executable, "-m", "navistar.cli", "label", "--web", f"127.0.0.1:{web_port}",
+                                "--connect", f"tcp/127.0.0.1:{port}", "--run-id", run_dir.name, "--credentials",
+                                str(mine), "--labellers", "alice", "bob", "--out", str(tmp_path / "web"),
+                                "--run-config", str(run_dir / "config.json"), "--share", "0.5"],
+                               stdout=subprocess.PIPE, stderr=open(tmp_path / "web.log", "w"), text=True,  # noqa: SIM115
+                               cwd=ROOT)
+        assert _wait_port(web_port, 90), (tmp_path / "web.log").read_text()
+        accounts = json.loads((tmp_path / "web" / "labellers.json").read_text())
+
+        # A watcher with another member's credentials: the learner's states, and a forged label.
+        spy = open_session(ZenohConfig(mode="client", connect=(f"tcp/127.0.0.1:{port}",)).with_credentials(
+            credentials_path(run_dir, "source", "human-1")))
+        keys = Keys(run_dir.name)
+        started = time.monotonic()
+
+        def on_learner(sample) -> None:
+            meta = decode(sample.payload.to_bytes()).meta
+            learner_states.append((time.monotonic() - started, meta["state"],
+                                   meta.get("stats", {}).get("reward_version", 0.0)))
+        spy.declare_subscriber(keys.status("learner", "*"), on_learner)
+
+        # Bad requests: one clear error each, nothing stored.
+        base = f"http://127.0.0.1:{web_port}"
+        assert _http(f"{base}/api/queue")[0] == 401
+        assert _http(f"{base}/api/label", b'{"query_id": "q", "label": "left"}')[0] == 401
+        assert _status(f"{base}/login?token=wrong-token-xxxxxxxx") == 401
+        profiles = [Path(tempfile.mkdtemp(prefix="chromium-", dir=tmp_path)) for _ in range(2)]
+        alice = Labeller(f"{base}/login?token={accounts['alice']}", profiles[0], labels=8, every_s=1.0, keys="lrle")
+        bob = Labeller(f"{base}/login?token={accounts['bob']}", profiles[1], labels=2, every_s=1.0, keys="r")
+        people = [alice, bob]
+        for person in people:
+            person.start()
+        for person in people:
+            person.join(timeout=240)
+            assert person.error is None, f"{person.url}: {person.error!r}"
+        # bob walked away holding his current and next query; alice goes on. The learner did not wait on him.
+        assert poll(lambda: any(v >= 1 for _, _, v in learner_states), 60, 0.2), learner_states[-5:]
+        cookie = alice.driver.get_cookie("navistar_session")
+        status, body = _http(f"{base}/api/label", b'{"query_id": "q-not-hers", "label": "left"}',
+                             f"navistar_session={cookie['value']}")
+        assert status == 404 and "not a query shown to alice" in body["error"], body
+        status, body = _http(f"{base}/api/label", b'{"query_id": "q", "label": "sideways"}',
+                             f"navistar_session={cookie['value']}")
+        assert status == 400 and "label: must be one of left, right, equal, skip" in body["error"], body
+        status, body = _http(f"{base}/api/label", b"not json", f"navistar_session={cookie['value']}")
+        assert status == 400 and "body: must be JSON" in body["error"], body
+
+        # A forged source: human-1 claims human-0, on its own key (refused by the reward model) and on
+        # human-0's (dropped by the router's ACL: no answer at all).
+        forged = encode(preference_label_message(alice.acks[0]["query_id"], "human-0", "left", "alice"))
+        replies = list(spy.get(keys.prefs_label("human-1"), payload=forged, timeout=5))
+        ack = decode(replies[0].ok.payload.to_bytes())
+        assert not ack.meta["accepted"] and ack.meta["reason"] == "key", ack.meta
+        assert [r for r in spy.get(keys.prefs_label("human-0"), payload=forged, timeout=3) if r.ok] == []
+
+        screenshot = os.environ.get("NAVISTAR_WEB_SCREENSHOT")
+        if screenshot:
+            alice.driver.get(base + "/")
+            time.sleep(3.0)
+            alice.driver.save_screenshot(screenshot)
+        spy.close()
+    finally:
+        for person in people:
+            if person.driver is not None:
+                person.driver.quit()
+        for proc in (web, train):
+            if proc is not None and proc.poll() is None:
+                proc.send_signal(signal.SIGINT)
+        for proc in (web, train):
+            if proc is not None:
+                try:
+                    proc.wait(timeout=60)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+    print((tmp_path / "web.log").read_text()[-2000:])
+
+    # Acknowledged = stored, under the person who answered.
+    acked = {(a["query_id"], who) for who, person in (("alice", alice), ("bob", bob)) for a in person.acks
+             if a["accepted"] and a["reason"] == "ok"}
+    opinions = {(a["query_id"], who) for who, person in (("alice", alice), ("bob", bob)) for a in person.acks
+                if a["accepted"] and a["reason"] == "second_opinion"}
+    store = LabelStore(next(run_dir.rglob("labels.sqlite")))
+    stored = {(lab.query_id, lab.labeller.partition("@")[0]) for lab in store.labels()}
+    assert acked and acked <= stored, (acked, stored)
+    assert {lab.labeller for lab in store.labels()} <= {"alice@human-0", "bob@human-0"}
+    assert opinions <= {(q, who.partition("@")[0]) for q, who, _ in store.opinions()}
+    assert len(acked) + len(opinions) == sum(len(p.acks) for p in people)  # every answer acknowledged, none lost
+    # Two people at once never got the same query from the reward model (second opinions are shown on purpose).
+    assert not ({q for q, w in acked if w == "alice"} & {q for q, w in acked if w == "bob"})
+    # The learner's wait for its first reward: within the round's deadline (+ the time to train and publish).
+    waiting = [t for t, state, _ in learner_states if state == "waiting for reward"]
+    if waiting:
+        assert waiting[-1] - waiting[0] <= deadline_s + 10.0, waiting
+    load_ms = [ms for p in people for ms in p.page_load_ms]
+    next_ms = [ms for p in people for ms in p.timings]
+    print(f"page load {min(load_ms):.0f}-{max(load_ms):.0f} ms; next query shown {min(next_ms):.0f}-"
+          f"{max(next_ms):.0f} ms after an answer (median {sorted(next_ms)[len(next_ms) // 2]:.0f}); learner "
+          f"waited {waiting[-1] - waiting[0] if waiting else 0:.1f} s for its first reward")
+    assert max(load_ms) < 1000, load_ms
+    assert sorted(next_ms)[len(next_ms) // 2] < 300, next_ms
+    assert processes_mentioning(str(run_dir)) == []
+    shutil.rmtree(tmp_path / "web" / "tls", ignore_errors=True)
