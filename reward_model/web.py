@@ -38,7 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
-from protocol import Message
+from protocol import Message, encode
 from reward_model.labeller import KEYS, reconstruct, summary, summary_text
 from reward_model.sources import PreferenceClient
 from runtime.node import Node
@@ -179,21 +179,27 @@ def render_query_clip(query: Message, env_cfg, every: int = 2, dpi: int = 56) ->
     return out.getvalue()
 
 
-def prepare(query: Message, env_cfg, now: float) -> Prepared:
+def draw_query(frame: bytes, env_cfg) -> tuple[bytes, tuple[str, str]]:
+    """(GIF clip, the two sides' summaries) of an encoded ``preference_query``; runs in a render process, which
+    decodes (and so validates) the frame itself."""
+    from protocol import decode
+
+    query = decode(frame, "preference_query")
     summaries = []
     for side, name in ((0, "left"), (1, "right")):
         arrays = {k: v[side] for k, v in query.arrays.items()}
         summaries.append(summary_text(name, summary(arrays)).strip())
-    return Prepared(query.meta["query_id"], int(query.meta["offer"]), now + float(query.meta["expires_in"]),
-                    int(query.meta["labels"]), int(query.meta["budget"]), (summaries[0], summaries[1]),
-                    render_query_clip(query, env_cfg))
+    return render_query_clip(query, env_cfg), (summaries[0], summaries[1])
 
 
 class WebLabeller:
     """The labelling state of every person, over one :class:`PreferenceClient` (see the module docstring)."""
 
     def __init__(self, client: PreferenceClient, accounts: Mapping[str, str], env_cfg=None, share: float = 0.2,
-                 idle_after_s: float = 30.0, margin_s: float = 2.0) -> None:
+                 idle_after_s: float = 30.0, margin_s: float = 2.0, render_workers: int = 2) -> None:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
         from crowd_env.config import EnvConfig
 
         self.client, self.node = client, client.node
@@ -207,6 +213,10 @@ class WebLabeller:
         self.waiting = "starting"
         self._lock = threading.RLock()
         self._wake = threading.Event()
+        # Drawing a clip takes 1-4 s of matplotlib: in processes of their own, so several people's next queries
+        # are drawn at once and the page's requests never wait behind the GIL (spawned: this one runs Zenoh).
+        self._pool = ProcessPoolExecutor(max_workers=render_workers, mp_context=multiprocessing.get_context("spawn"))
+        self._drawing: dict[str, object] = {}  # person -> the future of the clip being drawn for them
         self.node.subscribe(self.node.keys.status("reward", "*"), self._on_reward_status)
         self._worker = threading.Thread(target=self._prepare_loop, name="web-prepare", daemon=True)
         self._worker.start()
@@ -315,25 +325,53 @@ class WebLabeller:
     def _prepare_loop(self) -> None:
         while not self.node.stop.is_set():
             now = time.monotonic()
-            wanting = self._needs_work(now)
-            if not wanting:
-                self._wake.wait(0.5)
-                self._wake.clear()
-                continue
-            person = min(wanting, key=lambda p: (p.current is not None, p.last_seen))  # who has nothing first
-            prepared = self._shared_for(person.name) or self._fetch(now)
-            if prepared is None:
-                self._wake.wait(0.5)
-                self._wake.clear()
-                continue
             with self._lock:
-                if not self._fresh(person.current, time.monotonic()):
-                    person.current = prepared
-                elif not self._fresh(person.next, time.monotonic()):
-                    person.next = prepared
-                person.held[prepared.query_id] = prepared
-                while len(person.held) > 16:
-                    del person.held[next(iter(person.held))]
+                wanting = [p for p in self._needs_work(now) if p.name not in self._drawing]
+            started = False
+            for person in sorted(wanting, key=lambda p: (p.current is not None, p.last_seen)):  # empty-handed first
+                shared = self._shared_for(person.name)
+                if shared is not None:
+                    self._give(person, shared)
+                    started = True
+                    continue
+                message = self._fetch()
+                if message is None:
+                    break
+                started = True
+                deadline = now + float(message.meta["expires_in"])
+                future = self._pool.submit(draw_query, encode(message), self.env_cfg)
+                with self._lock:
+                    self._drawing[person.name] = future
+                future.add_done_callback(lambda f, p=person, m=message, d=deadline: self._drawn(p, m, d, f))
+            if not started:
+                self._wake.wait(0.5)
+                self._wake.clear()
+        self._pool.shutdown(wait=False, cancel_futures=True)
+
+    def _drawn(self, person: Person, message: Message, deadline: float, future) -> None:
+        with self._lock:
+            self._drawing.pop(person.name, None)
+        try:
+            clip, summaries = future.result()
+        except Exception as err:  # a query it cannot draw: say so; the reward model re-offers it after its timeout
+            log.error("web labeller: could not draw query %s: %s", message.meta["query_id"], err)
+            return
+        self._give(person, Prepared(message.meta["query_id"], int(message.meta["offer"]), deadline,
+                                    int(message.meta["labels"]), int(message.meta["budget"]), summaries, clip))
+        self._wake.set()
+
+    def _give(self, person: Person, prepared: Prepared) -> None:
+        with self._lock:
+            now = time.monotonic()
+            if not self._fresh(person.current, now):
+                person.current = prepared
+            elif not self._fresh(person.next, now):
+                person.next = prepared
+            else:  # both slots filled meanwhile (a shared query): it goes back to the reward model at its timeout
+                return
+            person.held[prepared.query_id] = prepared
+            while len(person.held) > 16:
+                del person.held[next(iter(person.held))]
 
     def _shared_for(self, name: str) -> Prepared | None:
         with self._lock:
@@ -344,7 +382,7 @@ class WebLabeller:
                                     shown.summaries, shown.clip, shared_from=",".join(sorted(by - {name})))
             return None
 
-    def _fetch(self, now: float) -> Prepared | None:
+    def _fetch(self) -> Message | None:
         message = self.client.fetch()
         if message is None:
             self.waiting = "the reward model does not answer (not up, or restarting)"
@@ -352,11 +390,7 @@ class WebLabeller:
         if message.type == "no_query":
             self.waiting = f"no query to label now ({message.meta['reason']})"
             return None
-        try:
-            return prepare(message, self.env_cfg, now)
-        except Exception:  # a query it cannot draw: log it, the reward model re-offers it after its timeout
-            log.exception("web labeller: could not draw query %s", message.meta.get("query_id"))
-            return None
+        return message
 
     # ----------------------------------------------------------------- figures
     def _on_reward_status(self, sample) -> None:

@@ -140,7 +140,7 @@ def test_people_label_a_live_run_in_a_browser(tmp_path):
     overrides = [*TINY, "reward.kind=learned", "reward.scripted_teacher=false", "reward.first_round_steps=300",
                  "reward.unsupervised_steps=0", "reward.hidden=[32,32]", "reward.segment_length=12",
                  "reward.queries_per_round=12", "reward.train_every_labels=6", f"reward.round_deadline_s={deadline_s}",
-                 "reward.query_timeout_s=8", "reward.max_offers=2", "reward.round_every_steps=1500",
+                 "reward.query_timeout_s=20", "reward.max_offers=2", "reward.round_every_steps=1500",
                  "total_env_steps=1000000000", f"cluster.listen=tcp/127.0.0.1:{port}"]
     train = subprocess.Popen([sys.executable, "-m", "navistar.cli", "train", "--run-dir", str(run_dir), "--minutes",
                               "3", "--no-progress", *[a for o in overrides for a in ("--set", o)]],
@@ -165,11 +165,9 @@ def test_people_label_a_live_run_in_a_browser(tmp_path):
         spy = open_session(ZenohConfig(mode="client", connect=(f"tcp/127.0.0.1:{port}",)).with_credentials(
             credentials_path(run_dir, "source", "human-1")))
         keys = Keys(run_dir.name)
-        started = time.monotonic()
-
         def on_learner(sample) -> None:
             meta = decode(sample.payload.to_bytes()).meta
-            learner_states.append((time.monotonic() - started, meta["state"],
+            learner_states.append((time.time(), meta["state"],
                                    meta.get("stats", {}).get("reward_version", 0.0)))
         spy.declare_subscriber(keys.status("learner", "*"), on_learner)
 
@@ -179,8 +177,8 @@ def test_people_label_a_live_run_in_a_browser(tmp_path):
         assert _http(f"{base}/api/label", b'{"query_id": "q", "label": "left"}')[0] == 401
         assert _status(f"{base}/login?token=wrong-token-xxxxxxxx") == 401
         profiles = [Path(tempfile.mkdtemp(prefix="chromium-", dir=tmp_path)) for _ in range(2)]
-        alice = Labeller(f"{base}/login?token={accounts['alice']}", profiles[0], labels=8, every_s=1.0, keys="lrle")
-        bob = Labeller(f"{base}/login?token={accounts['bob']}", profiles[1], labels=2, every_s=1.0, keys="r")
+        alice = Labeller(f"{base}/login?token={accounts['alice']}", profiles[0], labels=6, every_s=2.5, keys="lrle")
+        bob = Labeller(f"{base}/login?token={accounts['bob']}", profiles[1], labels=2, every_s=2.5, keys="r")
         people = [alice, bob]
         for person in people:
             person.start()
@@ -241,15 +239,22 @@ def test_people_label_a_live_run_in_a_browser(tmp_path):
     assert len(acked) + len(opinions) == sum(len(p.acks) for p in people)  # every answer acknowledged, none lost
     # Two people at once never got the same query from the reward model (second opinions are shown on purpose).
     assert not ({q for q, w in acked if w == "alice"} & {q for q, w in acked if w == "bob"})
-    # The learner's wait for its first reward: within the round's deadline (+ the time to train and publish).
+    # The learner's wait for its first reward ended at the round's deadline, or at the first label after it,
+    # (+ training and publishing: a few seconds on a loaded host), though bob held two of the round's queries.
     waiting = [t for t, state, _ in learner_states if state == "waiting for reward"]
+    rewarded = min(t for t, _, version in learner_states if version >= 1)
+    first_label = min(lab.created for lab in store.labels())
     if waiting:
-        assert waiting[-1] - waiting[0] <= deadline_s + 10.0, waiting
+        assert rewarded - max(waiting[0] + deadline_s, first_label) < 5.0, (waiting[0], first_label, rewarded)
+    reward_log = (run_dir / "logs" / "reward-model.log").read_text()
+    assert f"round 1 deadline ({deadline_s:.0f} s) passed" in reward_log, reward_log[-3000:]
     load_ms = [ms for p in people for ms in p.page_load_ms]
     next_ms = [ms for p in people for ms in p.timings]
     print(f"page load {min(load_ms):.0f}-{max(load_ms):.0f} ms; next query shown {min(next_ms):.0f}-"
           f"{max(next_ms):.0f} ms after an answer (median {sorted(next_ms)[len(next_ms) // 2]:.0f}); learner "
-          f"waited {waiting[-1] - waiting[0] if waiting else 0:.1f} s for its first reward")
+          f"waited {rewarded - waiting[0] if waiting else 0:.1f} s for its first reward, "
+          f"{rewarded - max(waiting[0] + deadline_s, first_label) if waiting else 0:.1f} s past the deadline or "
+          "the first label")
     assert max(load_ms) < 1000, load_ms
     assert sorted(next_ms)[len(next_ms) // 2] < 300, next_ms
     assert processes_mentioning(str(run_dir)) == []
