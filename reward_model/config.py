@@ -132,6 +132,11 @@ class RewardModelConfig(Config):
     max_segments: int = field(default=5000, metadata=doc("segment pool size (oldest dropped)"))
     query_timeout_s: float = field(default=30.0, metadata=doc("a handed-out query not answered in this is re-offered"))
     max_offers: int = field(default=3, metadata=doc("offers per query before it expires"))
+    round_lead_steps: int = field(
+        default=0,
+        metadata=doc("queue each feedback round this many env steps before it is due, so that people have labelled "
+                     "some of it by the time the learner waits for the first reward version (0: at the due step)"),
+    )
     round_deadline_s: float = field(
         default=30.0,
         metadata=doc("a feedback round short of labels this long after it was queued trains with the labels it has "
@@ -200,6 +205,7 @@ class RewardModelConfig(Config):
         # to encode and each source would get an internal error instead of work.
         self._require(0 < self.query_timeout_s <= 86400, "query_timeout_s", "must be in (0, 86400] s")
         self._require(self.max_offers <= 1000, "max_offers", "must be <= 1000")
+        self._require(self.round_lead_steps >= 0, "round_lead_steps", "must be >= 0")
         self._require(math.isfinite(self.round_deadline_s) and self.round_deadline_s > 0, "round_deadline_s",
                       "must be > 0 s")
         self._require(0 < self.early_stop_accuracy <= 1, "early_stop_accuracy", "must be in (0, 1]")

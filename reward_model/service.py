@@ -189,7 +189,7 @@ class RewardModel:
         cfg = self.cfg
         now = time.monotonic() if now is None else now
         with self._lock:
-            if self.env_steps < self._next_round_at or len(self.segments.pool) < 2:
+            if self.env_steps < self._next_round_at - cfg.round_lead_steps or len(self.segments.pool) < 2:
                 return 0
             n = min(cfg.queries_per_round - self.live, self.budget_left())
             self._next_round_at = self.env_steps + cfg.round_every_steps

@@ -428,6 +428,17 @@ def test_a_walk_away_holds_the_first_version_only_until_the_rounds_deadline():
     assert again.meta["query_id"] == held.meta["query_id"] and again.meta["offer"] == 2
 
 
+def test_a_round_can_be_queued_ahead_of_the_step_the_learner_waits_at():
+    """reward.round_lead_steps: people get the first round's queries before the learner stops for its reward."""
+    base = dict(segment_length=5, first_round_steps=10_000, queries_per_round=2, hidden=(16,))
+    late, early = (RewardModel(RewardModelConfig(**base, round_lead_steps=lead), 4, 0.25) for lead in (0, 9_900))
+    for arrays in rollout(40):
+        late.add_transitions(arrays, "a0")
+        early.add_transitions(arrays, "a0")
+    assert late.env_steps < 10_000 and early.env_steps >= 100
+    assert late.maybe_start_round() == 0 and early.maybe_start_round() == 2
+
+
 def test_labels_carry_who_gave_them_and_people_are_compared(tmp_path):
     """A label is stored under the sender its key names (a forged source_id is refused as ``key``) and the person
     behind a source serving several; other people's labels of a labelled query are second opinions, and the status
