@@ -70,8 +70,10 @@ def score(summary: str) -> float:
 
 
 class Person(threading.Thread):
-    def __init__(self, url: str, profile: Path, seed: int, flip: float, stop: threading.Event) -> None:
+    def __init__(self, url: str, profile: Path, seed: int, flip: float, stop: threading.Event,
+                 screenshot: tuple[float, str] | None = None) -> None:
         super().__init__(daemon=True)
+        self.screenshot = screenshot  # (at time.time(), PNG path): the page as this person sees it then
         self.url, self.profile, self.rng, self.flip, self.stop = url, profile, random.Random(seed), flip, stop
         self.page_load_ms: list[float] = []
         self.answers = 0
@@ -92,6 +94,9 @@ class Person(threading.Thread):
                     "const n = performance.getEntriesByType('navigation')[0]; return n.loadEventEnd - n.startTime"))
             body = driver.find_element(By.TAG_NAME, "body")
             while not self.stop.is_set():
+                if self.screenshot and time.time() >= self.screenshot[0]:
+                    driver.save_screenshot(self.screenshot[1])
+                    self.screenshot = None
                 current = driver.execute_script("return window.navistar.current")
                 if not current:
                     self.stop.wait(0.2)
@@ -175,8 +180,9 @@ def main() -> int:
             time.sleep(0.3)
     accounts = json.loads((out / "web" / "labellers.json").read_text())
     stop = threading.Event()
+    shot = (time.time() + 0.8 * 60 * args.minutes, str(Path(args.screenshot).resolve())) if args.screenshot else None
     people = [Person(f"http://127.0.0.1:{web_port}/login?token={accounts[name]}",
-                     Path(tempfile.mkdtemp(prefix="chromium-")), seed, flip, stop)
+                     Path(tempfile.mkdtemp(prefix="chromium-")), seed, flip, stop, shot if seed == 0 else None)
               for seed, (name, flip) in enumerate((("alice", 0.0), ("bob", 0.1)))]
     for person in people:
         person.start()
@@ -186,10 +192,6 @@ def main() -> int:
         stop.set()
         for person in people:
             person.join(timeout=60)
-        if args.screenshot and people[0].driver is not None:
-            people[0].driver.get(f"http://127.0.0.1:{web_port}/")
-            time.sleep(4.0)
-            people[0].driver.save_screenshot(args.screenshot)
         for person in people:
             if person.driver is not None:
                 person.driver.quit()

@@ -103,6 +103,7 @@ class RewardModel:
         self.latest_weights: Message | None = None
         self.offered = 0
         self._round_deadline: float | None = None  # monotonic s: the open round trains with what it has then
+        self._round_due_step: int | None = None  # env step the open round was due at (its deadline starts there)
         self._first_who: dict[str, str] = {}  # query id -> who labelled it first (second opinions come from others)
         self.opinions: list[tuple[str, str, str]] = []  # (query id, who, label) of second opinions
 
@@ -192,6 +193,7 @@ class RewardModel:
             if self.env_steps < self._next_round_at - cfg.round_lead_steps or len(self.segments.pool) < 2:
                 return 0
             n = min(cfg.queries_per_round - self.live, self.budget_left())
+            due = self._next_round_at
             self._next_round_at = self.env_steps + cfg.round_every_steps
             if n <= 0:
                 return 0
@@ -208,7 +210,10 @@ class RewardModel:
                 self.queries[qid] = Query(qid, pool[int(i)], pool[int(j)])
                 self.ready.append(qid)
             self.rounds += 1
-            self._round_deadline = now + cfg.round_deadline_s
+            # The deadline runs from the step the round is due (the learner waits from there), not from a
+            # round_lead_steps head start.
+            self._round_due_step = due
+            self._round_deadline = now + cfg.round_deadline_s if self.env_steps >= due else None
         return len(pairs)
 
     def add_query(self, left: Segment, right: Segment) -> str:
@@ -488,6 +493,11 @@ class RewardModel:
             first = self.latest_weights is None and not self.queries and not self.ready
             # ... but no longer than the round's deadline: a person who holds a query back, or labels slowly,
             # never holds up the learner (which waits for the first version) for more than round_deadline_s.
+            if self._round_deadline is None and self._round_due_step is not None and \
+                    self.env_steps >= self._round_due_step:
+                self._round_deadline = now + self.cfg.round_deadline_s  # a round queued ahead reached its step
+            if self._round_deadline is not None:
+                self._round_due_step = None
             late = self._round_deadline is not None and now >= self._round_deadline and new > 0
             if late:
                 self._round_deadline = None
