@@ -27,7 +27,10 @@ def _extent(cfg: EnvConfig) -> tuple[float, float]:
 
 def _draw(ax, cfg: EnvConfig, frames: list[dict], t: int, goal: np.ndarray, radius: np.ndarray, title: str,
           limits: tuple[float, float, float, float] | None = None) -> None:
-    ax.clear()
+    # Remove what the previous frame drew rather than ax.clear(): clearing rebuilds the axes, ticks and all,
+    # which was most of a frame's time (a clip of 25 frames: 2.2 s -> see crowd_env tests).
+    for artist in [*ax.lines, *ax.patches, *ax.texts, *ax.collections]:
+        artist.remove()
     if limits is None:
         hx, hy = _extent(cfg)
         limits = (-hx, hx, -hy, hy)

@@ -10,8 +10,9 @@ people never get the same query from the reward model; a share of the labelled o
 someone else too, whose label comes back as a second opinion (agreement between people).
 
 Nobody stalls anything: a person holds at most two queries; one not answered within ``expires_in`` is dropped
-here and re-offered by the reward model to whoever asks next; a person not seen for ``idle_after_s`` gets no new
-work fetched; the reward model trains on time without them (``reward.round_deadline_s``).
+here and re-offered by the reward model to whoever asks next; a person who has not answered for ``idle_after_s``
+gets no new work fetched (an open tab that only polls is not a person at work); the reward model trains on time
+without them (``reward.round_deadline_s``).
 
 HTTP surface (JSON unless said): ``GET /`` the page (a login form without a session); ``GET /login?token=`` or
 ``POST /login`` (form ``token``) sets an HttpOnly, SameSite=Strict session cookie (Secure over HTTPS);
@@ -76,7 +77,8 @@ class Person:
     current: Prepared | None = None
     next: Prepared | None = None
     held: dict[str, Prepared] = field(default_factory=dict)  # query id -> what this person was shown lately
-    last_seen: float = 0.0
+    last_seen: float = 0.0  # any request (the page polls while it is open)
+    last_active: float = 0.0  # logging in or answering: only people who do get new work fetched
     accepted: int = 0
     refused: int = 0
 
@@ -196,7 +198,7 @@ class WebLabeller:
     """The labelling state of every person, over one :class:`PreferenceClient` (see the module docstring)."""
 
     def __init__(self, client: PreferenceClient, accounts: Mapping[str, str], env_cfg=None, share: float = 0.2,
-                 idle_after_s: float = 30.0, margin_s: float = 2.0, render_workers: int = 2) -> None:
+                 idle_after_s: float = 60.0, margin_s: float = 2.0, render_workers: int = 2) -> None:
         import multiprocessing
         from concurrent.futures import ProcessPoolExecutor
 
@@ -229,7 +231,7 @@ class WebLabeller:
                 sid = secrets.token_urlsafe(24)
                 with self._lock:
                     self.sessions[sid] = name
-                    self.people[name].last_seen = time.monotonic()
+                    self.people[name].last_seen = self.people[name].last_active = time.monotonic()
                 log.info("web labeller: %s logged in", name)
                 self._wake.set()
                 return sid
@@ -270,6 +272,7 @@ class WebLabeller:
             return 400, {"error": f"label: must be one of {', '.join(LABELS)}, got {label!r}"}
         with self._lock:
             held = person.held.get(query_id)
+            person.last_active = time.monotonic()
         if held is None:
             return 404, {"error": f"query_id: {query_id!r} is not a query shown to {person.name}"}
         ack = self._send(query_id, label, person.name)
@@ -318,7 +321,7 @@ class WebLabeller:
     # ------------------------------------------------------------- preparing
     def _needs_work(self, now: float) -> list[Person]:
         with self._lock:
-            return [p for p in self.people.values() if now - p.last_seen < self.idle_after_s
+            return [p for p in self.people.values() if now - p.last_active < self.idle_after_s
                     and p.name in self.sessions.values()
                     and (not self._fresh(p.current, now) or not self._fresh(p.next, now))]
 

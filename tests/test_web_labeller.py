@@ -259,3 +259,33 @@ def test_people_label_a_live_run_in_a_browser(tmp_path):
     assert sorted(next_ms)[len(next_ms) // 2] < 300, next_ms
     assert processes_mentioning(str(run_dir)) == []
     shutil.rmtree(tmp_path / "web" / "tls", ignore_errors=True)
+
+
+def test_web_labeller_input_errors_are_one_line_each(tmp_path):
+    from reward_model.web import load_accounts
+
+    accounts = load_accounts(tmp_path / "people.json", ["alice", "bob"])
+    assert set(accounts) == {"alice", "bob"} and all(len(t) >= 16 for t in accounts.values())
+    assert (tmp_path / "people.json").stat().st_mode & 0o777 == 0o600
+    assert load_accounts(tmp_path / "people.json", ["alice"]) == accounts  # tokens are kept
+    for names, content, expected in (
+        (["al ice"], None, "--labellers: 'al ice' must be 1-64 characters"),
+        ([], None, "no labellers: name them with --labellers NAME"),
+        ([], "{not json", "not JSON"),
+        ([], '{"alice": "short"}', "must be a JSON object of name -> token (>= 16 characters)"),
+    ):
+        path = tmp_path / f"case-{len(content or '')}-{len(names)}.json"
+        if content is not None:
+            path.write_text(content)
+        with pytest.raises(ValueError, match=expected):
+            load_accounts(path, names)
+    for argv, expected in (
+        (["--web", "8765"], "--web: '8765' must be HOST:PORT"),
+        (["--web", "127.0.0.1:8765", "--tls-cert", "x.pem"], "--tls-cert/--tls-key: give both"),
+        (["--web", "127.0.0.1:8765", "--labellers", "a/b"], "--labellers: 'a/b' must be 1-64 characters"),
+        (["--web", "127.0.0.1:8765", "--labellers", "alice", "--share", "2"], "--share: must be in [0, 1]"),
+    ):
+        done = subprocess.run([sys.executable, "-m", "navistar.cli", "label", "--run-id", "r", "--out",
+                               str(tmp_path / "out"), *argv], capture_output=True, text=True, timeout=60, cwd=ROOT)
+        assert done.returncode == 2 and len(done.stderr.strip().splitlines()) == 1, done.stderr
+        assert expected in done.stderr and "Traceback" not in done.stderr, done.stderr
