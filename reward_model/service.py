@@ -214,6 +214,8 @@ class RewardModel:
             # round_lead_steps head start.
             self._round_due_step = due
             self._round_deadline = now + cfg.round_deadline_s if self.env_steps >= due else None
+            if self._round_deadline is not None:
+                self._round_due_step = None
         return len(pairs)
 
     def add_query(self, left: Segment, right: Segment) -> str:
@@ -484,6 +486,11 @@ class RewardModel:
     def maybe_train(self, now: float | None = None) -> Message | None:
         now = time.monotonic() if now is None else now
         self.expire_due(now)  # on time, whether or not a source asks
+        with self._lock:
+            if self._round_deadline is None and self._round_due_step is not None and \
+                    self.env_steps >= self._round_due_step:
+                self._round_deadline = now + self.cfg.round_deadline_s  # a round queued ahead reached its step
+                self._round_due_step = None
         if not self.labels:
             return None
         with self._lock:
@@ -493,11 +500,6 @@ class RewardModel:
             first = self.latest_weights is None and not self.queries and not self.ready
             # ... but no longer than the round's deadline: a person who holds a query back, or labels slowly,
             # never holds up the learner (which waits for the first version) for more than round_deadline_s.
-            if self._round_deadline is None and self._round_due_step is not None and \
-                    self.env_steps >= self._round_due_step:
-                self._round_deadline = now + self.cfg.round_deadline_s  # a round queued ahead reached its step
-            if self._round_deadline is not None:
-                self._round_due_step = None
             late = self._round_deadline is not None and now >= self._round_deadline and new > 0
             if late:
                 self._round_deadline = None

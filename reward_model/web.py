@@ -181,6 +181,12 @@ def render_query_clip(query: Message, env_cfg, every: int = 2, dpi: int = 56) ->
     return out.getvalue()
 
 
+def _warm_up() -> None:
+    import matplotlib.pyplot  # noqa: F401
+
+    import crowd_env.render  # noqa: F401
+
+
 def draw_query(frame: bytes, env_cfg) -> tuple[bytes, tuple[str, str]]:
     """(GIF clip, the two sides' summaries) of an encoded ``preference_query``; runs in a render process, which
     decodes (and so validates) the frame itself."""
@@ -219,6 +225,8 @@ class WebLabeller:
         # are drawn at once and the page's requests never wait behind the GIL (spawned: this one runs Zenoh).
         self._pool = ProcessPoolExecutor(max_workers=render_workers, mp_context=multiprocessing.get_context("spawn"))
         self._drawing: dict[str, object] = {}  # person -> the future of the clip being drawn for them
+        for _ in range(render_workers):  # start them now: a spawned process imports matplotlib in seconds
+            self._pool.submit(_warm_up)
         self.node.subscribe(self.node.keys.status("reward", "*"), self._on_reward_status)
         self._worker = threading.Thread(target=self._prepare_loop, name="web-prepare", daemon=True)
         self._worker.start()

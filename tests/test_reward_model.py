@@ -438,10 +438,11 @@ def test_a_round_can_be_queued_ahead_of_the_step_the_learner_waits_at():
     assert late.env_steps < 10_000 and early.env_steps >= 100
     assert late.maybe_start_round() == 0 and early.maybe_start_round(now=0.0) == 2
     q = early.next_query("alice", now=0.0)
-    early.submit_label(encode(preference_label_message(q.meta["query_id"], "alice", "left")))
     assert early.maybe_train(now=100.0) is None  # its deadline runs from the due step, not from the head start
     early.observe_run_steps(10_000)
-    assert early.maybe_train(now=101.0) is None and early.maybe_train(now=101.0 + 30.0) is not None
+    assert early.maybe_train(now=101.0) is None  # due now: the deadline starts, whether or not labels came yet
+    early.submit_label(encode(preference_label_message(q.meta["query_id"], "alice", "left")))
+    assert early.maybe_train(now=130.9) is None and early.maybe_train(now=131.0) is not None
 
 
 def test_labels_carry_who_gave_them_and_people_are_compared(tmp_path):
