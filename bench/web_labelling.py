@@ -94,10 +94,12 @@ class Person(threading.Thread):
                     "const n = performance.getEntriesByType('navigation')[0]; return n.loadEventEnd - n.startTime"))
             body = driver.find_element(By.TAG_NAME, "body")
             while not self.stop.is_set():
-                if self.screenshot and time.time() >= self.screenshot[0]:
+                current = driver.execute_script("return window.navistar.current")
+                if self.screenshot and time.time() >= self.screenshot[0] and current and driver.execute_script(
+                        "const c = document.getElementById('clip'); return c.complete && c.naturalWidth > 0"):
+                    time.sleep(1.5)  # a few frames into the clip
                     driver.save_screenshot(self.screenshot[1])
                     self.screenshot = None
-                current = driver.execute_script("return window.navistar.current")
                 if not current:
                     self.stop.wait(0.2)
                     continue

@@ -133,7 +133,7 @@ def segment_frames(arrays: Mapping[str, np.ndarray], time_step: float) -> tuple[
     return frames, rec["goal"], radius
 
 
-def render_query_clip(query: Message, env_cfg, every: int = 2, dpi: int = 56) -> bytes:
+def render_query_clip(query: Message, env_cfg, every: int = 3, dpi: int = 56) -> bytes:
     """Both segments of ``query`` side by side, stepping in sync, as GIF bytes (the project's renderer); every
     ``every``-th step, played in real time (``time_step`` per step)."""
     import matplotlib
@@ -218,7 +218,7 @@ class WebLabeller:
         self.sessions: dict[str, str] = {}  # session id -> person
         self.shared: dict[str, tuple[Prepared, set[str]]] = {}  # query id -> (its clip, who labelled it)
         self.run_status: dict[str, float] = {}
-        self.waiting = "starting"
+        self.waiting = "asking the reward model for a query ..."
         self._lock = threading.RLock()
         self._wake = threading.Event()
         # Drawing a clip takes 1-4 s of matplotlib: in processes of their own, so several people's next queries
@@ -271,7 +271,9 @@ class WebLabeller:
             self._wake.set()
             return {"you": person.name, "current": person.current.view(now) if person.current else None,
                     "next": person.next.view(now) if person.next else None,
-                    "waiting": None if person.current else self.waiting, "accepted": person.accepted,
+                    "waiting": None if person.current else (
+                        "drawing your next query ..." if person.name in self._drawing else self.waiting),
+                    "accepted": person.accepted,
                     "refused": person.refused, "run": self.figures()}
 
     def label(self, person: Person, query_id: str, label: str) -> tuple[int, dict]:
@@ -401,6 +403,7 @@ class WebLabeller:
         if message.type == "no_query":
             self.waiting = f"no query to label now ({message.meta['reason']})"
             return None
+        self.waiting = "asking the reward model for a query ..."
         return message
 
     # ----------------------------------------------------------------- figures
@@ -564,8 +567,9 @@ function preload(q) { if (q) { const im = new Image(); im.src = q.clip; } }
 function show(q) {
   nav.current = q;
   document.body.dataset.query = q ? q.query_id : "";
-  if (!q) { $("clip").removeAttribute("src"); $("left").textContent = ""; $("right").textContent = "";
-            return; }
+  if (!q) { $("clip").removeAttribute("src"); $("clip").style.visibility = "hidden"; $("left").textContent = "";
+            $("right").textContent = ""; return; }
+  $("clip").style.visibility = "visible";
   $("clip").src = q.clip;
   $("left").textContent = q.left; $("right").textContent = q.right;
   nav.shownAt = performance.now();

@@ -205,10 +205,14 @@ def test_people_label_a_live_run_in_a_browser(tmp_path):
         assert not ack.meta["accepted"] and ack.meta["reason"] == "key", ack.meta
         assert [r for r in spy.get(keys.prefs_label("human-0"), payload=forged, timeout=3) if r.ok] == []
 
-        screenshot = os.environ.get("NAVISTAR_WEB_SCREENSHOT")
+        screenshot = os.environ.get("NAVISTAR_WEB_SCREENSHOT")  # the figure of docs/reward_model.md
         if screenshot:
-            alice.driver.get(base + "/")
-            time.sleep(3.0)
+            from selenium.webdriver.support.ui import WebDriverWait
+
+            WebDriverWait(alice.driver, 60, 0.1).until(lambda d: d.execute_script(
+                "const c = document.getElementById('clip'); return window.navistar.current && c.complete && "
+                "c.naturalWidth > 0"))
+            time.sleep(2.0)  # a few frames into the clip
             alice.driver.save_screenshot(screenshot)
         spy.close()
     finally:
