@@ -49,7 +49,9 @@ def test_every_role_gets_only_its_own_writes():
     assert not any(key in (keys.control, keys.weights("policy"), keys.transitions()) for _, key in actor)
     assert ("put", keys.weights("policy")) in writes("learner.learner-0")
     assert ("put", keys.weights("policy")) not in writes("source.human-0")
-    assert ("query", keys.prefs_label) in writes("source.human-0")
+    human = writes("source.human-0")
+    assert ("query", keys.prefs_label("human-0")) in human and ("query", keys.prefs_query("human-0")) in human
+    assert ("query", keys.prefs_label("teacher-0")) not in human and ("query", keys.prefs_label()) not in human
     assert not any(keys.control in rule["key_exprs"] for rule in acl["rules"] if rule["id"] != "receive")
     with pytest.raises(ValueError, match="role"):
         username("supervisor", "x")
