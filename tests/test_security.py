@@ -49,7 +49,9 @@ def test_every_role_gets_only_its_own_writes():
     assert not any(key in (keys.control, keys.weights("policy"), keys.transitions()) for _, key in actor)
     assert ("put", keys.weights("policy")) in writes("learner.learner-0")
     assert ("put", keys.weights("policy")) not in writes("source.human-0")
-    assert ("query", keys.prefs_label) in writes("source.human-0")
+    human = writes("source.human-0")
+    assert ("query", keys.prefs_label("human-0")) in human and ("query", keys.prefs_query("human-0")) in human
+    assert ("query", keys.prefs_label("teacher-0")) not in human and ("query", keys.prefs_label()) not in human
     assert not any(keys.control in rule["key_exprs"] for rule in acl["rules"] if rule["id"] != "receive")
     with pytest.raises(ValueError, match="role"):
         username("supervisor", "x")
@@ -214,7 +216,8 @@ def test_a_secured_run_admits_only_its_members_and_each_only_for_its_role(tmp_pa
     code, summary = launch(cfg, run_dir, run_id="sec", progress=False)
     thread.join(timeout=10)
     assert outcome.get("attacked"), outcome
-    assert "refused this peer" in outcome["anonymous"] and "refused this peer" in outcome["wrong password"]
+    assert "the router requires credentials" in outcome["anonymous"], outcome
+    assert "wrong password: the router refused user 'actor.actor-remote-0'" in outcome["wrong password"], outcome
     # The forged stop, the forged policy and the transitions on actor-0's key never reached anyone ...
     assert code == 0 and summary["restarts"] == 0, summary
     assert all(meta["version"] < 10**9 for _, meta in seen["weights"]) and seen["weights"]
@@ -347,3 +350,110 @@ def test_a_run_reports_what_its_router_refused(tmp_path):
     assert "connection attempts refused (invalid password" in text, text
     assert "the router refused, over the run: 1 messages denied" in text, text
     assert "authorized" not in text  # Zenoh's own lines stay out of the output
+
+
+def _secured_router(tmp_path: Path, keys: Keys, members: list[tuple[str, str]]):
+    """A router with the run's authentication and ACL (what the supervisor starts), on a free loopback port;
+    returns (router session, client config factory for a member)."""
+    users = provision(tmp_path, members)
+    port = free_port()
+    router = open_session(ZenohConfig(mode="router", listen=(f"tcp/127.0.0.1:{port}",), users_file=str(users),
+                                      access_control=json.dumps(access_control(keys, members))))
+    client = ZenohConfig(mode="client", connect=(f"tcp/127.0.0.1:{port}",))
+    return router, lambda role, node_id: client.with_credentials(credentials_path(tmp_path, role, node_id))
+
+
+def test_a_label_is_stored_under_the_source_that_authenticated(tmp_path):
+    """Logged in as human-0, a label claiming teacher-0 is refused (``key``) whether it is sent on human-0's own
+    key (the reward model compares) or on teacher-0's (the router's ACL drops it: no reply); human-0's own label
+    is stored as human-0's."""
+    from protocol.messages import preference_label_message
+    from reward_model.config import RewardModelConfig
+    from reward_model.server import RewardModelServer
+    from reward_model.service import RewardModel
+    from reward_model.sources import PreferenceClient
+
+    keys = Keys("prov")
+    router, member = _secured_router(tmp_path, keys, [("reward", "reward-0"), ("source", "human-0"),
+                                                      ("source", "teacher-0")])
+    model = RewardModel(RewardModelConfig(segment_length=5, first_round_steps=0, queries_per_round=3,
+                                          hidden=(16,)), 4, 0.25)
+    for arrays in rollout(30):
+        model.add_transitions(arrays, "a0")
+    model.maybe_start_round()
+    server = RewardModelServer(model, Node("reward", "reward-0", keys, member("reward", "reward-0")))
+    human = Node("source", "human-0", keys, member("source", "human-0"))
+    try:
+        client = PreferenceClient(human, "human-0", timeout_s=3.0)
+        assert poll(lambda: (client.fetch() or Message("x", {})).type == "preference_query", 10, 0.2)
+        qid = next(q for q in model.queries.values() if q.out).id
+        forged = encode(preference_label_message(qid, "teacher-0", "left"))
+        ack = client.send_raw(forged)  # on its own key, claiming another source
+        assert ack is not None and not ack.meta["accepted"] and ack.meta["reason"] == "key", ack
+        assert client.send_raw(forged, key=keys.prefs_label("teacher-0")) is None  # the ACL: no such write
+        other = PreferenceClient(human, "teacher-0", timeout_s=2.0)
+        assert other.fetch() is None  # nor may it ask for work as another source
+        ack = client.send(qid, "right")
+        assert ack is not None and ack.meta["accepted"] and ack.meta["detail"] == "stored from human-0"
+        assert [(lab.query_id, lab.source, lab.label) for lab in model.labels] == [(qid, "human-0", "right")]
+        assert model.stats()["rejected_key"] == 1
+    finally:
+        human.close()
+        server.close()
+        router.close()
+
+
+@needs_openssl
+def test_navistar_label_says_which_refusal_at_once(tmp_path):
+    """Wrong password, another run's authority, a wrong run id: each is one line naming which, within seconds,
+    although the labeller would keep trying to reach an absent router for --connect-timeout (60 s)."""
+    keys = Keys("refuse")
+    members = [("reward", "reward-0"), ("source", "human-0")]
+    cert, key, root_ca = router_certificates(tmp_path)
+    users = provision(tmp_path, members, root_ca)
+    port = free_port()
+    router = open_session(ZenohConfig(mode="router", listen=(f"tls/127.0.0.1:{port}",), users_file=str(users),
+                                      access_control=json.dumps(access_control(keys, members)),
+                                      tls_certificate=str(cert), tls_private_key=str(key)))
+    mine = json.loads(credentials_path(tmp_path, "source", "human-0").read_text())
+    reward = Node("reward", "reward-0", keys, ZenohConfig(mode="client", connect=(f"tls/127.0.0.1:{port}",))
+                  .with_credentials(credentials_path(tmp_path, "reward", "reward-0")))
+    _, _, other_ca = router_certificates(tmp_path / "other")
+
+    def label(credentials: dict, run_id: str = "refuse", timeout: str = "60") -> tuple[int, str, float]:
+        path = tmp_path / f"creds-{time.monotonic_ns()}.json"
+        path.write_text(json.dumps(credentials))
+        started = time.monotonic()
+        done = subprocess.run([sys.executable, "-m", "navistar.cli", "label", "--connect", f"tls/127.0.0.1:{port}",
+                               "--run-id", run_id, "--credentials", str(path), "--out", str(tmp_path / "png"),
+                               "--connect-timeout", timeout],
+                              capture_output=True, text=True, timeout=90, stdin=subprocess.DEVNULL,
+                              cwd=Path(__file__).resolve().parents[1])
+        return done.returncode, done.stderr.strip(), time.monotonic() - started
+
+    try:
+        for credentials, run_id, timeout, expected in (
+            ({**mine, "password": "guess"}, "refuse", "60", "wrong password: the router refused user "
+                                                            "'source.human-0'"),
+            ({**mine, "tls_root_ca": other_ca}, "refuse", "60", "wrong authority: the router's TLS certificate is "
+                                                                "not signed by the authority in your credentials"),
+            # A run not up yet looks the same as a wrong id: named after --connect-timeout.
+            (mine, "another-run", "3", "unknown run: no reward model of run 'another-run' is serving at this "
+                                       "router (waited 3 s)"),
+        ):
+            code, err, took = label(credentials, run_id, timeout)
+            assert code == 2 and len(err.splitlines()) == 1 and expected in err, err
+            assert "Traceback" not in err and took < 30, (took, err)
+        code, err, _ = label({"user": "stranger", "password": "x", "tls_root_ca": root_ca})
+        assert code == 2 and "wrong password: the router refused user 'stranger'" in err, err
+    finally:
+        reward.close()
+        router.close()
+
+
+def test_refusals_are_counted_whenever_the_router_speaks_tls():
+    assert tiny().with_overrides(["cluster.listen=tls/127.0.0.1:7447"]).cluster.counts_refusals  # was off: loopback
+    assert tiny().with_overrides(["cluster.listen=tls/0.0.0.0:7447"]).cluster.counts_refusals
+    assert not tiny().with_overrides(["cluster.listen=tcp/127.0.0.1:7447"]).cluster.counts_refusals
+    assert not tiny().with_overrides(["cluster.listen=tls/127.0.0.1:7447",
+                                      "cluster.count_refusals=off"]).cluster.counts_refusals
