@@ -1,4 +1,5 @@
-"""Kubernetes objects made from a prepared run folder (``navistar prepare --kubernetes FILE``).
+"""Kubernetes objects made from a prepared run folder (``navistar prepare --kubernetes FILE``) or a planned
+benchmark sweep (``navistar benchmark --plan --kubernetes FILE``: :func:`sweep_objects`).
 
 deploy/k8s/navistar.yaml mounts three objects that hold the run's own files, so they are made per run:
 the ConfigMap ``navistar-config`` (config.json), the Secret ``navistar-head`` (every file of ``secrets/``
@@ -49,4 +50,22 @@ def run_objects(run_dir: Path) -> dict[str, Any]:
 def write_run_objects(run_dir: Path, path: Path) -> Path:
     """Write :func:`run_objects` to ``path`` (mode 0600: it holds every password of the run)."""
     atomic_write_text(path, json.dumps(run_objects(run_dir), indent=1), mode=0o600)
+    return path
+
+
+def sweep_objects(sweep_json: str) -> dict[str, Any]:
+    """The ConfigMap ``navistar-sweep`` holding a benchmark sweep's spec (``sweep.json``) for the Indexed Job
+    of deploy/k8s/benchmark.yaml, as a ``v1/List``."""
+    try:
+        json.loads(sweep_json)
+    except ValueError as err:
+        raise ConfigError(f"sweep.json: not valid JSON ({err})") from None
+    config_map = {"apiVersion": "v1", "kind": "ConfigMap", "metadata": {"name": "navistar-sweep", "labels": LABELS},
+                  "data": {"sweep.json": sweep_json}}
+    return {"apiVersion": "v1", "kind": "List", "items": [config_map]}
+
+
+def write_sweep_objects(sweep_json: str, path: Path) -> Path:
+    """Write :func:`sweep_objects` to ``path``."""
+    atomic_write_text(path, json.dumps(sweep_objects(sweep_json), indent=1))
     return path

@@ -23,15 +23,12 @@ reused, and an interrupted one resumes from its checkpoint.
 
 from __future__ import annotations
 
-import csv
-import json
 import logging
+import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
-
-from tqdm import tqdm
 
 from crowd_env.config import EnvConfig, preset
 from runtime.config import ConfigError
@@ -164,53 +161,11 @@ def find_runs(runs: Path) -> list[Entry]:
                   else f"{e.method} [{Path(e.checkpoint).parents[1].name}]", e.setting, e.checkpoint) for e in found]
 
 
-def train_missing(methods: Sequence[str], settings: Sequence[Setting], out: Path, minutes: float, preset_name: str,
-                  overrides: Sequence[str], progress: bool) -> list[Entry]:
-    """Train each of ``methods`` in each setting (``minutes`` each, the local cluster) unless done already."""
-    from navistar.cluster import launch
-    from navistar.training import TrainConfig
-
-    entries = []
-    for method in methods:
-        encoder, reward = TRAINABLE[method]
-        for setting in settings:
-            run_dir = out / "runs" / f"{method}-{setting.name}"
-            done = run_dir / "trained.json"
-            if not done.exists():
-                base = TrainConfig.preset(preset_name)
-                if method in METHOD_PRESET:  # CrowdNav's value learning, PPO's settings (docs/baselines.md)
-                    own = TrainConfig.preset(METHOD_PRESET[method])
-                    base = base.replace(learner=own.learner, updates_per_step=own.updates_per_step,
-                                        warmup_steps=own.warmup_steps, reward=own.reward)
-                base = base.with_overrides(list(overrides))
-                env = {**base.env.to_dict(), **{k: v for k, v in setting.env().to_dict().items()
-                                                if k in SETTING_FIELDS}}
-                cfg = base.with_overrides([f"encoder.kind={encoder}", f"reward.kind={reward}", "test_episodes=0"])
-                cfg = cfg.replace(env=EnvConfig.from_dict(env), time_budget_s=minutes * 60)
-                resume = (run_dir / "checkpoints" / "last.pt").is_file()
-                print(f"benchmark: {'resuming' if resume else 'training'} {method} in {setting.name} "
-                      f"({minutes:g} min) in {run_dir}", flush=True)
-                code, summary = launch(cfg, run_dir, run_id=f"bench-{method}-{setting.name}", resume=resume,
-                                       progress=progress)
-                if summary["interrupted"]:  # Ctrl-C / SIGTERM: stop the benchmark; the run resumes next time
-                    raise KeyboardInterrupt(f"benchmark: interrupted while training {method} in {setting.name}; "
-                                            "run the same command again to resume")
-                if code != 0:
-                    raise RuntimeError(f"benchmark: training {method} in {setting.name} failed (exit {code}); "
-                                       f"see {run_dir / 'logs'}")
-                done.write_text(json.dumps({"method": method, "setting": setting.name, "minutes": minutes}))
-            cfg = TrainConfig.load(run_dir / "config.json")
-            best = run_dir / "checkpoints" / f"{cfg.test_checkpoint}.pt"
-            checkpoint = best if best.is_file() else run_dir / "checkpoints" / "last.pt"
-            entries.append(Entry(method_of(cfg), setting, str(checkpoint)))
-    return entries
-
-
-def _done_cells(path: Path) -> dict[tuple[str, str, str], dict[str, str]]:
-    if not path.exists():
-        return {}
-    with open(path, newline="") as fh:
-        return {(r["method"], r["setting"], r["checkpoint"]): r for r in csv.DictReader(fh)}
+def evaluated_settings(names: Sequence[str]) -> list[Setting]:
+    """The settings evaluated for the columns ``names``: humans10 is fov360's environment, evaluated once and
+    shown in both halves with each half's paper value."""
+    chosen = [s for s in SETTINGS if s.name in names]
+    return list(dict.fromkeys(SETTINGS[2] if s.name == "humans10" else s for s in chosen))
 
 
 def paper_value(method: str, setting: Setting) -> float | None:
@@ -221,56 +176,26 @@ def paper_value(method: str, setting: Setting) -> float | None:
 def run_benchmark(out: Path, settings: Sequence[str] = SETTING_NAMES, runs: Path | None = None,
                   train: Sequence[str] = (), minutes: float = 30.0, preset_name: str = "quick",
                   overrides: Sequence[str] = (), episodes: int = 500, num_envs: int = 16,
-                  progress: bool = True) -> list[dict[str, Any]]:
-    """Evaluate every cell (module docstring); returns the table's rows (also in ``out``)."""
-    from navistar.evaluation import evaluate_policy
+                  progress: bool = True, seeds: Sequence[int] = (0,), workers: int = 1,
+                  serial: bool = False) -> list[dict[str, Any]]:
+    """Run every unfinished cell of the sweep these arguments make (navistar.sweep: ``workers`` at a time, each
+    in its own process; 0: one after another in this one) and merge all finished cells into the table; returns
+    the table's rows (also in ``out``)."""
+    from navistar.sweep import SweepSpec, all_cells, merge, plan, run_pool
 
-    unknown = [s for s in settings if s not in SETTING_NAMES]
-    if unknown:
-        raise ConfigError(f"--settings: unknown {unknown} (known: {', '.join(SETTING_NAMES)})")
-    bad = [m for m in train if m not in TRAINABLE]
-    if bad:
-        raise ConfigError(f"--train: unknown method(s) {bad} (trainable: {', '.join(TRAINABLE)})")
-    if episodes < 1:
-        raise ConfigError(f"--episodes: must be >= 1, got {episodes}")
-    chosen = [s for s in SETTINGS if s.name in settings]
-    # humans10 is fov360's environment: evaluated once, shown in both halves with each half's paper value.
-    evaluated = list(dict.fromkeys(SETTINGS[2] if s.name == "humans10" else s for s in chosen))
-    entries = [Entry("ORCA", s, "") for s in evaluated]
-    if runs is not None:
-        entries += [e for e in find_runs(runs) if e.setting in evaluated]
-    if train:
-        entries += train_missing(train, evaluated, out, minutes, preset_name, overrides, progress)
-    out.mkdir(parents=True, exist_ok=True)
-    csv_path = out / "table1.csv"
-    done = _done_cells(csv_path)
-    todo = [e for e in dict.fromkeys(entries) if (e.method, e.setting.name, e.checkpoint) not in done]
-    if done:
-        print(f"benchmark: {len(entries) - len(todo)} cells already in {csv_path}; {len(todo)} to evaluate")
-    new = not csv_path.exists()
-    with open(csv_path, "a", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=COLUMNS)
-        if new:
-            writer.writeheader()
-        for entry in tqdm(todo, desc="Table I", unit="cell", disable=not progress):
-            env = entry.env()
-            result = evaluate_policy(entry.policy(), env, episodes=episodes, num_envs=num_envs, progress=progress,
-                                     name=entry.method)
-            row = {"method": entry.method, "setting": entry.setting.name, "fov_deg": env.fov_deg,
-                   "num_humans": env.num_humans, "episodes": episodes,
-                   **{k: result.metrics[k] for k in METRICS},
-                   "paper_social_score": paper_value(entry.method, entry.setting), "checkpoint": entry.checkpoint}
-            writer.writerow({k: "" if v is None else v for k, v in row.items()})
-            fh.flush()
-            done[(entry.method, entry.setting.name, entry.checkpoint)] = {k: str(v) for k, v in row.items()}
-    wanted = {(e.method, e.setting.name, e.checkpoint) for e in entries}
-    rows = [r for key, r in done.items() if key in wanted]
-    rows += [{**r, "setting": "humans10", "paper_social_score": paper_value(r["method"], SETTINGS[3]) or ""}
-             for r in list(rows) if r["setting"] == "fov360" and "humans10" in settings]
-    rows = [r for r in rows if r["setting"] in settings]
-    (out / "table1.md").write_text(markdown(rows, chosen, episodes))
-    plot(rows, chosen, out / "table1.png")
-    print(f"benchmark: wrote {csv_path}, {out / 'table1.md'} and {out / 'table1.png'}")
+    if workers < 0:
+        raise ConfigError(f"--workers: must be >= 0, got {workers}")
+    spec = SweepSpec(settings=tuple(settings), train=tuple(train), seeds=tuple(seeds), minutes=float(minutes),
+                     preset=preset_name, overrides=tuple(overrides), serial=serial, episodes=episodes,
+                     num_envs=num_envs, runs=str(runs) if runs is not None else "")
+    plan(out, spec)
+    cells = all_cells(spec)
+    failures = run_pool(out, spec, cells, workers, progress)
+    rows = merge(out, spec, cells, progress)
+    if failures:
+        print(f"benchmark: {len(failures)} cell(s) failed; the same command runs them again:", file=sys.stderr)
+        for line in failures:
+            print(f"  {line}", file=sys.stderr)
     return rows
 
 
@@ -291,19 +216,26 @@ def markdown(rows: list[dict[str, Any]], settings: Sequence[Setting], episodes: 
     rule = "|---|" + "---|" * len(settings)
     lines = [f"Table I, {episodes} test cases per cell (the paper's open space). F_SC: ours / the paper's "
              "(docs/metrics.md: the `episode` reading). `—`: not run here (the baseline is not implemented, or no "
-             "trained run was found for that setting).", "", "**Social score F_SC (ours / paper)**", "", head, rule]
+             "trained run was found for that setting). A cell trained with several seeds shows the mean over "
+             "its seeds ± the half-width of its 95 % confidence interval (Student's t; table1.csv: `seeds`, "
+             "`*_ci95`).", "", "**Social score F_SC (ours / paper)**", "", head, rule]
     for method in methods:
         cells = []
         for s in settings:
             ours = _num(cell.get((method, s.name), {}).get("social_score"))
+            spread = _num(cell.get((method, s.name), {}).get("social_score_ci95"))
             paper = paper_value(method, s)
-            cells.append(f"{'—' if ours is None else f'{ours:.1f}'} / {'—' if paper is None else f'{paper:.1f}'}")
+            mine = "—" if ours is None else f"{ours:.1f}" + ("" if spread is None else f" ± {spread:.1f}")
+            cells.append(f"{mine} / {'—' if paper is None else f'{paper:.1f}'}")
         lines.append(f"| {method} | " + " | ".join(cells) + " |")
     lines += ["", "**Success rate (ours)**", "", head, rule]
     for method in methods:
         values = [_num(cell.get((method, s.name), {}).get("success_rate")) for s in settings]
+        spreads = [_num(cell.get((method, s.name), {}).get("success_rate_ci95")) for s in settings]
         if any(v is not None for v in values):
-            lines.append(f"| {method} | " + " | ".join("—" if v is None else f"{v:.3f}" for v in values) + " |")
+            lines.append(f"| {method} | " + " | ".join(
+                "—" if v is None else f"{v:.3f}" + ("" if d is None else f" ± {d:.3f}")
+                for v, d in zip(values, spreads, strict=True)) + " |")
     return "\n".join(lines) + "\n"
 
 

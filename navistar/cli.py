@@ -577,16 +577,44 @@ def build_parser() -> argparse.ArgumentParser:
                     help=f"which columns (default all: {' '.join(SETTING_NAMES)})")
     bm.add_argument("--runs", help="folder searched for trained runs (config.json + checkpoints/) in a setting")
     bm.add_argument("--train", nargs="+", default=[], choices=list(TRAINABLE), metavar="METHOD",
-                    help=f"train these methods for every chosen setting that has no finished run in "
-                         f"OUT/runs/ ({', '.join(TRAINABLE)})")
+                    help=f"train these methods in every chosen setting and seed (a cell each, trained once: "
+                         f"OUT/cells/METHOD-SETTING-seedS/run) ({', '.join(TRAINABLE)})")
     bm.add_argument("--minutes", type=_positive_float, default=30.0,
-                    help="training budget per method and setting (--train)")
+                    help="training budget per run, minutes (--train; default 30)")
     bm.add_argument("--preset", default="quick", help="training preset for --train (its env gets the setting's)")
     bm.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                     help="training config override for --train (repeatable)")
+    bm.add_argument("--seeds", nargs="+", type=_seed, default=[0], metavar="SEED",
+                    help="training seeds (--train): one run per method, setting and seed; with two or more the "
+                         "table gives the mean and a 95%% interval (default 0)")
+    bm.add_argument("--serial", action="store_true",
+                    help="train each run in one process (navistar train --serial) instead of a local cluster")
     bm.add_argument("--episodes", type=_positive_int, default=500, help="test cases per cell (default 500)")
     bm.add_argument("--num-envs", type=_positive_int, default=16, help="environments stepped together")
     bm.add_argument("--no-progress", action="store_true", help="no progress bars")
+    where = bm.add_argument_group(
+        "where the cells run",
+        "A cell is ORCA in a setting, a --train method in a setting with one seed, or a --runs run; each has its "
+        "folder OUT/cells/NAME (log, run folder, result). Cells with a result are never run again; failed, "
+        "killed and new ones run on the next invocation. Every way of running merges into the same table.")
+    where.add_argument("--workers", type=_integer_at_least(0, "must be >= 0, got {}"), default=1, metavar="N",
+                       help="run N cells at a time on this machine, each in its own process (default 1; 0: one "
+                            "after another in this process)")
+    where.add_argument("--plan", action="store_true",
+                       help="only write OUT/sweep.json and OUT/cells.txt (line i+1: cell i) for a Slurm array "
+                            "(deploy/slurm/benchmark.sbatch) or a Kubernetes Indexed Job (deploy/k8s/benchmark.yaml)")
+    where.add_argument("--kubernetes", metavar="FILE",
+                       help="with --plan: also write the sweep's ConfigMap for deploy/k8s/benchmark.yaml to FILE")
+    where.add_argument("--cell-index", type=_integer_at_least(0, "must be >= 0, got {}"), metavar="I",
+                       help="run cell I of OUT's sweep (a Slurm array task, a Kubernetes completion index), then "
+                            "merge the table; the other options come from the sweep")
+    where.add_argument("--spec", metavar="FILE",
+                       help="with --cell-index: the sweep spec to read instead of OUT/sweep.json (copied there if "
+                            "OUT has none)")
+    where.add_argument("--cell", metavar="NAME",
+                       help="run the cell OUT/cells/NAME (what --workers starts in each worker process)")
+    where.add_argument("--merge", action="store_true",
+                       help="run no cell: merge the finished ones of OUT's sweep into the table and name the rest")
     bm.set_defaults(func=cmd_benchmark)
 
     sp = sub.add_parser("spare", help="(started by the supervisor) a warm process that becomes a restarted role",
@@ -607,14 +635,63 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _seed(text: str) -> int:
+    return _integer_at_least(0, "a seed is >= 0, got {}")(text)
+
+
 def cmd_benchmark(args: argparse.Namespace) -> int:
+    from navistar import sweep
     from navistar.benchmark import run_benchmark
 
-    rows = run_benchmark(Path(args.out), settings=args.settings, runs=Path(args.runs) if args.runs else None,
+    out = Path(args.out)
+    single = [name for name, given in (("--cell-index", args.cell_index is not None), ("--cell", args.cell),
+                                       ("--merge", args.merge), ("--plan", args.plan)) if given]
+    if len(single) > 1:
+        raise ConfigError(f"{single[0]} and {single[1]}: choose one")
+    if args.spec and args.cell_index is None:
+        raise ConfigError("--spec: only with --cell-index")
+    if args.kubernetes and not args.plan:
+        raise ConfigError("--kubernetes: only with --plan")
+    if args.cell_index is not None or args.cell:
+        spec = sweep.load_spec(out, Path(args.spec) if args.spec else None)
+        if args.cell:
+            cell, label = sweep.cell_by_name(out, args.cell), "cell"
+        else:
+            cell, label = sweep.cell_by_index(spec, args.cell_index), f"cell {args.cell_index}"
+        code = sweep.work_cell_logged(out, spec, cell, label)
+        if args.cell_index is not None:  # an array's task: the table is whole when its last cell ends
+            sweep.merge(out, spec, sweep.sweep_cells(spec), progress=False)
+        return code
+    if args.merge:
+        spec = sweep.load_spec(out)
+        rows = sweep.merge(out, spec, sweep.all_cells(spec), progress=not args.no_progress)
+        print((out / "table1.md").read_text())
+        return 0 if rows else 1
+    if args.plan:
+        spec = sweep.SweepSpec(settings=tuple(args.settings), train=tuple(args.train), seeds=tuple(args.seeds),
+                               minutes=args.minutes, preset=args.preset, overrides=tuple(args.overrides),
+                               serial=args.serial, episodes=args.episodes, num_envs=args.num_envs)
+        cells = sweep.plan(out, spec)
+        for i, cell in enumerate(cells):
+            print(f"{i:4d} {cell.name}")
+        print(f"planned {len(cells)} cells in {out / 'sweep.json'} (index -> name: {out / 'cells.txt'}); run them "
+              f"with `sbatch --array=0-{len(cells) - 1} deploy/slurm/benchmark.sbatch {out}`, a Kubernetes Indexed "
+              f"Job of {len(cells)} completions (deploy/k8s/benchmark.yaml), or `navistar benchmark --out {out} "
+              "--workers N` with the same options")
+        if args.kubernetes:
+            from deploy.kubernetes import write_sweep_objects
+
+            path = write_sweep_objects((out / "sweep.json").read_text(), Path(args.kubernetes))
+            print(f"Kubernetes: `kubectl apply -f {path}` (ConfigMap navistar-sweep), then deploy/k8s/benchmark.yaml "
+                  f"with completions: {len(cells)}")
+        return 0
+    rows = run_benchmark(out, settings=args.settings, runs=Path(args.runs) if args.runs else None,
                          train=args.train, minutes=args.minutes, preset_name=args.preset, overrides=args.overrides,
-                         episodes=args.episodes, num_envs=args.num_envs, progress=not args.no_progress)
-    print((Path(args.out) / "table1.md").read_text())
-    return 0 if rows else 1
+                         episodes=args.episodes, num_envs=args.num_envs, progress=not args.no_progress,
+                         seeds=args.seeds, workers=args.workers, serial=args.serial)
+    print((out / "table1.md").read_text())
+    failed = any((sweep.cell_dir(out, c) / "failed.json").exists() for c in sweep.all_cells(sweep.load_spec(out)))
+    return 1 if failed or not rows else 0
 
 
 def cmd_spare(args: argparse.Namespace) -> int:
