@@ -44,7 +44,7 @@ def test_benchmark_fills_cells_from_orca_and_found_runs_and_resumes(tmp_path, ca
     trained_run(runs / "fov90-sarl", preset("paper", fov_deg=90.0, history_length=1), EncoderConfig(kind="sarl"))
     out = tmp_path / "bench"
     rows = run_benchmark(out, settings=("fov90", "fov360", "humans10"), runs=runs, episodes=3, num_envs=3,
-                         progress=False)
+                         progress=False, workers=0)  # the cells in this process (the pool: test_sweep.py)
     cells = {(r["method"], r["setting"]) for r in rows}
     assert cells == {("ORCA", "fov90"), ("ORCA", "fov360"), ("ORCA", "humans10"),
                      ("MLP+SAC (handcrafted reward)", "fov90"), ("NaviSRNN", "fov90"), ("SARL", "fov90")}
@@ -66,9 +66,9 @@ def test_benchmark_fills_cells_from_orca_and_found_runs_and_resumes(tmp_path, ca
 
     capsys.readouterr()
     again = run_benchmark(out, settings=("fov90", "fov360", "humans10"), runs=runs, episodes=3, num_envs=3,
-                          progress=False)
+                          progress=False, workers=0)
     printed = capsys.readouterr().out
-    assert "5 cells already in" in printed and "0 to evaluate" in printed, printed
+    assert "5 cells done" in printed and "0 to run" in printed, printed
     with open(out / "table1.csv") as fh:
         assert len(list(csv.DictReader(fh))) == 5  # nothing evaluated twice
     assert {(r["method"], r["setting"]) for r in again} == cells
@@ -90,15 +90,17 @@ def test_a_training_run_the_user_interrupts_stops_the_benchmark_and_is_not_marke
 
     import navistar.cluster
 
-    launched = []
+    launched, launched_in = [], []
 
     def interrupted_launch(cfg, run_dir, **kwargs):
         launched.append(run_dir.name)
+        launched_in.append(run_dir)
         return 0, {"interrupted": True, "updates": 0, "env_steps": 0}
 
     monkeypatch.setattr(navistar.cluster, "launch", interrupted_launch)
     with pytest.raises(KeyboardInterrupt, match="interrupted while training cadrl in fov90"):
         run_benchmark(tmp_path, settings=("fov90", "fov180"), train=("cadrl",), minutes=0.1, episodes=1,
-                      progress=False)
-    assert launched == ["cadrl-fov90"]  # not the next setting
-    assert not (tmp_path / "runs" / "cadrl-fov90" / "trained.json").exists()
+                      progress=False, workers=0)
+    assert launched == ["run"]  # the first cell's run folder, cells/cadrl-fov90-seed0/run; not the next setting
+    assert launched_in == [tmp_path / "cells" / "cadrl-fov90-seed0" / "run"]
+    assert not (tmp_path / "cells" / "cadrl-fov90-seed0" / "run" / "trained.json").exists()

@@ -211,3 +211,49 @@ def test_the_manifests_containers_train_with_actors_joining_over_tls(tmp_path):
     assert steps and int(steps.group(1)) > 0 and int(steps.group(2)) > 0, out[-3000:]  # only the two pods step
     assert (volume / "checkpoints" / "last.pt").is_file() and (volume / "config.json").is_file()
     assert processes_mentioning(str(tmp_path)) == []
+
+
+BENCHMARK = REPO / "deploy" / "k8s" / "benchmark.yaml"
+
+
+def test_the_benchmark_indexed_job_validates_and_its_pods_run_one_cell_each_into_one_table(tmp_path):
+    """deploy/k8s/benchmark.yaml: the manifests and the sweep's ConfigMap validate; the cell container's script,
+    run as two pods would run it (their completion indexes, the ConfigMap as a read-only folder, one shared
+    volume), fills one table with both cells."""
+    import csv
+
+    docs = {f"{d['kind']}/{d['metadata']['name']}": d for d in yaml.safe_load_all(BENCHMARK.read_text())}
+    assert set(docs) == {"PersistentVolumeClaim/navistar-sweep", "Job/navistar-benchmark"}
+    for doc in docs.values():
+        kubernetes_validate.validate(doc, K8S_VERSION, strict=True)
+    job = docs["Job/navistar-benchmark"]
+    assert job["spec"]["completionMode"] == "Indexed"  # pod i runs cell i
+    assert docs["PersistentVolumeClaim/navistar-sweep"]["spec"]["accessModes"] == ["ReadWriteMany"]
+
+    planned = subprocess.run([sys.executable, "-m", "navistar.cli", "benchmark", "--out", str(tmp_path / "plan"),
+                              "--plan", "--settings", "fov90", "fov180", "--episodes", "2", "--num-envs", "2",
+                              "--kubernetes", str(tmp_path / "objects.json")], cwd=REPO, capture_output=True,
+                             text=True, timeout=120)
+    assert planned.returncode == 0, planned.stderr
+    assert "planned 2 cells" in planned.stdout and "completions: 2" in planned.stdout, planned.stdout
+    objects = json.loads((tmp_path / "objects.json").read_text())
+    for item in objects["items"]:
+        kubernetes_validate.validate(item, K8S_VERSION, strict=True)
+    spec_in = mount(objects, "navistar-sweep", tmp_path / "spec") / "sweep.json"
+    env = {**shim(tmp_path / "bin", f'exec {sys.executable} -m navistar.cli "$@"'), **env_of(job),
+           "SPEC_IN": str(spec_in), "OUT": str(tmp_path / "volume" / "table1")}
+    pods = [subprocess.Popen(["/bin/sh", "-c", script(job)], cwd=REPO, env={**env, "JOB_COMPLETION_INDEX": str(i)},
+                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True) for i in range(2)]
+    try:
+        logs = [p.communicate(timeout=180)[0] for p in pods]
+    finally:
+        for pod in pods:
+            pod.kill()
+    assert [p.returncode for p in pods] == [0, 0], [log[-2000:] for log in logs]
+    out = Path(env["OUT"])
+    assert "cell 0 orca-fov90: done" in logs[0] and "cell 1 orca-fov180: done" in logs[1], logs
+    with open(out / "table1.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    assert sorted(r["setting"] for r in rows) == ["fov180", "fov90"]
+    assert json.loads((out / "sweep.json").read_text()) == json.loads(spec_in.read_text())  # from the ConfigMap
+    assert "Cells not in this table" not in (out / "table1.md").read_text()
