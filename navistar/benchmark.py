@@ -5,7 +5,9 @@ open space: FOV 90 / 180 / 360 degrees with 10 humans, and 10 / 15 / 20 humans a
 first ``episodes`` (500) test cases of each, and writes into ``out``::
 
     table1.csv   one row per (method, setting): success, collision, timeout, nav time, discomfort
-                 frequency, F_SC (docs/metrics.md, the default reading), the paper's F_SC, the checkpoint
+                 frequency, F_SC (docs/metrics.md, the default reading), each the mean over seeds with
+                 its 95 % interval (``*_ci95``), the paper's F_SC, updates/s, the checkpoint(s)
+    table1_runs.csv  one row per cell (run): its seed, metrics, updates, updates/s, host
     table1.md    Table I (F_SC, ours beside the paper's) and the success rates, as markdown
     table1.png   bars per setting and method, the paper's values as markers
 
@@ -14,11 +16,14 @@ of the settings (its ``config.json`` names the method: STAR + learned reward is 
 structural RNN + learned reward is NaviSRNN, CrowdNav's value networks are CADRL and SARL; the
 handcrafted-reward, SRNN+SAC and MLP-encoder ablations by their own names), or trained on the spot for
 the settings that have none (``train``: a list of methods, each trained ``minutes`` per setting through
-the local cluster). The paper's other rows (RGL, SRNN as DSRNN trains it with PPO, STAR+PPO) are printed
-with the paper's values only: those baselines are not implemented here.
+the local cluster). The paper's RGL row is printed with the paper's values only: it is not implemented here.
 
-Resumable: a cell already in ``table1.csv`` is not evaluated again, a finished training run is
-reused, and an interrupted one resumes from its checkpoint.
+Each cell (ORCA in a setting, a method trained in a setting with one seed, a found run) is an independent run
+with its own folder under ``out/cells`` (navistar/sweep.py): ``workers`` cells at a time on this machine, or
+one per task of a Slurm job array or per index of a Kubernetes Indexed Job, all merged into the one table
+(with two or more seeds a row is their mean and 95 % interval). Resumable: a cell with a result is not run
+again, a finished training run is reused, an interrupted one resumes from its checkpoint, and a failed or
+killed cell runs again on the next invocation.
 """
 
 from __future__ import annotations

@@ -350,7 +350,9 @@ def work_cell(out: Path, spec: SweepSpec, cell: Cell, progress: bool = False) ->
     _write_json(folder / "attempt.json", attempt)
     try:
         run_cell(out, spec, cell, progress)
-    except KeyboardInterrupt:
+    except KeyboardInterrupt:  # said so, so that the next invocation does not call it killed
+        _write_json(folder / "failed.json", {**attempt, "reason": "interrupted (Ctrl-C or SIGTERM); its training "
+                                             "resumes from its last checkpoint", "at": time.time()})
         raise
     except Exception as err:  # the cell failed; the sweep goes on and retries it next time
         traceback.print_exc()
