@@ -115,7 +115,7 @@ def test_the_benchmark_trains_a_value_baseline_through_the_cluster_and_fills_its
                                     "cluster.warm_spares=0", "encoder.epsilon_decay_updates=50"], progress=False)
     cell = next(r for r in rows if r["method"] == "CADRL")
     assert cell["setting"] == "fov90" and int(cell["episodes"]) == 2
-    run = out / "runs" / "cadrl-fov90"
+    run = out / "cells" / "cadrl-fov90-seed0" / "run"  # the cell (method, setting, seed) trains here
     cfg = TrainConfig.load(run / "config.json")
     assert (cfg.encoder.kind, cfg.reward.kind, cfg.learner.batch_size) == ("cadrl", "handcrafted", 32)
     assert cfg.learner.gamma == pytest.approx(0.9 ** 0.25) and cfg.env.fov_deg == 90.0

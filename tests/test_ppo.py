@@ -217,7 +217,7 @@ def test_the_benchmark_trains_srnn_with_ppo_through_the_cluster_into_the_papers_
                          progress=False)
     cell = next(r for r in rows if r["method"] == "SRNN")
     assert cell["setting"] == "fov90" and int(cell["episodes"]) == 2 and cell["paper_social_score"]
-    run = out / "runs" / "srnn-ppo-fov90"
+    run = out / "cells" / "srnn-ppo-fov90-seed0" / "run"
     cfg = TrainConfig.load(run / "config.json")
     assert (cfg.learner.algorithm, cfg.encoder.kind, cfg.reward.kind, cfg.warmup_steps) == ("ppo", "srnn",
                                                                                             "handcrafted", 0)
