@@ -501,6 +501,11 @@ def _pool(out: Path, todo: Sequence[Cell], workers: int, progress: bool) -> list
     queue = deque(todo)
     running: dict[subprocess.Popen, tuple[Cell, float]] = {}
     bar = tqdm(total=len(todo), desc=f"Table I ({workers} workers)", unit="cell", disable=not progress)
+
+    def stop(signum: int, frame: object) -> None:  # SIGTERM stops the pool as Ctrl-C does: no worker left behind
+        raise KeyboardInterrupt(f"benchmark: stopped by {signal.Signals(signum).name}")
+
+    previous = signal.signal(signal.SIGTERM, stop)
     try:
         while queue or running:
             while queue and len(running) < workers:
@@ -523,18 +528,25 @@ def _pool(out: Path, todo: Sequence[Cell], workers: int, progress: bool) -> list
                 bar.update(1)
                 bar.set_postfix_str(" ".join(c.name for c, _ in running.values()), refresh=True)
     except KeyboardInterrupt:
-        # Ctrl-C reached the workers too (one process group): each stops its run with a checkpoint.
+        # Ctrl-C reaches the workers too (one process group), and each stops its run with a checkpoint; a
+        # worker that did not get it (SIGTERM, or a signal to this process alone) is sent SIGINT.
+        deadline = time.monotonic() + 10
+        while any(p.poll() is None for p in running) and time.monotonic() < deadline:
+            time.sleep(0.2)
         for proc in running:
-            with contextlib.suppress(ProcessLookupError):
-                proc.send_signal(signal.SIGINT)
+            if proc.poll() is None:
+                with contextlib.suppress(ProcessLookupError):
+                    proc.send_signal(signal.SIGINT)
         for proc in running:
             try:
                 proc.wait(timeout=120)
             except subprocess.TimeoutExpired:
                 proc.kill()
+                proc.wait()
         raise KeyboardInterrupt(f"benchmark: interrupted with {len(running) + len(queue)} cells unfinished; run "
                                 "the same command again to resume") from None
     finally:
+        signal.signal(signal.SIGTERM, previous)
         bar.close()
     return failures
 

@@ -188,3 +188,30 @@ def test_a_killed_workers_cell_is_reported_and_run_again(tmp_path):
     assert again.returncode == 0, again.stdout[-3000:] + again.stderr[-3000:]
     assert f"running mlp-handcrafted-fov90-seed0 again; last time it failed: {reason}" in again.stdout
     assert {r["method"] for r in read_csv(out / "table1.csv")} == {"ORCA", "MLP+SAC (handcrafted reward)"}
+
+
+def test_a_stopped_pool_stops_its_workers_and_says_so(tmp_path):
+    """SIGTERM to `navistar benchmark --workers 2` (as a job scheduler stops it) stops every worker: none is
+    left behind, the interrupted cell says it was interrupted, not killed, and the next invocation runs it."""
+    out = tmp_path / "bench"
+    argv = ["--out", str(out), "--settings", "fov90", "--train", "mlp-handcrafted", "--serial", "--minutes", "0.2",
+            *sets([*TINY_TRAIN, "total_env_steps=100000000"]), "--workers", "2", *SMALL_EVAL]
+    proc = subprocess.Popen([sys.executable, "-m", "navistar.cli", "benchmark", *argv], cwd=REPO,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    attempt = out / "cells" / "mlp-handcrafted-fov90-seed0" / "attempt.json"
+    try:
+        deadline = time.monotonic() + 120
+        while not attempt.exists() and time.monotonic() < deadline:
+            time.sleep(0.1)
+        time.sleep(2.0)
+        proc.send_signal(signal.SIGTERM)  # the pool alone: its workers hear of it from the pool
+        stdout, stderr = proc.communicate(timeout=180)
+    finally:
+        proc.kill()
+    assert proc.returncode == 130 and "interrupted with" in stderr, stdout[-2000:] + stderr[-2000:]
+    assert processes_mentioning(str(out)) == []
+    failed = json.loads((attempt.parent / "failed.json").read_text())
+    assert failed["reason"].startswith("interrupted"), failed
+    again = benchmark(*argv)
+    assert again.returncode == 0, again.stdout[-3000:] + again.stderr[-3000:]
+    assert "running mlp-handcrafted-fov90-seed0 again; last time it failed: interrupted" in again.stdout
