@@ -60,7 +60,7 @@ def measure(out: Path, actors: int, minutes: float) -> dict[str, object]:
     reached = next((r for r in validation if float(r["val_success_rate"]) >= 0.9), None)
 
     def mean(column: str) -> float:
-        values = [float(r[column]) for r in curve if r.get(column, "") != ""]
+        values = [float(r[column]) for r in curve if r.get(column, "") not in ("", "nan")]
         return round(sum(values) / len(values), 3) if values else float("nan")
 
     return {"actors": actors, "minutes": minutes, "load1_before": round(before, 2), "load1_after": round(after, 2),
