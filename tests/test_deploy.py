@@ -107,8 +107,8 @@ def test_the_slurm_array_runs_one_cell_per_task_into_one_table(tmp_path):
     assert "Cells not in this table" not in (out / "table1.md").read_text()
 
     # The same array again: every cell is done already; an array task takes no options of its own.
-    again = subprocess.run(["sbatch", "--array=0-1", script, str(out)], env=env, capture_output=True, text=True,
-                           timeout=120)
+    again = subprocess.run(["sbatch", "--array=0-1", script, str(out)], env=env, cwd=tmp_path, capture_output=True,
+                           text=True, timeout=120)  # (its task outputs: slurm-%A_%a.out in the submit folder)
     assert again.returncode == 0, again.stdout + again.stderr
     assert all("is done already" in (out / "cells" / c / "cell.log").read_text() for c in ("orca-fov90", "orca-fov180"))
     refused = subprocess.run(["bash", script, str(out), "--episodes", "3"], env={**env, "SLURM_ARRAY_TASK_ID": "0"},
