@@ -90,6 +90,7 @@ def plot(rows: list[dict[str, str]], minutes: float) -> None:
         ax.plot([1, top], [ones[-1], ones[-1] * top], "k--", lw=1, label="1 actor's rate x n")
     ax.set(xlabel="actor processes", ylabel="env steps/s", xticks=sorted(set(xs)),
            title=f"STAR+PPO (quick-ppo), {minutes:g}-min runs, 2-core shared host")
+    ax.title.set_fontsize(9)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
     fig.tight_layout()
