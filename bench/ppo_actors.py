@@ -24,6 +24,11 @@ import sys
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "bench"))
+
+from results import append_row  # noqa: E402
+from results import commit as checkout_commit  # noqa: E402
+
 RESULTS = REPO / "docs" / "results" / "ppo_actors.csv"
 FIGURE = REPO / "docs" / "figures" / "ppo_actors.png"
 COLUMNS = ("commit", "actors", "minutes", "load1_before", "load1_after", "env_steps", "wall_s", "env_steps_per_s",
@@ -106,8 +111,7 @@ def main() -> None:
     parser.add_argument("--out", default="/tmp/ppo_actors", help="folder for the runs")
     parser.add_argument("--no-append", action="store_true", help="do not append to docs/results/ppo_actors.csv")
     args = parser.parse_args()
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True,
-                            text=True).stdout.strip()
+    commit = checkout_commit()
     measured = []
     for actors in args.actors:
         row = {"commit": commit, **measure(Path(args.out), actors, args.minutes)}
@@ -115,12 +119,8 @@ def main() -> None:
         print(", ".join(f"{k} {v}" for k, v in row.items()), flush=True)
     if args.no_append:
         return
-    new = not RESULTS.exists()
-    with open(RESULTS, "a", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=COLUMNS)
-        if new:
-            writer.writeheader()
-        writer.writerows(measured)
+    for row in measured:
+        append_row(RESULTS, COLUMNS, row)
     plot(_rows(RESULTS), args.minutes)
 
 

@@ -26,6 +26,11 @@ import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "bench"))
+
+from results import append_row  # noqa: E402
+from results import commit as checkout_commit  # noqa: E402
+
 RESULTS = REPO / "docs" / "results" / "sweep_speed.csv"
 COLUMNS = ("commit", "workers", "sweep_wall_s", "load1_before", "load1_after", "cell", "updates", "env_steps",
            "train_s", "updates_per_s")
@@ -55,8 +60,7 @@ def main() -> None:
     parser.add_argument("--order", default="2,1", help="workers of each sweep, in the order run")
     parser.add_argument("--no-append", action="store_true", help="do not append to docs/results/sweep_speed.csv")
     args = parser.parse_args()
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True,
-                            text=True).stdout.strip()
+    commit = checkout_commit()
     rows, walls = [], {}
     for workers in (int(w) for w in args.order.split(",")):
         out = Path(args.out) / f"workers{workers}"
@@ -75,12 +79,8 @@ def main() -> None:
     if 1 in walls and 2 in walls:
         print(f"wall time, 2 workers / 1: {walls[2] / walls[1]:.2f}")
     if not args.no_append:
-        new = not RESULTS.exists()
-        with open(RESULTS, "a", newline="") as fh:
-            writer = csv.DictWriter(fh, fieldnames=COLUMNS)
-            if new:
-                writer.writeheader()
-            writer.writerows(rows)
+        for row in rows:
+            append_row(RESULTS, COLUMNS, row)
 
 
 if __name__ == "__main__":
