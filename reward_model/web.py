@@ -618,7 +618,7 @@ async function answer(label) {
   const ack = body.ack || {accepted: false, reason: "error", detail: body.error};
   nav.acks.push({query_id: q.query_id, label: label, ...ack});
   $("ack").className = ack.accepted ? "ok" : "no";
-  $("ack").textContent = (ack.accepted ? "stored: " : "not stored (" + ack.reason + "): ") + ack.detail;
+  $("ack").textContent = ack.accepted ? ack.detail : "not stored (" + ack.reason + "): " + ack.detail;
   if (body.current !== undefined) sync(body);
 }
 for (const l of ["left", "right", "equal", "skip"]) $("b-" + l).addEventListener("click", () => answer(l));
