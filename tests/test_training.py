@@ -186,3 +186,32 @@ def test_resume_honours_a_new_budget_and_says_so(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "--resume: the run's total budget is now 0.01 min (wall time summed over resumes; it was none)" in out
     assert TrainConfig.load(run_dir / "config.json").time_budget_s == pytest.approx(0.6)
+
+
+def test_ctrl_c_inside_an_update_stops_between_steps_with_a_checkpoint(tmp_path, monkeypatch):
+    """A SIGINT that lands inside TorchRL's actor loss (inside its exploration-type context manager, which turns
+    an exception there into "Converting a tensordict to boolean value") stops the run at the next step: the
+    update finishes, the checkpoint is written, KeyboardInterrupt names the signal, and the run resumes."""
+    import signal
+
+    from torchrl.objectives import SACLoss
+
+    original = SACLoss.actor_loss
+    calls = []
+
+    def interrupted_actor_loss(self, tensordict):
+        calls.append(1)
+        if len(calls) == 3:  # a Ctrl-C arriving in the middle of the third update
+            signal.raise_signal(signal.SIGINT)
+        return original(self, tensordict)
+
+    monkeypatch.setattr(SACLoss, "actor_loss", interrupted_actor_loss)
+    config = TrainConfig.from_dict({**TINY, "total_env_steps": 1_000_000, "eval_interval": 0, "test_episodes": 0})
+    with pytest.raises(KeyboardInterrupt, match="stopped by SIGINT"):
+        train(config, tmp_path / "run", progress=False)
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # restored
+    checkpoint = tmp_path / "run" / "checkpoints" / "last.pt"
+    assert checkpoint.is_file()
+    monkeypatch.setattr(SACLoss, "actor_loss", original)
+    summary = train(config.replace(total_env_steps=400), tmp_path / "run", resume=True, progress=False)
+    assert summary["updates"] >= 3

@@ -17,14 +17,21 @@ against the learner exactly as in a cluster. It writes into ``run_dir``::
 
 ``train(config, run_dir, resume=True)`` continues from ``last.pt`` and the stored replay, as a
 resumed cluster does.
+
+Ctrl-C or SIGTERM stops the run between two steps (never inside an update: a library's context manager can turn
+an interrupt there into an unrelated error), writes the learner's checkpoint and raises ``KeyboardInterrupt``;
+a second signal interrupts at once.
 """
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import signal
+import threading
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -132,25 +139,28 @@ def train(config: TrainConfig, run_dir: str | Path | None = None, resume: bool =
     episodes = 0
     next_tick = 0.0
     try:
-        while not learner.done():
-            consumed = store.samples  # an on-policy learner's read consumes what it scans (ReplayStore.recent)
-            acted = sum(actor.step() for actor in actors) > 0
-            if preferences is not None:
-                preferences.step(store.inserts)
-            learned = learner.step()
-            for message in hub.drain_episodes():
-                episodes += len(message.arrays["outcome"])
-                monitor.record_outcomes(message.arrays["outcome"].tolist())
-                recent.extend((message.arrays["outcome"] == OUTCOME_CODES["success"]).astype(float))
-                returns.extend(message.arrays["episode_return"].astype(float))
-            if not acted and not learned and learner.reward is None and store.samples == consumed:
-                raise RuntimeError("serial run stalled: the actor is throttled and the learner gets no batch "
-                                   f"(replay {store.stats()})")
-            if time.monotonic() >= next_tick:  # as often as the supervisor's loop
-                next_tick = time.monotonic() + 0.5
-                monitor.record_status("replay", "replay-0", "running", store.stats())
-                monitor.tick()
-        learner.finish()
+        with _stop_between_steps() as stop:
+            while not learner.done() and not stop.is_set():
+                consumed = store.samples  # an on-policy learner's read consumes what it scans (ReplayStore.recent)
+                acted = sum(actor.step() for actor in actors) > 0
+                if preferences is not None:
+                    preferences.step(store.inserts)
+                learned = learner.step()
+                for message in hub.drain_episodes():
+                    episodes += len(message.arrays["outcome"])
+                    monitor.record_outcomes(message.arrays["outcome"].tolist())
+                    recent.extend((message.arrays["outcome"] == OUTCOME_CODES["success"]).astype(float))
+                    returns.extend(message.arrays["episode_return"].astype(float))
+                if not acted and not learned and learner.reward is None and store.samples == consumed:
+                    raise RuntimeError("serial run stalled: the actor is throttled and the learner gets no batch "
+                                       f"(replay {store.stats()})")
+                if time.monotonic() >= next_tick:  # as often as the supervisor's loop
+                    next_tick = time.monotonic() + 0.5
+                    monitor.record_status("replay", "replay-0", "running", store.stats())
+                    monitor.tick()
+        learner.finish()  # a checkpoint, also when interrupted: the run resumes from here
+        if stop.is_set():
+            raise KeyboardInterrupt(f"stopped by {stop.signal_name}; the run resumes from {last}")
         for actor in actors:
             actor.close()
     finally:
@@ -178,6 +188,33 @@ def train(config: TrainConfig, run_dir: str | Path | None = None, resume: bool =
                 writer.add_scalar(f"test/{key}", value, summary["env_steps"])
     writer.close()
     return summary
+
+
+class _StopRequest(threading.Event):
+    signal_name = ""
+
+
+@contextlib.contextmanager
+def _stop_between_steps() -> Iterator[_StopRequest]:
+    """The first SIGINT / SIGTERM sets the yielded event (the loop stops at its next check); a second one
+    interrupts at once. Handlers are restored on the way out (only the main thread can hold them)."""
+    stop = _StopRequest()
+    if threading.current_thread() is not threading.main_thread():
+        yield stop
+        return
+
+    def request(signum: int, frame: object) -> None:
+        if stop.is_set():
+            raise KeyboardInterrupt(f"stopped by a second {signal.Signals(signum).name}")
+        stop.signal_name = signal.Signals(signum).name
+        stop.set()
+
+    previous = {sig: signal.signal(sig, request) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield stop
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
 
 
 class _PreferenceRoles:
