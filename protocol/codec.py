@@ -49,7 +49,7 @@ from typing import Any
 import numpy as np
 
 MAGIC = b"NVST"
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # protocol/README.md, Versions: what each version changed
 PREFIX = struct.Struct("<4sHHI")
 MAX_HEADER_BYTES = 1 << 20
 ALIGN = 8

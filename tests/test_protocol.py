@@ -252,7 +252,7 @@ def test_documented_example_frame_and_fingerprint():
 
     raw = encode(Message("control", {"command": "stop"}))
     header = b'{"type":"control","meta":{"command":"stop"},"arrays":[]}'
-    assert raw == bytes.fromhex("4e5653540100000038000000") + header + b"\0" * 4 and len(raw) == 72
+    assert raw == bytes.fromhex("4e5653540200000038000000") + header + b"\0" * 4 and len(raw) == 72
     text = "encoder.w:3x4;head.b:2"
     assert fingerprint({"head.b": (2,), "encoder.w": (3, 4)}) == hashlib.sha256(text.encode()).hexdigest()[:32]
     assert fingerprint({"s": ()}) == hashlib.sha256(b"s:").hexdigest()[:32]
