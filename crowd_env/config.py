@@ -28,11 +28,21 @@ class RewardConfig(Config):
         default=2.0, metadata=doc("shaping weight on the decrease of the distance to the goal (m)")
     )
 
+    @property
+    def outcome_only(self) -> bool:
+        """Whether only the episode's end pays (no progress shaping, no discomfort penalty): a sparse reward."""
+        return self.progress == 0 and self.discomfort_factor == 0
+
     def validate(self) -> None:
         self._require(self.discomfort_dist >= 0, "discomfort_dist", "must be >= 0")
         self._require(self.discomfort_factor >= 0, "discomfort_factor", "must be >= 0")
         for name in ("success", "collision", "timeout", "progress"):
             self._require(math.isfinite(getattr(self, name)), name, "must be finite")
+
+
+# The sparse, outcome-only control of the paper's claims (issue 29): CrowdNav's outcome values (an arrival +1, a
+# collision -0.25), a timeout 0 and nothing between; SAC sees no progress and no discomfort, only how an episode ends.
+SPARSE_REWARD = {"success": 1.0, "collision": -0.25, "timeout": 0.0, "progress": 0.0, "discomfort_factor": 0.0}
 
 
 @dataclasses.dataclass(frozen=True)

@@ -8,13 +8,18 @@ first ``episodes`` (500) test cases of each, and writes into ``out``::
                  frequency, F_SC (docs/metrics.md, the default reading), each the mean over seeds with
                  its 95 % interval (``*_ci95``), the paper's F_SC, updates/s, the checkpoint(s)
     table1_runs.csv  one row per cell (run): its seed, metrics, updates, updates/s, host
-    table1.md    Table I (F_SC, ours beside the paper's) and the success rates, as markdown
+    table1.md    Table I (F_SC, ours beside the paper's), the success rates and, per setting, the methods ranked
+                 on the unambiguous metrics (success, collision, discomfort, navigation time; ``rank`` in the csv)
     table1.png   bars per setting and method, the paper's values as markers
+    curves.png   the trained runs' validation success (and return) against env steps, a line per method and
+                 setting: the mean over its seeds, their range as a band (navistar/curves.py)
 
-Methods: ``ORCA`` (no training) and every trained run found under ``runs`` whose environment is one
+Methods: the ``baselines`` evaluated without training (``ORCA``; ``still``: the robot that never moves, Table I's
+floor, row "Stand still (never moves)") and every trained run found under ``runs`` whose environment is one
 of the settings (its ``config.json`` names the method: STAR + learned reward is NaviSTAR, DSRNN's
 structural RNN + learned reward is NaviSRNN, CrowdNav's value networks are CADRL and SARL; the
-handcrafted-reward, SRNN+SAC and MLP-encoder ablations by their own names), or trained on the spot for
+handcrafted-reward, SRNN+SAC and MLP-encoder ablations by their own names; the controls of what preferences add
+as "STAR+SAC (sparse reward)" and "NaviSTAR (no outcome prior, no outcome dominance)"), or trained on the spot for
 the settings that have none (``train``: a list of methods, each trained ``minutes`` per setting through
 the local cluster). The paper's RGL row is printed with the paper's values only: it is not implemented here.
 
@@ -29,13 +34,15 @@ killed cell runs again on the next invocation.
 from __future__ import annotations
 
 import logging
+import math
 import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from crowd_env.config import EnvConfig, preset
+from crowd_env.config import SPARSE_REWARD, EnvConfig, preset
+from reward_model.config import NO_OUTCOME_PRIOR
 from runtime.config import ConfigError
 
 log = logging.getLogger("navistar.benchmark")
@@ -84,16 +91,34 @@ PPO_METHOD_OF_ENCODER = {"star": "STAR+PPO", "srnn": "SRNN", "mlp": "MLP+PPO"}
 TRAINABLE = {"navistar": ("star", "learned"), "star-handcrafted": ("star", "handcrafted"),
              "navisrnn": ("srnn", "learned"), "srnn-handcrafted": ("srnn", "handcrafted"),
              "mlp-handcrafted": ("mlp", "handcrafted"), "cadrl": ("cadrl", "handcrafted"),
-             "sarl": ("sarl", "handcrafted"), "star-ppo": ("star", "handcrafted"), "srnn-ppo": ("srnn", "handcrafted")}
+             "sarl": ("sarl", "handcrafted"), "star-ppo": ("star", "handcrafted"), "srnn-ppo": ("srnn", "handcrafted"),
+             "star-sparse": ("star", "handcrafted"), "navistar-no-prior": ("star", "learned")}
 # A method's own training settings beyond its encoder and reward: the value baselines' presets' learner, PPO's.
 METHOD_PRESET = {"cadrl": "quick-cadrl", "sarl": "quick-sarl", "star-ppo": "quick-ppo", "srnn-ppo": "quick-ppo"}
+# A method's config changes over the sweep's preset (nested sections merge field by field): the controls of
+# what preferences add (issue 29; the presets paper-cpu-sparse and paper-cpu-no-prior are the same changes).
+METHOD_CHANGES: dict[str, dict[str, Any]] = {"star-sparse": {"env": {"reward": SPARSE_REWARD}},
+                                             "navistar-no-prior": {"reward": NO_OUTCOME_PRIOR}}
+# Methods evaluated in every setting without training (--baselines): their Table I row names.
+BASELINES = {"orca": "ORCA", "still": "Stand still (never moves)"}
 
 
 def method_of(cfg: Any) -> str:
-    """The Table I row a trained run (its TrainConfig) belongs to."""
+    """The Table I row a trained run (its TrainConfig) belongs to: by encoder, learner and reward kind; a
+    handcrafted reward that pays only outcomes is "(sparse reward)", a learned one without the outcome prior or
+    outcome dominance says so."""
     if cfg.learner.algorithm == "ppo":
-        return PPO_METHOD_OF_ENCODER[cfg.encoder.kind]
-    return METHOD_OF_RUN[(cfg.encoder.kind, cfg.reward.kind)]
+        name = PPO_METHOD_OF_ENCODER[cfg.encoder.kind]
+    else:
+        name = METHOD_OF_RUN[(cfg.encoder.kind, cfg.reward.kind)]
+    if cfg.reward.kind == "handcrafted" and cfg.env.reward.outcome_only:
+        return name.removesuffix(" (handcrafted reward)") + " (sparse reward)"
+    if cfg.reward.kind == "learned":
+        off = [what for on, what in ((cfg.reward.outcome_prior, "no outcome prior"),
+                                     (cfg.reward.outcome_dominance, "no outcome dominance")) if not on]
+        if off:
+            return f"{name} ({', '.join(off)})"
+    return name
 # The environment fields that make a setting (a run trained elsewhere does not belong in its cell).
 SETTING_FIELDS = ("scenario", "num_humans", "circle_radius", "goal_distance", "arena_size", "time_limit", "fov_deg",
                   "robot_visible", "time_step", "human_radius", "robot_radius", "human_v_pref", "robot_v_pref",
@@ -182,7 +207,7 @@ def run_benchmark(out: Path, settings: Sequence[str] = SETTING_NAMES, runs: Path
                   train: Sequence[str] = (), minutes: float = 30.0, preset_name: str = "quick",
                   overrides: Sequence[str] = (), episodes: int = 500, num_envs: int = 16,
                   progress: bool = True, seeds: Sequence[int] = (0,), workers: int = 1,
-                  serial: bool = False) -> list[dict[str, Any]]:
+                  serial: bool = False, baselines: Sequence[str] = ("orca",)) -> list[dict[str, Any]]:
     """Run every unfinished cell of the sweep these arguments make (navistar.sweep: ``workers`` at a time, each
     in its own process; 0: one after another in this one) and merge all finished cells into the table; returns
     the table's rows (also in ``out``)."""
@@ -190,7 +215,8 @@ def run_benchmark(out: Path, settings: Sequence[str] = SETTING_NAMES, runs: Path
 
     if workers < 0:
         raise ConfigError(f"--workers: must be >= 0, got {workers}")
-    spec = SweepSpec(settings=tuple(settings), train=tuple(train), seeds=tuple(seeds), minutes=float(minutes),
+    spec = SweepSpec(settings=tuple(settings), baselines=tuple(baselines), train=tuple(train), seeds=tuple(seeds),
+                     minutes=float(minutes),
                      preset=preset_name, overrides=tuple(overrides), serial=serial, episodes=episodes,
                      num_envs=num_envs, runs=str(runs) if runs is not None else "")
     plan(out, spec)
@@ -212,9 +238,30 @@ def _num(value: Any) -> float | None:
     return number if number == number else None
 
 
+# How Table I ranks the methods of a setting on the unambiguous metrics (docs/metrics.md, "The top end": F_SC
+# cannot reach the paper's 91-99): success first, then fewer collisions, less discomfort, a shorter navigation.
+RANK_KEYS = (("success_rate", -1), ("collision_rate", 1), ("discomfort_frequency", 1), ("nav_time", 1))
+
+
+def rank_key(row: dict[str, Any]) -> tuple[float, ...]:
+    """Sort key of a Table I row within its setting (RANK_KEYS; a missing figure ranks last)."""
+    return tuple(math.inf if _num(row.get(k)) is None else sign * _num(row.get(k)) for k, sign in RANK_KEYS)
+
+
+def ranks(rows: list[dict[str, Any]]) -> list[int]:
+    """Each row's rank (1 = best) among the rows of its setting, by :func:`rank_key` (ties share a rank)."""
+    out = []
+    for row in rows:
+        mine = rank_key(row)
+        out.append(1 + sum(rank_key(o) < mine for o in rows if o["setting"] == row["setting"]))
+    return out
+
+
 def markdown(rows: list[dict[str, Any]], settings: Sequence[Setting], episodes: int) -> str:
-    """Table I (F_SC: ours / paper) and the success rates, as markdown."""
-    methods = list(dict.fromkeys([*PAPER_FSC, *(r["method"] for r in rows)]))
+    """Table I (F_SC: ours / paper), the success rates and, per setting, the methods ranked on the unambiguous
+    metrics, as markdown."""
+    methods = list(dict.fromkeys(["ORCA", *(BASELINES.values()), *PAPER_FSC, *(r["method"] for r in rows)]))
+    methods = [m for m in methods if m in PAPER_FSC or any(r["method"] == m for r in rows)]
     cell = {(r["method"], r["setting"]): r for r in rows}
     head = "| method | " + " | ".join(f"{s.half} {s.name.removeprefix('fov').removeprefix('humans')}"
                                      for s in settings) + " |"
@@ -241,6 +288,24 @@ def markdown(rows: list[dict[str, Any]], settings: Sequence[Setting], episodes: 
             lines.append(f"| {method} | " + " | ".join(
                 "—" if v is None else f"{v:.3f}" + ("" if d is None else f" ± {d:.3f}")
                 for v, d in zip(values, spreads, strict=True)) + " |")
+    lines += ["", "**Ranked on the unambiguous metrics** (by success, then fewer collisions, then less discomfort, "
+              "then a shorter navigation; F_SC is shown, not ranked on: docs/metrics.md, \"The top end\")"]
+    for s in settings:
+        mine = sorted((r for r in rows if r["setting"] == s.name), key=rank_key)
+        if not mine:
+            continue
+        lines += ["", f"{s.half} {s.name.removeprefix('fov').removeprefix('humans')}:", "",
+                  "| rank | method | success | collision | timeout | nav time (s) | discomfort freq. | F_SC |",
+                  "|---|---|---|---|---|---|---|---|"]
+        for rank, r in zip(ranks(mine), mine, strict=True):
+            def fig(key: str, fmt: str, row: dict[str, Any] = r) -> str:
+                value, spread = _num(row.get(key)), _num(row.get(f"{key}_ci95"))
+                return "—" if value is None else fmt.format(value) + ("" if spread is None else
+                                                                      " ± " + fmt.format(spread))
+            lines.append(f"| {rank} | {r['method']} | {fig('success_rate', '{:.3f}')} | "
+                         f"{fig('collision_rate', '{:.3f}')} | {fig('timeout_rate', '{:.3f}')} | "
+                         f"{fig('nav_time', '{:.2f}')} | {fig('discomfort_frequency', '{:.3f}')} | "
+                         f"{fig('social_score', '{:.1f}')} |")
     return "\n".join(lines) + "\n"
 
 

@@ -24,6 +24,9 @@ Commands:
              the paper's social score F_SC
   render     write GIFs of a policy playing chosen test cases
   attention  draw the STAR encoder's attention maps at one step of an episode
+  benchmark  the paper's Table I: methods x settings on the same test cases
+  curves     learning curves (validation success and return vs env steps) of runs,
+             the mean over seeds of a method with their range as a band
   config     list every configuration field with its default and meaning
   add-digest give a trusted checkpoint from before digests its sha256 digest
   replay, learner, actor, reward-model, teacher
@@ -704,7 +707,7 @@ def build_parser() -> argparse.ArgumentParser:
     at.add_argument("--out", default="attention.png", help="output PNG (default attention.png)")
     at.set_defaults(func=cmd_attention)
 
-    from navistar.benchmark import SETTING_NAMES, TRAINABLE
+    from navistar.benchmark import BASELINES, SETTING_NAMES, TRAINABLE
 
     bm = sub.add_parser("benchmark", help="the paper's Table I: methods x settings on the test cases, beside the "
                                           "paper's values",
@@ -721,6 +724,9 @@ def build_parser() -> argparse.ArgumentParser:
     bm.add_argument("--settings", nargs="+", default=list(SETTING_NAMES), choices=SETTING_NAMES, metavar="SETTING",
                     help=f"which columns (default all: {' '.join(SETTING_NAMES)})")
     bm.add_argument("--runs", help="folder searched for trained runs (config.json + checkpoints/) in a setting")
+    bm.add_argument("--baselines", nargs="*", default=["orca"], choices=list(BASELINES), metavar="METHOD",
+                    help="methods evaluated in every chosen setting without training: orca (ORCA), still (the robot "
+                         "that never moves: Table I's floor) (default orca; none: only the trained rows)")
     bm.add_argument("--train", nargs="+", default=[], choices=list(TRAINABLE), metavar="METHOD",
                     help=f"train these methods in every chosen setting and seed (a cell each, trained once: "
                          f"OUT/cells/METHOD-SETTING-seedS/run) ({', '.join(TRAINABLE)})")
@@ -761,6 +767,17 @@ def build_parser() -> argparse.ArgumentParser:
     where.add_argument("--merge", action="store_true",
                        help="run no cell: merge the finished ones of OUT's sweep into the table and name the rest")
     bm.set_defaults(func=cmd_benchmark)
+
+    cv = sub.add_parser("curves", help="learning curves of training runs: validation success (and return) against "
+                                       "env steps, a line per method and setting (mean over seeds, range as a band)",
+                        description="Read each run's curve.csv (validation every eval_interval env steps) and draw "
+                                    "validation success and return against env steps. Runs that differ only in their "
+                                    "seeds make one line: their mean, with their range as a band. A folder that is not "
+                                    "a run is searched for runs (e.g. a benchmark's OUT/cells).")
+    cv.add_argument("runs", nargs="+", metavar="RUN_DIR", help="run folders (holding curve.csv), or folders of them")
+    cv.add_argument("--out", default="curves.png", help="output PNG (default curves.png)")
+    cv.add_argument("--title", default="", help="the figure's title (default: what the band is)")
+    cv.set_defaults(func=cmd_curves)
 
     sp = sub.add_parser("spare", help="(started by the supervisor) a warm process that becomes a restarted role",
                         description="Import torch, TorchRL and the roles' code, then wait on stdin for the role "
@@ -820,7 +837,8 @@ def cmd_benchmark(args: argparse.Namespace) -> int:
         print((out / "table1.md").read_text())
         return 0 if rows else 1
     if args.plan:
-        spec = sweep.SweepSpec(settings=tuple(args.settings), train=tuple(args.train), seeds=tuple(args.seeds),
+        spec = sweep.SweepSpec(settings=tuple(args.settings), baselines=tuple(args.baselines),
+                               train=tuple(args.train), seeds=tuple(args.seeds),
                                minutes=args.minutes, preset=args.preset, overrides=tuple(args.overrides),
                                serial=args.serial, episodes=args.episodes, num_envs=args.num_envs)
         cells = sweep.plan(out, spec)
@@ -840,10 +858,20 @@ def cmd_benchmark(args: argparse.Namespace) -> int:
     rows = run_benchmark(out, settings=args.settings, runs=Path(args.runs) if args.runs else None,
                          train=args.train, minutes=args.minutes, preset_name=args.preset, overrides=args.overrides,
                          episodes=args.episodes, num_envs=args.num_envs, progress=not args.no_progress,
-                         seeds=args.seeds, workers=args.workers, serial=args.serial)
+                         seeds=args.seeds, workers=args.workers, serial=args.serial, baselines=args.baselines)
     print((out / "table1.md").read_text())
     failed = any((sweep.cell_dir(out, c) / "failed.json").exists() for c in sweep.all_cells(sweep.load_spec(out)))
     return 1 if failed or not rows else 0
+
+
+def cmd_curves(args: argparse.Namespace) -> int:
+    from navistar.curves import plot_curves
+
+    lines = plot_curves(args.runs, args.out, title=args.title)
+    for name, seeds in lines.items():
+        print(f"  {name}: {seeds} run(s)")
+    print(f"wrote {args.out} ({len(lines)} line(s))")
+    return 0
 
 
 def cmd_spare(args: argparse.Namespace) -> int:

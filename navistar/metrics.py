@@ -73,24 +73,47 @@ def _episode_intensity(e: EpisodeSummary, d_u: float) -> float:
     return _sigmoid(d_u * e.length / e.separation_sum - 1.0)
 
 
-def social_compliance_score(episodes: Sequence[EpisodeSummary], d_u: float,
-                            reading: str = DEFAULT_FSC_READING) -> float:
-    """F_scc under ``reading`` (FSC_READINGS): 1 when no episode has an uncomfortable step."""
+def _scc_parts(episodes: Sequence[EpisodeSummary], d_u: float, reading: str) -> tuple[float | None, float | None]:
+    """F_scc's two bracket terms under ``reading``: the mean sigmoid over U and the second term (None, None
+    when no episode has an uncomfortable step)."""
     if reading not in FSC_READINGS:
         raise ValueError(f"social score reading: must be one of {', '.join(FSC_READINGS)}, got {reading!r}")
     uncomfortable = [e for e in episodes if e.discomfort_steps > 0]
     if not uncomfortable:
-        return 1.0
+        return None, None
     if reading.startswith("episode"):
-        intensity = np.mean([_episode_intensity(e, d_u) for e in uncomfortable])
+        intensity = float(np.mean([_episode_intensity(e, d_u) for e in uncomfortable]))
     else:
-        intensity = np.mean([discomfort_intensity(e.discomfort_steps, e.discomfort_separation_sum, d_u)
-                             for e in uncomfortable])
+        intensity = float(np.mean([discomfort_intensity(e.discomfort_steps, e.discomfort_separation_sum, d_u)
+                                   for e in uncomfortable]))
     if reading.endswith("literal"):
         term = sum(e.outcome == "success" for e in episodes) / len(uncomfortable)  # K1 / K2 as printed
     else:
         term = len(uncomfortable) / len(episodes)
+    return intensity, term
+
+
+def social_compliance_score(episodes: Sequence[EpisodeSummary], d_u: float,
+                            reading: str = DEFAULT_FSC_READING) -> float:
+    """F_scc under ``reading`` (FSC_READINGS): 1 when no episode has an uncomfortable step."""
+    intensity, term = _scc_parts(episodes, d_u, reading)
+    if intensity is None or term is None:
+        return 1.0
     return float(1.0 - 0.5 * (intensity + term))
+
+
+def social_terms(episodes: Sequence[EpisodeSummary], d_u: float = 0.45,
+                 reading: str = DEFAULT_FSC_READING) -> dict[str, float | None]:
+    """F_SC's terms under ``reading`` (docs/metrics.md, "The top end"): F_time, F_scc, F_scc's mean sigmoid
+    over U (``intensity``) and second term (``scc_term``; both None when U is empty), K2 / K (``uncomfortable_share``)
+    and FF (``failure_rate``)."""
+    if not episodes:
+        raise ValueError("social_terms: no episodes")
+    intensity, term = _scc_parts(episodes, d_u, reading)
+    return {"f_time": time_score([e.nav_time for e in episodes if e.outcome == "success"]),
+            "f_scc": social_compliance_score(episodes, d_u, reading), "intensity": intensity, "scc_term": term,
+            "uncomfortable_share": sum(e.discomfort_steps > 0 for e in episodes) / len(episodes),
+            "failure_rate": sum(e.outcome != "success" for e in episodes) / len(episodes)}
 
 
 def social_score(

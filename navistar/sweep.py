@@ -10,7 +10,7 @@ keeps its own folder on the (shared) filesystem::
     OUT/cells.txt             the cell names, one a line: line i+1 is cell i
     OUT/cells/NAME/cell.json  what the cell is
     OUT/cells/NAME/cell.log   its worker's output, every attempt appended
-    OUT/cells/NAME/run/       its training run folder (config.json, checkpoints/, logs/, cluster_curve.csv)
+    OUT/cells/NAME/run/       its training run folder (config.json, checkpoints/, logs/, curve.csv, cluster_curve.csv)
     OUT/cells/NAME/attempt.json  who runs it: host, pid, start (written first by every attempt)
     OUT/cells/NAME/result.json   its metrics, checkpoint and training speed (written last: the cell is done)
     OUT/cells/NAME/failed.json   why its last attempt failed (a retry removes it)
@@ -18,7 +18,8 @@ keeps its own folder on the (shared) filesystem::
 A cell with ``result.json`` is done and never run again; every other one (failed, killed, never started)
 runs on the next invocation. Whichever way the cells ran, :func:`merge` makes the one table from the
 results (``table1.csv``: a row per method and setting, the mean over seeds and a 95 % interval where there
-are two or more; ``table1_runs.csv``: a row per cell; ``table1.md``, ``table1.png``) and names every cell
+are two or more, its rank in its setting on the unambiguous metrics; ``table1_runs.csv``: a row per cell;
+``table1.md``, ``table1.png``; ``curves.png``: the trained runs' validation curves) and names every cell
 that is missing: why, and where its log is. A worker that is killed leaves ``attempt.json`` without a result:
 the pool reports the signal, the merge reports a worker that is gone.
 """
@@ -48,6 +49,8 @@ from typing import Any
 from tqdm import tqdm
 
 from navistar.benchmark import (
+    BASELINES,
+    METHOD_CHANGES,
     METHOD_PRESET,
     METRICS,
     SETTING_FIELDS,
@@ -60,6 +63,7 @@ from navistar.benchmark import (
     method_of,
     paper_value,
     plot,
+    ranks,
 )
 from runtime.config import Config, ConfigError, doc
 from runtime.files import atomic_write_text
@@ -75,6 +79,8 @@ class SweepSpec(Config):
 
     settings: tuple[str, ...] = field(default=SETTING_NAMES, metadata=doc(
         "Table I columns (fov90 fov180 fov360 humans10 humans15 humans20; humans10 is fov360's environment)"))
+    baselines: tuple[str, ...] = field(default=("orca",), metadata=doc(
+        "methods evaluated in every setting without training: orca, still (the robot that never moves)"))
     train: tuple[str, ...] = field(default=(), metadata=doc(
         "methods trained in every setting and seed (navistar.benchmark.TRAINABLE)"))
     seeds: tuple[int, ...] = field(default=(0,), metadata=doc("training seeds: one run per method, setting, seed"))
@@ -92,6 +98,12 @@ class SweepSpec(Config):
         unknown = [s for s in self.settings if s not in SETTING_NAMES]
         if unknown:
             raise ConfigError(f"settings: unknown {unknown} (known: {', '.join(SETTING_NAMES)})")
+        unknown = [b for b in self.baselines if b not in BASELINES]
+        if unknown:
+            raise ConfigError(f"baselines: unknown {unknown} (known: {', '.join(BASELINES)})")
+        self._require(len(set(self.baselines)) == len(self.baselines), "baselines", "names a method twice")
+        self._require(bool(self.baselines or self.train or self.runs), "baselines",
+                      "no baseline, no trained method (train) and no runs: the sweep has no cell")
         bad = [m for m in self.train if m not in TRAINABLE]
         if bad:
             raise ConfigError(f"train: unknown method(s) {bad} (trainable: {', '.join(TRAINABLE)})")
@@ -113,15 +125,15 @@ class SweepSpec(Config):
 class Cell:
     """One independent run of a sweep."""
 
-    method: str  # "orca", a TRAINABLE method, or "run" (a trained run found under --runs)
+    method: str  # a BASELINES method ("orca", "still"), a TRAINABLE one, or "run" (a trained run found under --runs)
     setting: str  # the evaluated setting (fov360 stands for humans10 too)
     seed: int | None = None  # the training seed (None: nothing is trained)
     checkpoint: str = ""  # a found run's checkpoint
 
     @property
     def name(self) -> str:
-        if self.method == "orca":
-            return f"orca-{self.setting}"
+        if self.method in BASELINES:
+            return f"{self.method}-{self.setting}"
         if self.method == "run":  # the run folder's name, and a digest: two folders may share a name
             run = Path(self.checkpoint).parents[1].name
             return f"run-{run}-{hashlib.sha1(self.checkpoint.encode()).hexdigest()[:8]}"
@@ -140,10 +152,10 @@ class CellError(RuntimeError):
 
 
 def sweep_cells(spec: SweepSpec) -> list[Cell]:
-    """The spec's cells in a fixed order (ORCA per setting, then method x setting x seed): index i is the same
-    cell wherever it runs."""
+    """The spec's cells in a fixed order (each baseline per setting, then method x setting x seed): index i is the
+    same cell wherever it runs."""
     evaluated = evaluated_settings(spec.settings)
-    cells = [Cell("orca", s.name) for s in evaluated]
+    cells = [Cell(b, s.name) for b in spec.baselines for s in evaluated]
     cells += [Cell(m, s.name, seed) for m in spec.train for s in evaluated for seed in spec.seeds]
     return cells
 
@@ -161,9 +173,9 @@ def found_cells(spec: SweepSpec) -> list[Cell]:
 
 def train_config(spec: SweepSpec, method: str, setting: Setting, seed: int):
     """The training config of ``method`` in ``setting`` with ``seed`` (the preset, the method's own learner
-    settings, the overrides, then the setting's environment)."""
+    settings and config changes, the overrides, then the setting's environment)."""
     from crowd_env.config import EnvConfig
-    from navistar.training import TrainConfig
+    from navistar.training import TrainConfig, _merge
 
     encoder, reward = TRAINABLE[method]
     base = TrainConfig.preset(spec.preset)
@@ -171,6 +183,8 @@ def train_config(spec: SweepSpec, method: str, setting: Setting, seed: int):
         own = TrainConfig.preset(METHOD_PRESET[method])
         base = base.replace(learner=own.learner, updates_per_step=own.updates_per_step,
                             warmup_steps=own.warmup_steps, reward=own.reward)
+    if method in METHOD_CHANGES:  # the controls: the sparse reward, the learned one without prior and dominance
+        base = TrainConfig.from_dict(_merge(base.to_dict(), METHOD_CHANGES[method]))
     try:
         base = base.with_overrides(list(spec.overrides))
     except ConfigError as err:
@@ -246,11 +260,11 @@ def run_cell(out: Path, spec: SweepSpec, cell: Cell, progress: bool = False) -> 
     folder = cell_dir(out, cell)
     setting = next(s for s in SETTINGS if s.name == cell.setting)
     speed: dict[str, Any] = {}
-    if cell.method == "orca":
-        from crowd_env.orca_policy import OrcaPolicy
+    if cell.method in BASELINES:
+        from crowd_env.orca_policy import OrcaPolicy, StandStillPolicy
 
-        env, checkpoint, label = setting.env(), "", "ORCA"
-        policy = OrcaPolicy(env)
+        env, checkpoint, label = setting.env(), "", BASELINES[cell.method]
+        policy = (OrcaPolicy if cell.method == "orca" else StandStillPolicy)(env)
     else:
         from crowd_env.config import EnvConfig
         from learner.agent import load_policy
@@ -595,7 +609,7 @@ def mean_ci95(values: Sequence[float]) -> tuple[float, float | None]:
 
 RUN_COLUMNS = ("cell", "method", "setting", "seed", "fov_deg", "num_humans", "episodes", *METRICS, "updates",
                "env_steps", "train_s", "updates_per_s", "eval_s", "host", "checkpoint")
-TABLE_COLUMNS = ("method", "setting", "fov_deg", "num_humans", "episodes", "seeds",
+TABLE_COLUMNS = ("method", "setting", "rank", "fov_deg", "num_humans", "episodes", "seeds",
                  *[c for m in METRICS for c in (m, f"{m}_ci95")], "paper_social_score", "updates_per_s",
                  "checkpoint")
 
@@ -637,6 +651,8 @@ def merge(out: Path, spec: SweepSpec, cells: Sequence[Cell], progress: bool = Tr
             speeds = [float(m["updates_per_s"]) for m in members if m.get("updates_per_s") is not None]
             entry["updates_per_s"] = round(sum(speeds) / len(speeds), 3) if speeds else None
             table.append(entry)
+        for entry, rank in zip(table, ranks(table), strict=True):  # within its setting, unambiguous metrics only
+            entry["rank"] = rank
         _write_csv(out / "table1.csv", TABLE_COLUMNS, table)
         rows = [{k: "" if v is None else str(v) for k, v in r.items()} for r in table]
         rows += [{**r, "setting": "humans10", "paper_social_score": str(paper_value(r["method"], SETTINGS[3]) or "")}
@@ -650,11 +666,27 @@ def merge(out: Path, spec: SweepSpec, cells: Sequence[Cell], progress: bool = Tr
         partial = out / "table1.partial.png"
         plot(rows, chosen, partial)
         os.replace(partial, out / "table1.png")
+        curves = write_curves(out, results)
     for line in missing:
         print(f"benchmark: missing cell {line}", file=sys.stderr)
     print(f"benchmark: {len(results)} of {len(cells)} cells in {out / 'table1.csv'}, {out / 'table1.md'} and "
-          f"{out / 'table1.png'} (one row per cell: {out / 'table1_runs.csv'})")
+          f"{out / 'table1.png'} (one row per cell: {out / 'table1_runs.csv'})"
+          + (f"; learning curves of {curves} run(s) in {out / 'curves.png'}" if curves else ""))
     return rows
+
+
+def write_curves(out: Path, results: Sequence[dict[str, Any]]) -> int:
+    """``OUT/curves.png``: the validation curves of the results' trained runs (navistar.curves), a line per method
+    and setting over its seeds; returns the number of runs drawn (0: none has a validation row, nothing written)."""
+    from navistar.curves import plot_curves, read_run
+
+    folders = [Path(r["checkpoint"]).parents[1] for r in results if r.get("checkpoint")]
+    folders = [f for f in dict.fromkeys(folders) if (f / "curve.csv").is_file() and read_run(f).rows]
+    if not folders:
+        return 0
+    plot_curves(folders, out / "curves.png", title="Table I's trained runs: validation curves, mean over seeds, "
+                                                   "band = their range")
+    return len(folders)
 
 
 def _write_csv(path: Path, columns: Sequence[str], rows: list[dict[str, Any]]) -> None:

@@ -14,11 +14,11 @@ from dataclasses import field
 from typing import Any, Literal
 
 from crowd_env.config import PRESETS as ENV_PRESETS
-from crowd_env.config import EnvConfig
+from crowd_env.config import SPARSE_REWARD, EnvConfig
 from learner.config import LearnerConfig
 from navistar.cluster import ClusterConfig
 from networks.config import EncoderConfig
-from reward_model.config import RewardModelConfig
+from reward_model.config import NO_OUTCOME_PRIOR, RewardModelConfig
 from runtime.config import Config, ConfigError, doc
 
 __all__ = ["TRAIN_PRESETS", "TrainConfig"]
@@ -272,6 +272,13 @@ TRAIN_PRESETS: dict[str, dict[str, Any]] = {
         "time_budget_s": None,
         "eval_interval": 10_000,
     },
+    # paper-cpu's three controls (what preferences add), each at paper-cpu's scenario, encoder and budget:
+    # STAR + SAC on the sparse outcome-only reward (arrival +1, collision -0.25, timeout 0, nothing between);
+    "paper-cpu-sparse": {"env": {"reward": SPARSE_REWARD}, "reward": {"kind": "handcrafted"}},
+    # the learned reward with neither the outcome prior nor outcome dominance (the paper's plain eq. 19, r̂ as is);
+    "paper-cpu-no-prior": {"reward": NO_OUTCOME_PRIOR},
+    # STAR + SAC on the handcrafted (DSRNN-style shaped) reward: the paper's reason to learn one from preferences.
+    "paper-cpu-handcrafted": {"reward": {"kind": "handcrafted"}},
     # NaviSTAR as the paper trains it: STAR encoder at the official sizes, SAC on the learned
     # (preference) reward with the scripted teacher, the paper's open space (10 humans, 8 m circle,
     # 18 m goal, 4-step history). Sized for many cores: STAR-paper runs ~0.1 updates/s on one CPU core
@@ -304,7 +311,8 @@ TRAIN_PRESETS: dict[str, dict[str, Any]] = {
 
 # Presets that refine another one (applied over it).
 PRESET_BASES: dict[str, str] = {"quick-mlp": "quick", "quick-sarl": "quick", "quick-cadrl": "quick",
-                                "quick-ppo": "quick", "paper-cpu": "quick"}
+                                "quick-ppo": "quick", "paper-cpu": "quick", "paper-cpu-sparse": "paper-cpu",
+                                "paper-cpu-no-prior": "paper-cpu", "paper-cpu-handcrafted": "paper-cpu"}
 
 
 def _preset_dict(name: str) -> dict[str, Any]:

@@ -73,6 +73,11 @@ NAMED_TEACHERS: dict[str, dict[str, float]] = {
 }
 
 
+# The learned reward without what this project adds to the paper's (issue 29's control): no prior on the outcome
+# values' signs (the paper's plain eq. 19) and no outcome dominance (SAC gets r̂ as it is, standardised and scaled).
+NO_OUTCOME_PRIOR = {"outcome_prior": False, "outcome_dominance": False}
+
+
 @dataclasses.dataclass(frozen=True)
 class RewardModelConfig(Config):
     """Preference-based reward learning (PEBBLE/B-Pref/FAPL style; see docs/reward_model.md)."""

@@ -15,7 +15,7 @@ if TYPE_CHECKING:
 log = logging.getLogger("navistar.runners")
 
 CURVE_COLUMNS = ("wall_time_s", "env_steps", "updates", "val_success_rate", "val_collision_rate",
-                 "val_timeout_rate", "val_nav_time", "val_social_score")
+                 "val_timeout_rate", "val_nav_time", "val_social_score", "val_return")
 
 
 class Validation:
@@ -31,8 +31,12 @@ class Validation:
         self.cfg, self.writer = cfg, writer
         self.curve_path, self.best_path = run_dir / "curve.csv", run_dir / "checkpoints" / "best.pt"
         self.best, self.next_at, self.last = -1.0, cfg.eval_interval, None
-        if self.curve_path.exists():  # a resumed run: continue its curve and its best
-            rows = self.curve_path.read_text().splitlines()[1:]
+        self.columns = CURVE_COLUMNS
+        if self.curve_path.exists():  # a resumed run: continue its curve (in its own columns) and its best
+            lines = self.curve_path.read_text().splitlines()
+            rows = lines[1:]
+            if lines and lines[0]:
+                self.columns = tuple(lines[0].split(","))
             values = [float(r.split(",")[3]) for r in rows if r]
             self.best = max(values, default=-1.0)
             if rows:
@@ -46,8 +50,10 @@ class Validation:
             return
         self.next_at = (steps // every + 1) * every
         self.last = m = self.evaluate(loop)
-        row = [loop.elapsed_s(), steps, loop.agent.num_updates, m["success_rate"], m["collision_rate"],
-               m["timeout_rate"], m["nav_time"], m.get("social_score")]
+        values = {"wall_time_s": loop.elapsed_s(), "env_steps": steps, "updates": loop.agent.num_updates,
+                  **{f"val_{k}": m.get(k) for k in ("success_rate", "collision_rate", "timeout_rate", "nav_time",
+                                                    "social_score", "return")}}
+        row = [values.get(c) for c in self.columns]
         line = ",".join("" if v is None else f"{v:.6g}" if isinstance(v, float) else str(v) for v in row) + "\n"
         try:
             with open(self.curve_path, "a") as fh:
