@@ -745,9 +745,10 @@ def build_parser() -> argparse.ArgumentParser:
     bm.add_argument("--no-progress", action="store_true", help="no progress bars")
     where = bm.add_argument_group(
         "where the cells run",
-        "A cell is ORCA in a setting, a --train method in a setting with one seed, or a --runs run; each has its "
-        "folder OUT/cells/NAME (log, run folder, result). Cells with a result are never run again; failed, "
-        "killed and new ones run on the next invocation. Every way of running merges into the same table.")
+        "A cell is a --baselines method (ORCA, the stand-still robot) in a setting, a --train method in a "
+        "setting with one seed, or a --runs run; each has its folder OUT/cells/NAME (log, run folder, "
+        "result). Cells with a result are never run again; failed, killed and new ones run on the next "
+        "invocation. Every way of running merges into the same table.")
     where.add_argument("--workers", type=_integer_at_least(0, "must be >= 0, got {}"), default=1, metavar="N",
                        help="run N cells at a time on this machine, each in its own process (default 1; 0: one "
                             "after another in this process)")

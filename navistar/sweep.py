@@ -1,10 +1,10 @@
 """Table I as a sweep of independent cells: a local pool, a Slurm job array or a Kubernetes Indexed Job.
 
-A **cell** is one run of the benchmark: ORCA in a setting, a method trained in a setting with one seed
-(then evaluated), or a trained run found under ``--runs`` (evaluated). The cells of a sweep are a function
-of its :class:`SweepSpec` alone (:func:`sweep_cells`, found runs after them), so cell ``i`` is the same cell
-on every machine: a Slurm array task and a Kubernetes completion index each run cell ``i``. Every cell
-keeps its own folder on the (shared) filesystem::
+A **cell** is one run of the benchmark: a baseline (ORCA, the robot that stands still) in a setting, a method
+trained in a setting with one seed (then evaluated), or a trained run found under ``--runs`` (evaluated). The
+cells of a sweep are a function of its :class:`SweepSpec` alone (:func:`sweep_cells`, found runs after them), so
+cell ``i`` is the same cell on every machine: a Slurm array task and a Kubernetes completion index each run cell
+``i``. Every cell keeps its own folder on the (shared) filesystem::
 
     OUT/sweep.json            the spec (written by `navistar benchmark`, `--plan` or the first array task)
     OUT/cells.txt             the cell names, one a line: line i+1 is cell i
