@@ -22,6 +22,7 @@ from learner.checkpoint import CheckpointError
 from learner.checkpoint import load_checkpoint as _read_checkpoint
 from learner.checkpoint import save_checkpoint as _write_checkpoint
 from learner.config import LearnerConfig
+from learner.flat import FlatParameters, clip_flat_grads, flat_grad_norm
 from learner.rewards import EnvironmentReward, RewardFunction, relabel
 from learner.sac import ACTOR_FEATURES, FEATURES, build_actor, build_loss, build_qvalue
 from networks.config import EncoderConfig, build_encoder
@@ -267,14 +268,26 @@ class SacAgent(EncoderActorAgent):
         self._encode_online, self._encode_target = self.encoder, self.target_encoder
         self._critic_graph = self._maybe_compile(self._critic_pass)
         self._actor_graph = self._maybe_compile(self._actor_pass)
-        self.target_updater = SoftUpdate(self.loss, tau=cfg.tau)
+        # Registers with TorchRL that the target heads are updated (else every loss call warns); the update itself
+        # is _update_targets, one lerp per flat group, the same arithmetic as SoftUpdate.step.
+        SoftUpdate(self.loss, tau=cfg.tau)
         self.actor_params = list(self.loss.actor_network_params.values(True, True))
-        self.critic_params = [
-            *self.loss.qvalue_network_params.values(True, True), *self.encoder.parameters()
-        ]
-        # Fused Adam: one kernel per optimiser instead of a dozen small ops per parameter tensor.
-        self.actor_optim = torch.optim.Adam(self.actor_params, lr=cfg.actor_lr, fused=True)
-        self.critic_optim = torch.optim.Adam(self.critic_params, lr=cfg.critic_lr, fused=True)
+        q_keys = list(self.loss.qvalue_network_params.keys(True, True))
+        q_params = [self.loss.qvalue_network_params.get(k) for k in q_keys]
+        self.critic_params = [*q_params, *self.encoder.parameters()]
+        # Each group of parameters lives in one flat tensor (learner.flat): the optimiser steps, the clip, the
+        # zeroing and the Polyak update are one operator per group, not one per parameter tensor. The Q heads and
+        # the encoder are separate groups because PEBBLE's critic reset restarts the heads' Adam state alone.
+        self._flat_q = FlatParameters(q_params)
+        self._flat_encoder = FlatParameters(list(self.encoder.parameters()))
+        self._flat_actor = FlatParameters(self.actor_params)
+        self._flat_target_q = FlatParameters(
+            [self.loss.target_qvalue_network_params.get(k) for k in q_keys], requires_grad=False)
+        self._flat_target_encoder = FlatParameters(list(self.target_encoder.parameters()), requires_grad=False)
+        self._critic_flats = (self._flat_q, self._flat_encoder)
+        # Fused Adam over the flat tensors: one kernel per group.
+        self.actor_optim = torch.optim.Adam([self._flat_actor.data], lr=cfg.actor_lr, fused=True)
+        self.critic_optim = torch.optim.Adam([f.data for f in self._critic_flats], lr=cfg.critic_lr, fused=True)
         self.alpha_optim = torch.optim.Adam([self.loss.log_alpha], lr=cfg.alpha_lr, fused=True)
         self.reward_fn: RewardFunction = reward_fn or EnvironmentReward()
         self.num_updates = 0
@@ -316,8 +329,7 @@ class SacAgent(EncoderActorAgent):
             ours = getattr(self.loss, container)
             for key, value in fresh.qvalue_network_params.items(True, True):
                 ours.get(key).data.copy_(value.data)
-        for param in self.loss.qvalue_network_params.values(True, True):
-            self.critic_optim.state.pop(param, None)  # fresh Adam moments for the heads; the encoder's stay
+        self.critic_optim.state.pop(self._flat_q.data, None)  # fresh Adam moments for the heads; the encoder's stay
 
     # ------------------------------------------------------------------ update
     def _features(self, encoder: torch.nn.Module, agents: torch.Tensor, visible: torch.Tensor,
@@ -380,18 +392,19 @@ class SacAgent(EncoderActorAgent):
         loss_q, td_error, features = self._critic_graph(
             tuple(batch.get(k) for k in OBS_KEYS), tuple(nxt.get(k) for k in OBS_KEYS), batch.get("action"),
             reward, nxt.get("done"), nxt.get("terminated"))
-        self.critic_optim.zero_grad(set_to_none=True)
+        for flat in self._critic_flats:
+            flat.zero_grad()
         loss_q.backward()
         stats = {"loss_qvalue": loss_q.detach(), "td_error": td_error}
-        stats["grad_norm_critic"] = self._clip(self.critic_params)
+        stats["grad_norm_critic"] = self._clip_flat(self._critic_flats)
         self.critic_optim.step()
 
         # Actor and temperature, on detached features (no gradient into the encoder).
         if self.num_updates % cfg.actor_update_interval == 0:
             loss_actor, log_prob = self._actor_graph(features)
-            self.actor_optim.zero_grad(set_to_none=True)
+            self._flat_actor.zero_grad()
             loss_actor.backward()
-            stats["grad_norm_actor"] = self._clip(self.actor_params)
+            stats["grad_norm_actor"] = self._clip_flat((self._flat_actor,))
             self.actor_optim.step()
             loss_alpha = self.loss.alpha_loss(log_prob.detach()).mean()
             self.alpha_optim.zero_grad(set_to_none=True)
@@ -402,18 +415,24 @@ class SacAgent(EncoderActorAgent):
 
         self.num_updates += 1
         if self.num_updates % cfg.target_update_interval == 0:
-            self.target_updater.step()
-            self._update_target_encoder()
+            self._update_targets()
         stats.update(alpha=self.loss.log_alpha.detach().exp(), reward_mean=reward.mean())
         values = torch.stack([v.float().reshape(()) for v in stats.values()]).tolist()  # one device sync
         return {**dict(zip(stats, values, strict=True)), "reward_version": float(self.reward_fn.version)}
 
+    def _clip_flat(self, flats: tuple[FlatParameters, ...]) -> torch.Tensor:
+        """Clip (if configured) and return the gradient norm of ``flats``, as a tensor (read with the stats)."""
+        if self.config.max_grad_norm > 0:
+            return clip_flat_grads(flats, self.config.max_grad_norm)
+        return flat_grad_norm(flats)
+
     @torch.no_grad()
-    def _update_target_encoder(self) -> None:
-        target = list(self.target_encoder.parameters())
-        online = list(self.encoder.parameters())
-        if target:
-            torch._foreach_lerp_(target, online, self.config.tau)
+    def _update_targets(self) -> None:
+        """Polyak: target <- target + tau (online - target), for the Q heads and the encoder (as TorchRL's
+        SoftUpdate and a per-tensor lerp did, one operator per group)."""
+        tau = self.config.tau
+        self._flat_target_q.data.lerp_(self._flat_q.data, tau)
+        self._flat_target_encoder.data.lerp_(self._flat_encoder.data, tau)
         for tb, ob in zip(self.target_encoder.buffers(), self.encoder.buffers(), strict=True):
             tb.copy_(ob)
 
@@ -433,10 +452,42 @@ class SacAgent(EncoderActorAgent):
         self.encoder.load_state_dict(state["encoder"])
         self.target_encoder.load_state_dict(state["target_encoder"])
         self.loss.load_state_dict(state["loss"])
-        self.actor_optim.load_state_dict(state["actor_optim"])
-        self.critic_optim.load_state_dict(state["critic_optim"])
+        for flat in (self._flat_q, self._flat_encoder, self._flat_actor, self._flat_target_q,
+                     self._flat_target_encoder):
+            flat.check()  # loading copied into the flat tensors (a replaced tensor would silently stop training)
+        self.actor_optim.load_state_dict(flat_optimizer_state(state["actor_optim"], [self._flat_actor]))
+        self.critic_optim.load_state_dict(flat_optimizer_state(state["critic_optim"], list(self._critic_flats)))
         self.alpha_optim.load_state_dict(state["alpha_optim"])
         self.num_updates = int(state["num_updates"])
+
+
+def flat_optimizer_state(saved: dict[str, Any], flats: list[FlatParameters]) -> dict[str, Any]:
+    """An Adam state dict in the flat layout (one entry per ``flats`` group): as saved if it is already, else
+    converted from a checkpoint written with one entry per parameter tensor (before learner.flat): each group's
+    moments are its parameters' concatenated, zeros where a parameter had none, and its step their largest."""
+    groups = saved["param_groups"]
+    if len(groups) != 1 or len(groups[0]["params"]) == len(flats):
+        return saved
+    expected = sum(len(f.params) for f in flats)
+    indices = groups[0]["params"]
+    if len(indices) != expected:
+        raise CheckpointError(f"optimiser state: {len(indices)} parameters saved, this agent has {expected} "
+                              f"(in {len(flats)} groups)")
+    state: dict[int, dict[str, Any]] = {}
+    start = 0
+    for index, flat in enumerate(flats):
+        members = [saved["state"].get(i) for i in indices[start:start + len(flat.params)]]
+        start += len(flat.params)
+        if not any(members):
+            continue
+        steps = [m["step"] for m in members if m]
+        moments = {}
+        for name in ("exp_avg", "exp_avg_sq"):
+            moments[name] = torch.cat([(m[name] if m else torch.zeros_like(p)).reshape(-1).to(flat.data)
+                                       for m, p in zip(members, flat.params, strict=True)])
+        step = max(steps, key=float)
+        state[index] = {"step": step.clone() if torch.is_tensor(step) else step, **moments}
+    return {"state": state, "param_groups": [{**groups[0], "params": list(range(len(flats)))}]}
 
 
 def agent_class(encoder_config: EncoderConfig, learner_config: LearnerConfig | None = None) -> type[AgentBase]:

@@ -604,11 +604,10 @@ def test_pebble_exploration_reward_until_the_first_weights_then_critic_reset():
     assert torch.equal(q_after, agent.loss.target_qvalue_network_params.get(q_key))
     assert all(torch.equal(a, b) for a, b in zip(encoder_before, agent.encoder.parameters(), strict=True))
     assert all(torch.equal(a, b) for a, b in zip(actor_before, agent.actor_params, strict=True))
-    state = agent.critic_optim.state  # the heads' Adam moments are gone, the encoder's kept
-    assert not any(p in state for p in agent.loss.qvalue_network_params.values(True, True))
-    # (every encoder parameter the update reached; at T = 1 the temporal q/k projections have no gradient)
-    trained = [p for p in agent.encoder.parameters() if p.grad is not None]
-    assert trained and all(p in state for p in trained)
+    # The heads' Adam moments are gone, the encoder's kept (each group lives in one flat tensor: learner.flat).
+    heads, encoder = agent.critic_optim.param_groups[0]["params"]
+    assert heads not in agent.critic_optim.state
+    assert float(agent.critic_optim.state[encoder]["exp_avg_sq"].abs().sum()) > 0
     agent.set_reward_function(reward)
     q_reset = q_after.detach().clone()
     assert math.isfinite(agent.update(batch)["loss_qvalue"])
