@@ -279,6 +279,9 @@ class SacAgent(EncoderActorAgent):
         self.reward_fn: RewardFunction = reward_fn or EnvironmentReward()
         self.num_updates = 0
         self.loaded_reward_version = 0  # of the checkpoint this agent resumed; kept in later checkpoints
+        # Data-parallel replicas (learner.data_parallel): averages each gradient phase's gradients across the
+        # replicas in place, between backward and the optimiser step; None for one learner.
+        self.grad_reduce: Callable[[list[torch.Tensor]], None] | None = None
 
     @torch.no_grad()
     def q_values(self, batch: TensorDictBase) -> torch.Tensor:
@@ -382,20 +385,25 @@ class SacAgent(EncoderActorAgent):
             reward, nxt.get("done"), nxt.get("terminated"))
         self.critic_optim.zero_grad(set_to_none=True)
         loss_q.backward()
+        if self.grad_reduce is not None:
+            self.grad_reduce(self.critic_params)
         stats = {"loss_qvalue": loss_q.detach(), "td_error": td_error}
         stats["grad_norm_critic"] = self._clip(self.critic_params)
         self.critic_optim.step()
 
-        # Actor and temperature, on detached features (no gradient into the encoder).
+        # Actor and temperature, on detached features (no gradient into the encoder). The temperature's gradient
+        # reads only the actor's log-probabilities, so both are computed before either step (one all-reduce).
         if self.num_updates % cfg.actor_update_interval == 0:
             loss_actor, log_prob = self._actor_graph(features)
             self.actor_optim.zero_grad(set_to_none=True)
             loss_actor.backward()
-            stats["grad_norm_actor"] = self._clip(self.actor_params)
-            self.actor_optim.step()
             loss_alpha = self.loss.alpha_loss(log_prob.detach()).mean()
             self.alpha_optim.zero_grad(set_to_none=True)
             loss_alpha.backward()
+            if self.grad_reduce is not None:
+                self.grad_reduce([*self.actor_params, self.loss.log_alpha])
+            stats["grad_norm_actor"] = self._clip(self.actor_params)
+            self.actor_optim.step()
             self.alpha_optim.step()
             stats.update(loss_actor=loss_actor.detach(), loss_alpha=loss_alpha.detach(),
                          entropy=-log_prob.detach().mean())
