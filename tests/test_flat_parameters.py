@@ -110,7 +110,7 @@ def test_a_checkpoint_in_the_per_tensor_layout_resumes_with_the_same_moments(bat
                   else torch.zeros(p.numel()) for p in old.agent.encoder.parameters()]
     torch.testing.assert_close(moments, torch.cat(per_tensor))
     assert float(fresh.critic_optim.state[heads]["step"]) == 2
-    assert [p.data_ptr() for p in fresh.encoder.parameters()][0] == encoder.data_ptr()  # still views
+    assert next(p.data_ptr() for p in fresh.encoder.parameters()) == encoder.data_ptr()  # still views
     fresh.update(batch)  # and it trains on
     with pytest.raises(Exception, match="parameters saved"):
         flat_optimizer_state({"state": {}, "param_groups": [{"params": [0, 1, 2]}]},
