@@ -194,26 +194,27 @@ def timed_update(agent, batch) -> dict[str, float]:
     loss_q, td_error, features = agent._critic_graph(
         tuple(batch.get(k) for k in OBS_KEYS), tuple(nxt.get(k) for k in OBS_KEYS), batch.get("action"),
         reward, nxt.get("done"), nxt.get("terminated"))
-    agent.critic_optim.zero_grad(set_to_none=True)
+    for flat in agent._critic_flats:
+        flat.zero_grad()
     loss_q.backward()
     t2 = clock()  # a data-parallel learner all-reduces the critic's gradients here
-    stats = {"loss_qvalue": loss_q.detach(), "td_error": td_error, "grad_norm_critic": agent._clip(agent.critic_params)}
+    stats = {"loss_qvalue": loss_q.detach(), "td_error": td_error,
+             "grad_norm_critic": agent._clip_flat(agent._critic_flats)}
     agent.critic_optim.step()
     t3 = clock()
     loss_actor, log_prob = agent._actor_graph(features)
-    agent.actor_optim.zero_grad(set_to_none=True)
+    agent._flat_actor.zero_grad()
     loss_actor.backward()
     loss_alpha = agent.loss.alpha_loss(log_prob.detach()).mean()
     agent.alpha_optim.zero_grad(set_to_none=True)
     loss_alpha.backward()
     t4 = clock()  # ... and the actor's and the temperature's here
-    stats["grad_norm_actor"] = agent._clip(agent.actor_params)
+    stats["grad_norm_actor"] = agent._clip_flat((agent._flat_actor,))
     agent.actor_optim.step()
     agent.alpha_optim.step()
     t5 = clock()
     agent.num_updates += 1
-    agent.target_updater.step()
-    agent._update_target_encoder()
+    agent._update_targets()
     t6 = clock()
     stats.update(loss_actor=loss_actor.detach(), loss_alpha=loss_alpha.detach(), alpha=agent.loss.log_alpha.exp(),
                  reward_mean=reward.mean())

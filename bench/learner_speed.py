@@ -154,11 +154,12 @@ def path_difference(eager: SacAgent, compiled: SacAgent, batch) -> tuple[float, 
         obs, next_obs = (tuple(td.get(k) for k in ("agents", "visible", "robot")) for td in (batch, nxt))
         loss, _, _ = agent._critic_graph(obs, next_obs, batch.get("action"), nxt.get("reward"), nxt.get("done"),
                                          nxt.get("terminated"))
-        agent.critic_optim.zero_grad(set_to_none=True)
+        for flat in agent._critic_flats:  # every critic gradient is a view into these (learner.flat)
+            flat.zero_grad()
         loss.backward()
-        out.append((loss.detach(), [p.grad.clone() if p.grad is not None else torch.zeros_like(p)
-                                    for p in agent.critic_params]))
-        agent.critic_optim.zero_grad(set_to_none=True)
+        out.append((loss.detach(), [p.grad.clone() for p in agent.critic_params]))
+        for flat in agent._critic_flats:
+            flat.zero_grad()
     loss_diff = float((out[0][0] - out[1][0]).abs())
     grad_diff = max(float((a - b).abs().max()) for a, b in zip(out[0][1], out[1][1], strict=True))
     return loss_diff, grad_diff
