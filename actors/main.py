@@ -10,10 +10,8 @@ from collections.abc import Callable
 
 import torch
 
-from actors.policy import build_policy
-from actors.worker import ActorConfig, ActorWorker
+from actors.worker import ActorConfig, ActorPolicy, ActorWorker
 from crowd_env.config import EnvConfig
-from networks.config import EncoderConfig
 from protocol import Keys
 from runtime.config import ConfigError
 from runtime.interfaces import ReplayPace
@@ -56,20 +54,18 @@ def actor_seed(run_seed: int, index: int, restarts: int) -> int:
     return run_seed * 1_000_003 + index * 7919 + restarts
 
 
-def run_actor(env: EnvConfig, encoder: EncoderConfig, actor_hidden: tuple[int, ...], cfg: ActorConfig,
-              keys: Keys, zenoh_cfg: ZenohConfig, actor_id: str, seed: int,
-              wait_for: tuple[str, ...] = (), gamma: float = 0.99) -> int:
-    """``navistar actor``: until the supervisor's stop. ``wait_for``: roles that must be up before streaming
-    (the reward model of a learned-reward run cuts its segments from the same stream); ``gamma``: the
-    value-network baselines' lookahead discount (the learner's)."""
+def run_actor(env: EnvConfig, policy: ActorPolicy, cfg: ActorConfig, keys: Keys, zenoh_cfg: ZenohConfig, actor_id: str,
+              seed: int, wait_for: tuple[str, ...] = ()) -> int:
+    """``navistar actor``: until the supervisor's stop. ``policy``: the actor's copy of the run's policy (its
+    method builder makes it, navistar.builders); ``wait_for``: roles that must be up before streaming (the reward
+    model of a learned-reward run cuts its segments from the same stream)."""
     from runtime.node import Node
     from runtime.transport import ZenohExperienceSink, ZenohReplayPace, ZenohWeightsSource
 
     torch.set_num_threads(cfg.torch_threads)
     node = Node("actor", actor_id, keys, zenoh_cfg)
     sink = ZenohExperienceSink(node, actor_id)
-    worker = ActorWorker(actor_id, env, cfg, build_policy(env, encoder, actor_hidden, gamma, seed=seed), sink,
-                         ZenohWeightsSource(node), seed=seed)
+    worker = ActorWorker(actor_id, env, cfg, policy, sink, ZenohWeightsSource(node), seed=seed)
     pace = ZenohReplayPace(node, consumers=wait_for, sent=sink.sent)
     loop = ActorLoop(worker, pace, node.report, node.rejections.reject)
     try:

@@ -1,21 +1,46 @@
-"""The actor's copy of the policy: encoder + tanh-normal head, loaded from ``weights`` messages."""
+"""The actor's copies of a policy, loaded from ``weights`` messages: an encoder + tanh-normal head (SAC, PPO) or
+a value network's lookahead (CADRL, SARL). Which one a run uses is its method builder's choice
+(``navistar.builders``); the weight names and the head's acting are :mod:`networks.policy`'s, shared with the
+learner."""
 
 from __future__ import annotations
 
 import numpy as np
 import torch
-from tensordict import TensorDict
-from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from crowd_env.config import EnvConfig
-from networks.actor import ACTOR_FEATURES, build_actor
+from networks.actor import build_actor
 from networks.config import EncoderConfig, build_encoder
+from networks.policy import encoder_actor_modules, policy_state, sample_action, value_modules
 from protocol.codec import Message
 from protocol.messages import fingerprint
 
 
-class NetworkPolicy:
-    """Inference-only policy network; weights named ``encoder.*`` and ``actor.*`` (see learner.service)."""
+class _LoadsWeights:
+    """Installs ``weights`` messages into the parts :meth:`policy_modules` names (networks.policy)."""
+
+    fingerprint: str
+    version: int
+
+    def policy_modules(self) -> dict[str, torch.nn.Module]:
+        raise NotImplementedError
+
+    def _float_state(self) -> dict[str, torch.Tensor]:
+        return policy_state(self.policy_modules())
+
+    def load_weights(self, message: Message) -> None:
+        """Install a ``weights`` message; ValueError if it was made for another architecture."""
+        if message.meta["fingerprint"] != self.fingerprint:
+            raise ValueError(f"weights v{message.meta['version']}: architecture fingerprint "
+                             f"{message.meta['fingerprint']} does not match this policy's {self.fingerprint}")
+        with torch.no_grad():
+            for name, tensor in self._float_state().items():
+                tensor.copy_(torch.from_numpy(np.array(message.arrays[name])))
+        self.version = int(message.meta["version"])
+
+
+class NetworkPolicy(_LoadsWeights):
+    """Inference-only policy network; weights named ``encoder.*`` and ``actor.*`` (networks.policy)."""
 
     def __init__(self, env_config: EnvConfig, encoder_config: EncoderConfig, actor_hidden: tuple[int, ...]) -> None:
         self.encoder = build_encoder(encoder_config, env_config.history_length, env_config.num_humans + 1).eval()
@@ -23,34 +48,18 @@ class NetworkPolicy:
         self.fingerprint = fingerprint({k: tuple(v.shape) for k, v in self._float_state().items()})
         self.version = 0
 
-    def _float_state(self) -> dict[str, torch.Tensor]:
-        state = {f"encoder.{k}": v for k, v in self.encoder.state_dict().items()}
-        state.update({f"actor.{k}": v for k, v in self.actor.state_dict().items()})
-        return {k: v for k, v in state.items() if v.dtype.is_floating_point}
-
-    def load_weights(self, message: Message) -> None:
-        """Install a ``weights`` message; ValueError if it was made for another architecture."""
-        if message.meta["fingerprint"] != self.fingerprint:
-            raise ValueError(f"weights v{message.meta['version']}: architecture fingerprint "
-                             f"{message.meta['fingerprint']} does not match this policy's {self.fingerprint}")
-        state = self._float_state()
-        with torch.no_grad():
-            for name, tensor in state.items():
-                tensor.copy_(torch.from_numpy(np.array(message.arrays[name])))
-        self.version = int(message.meta["version"])
+    def policy_modules(self) -> dict[str, torch.nn.Module]:
+        return encoder_actor_modules(self.encoder, self.actor)
 
     @torch.no_grad()
     def act(self, obs: dict[str, np.ndarray], deterministic: bool = False) -> np.ndarray:
         features = self.encoder(torch.from_numpy(np.asarray(obs["agents"], dtype=np.float32)),
                                 torch.from_numpy(np.asarray(obs["visible"]) != 0),
                                 torch.from_numpy(np.asarray(obs["robot"], dtype=np.float32)))
-        td = TensorDict({ACTOR_FEATURES: features}, batch_size=[features.shape[0]])
-        mode = ExplorationType.DETERMINISTIC if deterministic else ExplorationType.RANDOM
-        with set_exploration_type(mode):
-            return self.actor(td).get("action").numpy()
+        return sample_action(self.actor, features, deterministic).numpy()
 
 
-class ValuePolicy:
+class ValuePolicy(_LoadsWeights):
     """A value-network baseline's copy (CADRL / SARL; weights named ``value.*``): one-step lookahead, exploring
     epsilon-greedily on the schedule of ``encoder_config`` while training (``deterministic=False``)."""
 
@@ -60,18 +69,11 @@ class ValuePolicy:
         self.encoder_config = encoder_config
         self.value = build_value_network(encoder_config.kind).eval()
         self.lookahead = LookaheadPolicy(self.value, env_config, gamma, seed=seed)
-        self.fingerprint = fingerprint({f"value.{k}": tuple(v.shape) for k, v in self.value.state_dict().items()})
+        self.fingerprint = fingerprint({k: tuple(v.shape) for k, v in self._float_state().items()})
         self.version = 0
 
-    def load_weights(self, message: Message) -> None:
-        """Install a ``weights`` message; ValueError if it was made for another architecture."""
-        if message.meta["fingerprint"] != self.fingerprint:
-            raise ValueError(f"weights v{message.meta['version']}: architecture fingerprint "
-                             f"{message.meta['fingerprint']} does not match this policy's {self.fingerprint}")
-        with torch.no_grad():
-            for name, tensor in self.value.state_dict().items():
-                tensor.copy_(torch.from_numpy(np.array(message.arrays[f"value.{name}"])))
-        self.version = int(message.meta["version"])
+    def policy_modules(self) -> dict[str, torch.nn.Module]:
+        return value_modules(self.value)
 
     @torch.no_grad()
     def act(self, obs: dict[str, np.ndarray], deterministic: bool = False) -> np.ndarray:
@@ -79,11 +81,3 @@ class ValuePolicy:
         return self.lookahead.act(torch.from_numpy(np.asarray(obs["agents"], dtype=np.float32)),
                                   torch.from_numpy(np.asarray(obs["visible"]) != 0),
                                   torch.from_numpy(np.asarray(obs["robot"], dtype=np.float32)), epsilon).numpy()
-
-
-def build_policy(env_config: EnvConfig, encoder_config: EncoderConfig, actor_hidden: tuple[int, ...],
-                 gamma: float = 0.99, seed: int = 0) -> NetworkPolicy | ValuePolicy:
-    """The actor's policy copy for the run's method: SAC's actor, or a value-network baseline's lookahead."""
-    if encoder_config.is_value_network:
-        return ValuePolicy(env_config, encoder_config, gamma, seed=seed)
-    return NetworkPolicy(env_config, encoder_config, actor_hidden)

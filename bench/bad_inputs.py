@@ -70,7 +70,7 @@ def run(argv: list[str], timeout: float = 120.0) -> tuple[int, str, float]:
 
 def star_checkpoint_in_an_mlp_run(run_dir: Path, damage: bool = False) -> None:
     """An MLP run folder holding a STAR checkpoint (a file copied from another run), or its own damaged one."""
-    from learner.main import make_agent
+    from navistar.builders import make_agent
     from navistar.training import TrainConfig
 
     star = TrainConfig.quick().with_overrides(["reward.kind=handcrafted"])
@@ -87,7 +87,7 @@ def star_checkpoint_in_an_mlp_run(run_dir: Path, damage: bool = False) -> None:
 def checkpoint_without_digest(path: Path) -> None:
     import torch
 
-    from learner.main import make_agent
+    from navistar.builders import make_agent
     from navistar.training import TrainConfig
 
     cfg = TrainConfig.quick()

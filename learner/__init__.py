@@ -5,12 +5,12 @@ from typing import Any
 
 __all__ = [
     "ConstantReward", "EnvironmentReward", "LearnerConfig", "Policy", "RewardFunction", "SacAgent",
-    "batch_from_message", "load_checkpoint", "load_policy", "obs_to_tensors", "save_checkpoint",
+    "batch_from_message", "load_checkpoint", "obs_to_tensors", "save_checkpoint",
 ]
 
 # Lazy: learner.config is read by every role's CLI (the run config); the rest needs torch and TorchRL, which
 # take seconds to import, and a restarted teacher or a config check should not wait for them.
-_HOMES = {"Policy": "learner.agent", "SacAgent": "learner.agent", "load_policy": "learner.agent",
+_HOMES = {"Policy": "learner.agent", "SacAgent": "learner.agent",
           "batch_from_message": "learner.batches", "obs_to_tensors": "learner.batches",
           "load_checkpoint": "learner.checkpoint", "save_checkpoint": "learner.checkpoint",
           "LearnerConfig": "learner.config", "ConstantReward": "learner.rewards",

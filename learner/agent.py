@@ -13,7 +13,6 @@ from typing import Any
 import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
-from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.objectives import SoftUpdate
 
 from crowd_env.config import EnvConfig
@@ -25,6 +24,7 @@ from learner.config import LearnerConfig
 from learner.rewards import EnvironmentReward, RewardFunction, relabel
 from learner.sac import ACTOR_FEATURES, FEATURES, build_actor, build_loss, build_qvalue
 from networks.config import EncoderConfig, build_encoder
+from networks.policy import encoder_actor_modules, sample_action
 
 Policy = Callable[[dict[str, np.ndarray]], np.ndarray]
 log = logging.getLogger("navistar.learner")
@@ -63,6 +63,10 @@ class AgentBase:
         raise NotImplementedError
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
+        raise NotImplementedError
+
+    def policy_modules(self) -> dict[str, torch.nn.Module]:
+        """The named parts an actor's copy of the policy needs (networks.policy names their weights)."""
         raise NotImplementedError
 
     def set_reward_function(self, reward_fn: RewardFunction) -> None:
@@ -107,15 +111,18 @@ class AgentBase:
         """Rebuild the agent a checkpoint describes; returns ``(agent, extra)``.
 
         ``device`` places it elsewhere than the checkpoint's ``learner.device`` (e.g. a GPU-trained
-        policy evaluated on a laptop).
+        policy evaluated on a laptop). Called on the agent class the checkpoint's method trains (a checkpoint of
+        any method: ``navistar.builders.agent_from_checkpoint``).
         """
+        if cls is AgentBase:
+            raise TypeError("AgentBase.from_checkpoint: call it on an agent class; navistar.builders."
+                            "agent_from_checkpoint picks the class a checkpoint's method trains")
         payload = _read_checkpoint(path)
         learner_config = LearnerConfig.from_dict(payload["learner_config"])
         if device is not None:
             learner_config = learner_config.replace(device=device)
         encoder_config = EncoderConfig.from_dict(payload["encoder_config"])
-        agent_cls = agent_class(encoder_config, learner_config) if cls is AgentBase else cls
-        agent = agent_cls(EnvConfig.from_dict(payload["env_config"]), encoder_config, learner_config,
+        agent = cls(EnvConfig.from_dict(payload["env_config"]), encoder_config, learner_config,
                           reward_fn=reward_fn)
         agent.load_state_dict(payload["agent"])
         return agent, payload["extra"]
@@ -216,11 +223,11 @@ class EncoderActorAgent(AgentBase):
             features = self.encode(tensors)
         finally:
             self.encoder.train(was_training)
-        td = TensorDict({ACTOR_FEATURES: features}, batch_size=[features.shape[0]])
-        mode = ExplorationType.DETERMINISTIC if deterministic else ExplorationType.RANDOM
-        with set_exploration_type(mode):
-            action = self.actor(td).get("action").cpu().numpy()
+        action = sample_action(self.actor, features, deterministic).cpu().numpy()
         return action[0] if single else action
+
+    def policy_modules(self) -> dict[str, torch.nn.Module]:
+        return encoder_actor_modules(self.encoder, self.actor)
 
     def _clip(self, params: list[torch.Tensor]) -> torch.Tensor:
         """Clip (if configured) and return the gradient norm, as a tensor (read back with the stats)."""
@@ -437,23 +444,3 @@ class SacAgent(EncoderActorAgent):
         self.critic_optim.load_state_dict(state["critic_optim"])
         self.alpha_optim.load_state_dict(state["alpha_optim"])
         self.num_updates = int(state["num_updates"])
-
-
-def agent_class(encoder_config: EncoderConfig, learner_config: LearnerConfig | None = None) -> type[AgentBase]:
-    """The agent that trains ``encoder_config``: SAC (or PPO, ``learner.algorithm``), or value learning for the
-    CADRL / SARL value networks."""
-    if encoder_config.is_value_network:
-        from learner.value import ValueAgent
-
-        return ValueAgent
-    if learner_config is not None and learner_config.algorithm == "ppo":
-        from learner.ppo import PpoAgent
-
-        return PpoAgent
-    return SacAgent
-
-
-def load_policy(checkpoint: str | Path, deterministic: bool = True) -> tuple[Policy, EnvConfig]:
-    """``(policy, env_config)`` from a checkpoint (any agent): a batched obs -> actions callable, CPU, eval mode."""
-    agent, _ = AgentBase.from_checkpoint(checkpoint, device="cpu")
-    return agent.policy(deterministic=deterministic), agent.env_config

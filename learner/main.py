@@ -20,11 +20,9 @@ from typing import Any
 
 import torch
 
-from crowd_env.config import EnvConfig
-from learner.agent import AgentBase, agent_class
-from learner.config import LearnerConfig, LearnerLoopConfig
+from learner.agent import AgentBase
+from learner.config import LearnerLoopConfig
 from learner.service import LearnerWorker, OnPolicyWorker
-from networks.config import EncoderConfig
 from protocol import Keys
 from runtime.files import WriteError, atomic_write_text, check_writable
 from runtime.interfaces import WeightsSource
@@ -33,6 +31,8 @@ from runtime.session import ZenohConfig
 log = logging.getLogger("navistar.learner")
 
 Report = Callable[[str, dict[str, float]], None]
+# (agent, node) -> (the learner's worker, the source it reads from): the run's method builder makes it.
+MakeWorker = Callable[[AgentBase, Any], tuple[LearnerWorker | OnPolicyWorker, Any]]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -281,33 +281,24 @@ class LearnerLoop:
         log.info("learner done: %d updates, %d env steps", self.agent.num_updates, self.worker.env_steps)
 
 
-def make_agent(env: EnvConfig, encoder: EncoderConfig, learner: LearnerConfig, seed: int) -> AgentBase:
-    """The run's agent (SAC, or value learning for the CADRL / SARL baselines), its initial weights from ``seed``."""
-    torch.manual_seed(seed)
-    return agent_class(encoder, learner)(env, encoder, learner)
+def run_learner(agent: AgentBase, make_worker: MakeWorker, cfg: LearnerLoopConfig, run_dir: Path, keys: Keys,
+                zenoh_cfg: ZenohConfig, resume: bool = False, reward: RewardPlan | None = None,
+                torch_threads: int = 1, hooks: tuple[Callable[[LearnerLoop], None], ...] = (),
+                node_id: str = "learner-0") -> int:
+    """``navistar learner``: the learner of a cluster, until the budget or the supervisor's stop.
 
-
-def run_learner(env: EnvConfig, encoder: EncoderConfig, learner: LearnerConfig, cfg: LearnerLoopConfig,
-                run_dir: Path, keys: Keys, zenoh_cfg: ZenohConfig, resume: bool = False,
-                reward: RewardPlan | None = None, torch_threads: int = 1, prefetch: int = 4,
-                hooks: tuple[Callable[[LearnerLoop], None], ...] = (), node_id: str = "learner-0") -> int:
-    """``navistar learner``: the learner of a cluster, until the budget or the supervisor's stop."""
+    ``agent`` and ``make_worker`` come from the run's method builder (navistar.builders): ``make_worker(agent,
+    node)`` returns the worker and the Zenoh source it reads from (closed at the end)."""
     from torch.utils.tensorboard import SummaryWriter
 
     from runtime.node import Node
-    from runtime.transport import ZenohBatchSource, ZenohRolloutSource, ZenohWeightsSink, ZenohWeightsSource
+    from runtime.transport import ZenohWeightsSource
 
     if torch_threads:
         torch.set_num_threads(torch_threads)
     last = run_dir / "checkpoints" / "last.pt"
-    agent = make_agent(env, encoder, learner, cfg.seed)
     node = Node("learner", node_id, keys, zenoh_cfg)
-    if learner.algorithm == "ppo":
-        source = ZenohRolloutSource(node, node_id)
-        worker = OnPolicyWorker(agent, source, ZenohWeightsSink(node))
-    else:
-        source = ZenohBatchSource(node, node_id, learner.batch_size, prefetch=prefetch)
-        worker = LearnerWorker(agent, source, ZenohWeightsSink(node), publish_every=cfg.publish_every)
+    worker, source = make_worker(agent, node)
     writer = GuardedWriter(SummaryWriter(str(run_dir / "tb")), reopen=lambda: tensorboard_writer(run_dir / "tb"))
     loop = LearnerLoop(agent, worker, cfg, last, node.report, node.rejections.reject, reward=reward,
                        reward_weights=ZenohWeightsSource(node, "reward") if reward is not None else None,

@@ -1,8 +1,8 @@
 """The learner role: SAC updates on batches from a BatchSource (PPO: on rollouts from a RolloutSource),
 versioned weights to a WeightsSink.
 
-Transport-free like the other roles; :mod:`learner.process` runs it over Zenoh
-and the serial runner in-process.
+Transport-free like the other roles; :func:`learner.main.run_learner` runs it over Zenoh
+and the serial runner in-process; which worker a run's method uses is its builder's choice (navistar.builders).
 """
 
 from __future__ import annotations
@@ -15,6 +15,7 @@ import torch
 
 from learner.agent import AgentBase
 from learner.batches import batch_from_message
+from networks.policy import policy_state
 from protocol.codec import Message
 from protocol.messages import weights_message
 from protocol.schemas import max_transitions
@@ -22,15 +23,10 @@ from runtime.interfaces import BatchSource, RolloutSource, WeightsSink
 
 
 def policy_parameters(agent: AgentBase) -> dict[str, np.ndarray]:
-    """The parameters an actor needs: SAC's encoder + actor head (``encoder.*`` / ``actor.*``), or a
-    value-network baseline's network (``value.*``)."""
-    if agent.encoder_config.is_value_network:
-        params = {f"value.{k}": v for k, v in agent.value.state_dict().items()}
-    else:
-        params = {f"encoder.{k}": v for k, v in agent.encoder.state_dict().items()}
-        params.update({f"actor.{k}": v for k, v in agent.actor.state_dict().items()})
-    return {k: v.detach().cpu().numpy().astype(np.float32, copy=False) for k, v in params.items()
-            if v.dtype.is_floating_point}
+    """The parameters an actor needs, by the names of :mod:`networks.policy` (SAC's / PPO's encoder + actor head,
+    or a value-network baseline's network)."""
+    return {k: v.detach().cpu().numpy().astype(np.float32, copy=False)
+            for k, v in policy_state(agent.policy_modules()).items()}
 
 
 class _Worker:

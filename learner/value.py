@@ -24,6 +24,7 @@ from learner.batches import OBS_KEYS, obs_to_tensors
 from learner.config import LearnerConfig
 from learner.rewards import EnvironmentReward, RewardFunction, relabel
 from networks.config import EncoderConfig
+from networks.policy import value_modules
 from networks.value import LookaheadPolicy, build_value_network
 
 
@@ -68,6 +69,9 @@ class ValueAgent(AgentBase):
         stats = torch.stack([loss.detach(), value.detach().mean(), grad_norm.float(), reward.mean()]).tolist()
         return {**dict(zip(("loss_value", "value_mean", "grad_norm_critic", "reward_mean"), stats, strict=True)),
                 "reward_version": float(self.reward_fn.version)}
+
+    def policy_modules(self) -> dict[str, torch.nn.Module]:
+        return value_modules(self.value)
 
     @torch.no_grad()
     def act(self, obs: dict[str, np.ndarray], deterministic: bool = False) -> np.ndarray:

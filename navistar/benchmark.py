@@ -126,7 +126,7 @@ class Entry:
             from crowd_env.orca_policy import OrcaPolicy
 
             return OrcaPolicy(self.env())
-        from learner.agent import load_policy
+        from navistar.builders import load_policy
 
         return load_policy(self.checkpoint)[0]
 

@@ -71,8 +71,8 @@ def env_config_from_args(args: argparse.Namespace):
 
 def _policy_from_args(args: argparse.Namespace, env_cfg) -> tuple[Callable, str]:
     if getattr(args, "checkpoint", None):
-        from learner.agent import load_policy
         from learner.checkpoint import load_checkpoint
+        from navistar.builders import load_policy
 
         policy, _ = load_policy(args.checkpoint)
         learner = load_checkpoint(args.checkpoint)["learner_config"]
@@ -225,7 +225,7 @@ class _FolderState:
 
 
 def cmd_prepare(args: argparse.Namespace) -> int:
-    from navistar.cluster import prepare
+    from navistar.runners.cluster import prepare
 
     run_dir = Path(args.run_dir)
     cfg = train_config_from_args(args)
@@ -297,13 +297,13 @@ def _train(args: argparse.Namespace, run_dir: Path, started: Callable[[], None])
     # Everything that can be refused is refused here, before a file is written or a process started.
     run_id = None if args.serial else _run_id(args, run_dir)
     if not args.serial:
-        from navistar.cluster import check_listen
+        from navistar.runners.cluster import check_listen
 
         check_listen(cfg.cluster.listen)
     if args.resume:  # a damaged checkpoint, or another run's (a STAR one in an MLP run), continues nothing
-        from learner.agent import read_resumable
+        from navistar.runners.hooks import check_run_dir
 
-        read_resumable(last, cfg.env, cfg.encoder, cfg.learner)
+        check_run_dir(cfg, run_dir, resume=True)
         cfg = _resume_changes(cfg, args, run_dir)
     if args.serial:
         import logging
@@ -313,31 +313,13 @@ def _train(args: argparse.Namespace, run_dir: Path, started: Callable[[], None])
         # One process: show our own milestones (reward-model versions, the PEBBLE switch), not libraries' chatter.
         logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s %(levelname)s %(message)s")
         logging.getLogger("navistar").setLevel(logging.INFO)
-
-        summary = train(cfg, run_dir, resume=args.resume, progress=not args.no_progress, started=started)
-        print(f"run folder: {summary['run_dir']}  checkpoint: {summary['checkpoint']}")
-        return 0
-    from navistar.cluster import launch
-
-    code, summary = launch(cfg, run_dir, run_id=run_id, resume=args.resume, progress=not args.no_progress,
-                           started=started)
-    if summary["interrupted"]:
-        if last.is_file():
-            print(f"interrupted: final checkpoint {last}; continue with `navistar train --resume --run-dir {run_dir}`, "
-                  f"or evaluate it with `navistar evaluate {last}`")
-        else:  # never name a file that was not written
-            print(f"interrupted before the learner wrote a checkpoint; nothing to resume in {run_dir}")
-        return 130
-    if code != 0:
-        print(f"navistar train: the run failed (exit code {code}); see {run_dir / 'logs'}", file=sys.stderr)
-        return code
-    if summary["updates"] <= 0 and not args.resume:
-        print(f"navistar train: error: the run trained nothing (0 updates, {int(summary['env_steps'])} env steps): "
-              f"no actor delivered experience; see {run_dir / 'logs'}", file=sys.stderr)
-        return 1
-    from navistar.runners.hooks import final_test
-
-    final_test(cfg, run_dir, progress=not args.no_progress)
+    else:
+        from navistar.runners.cluster import train
+    summary = train(cfg, run_dir, resume=args.resume, progress=not args.no_progress, started=started, run_id=run_id)
+    if summary["failure"] is not None:
+        print(f"navistar train: {summary['failure']}", file=sys.stderr)
+        return summary["exit_code"]
+    print(f"run folder: {summary['run_dir']}  checkpoint: {summary['checkpoint']}")
     return 0
 
 
@@ -397,23 +379,27 @@ def cmd_role(args: argparse.Namespace) -> int:
 
 
 def _run_role(args: argparse.Namespace) -> int:
-    """Hand each role its slice of the run config (roles never see the whole of it)."""
-    from navistar import cluster
+    """Hand each role its slice of the run config (roles never see the whole of it) and what the run's method
+    builder makes for it (navistar.builders)."""
+    from navistar.builders import run_builder
+    from navistar.runners import roles
 
     cfg, run_dir, keys, zcfg = _role_common(args)
+    method = run_builder(cfg)
     if args.command == "replay":
         from replay.main import run_replay
 
-        return run_replay(cluster.replay_config(cfg), run_dir / "replay",
+        return run_replay(roles.replay_config(cfg), run_dir / "replay",
                           (cfg.env.history_length, cfg.env.num_humans + 1), keys, zcfg)
     if args.command == "learner":
         from learner.main import run_learner
         from navistar.runners.hooks import Validation
 
         validation = Validation(cfg, run_dir)  # val/* go to the learner's TensorBoard writer, closed with it
-        return run_learner(cfg.env, cfg.encoder, cfg.learner, cluster.learner_loop_config(cfg), run_dir, keys, zcfg,
-                           resume=args.resume, reward=cluster.reward_plan(cfg),
-                           torch_threads=cfg.cluster.learner_torch_threads, prefetch=cfg.cluster.prefetch,
+        agent = method.make_agent(cfg.env, cfg.encoder, cfg.learner, cfg.seed)
+        return run_learner(agent, lambda agent, node: method.make_cluster_worker(agent, node, cfg),
+                           roles.learner_loop_config(cfg), run_dir, keys, zcfg, resume=args.resume,
+                           reward=roles.reward_plan(cfg), torch_threads=cfg.cluster.learner_torch_threads,
                            hooks=(validation,))
     if args.command == "reward-model":
         from reward_model.main import run_reward_model
@@ -428,8 +414,9 @@ def _run_role(args: argparse.Namespace) -> int:
 
     index = int(args.id.rsplit("-", 1)[-1]) if args.id.rsplit("-", 1)[-1].isdigit() else 0
     seed = actor_seed(cfg.seed, index, int(os.environ.get("NAVISTAR_RESTARTS", "0")))
-    return run_actor(cfg.env, cfg.encoder, cfg.learner.actor_hidden, cluster.actor_config(cfg), keys, zcfg, args.id,
-                     seed, wait_for=("reward",) if cfg.reward.kind == "learned" else (), gamma=cfg.learner.gamma)
+    policy = method.make_policy(cfg.env, cfg.encoder, cfg.learner, seed=seed)
+    return run_actor(cfg.env, policy, roles.actor_config(cfg), keys, zcfg, args.id, seed,
+                     wait_for=roles.actor_waits_for(cfg))
 
 
 def cmd_label(args: argparse.Namespace) -> int:

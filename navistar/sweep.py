@@ -253,8 +253,8 @@ def run_cell(out: Path, spec: SweepSpec, cell: Cell, progress: bool = False) -> 
         policy = OrcaPolicy(env)
     else:
         from crowd_env.config import EnvConfig
-        from learner.agent import load_policy
         from learner.checkpoint import load_checkpoint
+        from navistar.builders import load_policy
         from navistar.training import TrainConfig
 
         if cell.method == "run":

@@ -1,8 +1,8 @@
 """The run config (:class:`TrainConfig`) and its presets: every role's settings, for either placement.
 
 A run is trained by :func:`navistar.runners.serial.train` (one process, ``navistar train --serial``)
-or :func:`navistar.cluster.launch` (one process per role, ``navistar train``); each role gets its
-slice of this config (``navistar.cluster.actor_config`` ...), so a field means the same in both.
+or :func:`navistar.runners.cluster.train` (one process per role, ``navistar train``); each role gets its
+slice of this config (``navistar.runners.roles.actor_config`` ...), so a field means the same in both.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ from typing import Any, Literal
 from crowd_env.config import PRESETS as ENV_PRESETS
 from crowd_env.config import EnvConfig
 from learner.config import LearnerConfig
-from navistar.cluster import ClusterConfig
+from navistar.runners.cluster_config import ClusterConfig
 from networks.config import EncoderConfig
 from reward_model.config import RewardModelConfig
 from runtime.config import Config, ConfigError, doc

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from crowd_env.config import EnvConfig
-from learner.agent import load_policy
+from navistar.builders import load_policy
 from navistar.evaluation import evaluate_policy
 from navistar.runners.serial import train
 from navistar.training import TrainConfig

@@ -7,9 +7,9 @@ import subprocess
 import sys
 
 from crowd_env.config import preset
-from learner.agent import agent_class
 from learner.config import LearnerConfig
 from navistar.benchmark import PAPER_FSC, run_benchmark, setting_of
+from navistar.builders import agent_class
 from navistar.training import TrainConfig
 from networks.config import EncoderConfig
 

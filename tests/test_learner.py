@@ -15,8 +15,8 @@ from learner import (
     SacAgent,
     batch_from_message,
     load_checkpoint,
-    load_policy,
 )
+from navistar.builders import load_policy
 from networks.config import EncoderConfig
 from runtime.config import ConfigError
 from tests.conftest import random_experience

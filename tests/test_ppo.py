@@ -7,12 +7,11 @@ import numpy as np
 import pytest
 import torch
 
-from actors.policy import build_policy
 from actors.worker import ActorConfig, ActorWorker
-from learner.agent import AgentBase, load_policy
 from learner.batches import batch_from_message
 from learner.ppo import PpoAgent, gae, successors
 from learner.service import OnPolicyWorker
+from navistar.builders import agent_from_checkpoint, build_policy, load_policy
 from navistar.evaluation import evaluate_policy
 from navistar.runners.serial import train
 from navistar.training import TrainConfig
@@ -157,7 +156,7 @@ def test_the_worker_learns_only_from_the_current_policys_transitions():
     hub = InProcessHub(store)
     worker = OnPolicyWorker(agent, hub, hub, read_timeout_s=0.0)
     actor = ActorWorker("actor-0", cfg.env, ActorConfig(num_envs=4, send_every=4),
-                        build_policy(cfg.env, cfg.encoder, cfg.learner.actor_hidden, cfg.learner.gamma, seed=1), hub,
+                        build_policy(cfg.env, cfg.encoder, cfg.learner, seed=1), hub,
                         hub.weights_source("policy"), seed=1)
     for _ in range(8):  # 8 steps of 4 envs: warm-up transitions (version 0), before any weights reach the actor
         actor.step()
@@ -195,7 +194,7 @@ def test_ppo_trains_through_the_serial_runner_and_its_checkpoint_evaluates(tmp_p
         time_budget_s=None)
     summary = train(config, tmp_path / "run", progress=False)
     assert summary["env_steps"] >= 400 and summary["updates"] >= 4
-    agent, extra = AgentBase.from_checkpoint(tmp_path / "run" / "checkpoints" / "last.pt")
+    agent, extra = agent_from_checkpoint(tmp_path / "run" / "checkpoints" / "last.pt")
     assert isinstance(agent, PpoAgent) and extra["policy_version"] == agent.num_updates + 1
     policy, env = load_policy(tmp_path / "run" / "checkpoints" / "last.pt")
     result = evaluate_policy(policy, env, episodes=4, stream="test", progress=False, name="ppo")

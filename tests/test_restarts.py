@@ -166,7 +166,7 @@ def test_a_router_endpoint_that_cannot_be_bound_is_refused_before_anything_is_wr
 
 
 def star_checkpoint_in_an_mlp_run(run_dir):
-    from learner.main import make_agent
+    from navistar.builders import make_agent
     from navistar.training import TrainConfig
 
     star = TrainConfig.quick().with_overrides(["reward.kind=handcrafted"])

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from learner.agent import load_policy
+from navistar.builders import load_policy
 from navistar.runners.serial import train
 from navistar.training import TRAIN_PRESETS, TrainConfig
 from runtime.config import ConfigError

@@ -1,4 +1,5 @@
-"""What both placements do around the roles: validation (curve.csv, best.pt) and the final test."""
+"""What both placements do around the roles: the run folder's resume check, validation (curve.csv, best.pt), the
+final test and the run's summary."""
 
 from __future__ import annotations
 
@@ -6,6 +7,8 @@ import logging
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from navistar.builders import run_builder
+from runtime.config import ConfigError
 from runtime.files import WriteError, atomic_write_text
 
 if TYPE_CHECKING:
@@ -13,6 +16,11 @@ if TYPE_CHECKING:
     from navistar.training import TrainConfig
 
 log = logging.getLogger("navistar.runners")
+
+# What either placement's train() returns (run_summary); a placement leaves None what it does not measure.
+SUMMARY_KEYS = ("run_dir", "checkpoint", "best_checkpoint", "exit_code", "failure", "env_steps", "updates",
+                "episodes", "train_success_rate", "episode_return", "wall_time_s", "val", "best_val_success",
+                "test", "test_table", "reward_model", "status")
 
 CURVE_COLUMNS = ("wall_time_s", "env_steps", "updates", "val_success_rate", "val_collision_rate",
                  "val_timeout_rate", "val_nav_time", "val_social_score")
@@ -80,7 +88,56 @@ class Validation:
 
 def policy_name(cfg: TrainConfig) -> str:
     """What the tables call the trained policy: SAC's or PPO's, or the value-network baseline's (CADRL / SARL)."""
-    return cfg.encoder.kind.upper() if cfg.encoder.is_value_network else cfg.learner.algorithm.upper()
+    return run_builder(cfg).policy_name(cfg)
+
+
+def check_run_dir(config: TrainConfig, run_dir: Path, resume: bool) -> None:
+    """Both placements' check before a run starts in ``run_dir``: a new run needs a folder without a checkpoint;
+    a resumed one its checkpoint, the same env / encoder / learner sections as its saved config.json, and a
+    checkpoint this run can continue (learner.agent.read_resumable)."""
+    from learner.agent import read_resumable
+    from navistar.training import TrainConfig
+
+    last = run_dir / "checkpoints" / "last.pt"
+    if not resume:
+        if last.exists():
+            raise FileExistsError(f"{str(run_dir)!r} already holds a run; pass resume=True or use a new run_dir")
+        return
+    if not last.is_file():
+        raise FileNotFoundError(f"resume: no checkpoint at {str(last)!r}")
+    saved = TrainConfig.load(run_dir / "config.json")
+    for section in ("env", "encoder", "learner"):
+        if getattr(saved, section) != getattr(config, section):
+            raise ConfigError(f"{section}: differs from the run being resumed ({run_dir / 'config.json'})")
+    read_resumable(last, config.env, config.encoder, config.learner)
+
+
+def run_summary(cfg: TrainConfig, run_dir: Path, status: dict[str, float], exit_code: int = 0,
+                **measured: Any) -> dict[str, Any]:
+    """A run's summary, the same keys (SUMMARY_KEYS) from either placement: ``status`` is the run monitor's last
+    summary (deploy.monitor.RunMonitor.summary), ``measured`` what the placement measured itself; the validation
+    figures come from curve.csv unless measured."""
+    summary: dict[str, Any] = dict.fromkeys(SUMMARY_KEYS)
+    summary.update(run_dir=str(run_dir), checkpoint=str(run_dir / "checkpoints" / "last.pt"),
+                   best_checkpoint=str(run_dir / "checkpoints" / "best.pt"), exit_code=exit_code,
+                   env_steps=int(status.get("env_steps", 0)), updates=int(status.get("updates", 0)), status=status)
+    if "val" not in measured:
+        summary["val"], summary["best_val_success"] = _curve_validation(run_dir / "curve.csv")
+    summary.update(measured)
+    return summary
+
+
+def _curve_validation(path: Path) -> tuple[dict[str, float] | None, float | None]:
+    """The last validation row of ``curve.csv`` (its val_* columns, without the prefix) and the best success."""
+    try:
+        rows = [r.split(",") for r in path.read_text().splitlines()[1:] if r]
+    except OSError:
+        return None, None
+    if not rows:
+        return None, None
+    columns = [c.removeprefix("val_") for c in CURVE_COLUMNS[3:]]
+    last = {name: float(v) for name, v in zip(columns, rows[-1][3:], strict=False) if v}
+    return last, max(float(r[3]) for r in rows)
 
 
 def final_test(cfg: TrainConfig, run_dir: Path, progress: bool) -> dict[str, Any] | None:
@@ -88,7 +145,7 @@ def final_test(cfg: TrainConfig, run_dir: Path, progress: bool) -> dict[str, Any
 
     With ``test_checkpoint=best`` and no validation yet (no best.pt), the last policy is tested (and said).
     """
-    from learner.agent import load_policy
+    from navistar.builders import load_policy
     from navistar.evaluation import evaluate_policy
 
     checkpoint = run_dir / "checkpoints" / f"{cfg.test_checkpoint}.pt"
@@ -104,3 +161,17 @@ def final_test(cfg: TrainConfig, run_dir: Path, progress: bool) -> dict[str, Any
     result.save_json(run_dir / "test.json")
     print(result.table())
     return {**result.metrics, "table": result.table()}
+
+
+def final_test_summary(cfg: TrainConfig, run_dir: Path, progress: bool, writer=None,
+                 env_steps: int = 0) -> dict[str, Any]:
+    """The final test as summary entries (``test``, ``test_table``); ``writer``: also its test/* scalars."""
+    test = final_test(cfg, run_dir, progress=progress)
+    if test is None:
+        return {"test": None, "test_table": None}
+    table = test.pop("table")
+    if writer is not None:
+        for key, value in test.items():
+            if isinstance(value, (int, float)):
+                writer.add_scalar(f"test/{key}", value, env_steps)
+    return {"test": test, "test_table": table}

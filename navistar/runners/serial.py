@@ -39,13 +39,12 @@ import numpy as np
 import torch
 
 from actors.main import ActorLoop, actor_seed
-from actors.policy import build_policy
 from actors.worker import ActorWorker
 from deploy.monitor import RunMonitor
-from learner.main import GuardedWriter, LearnerLoop, make_agent, tensorboard_writer
-from learner.service import LearnerWorker, OnPolicyWorker
-from navistar.cluster import actor_config, learner_loop_config, replay_config, reward_plan
-from navistar.runners.hooks import Validation, final_test
+from learner.main import GuardedWriter, LearnerLoop, tensorboard_writer
+from navistar.builders import run_builder
+from navistar.runners.hooks import Validation, check_run_dir, final_test_summary, run_summary
+from navistar.runners.roles import actor_config, learner_loop_config, local_roles, replay_config, reward_plan
 from navistar.training import TrainConfig
 from protocol.messages import OUTCOME_CODES
 from protocol.rejections import RejectionCounter
@@ -58,35 +57,29 @@ from runtime.transport import InProcessHub
 log = logging.getLogger("navistar.serial")
 
 
-def _check_run_dir(config: TrainConfig, run_dir: Path, resume: bool) -> None:
-    last = run_dir / "checkpoints" / "last.pt"
-    if resume:
-        if not last.is_file():
-            raise FileNotFoundError(f"resume: no checkpoint at {str(last)!r}")
-        saved = TrainConfig.load(run_dir / "config.json")
-        for section in ("env", "encoder", "learner"):
-            if getattr(saved, section) != getattr(config, section):
-                raise ConfigError(f"{section}: differs from the run being resumed ({run_dir / 'config.json'})")
-    elif last.exists():
-        raise FileExistsError(f"{str(run_dir)!r} already holds a run; pass resume=True or use a new run_dir")
+def _check_serial(config: TrainConfig) -> None:
+    """What only a serial run refuses (the run folder's checks are both placements': hooks.check_run_dir)."""
     if config.cluster.num_actors < 1:
         raise ConfigError("cluster.num_actors: a serial run has no remote actors; it needs at least 1 (each steps "
                           "num_envs environments in this process)")
-    if config.reward.kind == "learned" and not config.reward.scripted_teacher:
+    if ("reward", "reward-0") in local_roles(config) and not config.reward.scripted_teacher:
         raise ConfigError("reward.scripted_teacher: a serial run has no other preference source (nobody could "
                           "label, and the learner would wait for its first reward forever); use the cluster "
                           "(navistar train) with `navistar label` attached, or keep the scripted teacher")
 
 
-def train(config: TrainConfig, run_dir: str | Path | None = None, resume: bool = False,
-          progress: bool = True, started: Callable[[], None] | None = None) -> dict[str, Any]:
-    """Train in one process as ``config`` says; returns a summary (files: see the module docstring).
+def train(config: TrainConfig, run_dir: str | Path | None = None, resume: bool = False, progress: bool = True,
+          started: Callable[[], None] | None = None, run_id: str | None = None) -> dict[str, Any]:
+    """Train in one process as ``config`` says, then test; returns the run's summary (navistar.runners.hooks.
+    run_summary: the cluster placement's keys; files: see the module docstring).
 
-    ``started`` is called once the run's config is written (an error before it leaves the folder untouched)."""
+    ``started`` is called once the run's config is written (an error before it leaves the folder untouched);
+    ``run_id`` is the cluster's signature's (one process has no Zenoh id)."""
     from torch.utils.tensorboard import SummaryWriter
 
     run_dir = Path(run_dir) if run_dir is not None else Path("runs") / time.strftime("serial-%Y%m%d-%H%M%S")
-    _check_run_dir(config, run_dir, resume)
+    _check_serial(config)
+    check_run_dir(config, run_dir, resume)
     config.save(run_dir / "config.json")  # makes the folder (a WriteError names a full or read-only disk)
     if started is not None:
         started()
@@ -106,18 +99,17 @@ def train(config: TrainConfig, run_dir: str | Path | None = None, resume: bool =
 
     store = ReplayStore(replay_config(config), run_dir / "replay", transition_bytes=transition_bytes(T, A))
     hub = InProcessHub(store)
-    agent = make_agent(config.env, config.encoder, config.learner, config.seed)
+    method, roles = run_builder(config), local_roles(config)
+    agent = method.make_agent(config.env, config.encoder, config.learner, config.seed)
     # A failing TensorBoard write (disk full, read-only folder) warns and costs curve points, never the run.
     writer = GuardedWriter(SummaryWriter(str(run_dir / "tb")), reopen=lambda: tensorboard_writer(run_dir / "tb"))
     validation = Validation(config, run_dir, writer)
-    worker = (OnPolicyWorker(agent, hub, hub, read_timeout_s=0.0) if config.learner.algorithm == "ppo"
-              else LearnerWorker(agent, hub, hub, publish_every=config.cluster.publish_every))
-    learner = LearnerLoop(agent, worker,
+    learner = LearnerLoop(agent, method.make_worker(agent, hub, hub, config, in_process=True),
                           learner_loop_config(config), last, reporter("learner", "learner-0"), rejections.reject,
                           reward=reward_plan(config), reward_weights=hub.weights_source("reward"), writer=writer,
                           hooks=(validation,))
     preferences = (_preference_roles(config, run_dir, hub, reporter("reward", "reward-0"))
-                   if config.reward.kind == "learned" else None)
+                   if ("reward", "reward-0") in roles else None)
     saveables: list[Saveable] = [learner, store] + ([preferences.model] if preferences is not None else [])
     if resume:  # the cluster's roles restore the same way when their processes start
         for part in saveables:
@@ -125,14 +117,13 @@ def train(config: TrainConfig, run_dir: str | Path | None = None, resume: bool =
     # cluster.num_actors actors, each with the seed its process would have; after a resume they play other
     # training cases than the first part did (as restarted actors do).
     actors = []
-    for index in range(config.cluster.num_actors):
+    for index, actor_id in enumerate(node_id for role, node_id in roles if role == "actor"):
         seed = actor_seed(config.seed, index, int(learner.resumed.get("env_steps", 0)))
-        worker = ActorWorker(f"actor-{index}", config.env, actor_config(config),
-                             build_policy(config.env, config.encoder, config.learner.actor_hidden,
-                                          config.learner.gamma, seed=seed), hub, hub.weights_source("policy"),
-                             seed=seed)
-        actors.append(ActorLoop(worker, hub, reporter("actor", f"actor-{index}"), rejections.reject))
-        monitor.set_alive(f"actor/actor-{index}", True)
+        worker = ActorWorker(actor_id, config.env, actor_config(config),
+                             method.make_policy(config.env, config.encoder, config.learner, seed=seed), hub,
+                             hub.weights_source("policy"), seed=seed)
+        actors.append(ActorLoop(worker, hub, reporter("actor", actor_id), rejections.reject))
+        monitor.set_alive(f"actor/{actor_id}", True)
 
     recent: deque[float] = deque(maxlen=100)
     returns: deque[float] = deque(maxlen=100)
@@ -171,21 +162,13 @@ def train(config: TrainConfig, run_dir: str | Path | None = None, resume: bool =
             preferences.close()
     if rejections.counts:
         log.warning("serial run: messages rejected in-process: %s", dict(rejections.counts))
-    summary: dict[str, Any] = {
-        "run_dir": str(run_dir), "checkpoint": str(last), "best_checkpoint": str(validation.best_path),
-        "env_steps": learner.worker.env_steps, "updates": agent.num_updates, "episodes": episodes,
-        "train_success_rate": float(np.mean(recent)) if recent else None,
-        "episode_return": float(np.mean(returns)) if returns else None,
-        "wall_time_s": learner.elapsed_s(), "val": validation.last, "best_val_success": validation.best,
-        "test": None, "test_table": None, "reward_model": (monitor.view.role_stats("reward") or [None])[0],
-    }
-    test = final_test(config, run_dir, progress=progress)
-    if test is not None:
-        summary["test_table"] = test.pop("table")
-        summary["test"] = test
-        for key, value in test.items():
-            if isinstance(value, (int, float)):
-                writer.add_scalar(f"test/{key}", value, summary["env_steps"])
+    summary = run_summary(
+        config, run_dir, monitor.summary(), env_steps=learner.worker.env_steps, updates=agent.num_updates,
+        episodes=episodes, train_success_rate=float(np.mean(recent)) if recent else None,
+        episode_return=float(np.mean(returns)) if returns else None, wall_time_s=learner.elapsed_s(),
+        val=validation.last, best_val_success=validation.best,
+        reward_model=(monitor.view.role_stats("reward") or [None])[0])
+    summary.update(final_test_summary(config, run_dir, progress, writer=writer, env_steps=summary["env_steps"]))
     writer.close()
     return summary
 
