@@ -7,6 +7,7 @@ import signal
 import threading
 import time
 from collections.abc import Callable
+from typing import Any
 
 import zenoh
 
@@ -51,10 +52,12 @@ class Node:
         if zenoh_config.mode == "client":  # a client without its router only waits: say so, as at start
             threading.Thread(target=self._watch_router, args=(", ".join(zenoh_config.connect),),
                              name="router-watch", daemon=True).start()
+        self._previous_handlers: dict[int, Any] = {}
         if threading.current_thread() is threading.main_thread():
-            # SIGTERM (the supervisor's second resort) and Ctrl-C also mean "stop cleanly".
-            for sig in (signal.SIGTERM, signal.SIGINT):
-                signal.signal(sig, lambda *_: self.stop.set())
+            # SIGTERM (the supervisor's second resort) and Ctrl-C also mean "stop cleanly"; close() gives the
+            # signals back (a node made inside a longer-lived process, a test or a serial run, must not keep them).
+            self._previous_handlers = {sig: signal.signal(sig, self._on_signal) for sig in (signal.SIGTERM,
+                                                                                            signal.SIGINT)}
 
     def _watch_router(self, where: str, check_s: float = 0.5, every_s: float = 10.0) -> None:
         """Log when the router is lost, every ``every_s`` while it stays away, and when it is back (Zenoh
@@ -186,8 +189,16 @@ class Node:
         self._cpu_mark = (now, cpu)
         return (cpu - cpu_before) / max(now - wall_before, 1e-6)
 
+    def _on_signal(self, signum: int, frame: object) -> None:
+        self.stop.set()
+
     def close(self) -> None:
         self._closed.set()
+        if threading.current_thread() is threading.main_thread():
+            for sig, handler in self._previous_handlers.items():
+                if signal.getsignal(sig) == self._on_signal:  # still ours: nobody took it since
+                    signal.signal(sig, handler)
+            self._previous_handlers = {}
         self.stop_serving()
         for sub in self._subscribers:
             sub.undeclare()
