@@ -79,3 +79,13 @@ def test_stateful_roles_share_one_save_restore_interface(tmp_path):
     model = RewardModel(RewardModelConfig(hidden=(4,)), 2, 0.25)
     assert isinstance(store, Saveable) and isinstance(model, Saveable)
     assert not store.restore() and not model.restore()
+
+
+def test_ci_runs_the_readmes_test_command():
+    """.ci/run runs README quick start's command 2 (install + test suite) as written, -p no:cacheprovider aside."""
+    readme = (REPO / "README.md").read_text().splitlines()
+    (heading,) = [i for i, line in enumerate(readme) if line.startswith("# 2. install, then run the test suite")]
+    command = readme[heading + 1]
+    assert command.startswith("./scripts/install.sh && .venv/bin/python -m pytest"), command
+    ci = [line for line in (REPO / ".ci" / "run").read_text().splitlines() if line.startswith("./scripts/install.sh")]
+    assert ci == [f"{command} -p no:cacheprovider || status=$?"], (command, ci)
