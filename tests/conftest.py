@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import signal
 import socket
 
 import pytest
@@ -13,6 +14,17 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+@pytest.fixture(autouse=True)
+def _signal_handlers_restored():
+    """Every test starts with the handlers the last one found: a Node opened in the main thread takes SIGINT and
+    SIGTERM for good (a role's process is the node's), which left pytest deaf to Ctrl-C and failed a later test
+    that checks what train() restores (which test ran before it decides that, more so on xdist workers)."""
+    before = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+    yield
+    for sig, handler in before.items():
+        signal.signal(sig, handler)
 
 
 @pytest.fixture

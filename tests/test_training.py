@@ -207,9 +207,10 @@ def test_ctrl_c_inside_an_update_stops_between_steps_with_a_checkpoint(tmp_path,
 
     monkeypatch.setattr(SACLoss, "actor_loss", interrupted_actor_loss)
     config = TrainConfig.from_dict({**TINY, "total_env_steps": 1_000_000, "eval_interval": 0, "test_episodes": 0})
+    before = signal.getsignal(signal.SIGINT)  # Python's default_int_handler, or SIG_IGN under a background job
     with pytest.raises(KeyboardInterrupt, match="stopped by SIGINT"):
         train(config, tmp_path / "run", progress=False)
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # restored
+    assert signal.getsignal(signal.SIGINT) is before  # restored
     checkpoint = tmp_path / "run" / "checkpoints" / "last.pt"
     assert checkpoint.is_file()
     monkeypatch.setattr(SACLoss, "actor_loss", original)
