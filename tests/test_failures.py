@@ -130,15 +130,15 @@ def test_replay_refuses_a_buffer_the_disk_cannot_hold(small_disk):
 def test_a_crash_looping_role_ends_the_run_with_its_reason(small_disk):
     """The replay cannot get its storage on a 2 MiB disk: after 3 quick exits the supervisor stops, says why."""
     run_dir = small_disk / "run"
-    # A 2-minute budget: on a loaded host (or beside another xdist worker) the three starts of the replay alone
-    # took 43 s of the 50 s this once allowed inside a 1-minute budget.
-    cmd = [sys.executable, "-m", "navistar.cli", "train", "--minutes", "2", "--run-dir", str(run_dir),
+    # A 5-minute budget that a working crash-loop check never reaches: on a loaded host the three starts of the
+    # replay took 43 s of the 50 s once allowed inside a 1-minute budget, and 96 s beside another xdist worker.
+    cmd = [sys.executable, "-m", "navistar.cli", "train", "--minutes", "5", "--run-dir", str(run_dir),
            "--no-progress", "--set", "encoder.kind=mlp", "--set", "reward.kind=handcrafted", "--set", "test_episodes=0",
            "--set", "cluster.restart_delay_s=0.2", "--set", "learner.replay_capacity=100000"]
     started = time.monotonic()
-    done = subprocess.run(cmd, capture_output=True, text=True, timeout=180)
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=400)
     assert done.returncode != 0
-    assert time.monotonic() - started < 100  # not the whole 2-minute budget
+    assert time.monotonic() - started < 240  # not the whole 5-minute budget
     out = done.stdout + done.stderr
     assert "replay/replay-0 crash-loops (3 exits within 10 s of starting); not restarting it" in out, out
     assert "only 2 MiB are free; lower learner.replay_capacity" in out, out
