@@ -2,12 +2,23 @@
 
 from __future__ import annotations
 
+import os
 import signal
 import socket
 
 import pytest
 
 from runtime.session import ZenohConfig
+
+
+def pytest_configure(config):
+    """On a pytest-xdist worker, torch computes on one thread: two workers with torch's default (a thread per
+    core) oversubscribe the cores, and its spinning threads made an in-process test 6-40x slower (2.7 s alone,
+    17-109 s on a worker). A serial run ends up there too: the first serial training in the process sets it."""
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        import torch
+
+        torch.set_num_threads(1)
 
 
 def free_port() -> int:
