@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+import signal
 import socket
 
 import pytest
@@ -9,10 +11,31 @@ import pytest
 from runtime.session import ZenohConfig
 
 
+def pytest_configure(config):
+    """On a pytest-xdist worker, torch computes on one thread: two workers with torch's default (a thread per
+    core) oversubscribe the cores, and its spinning threads made an in-process test 6-40x slower (2.7 s alone,
+    17-109 s on a worker). A serial run ends up there too: the first serial training in the process sets it."""
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        import torch
+
+        torch.set_num_threads(1)
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+@pytest.fixture(autouse=True)
+def _signal_handlers_restored():
+    """Every test starts with the handlers the last one found: a Node opened in the main thread takes SIGINT and
+    SIGTERM for good (a role's process is the node's), which left pytest deaf to Ctrl-C and failed a later test
+    that checks what train() restores (which test ran before it decides that, more so on xdist workers)."""
+    before = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+    yield
+    for sig, handler in before.items():
+        signal.signal(sig, handler)
 
 
 @pytest.fixture
