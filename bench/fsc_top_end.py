@@ -7,17 +7,21 @@ the ``paper-cpu`` preset sets it (10 humans, FOV 360, 8 m circle, 18 m goal) and
 ``navistar.metrics.FSC_READINGS``, F_SC and its terms (``navistar.metrics.social_terms``): F_time, F_scc, the
 mean sigmoid over the uncomfortable episodes U, F_scc's second term, K2 / K and FF; beside them the ceiling a
 policy with the same F_scc but perfect time and no failure would reach (100 * [0.35 + 0.65 * F_scc]).
-Writes ``docs/results/fsc_top_end.csv`` (overwritten); docs/metrics.md, "The top end", reads it.
+Appends to ``docs/results/fsc_top_end.csv`` (with the date and commit); docs/metrics.md, "The top end", reads it.
 """
 
 from __future__ import annotations
 
 import argparse
-import csv
+import sys
 import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "bench"))
+
+from results import append_row, commit  # noqa: E402
+
 RESULTS = ROOT / "docs" / "results" / "fsc_top_end.csv"
 
 
@@ -59,12 +63,10 @@ def main(argv: list[str] | None = None) -> int:
                   f"[{terms['intensity'] if terms['intensity'] is not None else float('nan'):.3f} + "
                   f"{terms['scc_term'] if terms['scc_term'] is not None else float('nan'):.3f}]; K2/K "
                   f"{terms['uncomfortable_share']:.3f}; ceiling at this F_scc {ceiling:.1f}", flush=True)
-    RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    with open(RESULTS, "w", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
-    print(f"wrote {RESULTS}")
+    stamp = {"date": time.strftime("%Y-%m-%d %H:%M"), "commit": commit()}
+    for row in rows:  # appended with the commit, as every benchmark's rows (the policies are deterministic)
+        append_row(RESULTS, ("date", "commit", *row), {**stamp, **row})
+    print(f"appended {len(rows)} rows to {RESULTS}")
     return 0
 
 
