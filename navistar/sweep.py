@@ -528,8 +528,10 @@ def _pool(out: Path, todo: Sequence[Cell], workers: int, progress: bool) -> list
                 folder.mkdir(parents=True, exist_ok=True)
                 _write_json(folder / "cell.json", cell.to_dict())  # what the worker reads
                 with open(folder / "cell.log", "ab") as log:
+                    # The pool stops a worker with SIGINT: a worker must hear it even when the pool itself was
+                    # started with SIGINT ignored (a background job), which it would otherwise inherit.
                     proc = subprocess.Popen(worker_argv(out, cell), stdin=subprocess.DEVNULL, stdout=log,
-                                            stderr=subprocess.STDOUT)
+                                            stderr=subprocess.STDOUT, preexec_fn=_sigint_at_default)
                 running[proc] = (cell, time.monotonic())
                 bar.set_postfix_str(" ".join(c.name for c, _ in running.values()), refresh=True)
             time.sleep(0.2)
@@ -563,6 +565,11 @@ def _pool(out: Path, todo: Sequence[Cell], workers: int, progress: bool) -> list
         signal.signal(signal.SIGTERM, previous)
         bar.close()
     return failures
+
+
+def _sigint_at_default() -> None:
+    """In a new worker, before it runs Python: SIGINT at its default, so Python turns it into KeyboardInterrupt."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
 def _finished(out: Path, cell: Cell, proc: subprocess.Popen, seconds: float) -> tuple[bool, str]:

@@ -196,11 +196,10 @@ def test_a_stopped_pool_stops_its_workers_and_says_so(tmp_path):
     out = tmp_path / "bench"
     argv = ["--out", str(out), "--settings", "fov90", "--train", "mlp-handcrafted", "--serial", "--minutes", "0.2",
             *sets([*TINY_TRAIN, "total_env_steps=100000000"]), "--workers", "2", *SMALL_EVAL]
-    # The pool stops its workers with SIGINT, and a job scheduler starts it with SIGINT at its default. A suite
-    # started in the background (bash `cmd &`: SIGINT ignored, inherited through exec) would hand the pool and its
-    # workers an ignored SIGINT: a worker still in its imports then trained its cell to the end (seen on xdist).
-    # A handler here becomes the default in the child (conftest restores this process's own afterwards).
-    signal.signal(signal.SIGINT, signal.default_int_handler)
+    # The pool stops its workers with SIGINT. Started in the background (bash `cmd &`) the pool has SIGINT ignored,
+    # inherited through exec; its workers must hear SIGINT anyway (a worker still in its imports once ignored it
+    # and trained its cell to the end). So the pool starts here with SIGINT ignored (conftest restores ours).
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     proc = subprocess.Popen([sys.executable, "-m", "navistar.cli", "benchmark", *argv], cwd=REPO,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
     attempt = out / "cells" / "mlp-handcrafted-fov90-seed0" / "attempt.json"
