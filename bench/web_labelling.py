@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import random
 import re
 import signal
@@ -238,9 +239,9 @@ def main() -> int:
            "refused": sum(len(p.acks) for p in people) - len(acked) - len(opinions),
            "lost": lost, "second_opinions": len(opinions & stored_opinions),
            "learner_wait_s": round(sum(spans), 1), "learner_longest_wait_s": round(max(spans, default=0.0), 1),
-           "page_load_ms_max": round(max(load, default=float("nan"))),
-           "next_query_ms_p50": round(percentile(nxt, 0.5)), "next_query_ms_p95": round(percentile(nxt, 0.95)),
-           "next_query_ms_max": round(max(nxt, default=float("nan"))),
+           "page_load_ms_max": _ms(max(load, default=float("nan"))),  # None: no page / no query was timed
+           "next_query_ms_p50": _ms(percentile(nxt, 0.5)), "next_query_ms_p95": _ms(percentile(nxt, 0.95)),
+           "next_query_ms_max": _ms(max(nxt, default=float("nan"))),
            "reward_version": reward_stats.get("reward_version"),
            "holdout_accuracy": reward_stats.get("holdout_accuracy"),
            "people_agreement": reward_stats.get("people_agreement"),
@@ -255,6 +256,10 @@ def main() -> int:
     append_row(RESULTS, COLUMNS, row)
     return 0 if lost == 0 else 1
 
+
+
+def _ms(value: float) -> int | None:
+    return round(value) if math.isfinite(value) else None
 
 if __name__ == "__main__":
     sys.exit(main())
