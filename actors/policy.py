@@ -10,7 +10,8 @@ import torch
 
 from crowd_env.config import EnvConfig
 from networks.actor import build_actor
-from networks.config import EncoderConfig, build_encoder
+from networks.config import EncoderConfig
+from networks.encoders import build_encoder
 from networks.policy import encoder_actor_modules, policy_state, sample_action, value_modules
 from protocol.codec import Message
 from protocol.messages import fingerprint

@@ -23,15 +23,27 @@ Observation frame: origin at the robot's current position; with
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 import gymnasium as gym
 import numpy as np
 
 from crowd_env.config import EnvConfig
 
-if TYPE_CHECKING:
-    from crowd_env.sim import CrowdSimBatch
+
+class SimulationState(Protocol):
+    """What the builder reads of a simulation (crowd_env.sim.CrowdSimBatch): B envs, N humans, T history slots."""
+
+    num_envs: int
+    num_humans: int
+    robot_pos: np.ndarray  # (B, 2) world frame
+    robot_vel: np.ndarray  # (B, 2)
+    robot_goal: np.ndarray  # (B, 2)
+    robot_heading: np.ndarray  # (B,)
+    hist_pos: np.ndarray  # (B, T, N+1, 2)
+    hist_vel: np.ndarray  # (B, T, N+1, 2)
+    hist_visible: np.ndarray  # (B, T, N+1) bool
+    agent_radius: np.ndarray  # (B, N+1)
 
 AGENT_FEATURES = ("px", "py", "vx", "vy", "radius")
 ROBOT_FEATURES = ("gx", "gy", "vx", "vy", "v_pref", "radius", "cos_heading", "sin_heading")
@@ -61,7 +73,7 @@ class ObservationBuilder:
     def __init__(self, cfg: EnvConfig) -> None:
         self.cfg = cfg
 
-    def frame_angle(self, sim: CrowdSimBatch, envs: np.ndarray | None = None) -> np.ndarray:
+    def frame_angle(self, sim: SimulationState, envs: np.ndarray | None = None) -> np.ndarray:
         """Rotation (rad) of the observation frame w.r.t. the world, per env."""
         envs = np.arange(sim.num_envs) if envs is None else envs
         if self.cfg.observation_frame == "world":
@@ -69,7 +81,7 @@ class ObservationBuilder:
         to_goal = sim.robot_goal[envs] - sim.robot_pos[envs]
         return np.arctan2(to_goal[:, 1], to_goal[:, 0])
 
-    def build(self, sim: CrowdSimBatch, envs: np.ndarray) -> dict[str, np.ndarray]:
+    def build(self, sim: SimulationState, envs: np.ndarray) -> dict[str, np.ndarray]:
         angle = self.frame_angle(sim, envs)
         cos, sin = np.cos(angle)[:, None, None], np.sin(angle)[:, None, None]
         origin = sim.robot_pos[envs][:, None, None, :]

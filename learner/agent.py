@@ -24,7 +24,8 @@ from learner.config import LearnerConfig
 from learner.flat import FlatParameters, clip_flat_grads, flat_grad_norm
 from learner.rewards import EnvironmentReward, RewardFunction, relabel
 from learner.sac import ACTOR_FEATURES, FEATURES, build_actor, build_loss, build_qvalue
-from networks.config import EncoderConfig, build_encoder
+from networks.config import EncoderConfig
+from networks.encoders import build_encoder
 from networks.policy import encoder_actor_modules, sample_action
 
 Policy = Callable[[dict[str, np.ndarray]], np.ndarray]

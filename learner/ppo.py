@@ -27,7 +27,8 @@ from learner.batches import OBS_KEYS
 from learner.config import LearnerConfig
 from learner.rewards import EnvironmentReward, RewardFunction, relabel
 from networks.actor import ACTOR_FEATURES, build_actor
-from networks.config import EncoderConfig, build_encoder
+from networks.config import EncoderConfig
+from networks.encoders import build_encoder
 
 FEATURES = "features"
 LOG_PROB = "action_log_prob"  # the behaviour policy's log-probability of the action taken

@@ -14,12 +14,14 @@ __all__ = [
     "StarEncoder",
     "build_encoder",
     "plot_attention_maps",
+    "register_encoder",
 ]
 
 
 # Lazy: a config module (networks.config, read by every role's CLI) must not pull in torch, nor anything
 # matplotlib; what a name needs is imported on first use.
-_HOMES = {"PRESETS": "networks.config", "EncoderConfig": "networks.config", "build_encoder": "networks.config",
+_HOMES = {"PRESETS": "networks.config", "EncoderConfig": "networks.config", "build_encoder": "networks.encoders",
+          "register_encoder": "networks.encoders",
           "ObservationEncoder": "networks.base", "MlpEncoder": "networks.mlp", "StarEncoder": "networks.star",
           "SrnnEncoder": "networks.srnn",
           "plot_attention_maps": "networks.attention_plot"}

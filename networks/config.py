@@ -1,4 +1,4 @@
-"""Observation-encoder configuration, the named presets and :func:`build_encoder`.
+"""Observation-encoder configuration and the named presets (the encoders are built by networks.encoders).
 
 Presets (see docs/star_encoder.md for the reasoning):
 
@@ -15,24 +15,32 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import field
-from typing import TYPE_CHECKING, Literal
+from typing import Literal
 
 from runtime.config import Config, ConfigError, doc
 
-if TYPE_CHECKING:
-    from networks.base import ObservationEncoder
+# The encoder kinds a config may name: the built-in ones, and any networks.encoders.register_encoder adds.
+ENCODER_KINDS: list[str] = ["star", "srnn", "mlp"]
+# CrowdNav's value networks (networks/value.py): not encoders, but chosen by the same field.
+VALUE_NETWORK_KINDS = ("cadrl", "sarl")
+
+
+def known_kinds() -> list[str]:
+    """Every valid ``encoder.kind``: the encoders (built-in and registered), then the value networks."""
+    return [*ENCODER_KINDS, *VALUE_NETWORK_KINDS]
 
 
 @dataclasses.dataclass(frozen=True)
 class EncoderConfig(Config):
     """Observation encoder: the STAR transformer (paper §III-C), DSRNN's structural RNN or the MLP baseline."""
 
-    kind: Literal["star", "srnn", "mlp", "cadrl", "sarl"] = field(
+    kind: str = field(
         default="star",
         metadata=doc("encoder: 'star' (spatio-temporal transformer), 'srnn' (DSRNN's structural RNN: the SRNN "
                      "and NaviSRNN baselines) or 'mlp' baseline, all under SAC; 'cadrl' / 'sarl': CrowdNav's "
                      "value networks, trained by value learning and acting by one-step lookahead instead "
-                     "(the CADRL and SARL baselines; networks/value.py, docs/baselines.md)"),
+                     "(the CADRL and SARL baselines; networks/value.py, docs/baselines.md); or a kind registered "
+                     "with networks.encoders.register_encoder"),
     )
     d_model: int = field(default=64, metadata=doc("star: token width d (also the output feature size)"))
     num_heads: int = field(default=4, metadata=doc("star: attention heads per attention layer"))
@@ -71,6 +79,8 @@ class EncoderConfig(Config):
                                      "4,000 episodes of 100 updates)")
     )
     def validate(self) -> None:
+        self._require(self.kind in ENCODER_KINDS or self.kind in VALUE_NETWORK_KINDS, "kind",
+                      f"must be one of {known_kinds()}")
         self._require(self.d_model > 0, "d_model", "must be > 0")
         self._require(self.num_heads > 0, "num_heads", "must be > 0")
         self._require(
@@ -96,7 +106,7 @@ class EncoderConfig(Config):
     @property
     def is_value_network(self) -> bool:
         """CADRL / SARL: a value network acting by lookahead (not an encoder under SAC's actor and critics)."""
-        return self.kind in ("cadrl", "sarl")
+        return self.kind in VALUE_NETWORK_KINDS
 
     def epsilon(self, policy_version: int) -> float:
         """cadrl/sarl: the exploration rate of actors holding ``policy_version``."""
@@ -135,25 +145,3 @@ class EncoderConfig(Config):
 
 PRESETS: dict[str, EncoderConfig] = {"small": EncoderConfig.small(), "paper": EncoderConfig.paper()}
 
-
-def build_encoder(cfg: EncoderConfig, history_length: int, num_agents: int) -> ObservationEncoder:
-    """The encoder ``cfg`` describes, for T = ``history_length`` and N+1 = ``num_agents``."""
-    if history_length < 1:
-        raise ValueError(f"history_length must be >= 1, got {history_length}")
-    if num_agents < 1:
-        raise ValueError(f"num_agents must be >= 1 (robot + humans), got {num_agents}")
-    if cfg.kind == "mlp":
-        from networks.mlp import MlpEncoder
-
-        return MlpEncoder(history_length, width=cfg.mlp_width)
-    if cfg.kind == "star":
-        from networks.star import StarEncoder
-
-        return StarEncoder(cfg, history_length, num_agents)
-    if cfg.kind == "srnn":
-        from networks.srnn import SrnnEncoder
-
-        return SrnnEncoder(cfg, history_length)
-    if cfg.is_value_network:
-        raise ConfigError(f"kind: {cfg.kind!r} is a value network, not an encoder (networks.value)")
-    raise ConfigError(f"kind: must be one of ['star', 'srnn', 'mlp', 'cadrl', 'sarl'], got {cfg.kind!r}")

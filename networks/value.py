@@ -23,12 +23,14 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
+from networks.config import VALUE_NETWORK_KINDS
+
 SELF_FEATURES = 6
 HUMAN_FEATURES = 7
 # Stands in for the humans when none is observed (FOV < 360): static, this far behind the robot.
 PHANTOM_DISTANCE_M = 10.0
 
-VALUE_KINDS = ("cadrl", "sarl")
+VALUE_KINDS = VALUE_NETWORK_KINDS
 
 
 def holonomic_actions(v_pref: float, speeds: int = 5, rotations: int = 16) -> torch.Tensor:

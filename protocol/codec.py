@@ -48,6 +48,9 @@ from typing import Any
 
 import numpy as np
 
+from protocol import schemas as _schemas
+from protocol.errors import ProtocolError
+
 MAGIC = b"NVST"
 SCHEMA_VERSION = 2  # protocol/README.md, Versions: what each version changed
 PREFIX = struct.Struct("<4sHHI")
@@ -58,15 +61,6 @@ DTYPES: dict[str, np.dtype] = {
     "int32": np.dtype("<i4"), "int64": np.dtype("<i8"),
 }
 _DTYPE_NAMES = {v: k for k, v in DTYPES.items()}  # also "=f4" etc.: equal dtypes
-
-
-class ProtocolError(ValueError):
-    """An incoming message was rejected. ``reason`` is a short machine-readable code."""
-
-    def __init__(self, reason: str, detail: str) -> None:
-        super().__init__(f"{reason}: {detail}")
-        self.reason = reason
-        self.detail = detail
 
 
 @dataclass
@@ -457,5 +451,3 @@ def _read_array(buf: bytes, data_start: int, data_len: int, entry: Any) -> tuple
     arr = np.frombuffer(buf, dtype=dtype, count=count, offset=data_start + offset).reshape(shape)
     return name, arr
 
-
-from protocol import schemas as _schemas  # noqa: E402  (it imports ProtocolError from here)

@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from protocol.codec import ProtocolError
+from protocol.errors import ProtocolError
 
 # \Z, not $: "$" also matches before a final newline, so "a1\n" would pass
 ID_PATTERN = re.compile(r"^[A-Za-z0-9_.-]{1,64}\Z")
