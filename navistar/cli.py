@@ -694,7 +694,7 @@ def build_parser() -> argparse.ArgumentParser:
     at.add_argument("--out", default="attention.png", help="output PNG (default attention.png)")
     at.set_defaults(func=cmd_attention)
 
-    from navistar.benchmark import BASELINES, SETTING_NAMES, TRAINABLE
+    from navistar.table1 import BASELINES, SETTING_NAMES, TRAINABLE
 
     bm = sub.add_parser("benchmark", help="the paper's Table I: methods x settings on the test cases, beside the "
                                           "paper's values",

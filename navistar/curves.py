@@ -8,7 +8,7 @@ whole benchmark sweep. ``navistar benchmark`` writes the same figure as ``OUT/cu
 
 Runs are grouped by what they train: their ``config.json`` less the seeds and the placement (``cluster``), so the
 seeds of one method in one setting make one line. A line is named by its Table I row and setting
-(navistar.benchmark.method_of / setting_of); two groups that would share a name are told apart by the config
+(navistar.table1.method_of / setting_of); two groups that would share a name are told apart by the config
 fields in which they differ. A group's line is the mean over its runs, each interpolated linearly onto the union of
 their validation steps up to the shortest run's last one; the band spans the runs' lowest and highest value there.
 The return panel is the mean validation return under the run's own environment reward (``val_return``; runs
@@ -100,7 +100,7 @@ def _identity(run: Run) -> dict[str, Any]:
 def _name(run: Run) -> str:
     if run.config is None:
         return run.folder.name
-    from navistar.benchmark import method_of, setting_of
+    from navistar.table1 import method_of, setting_of
     from navistar.training import TrainConfig
 
     try:

@@ -48,7 +48,7 @@ from typing import Any
 
 from tqdm import tqdm
 
-from navistar.benchmark import (
+from navistar.table1 import (
     BASELINES,
     METHOD_CHANGES,
     METHOD_PRESET,
@@ -59,6 +59,7 @@ from navistar.benchmark import (
     TRAINABLE,
     Setting,
     evaluated_settings,
+    find_runs,
     markdown,
     method_of,
     paper_value,
@@ -82,7 +83,7 @@ class SweepSpec(Config):
     baselines: tuple[str, ...] = field(default=("orca",), metadata=doc(
         "methods evaluated in every setting without training: orca, still (the robot that never moves)"))
     train: tuple[str, ...] = field(default=(), metadata=doc(
-        "methods trained in every setting and seed (navistar.benchmark.TRAINABLE)"))
+        "methods trained in every setting and seed (navistar.table1.TRAINABLE)"))
     seeds: tuple[int, ...] = field(default=(0,), metadata=doc("training seeds: one run per method, setting, seed"))
     minutes: float = field(default=30.0, metadata=doc("wall-clock training budget of each run, minutes"))
     preset: str = field(default="quick", metadata=doc("training preset; each run gets its setting's environment"))
@@ -164,8 +165,6 @@ def found_cells(spec: SweepSpec) -> list[Cell]:
     """A cell for every trained run under ``spec.runs`` in one of the spec's settings (sorted by path)."""
     if not spec.runs:
         return []
-    from navistar.benchmark import find_runs
-
     wanted = {s.name for s in evaluated_settings(spec.settings)}
     return [Cell("run", e.setting.name, None, e.checkpoint) for e in find_runs(Path(spec.runs))
             if e.setting.name in wanted]

@@ -8,8 +8,9 @@ import sys
 
 from crowd_env.config import preset
 from learner.config import LearnerConfig
-from navistar.benchmark import PAPER_FSC, run_benchmark, setting_of
+from navistar.benchmark import run_benchmark
 from navistar.builders import agent_class
+from navistar.table1 import PAPER_FSC, setting_of
 from navistar.training import TrainConfig
 from networks.config import EncoderConfig
 

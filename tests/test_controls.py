@@ -10,9 +10,10 @@ import numpy as np
 import pytest
 
 from crowd_env.config import SPARSE_REWARD, EnvConfig, preset
-from navistar.benchmark import BASELINES, METHOD_CHANGES, TRAINABLE, method_of, rank_key, ranks, run_benchmark
+from navistar.benchmark import run_benchmark
 from navistar.curves import band, read_run
 from navistar.sweep import SETTINGS, SweepSpec, sweep_cells, train_config
+from navistar.table1 import BASELINES, METHOD_CHANGES, TRAINABLE, method_of, rank_key, ranks
 from navistar.training import TRAIN_PRESETS, TrainConfig
 from reward_model.config import NO_OUTCOME_PRIOR
 from runtime.config import ConfigError
