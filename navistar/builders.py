@@ -11,7 +11,7 @@ A :class:`MethodBuilder` says, for one way of learning a policy (Acme's ``ActorL
 * whether the run needs the reward model and its teacher (:meth:`~MethodBuilder.uses_reward_model`);
 * what the tables call the trained policy (:meth:`~MethodBuilder.policy_name`).
 
-The serial runner (navistar.runners.serial), the cluster's role commands (navistar.cli) and evaluation
+The serial runner (navistar.runners.serial), the cluster's role processes (navistar.runners.role_process) and evaluation
 (:func:`load_policy`) ask :func:`builder_for` for the run's builder and never branch on the method themselves.
 Three are registered: SAC (the NaviSTAR method and its encoder variants), PPO and the CADRL / SARL value-network
 baselines. A new method registers its own with :func:`register_method` (docs/extending.md).

@@ -1,16 +1,28 @@
-"""The ``navistar`` command line."""
+"""The ``navistar`` command line: it only parses and dispatches.
+
+:func:`build_parser` adds each command's parser (one ``_add_<command>_parser`` each); each command's ``cmd_*``
+function turns the parsed arguments into one call of the library code that does the work: training and preparing
+runs (navistar/runners/start.py), a role process (navistar/runners/role_process.py), a warm spare
+(navistar/runners/spare.py), labelling (navistar/labelling.py), evaluating and rendering (navistar/policies.py),
+Table I (navistar/benchmark.py), the learning curves (navistar/curves.py). :func:`main` turns a refused input into
+one line and exit 2.
+"""
 
 from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from runtime.config import ConfigError, describe
-from runtime.files import WriteError, check_writable
+from runtime.config import ConfigError
+from runtime.files import WriteError
+
+if TYPE_CHECKING:
+    from navistar.policies import Scenario
+    from navistar.runners.start import RunChoices
 
 DESCRIPTION = """\
 navistar: socially aware robot navigation with a spatio-temporal graph transformer,
@@ -41,456 +53,73 @@ Run `navistar COMMAND --help` for a command's options.
 """
 
 
-def _env_arguments(parser: argparse.ArgumentParser) -> None:
-    from crowd_env.config import PRESETS
-
-    group = parser.add_argument_group("scenario")
-    group.add_argument("--preset", default="crowdnav", choices=sorted(PRESETS),
-                       help="named scenario: crowdnav (5 humans, circle radius 4) or the paper's "
-                            "open space (paper, paper-10h/15h/20h, paper-fov90/180/360); default crowdnav")
-    group.add_argument("--scenario", choices=["circle_crossing", "square_crossing"], help="human placement")
-    group.add_argument("--humans", type=int, help="number of humans")
-    group.add_argument("--fov", type=float, help="robot field of view in degrees, in (0, 360]")
-    group.add_argument("--env-config", metavar="FILE", help="environment config JSON (see `navistar config`)")
-    group.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                       help="override an environment field, e.g. --set robot_visible=true (repeatable)")
-
-
-def env_config_from_args(args: argparse.Namespace):
-    from crowd_env.config import EnvConfig, preset
-
-    cfg = EnvConfig.load(args.env_config) if args.env_config else preset(args.preset)
-    changes = {}
-    if args.scenario is not None:
-        changes["scenario"] = args.scenario
-    if args.humans is not None:
-        changes["num_humans"] = args.humans
-    if args.fov is not None:
-        changes["fov_deg"] = args.fov
-    if changes:
-        cfg = type(cfg).from_dict({**cfg.to_dict(), **changes})
-    return cfg.with_overrides(args.overrides)
-
-
-def _policy_from_args(args: argparse.Namespace, env_cfg) -> tuple[Callable, str]:
-    if getattr(args, "checkpoint", None):
-        from learner.checkpoint import load_checkpoint
-        from navistar.builders import load_policy
-
-        policy, _ = load_policy(args.checkpoint)
-        learner = load_checkpoint(args.checkpoint)["learner_config"]
-        return policy, f"{learner.get('algorithm', 'sac').upper()} ({Path(args.checkpoint).name})"
-    if args.policy == "orca":
-        from crowd_env.orca_policy import OrcaPolicy
-
-        return OrcaPolicy(env_cfg), "ORCA"
-    if args.policy == "still":
-        from crowd_env.orca_policy import StandStillPolicy
-
-        return StandStillPolicy(env_cfg), "Stand still"
-    raise ConfigError(f"--policy: unknown policy {args.policy!r} (available: orca, still, or give a CHECKPOINT)")
-
-
-def _checkpoint_env(args: argparse.Namespace):
-    """The checkpoint's environment, with the scenario flags the user gave applied on top."""
-    from crowd_env.config import EnvConfig
-    from learner.checkpoint import load_checkpoint
-
-    path = Path(args.checkpoint)
-    if not path.is_file():
-        raise FileNotFoundError(f"checkpoint {str(path)!r} does not exist")
-    cfg = EnvConfig.from_dict(load_checkpoint(path)["env_config"])
-    changes = {k: v for k, v in (("scenario", args.scenario), ("num_humans", args.humans), ("fov_deg", args.fov))
-               if v is not None}
-    if changes:
-        cfg = EnvConfig.from_dict({**cfg.to_dict(), **changes})
-    return cfg.with_overrides(args.overrides)
-
-
-def cmd_evaluate(args: argparse.Namespace) -> int:
-    from navistar.evaluation import evaluate_policy
-
-    if args.json:  # before the work, not after it: a path that cannot hold the figures is refused now (exit 2)
-        try:
-            check_writable(args.json)
-        except WriteError as err:
-            raise ConfigError(f"--json: {err}") from None
-    env_cfg = _checkpoint_env(args) if args.checkpoint else env_config_from_args(args)
-    policy, name = _policy_from_args(args, env_cfg)
-    result = evaluate_policy(policy, env_cfg, episodes=args.episodes, stream=args.stream,
-                             num_envs=args.num_envs, progress=not args.no_progress, name=name,
-                             fsc_reading=args.fsc_reading)
-    print(result.table())
-    if args.json:
-        result.save_json(args.json)
-        print(f"wrote {args.json}")
-    return 0
-
-
-def cmd_render(args: argparse.Namespace) -> int:
-    from crowd_env.cases import Case
-    from navistar.evaluation import render_episodes
-
-    env_cfg = _checkpoint_env(args) if args.checkpoint else env_config_from_args(args)
-    policy, _ = _policy_from_args(args, env_cfg)
-    cases = [Case(args.stream, i) for i in args.cases]
-    for path in render_episodes(policy, env_cfg, cases, args.out):
-        print(path)
-    return 0
-
-
-def cmd_config(args: argparse.Namespace) -> int:
-    from navistar.training import TrainConfig
-
-    train = TrainConfig.preset(args.preset) if args.preset else TrainConfig()
-    config = train if args.section == "train" else train.env
-    if args.json:
-        print(config.to_json())
-        return 0
-    if args.section == "train":
-        print("# training run (TrainConfig); override with navistar train --set KEY=VALUE or --config FILE")
-    else:
-        print("# environment (EnvConfig); override with --set KEY=VALUE or --env-config FILE")
-    print(f"# the {args.preset} preset's values" if args.preset else
-          "# every field's default (navistar train starts from the quick preset: navistar config --preset quick)")
-    print("\n".join(describe(config)))
-    return 0
-
-
-def train_config_from_args(args: argparse.Namespace):
-    from navistar.training import TrainConfig
-
-    cfg = TrainConfig.load(args.config) if args.config else TrainConfig.preset(args.preset)
-    if args.actors is not None:
-        cfg = cfg.with_overrides([f"cluster.num_actors={args.actors}"])
-    if args.minutes is not None:
-        cfg = cfg.replace(time_budget_s=60.0 * args.minutes)
-    return cfg.with_overrides(args.overrides)
-
-
+# ------------------------------------------------------------------------------------------------ the commands
 def cmd_train(args: argparse.Namespace) -> int:
-    import time
+    from navistar.runners.start import train_command
 
-    run_dir = Path(args.run_dir) if args.run_dir else Path("runs") / time.strftime("navistar-%Y%m%d-%H%M%S")
-    before = _FolderState(run_dir)
-    started = False
-
-    def now_started() -> None:
-        nonlocal started
-        started = True
-
-    try:
-        return _train(args, run_dir, now_started)
-    except (ConfigError, WriteError, OSError) as err:
-        if started:
-            raise
-        before.restore()  # nothing ran: the folder is left as it was (a new one is removed again)
-        if isinstance(err, WriteError):  # refused at start, like any bad input: one line, exit 2
-            raise ConfigError(str(err)) from None
-        if not isinstance(err, (ConfigError, FileNotFoundError)):  # e.g. a folder that cannot be made
-            raise ConfigError(f"--run-dir: cannot start a run in {str(run_dir)!r}: {err.strerror or err}") from None
-        raise
-
-
-class _FolderState:
-    """What a run folder held before a command that may fail before anything ran: its entries, and config.json's
-    bytes (a --resume may rewrite it). :meth:`restore` removes what was added and puts config.json back."""
-
-    def __init__(self, folder: Path) -> None:
-        self.folder = folder
-        self.existed = folder.exists()
-        try:
-            self.entries: set[str] | None = {p.name for p in folder.iterdir()} if folder.is_dir() else set()
-            config = folder / "config.json"
-            self.config = config.read_bytes() if config.is_file() else None
-        except OSError:  # a folder this process cannot read: it will not touch it either
-            self.entries, self.config = None, None
-
-    def restore(self) -> None:
-        import contextlib
-        import shutil
-
-        if self.entries is None or (self.existed and not self.folder.is_dir()):
-            return
-        with contextlib.suppress(OSError):  # best effort: on a read-only disk nothing was written anyway
-            if not self.existed:
-                if self.folder.is_dir():
-                    shutil.rmtree(self.folder)
-                return
-            for entry in self.folder.iterdir():
-                if entry.name not in self.entries:
-                    shutil.rmtree(entry) if entry.is_dir() and not entry.is_symlink() else entry.unlink()
-            config = self.folder / "config.json"
-            if self.config is not None and config.read_bytes() != self.config:
-                from runtime.files import atomic_write
-
-                atomic_write(config, lambda fh: fh.write(self.config))
+    return train_command(_run_choices(args), args.run_dir, run_id=args.run_id, resume=args.resume,
+                         serial=args.serial, progress=not args.no_progress)
 
 
 def cmd_prepare(args: argparse.Namespace) -> int:
-    from navistar.runners.cluster import prepare
+    from navistar.runners.start import prepare_command
 
-    run_dir = Path(args.run_dir)
-    cfg = train_config_from_args(args)
-    if args.kubernetes and not (cfg.cluster.listen.startswith("tls/") and cfg.cluster.remote_actors > 0):
-        raise ConfigError("--kubernetes: the actors' pods reach the head over the network, so the run needs "
-                          "--set cluster.listen=tls/0.0.0.0:PORT and cluster.remote_actors > 0 "
-                          f"(got listen={cfg.cluster.listen}, remote_actors={cfg.cluster.remote_actors})")
-    if args.kubernetes and not cfg.cluster.listen.endswith(":7447"):
-        print(f"navistar prepare: warning: deploy/k8s/navistar.yaml's Service and the actors' ROUTER use port 7447, "
-              f"this run listens on {cfg.cluster.listen}: change the port there too", file=sys.stderr)
-    written = prepare(cfg, run_dir)
-    print(f"prepared {run_dir}: " + ", ".join(str(p.relative_to(run_dir)) for p in written))
-    if len(written) > 1:
-        print("the secrets/ files are passwords (mode 0600): give each machine only its own file")
-    if args.kubernetes:
-        from deploy.kubernetes import write_run_objects
-
-        path = write_run_objects(run_dir, Path(args.kubernetes))
-        print(f"Kubernetes: `kubectl apply -f {path}` (ConfigMap navistar-config, Secrets navistar-head and "
-              f"navistar-actors), then `kubectl apply -f deploy/k8s/navistar.yaml` with the actors Job's "
-              f"completions and parallelism set to {cfg.cluster.remote_actors}")
-    return 0
+    return prepare_command(_run_choices(args), Path(args.run_dir), kubernetes=args.kubernetes)
 
 
-def _resume_changes(cfg, args: argparse.Namespace, run_dir: Path):
-    """--minutes / --actors given with --resume: honoured (said so, and saved in the run's config.json)."""
-    changed = cfg
-    if args.minutes is not None:
-        changed = changed.replace(time_budget_s=60.0 * args.minutes)
-        print(f"--resume: the run's total budget is now {args.minutes:g} min (wall time summed over resumes; "
-              f"it was {'none' if cfg.time_budget_s is None else f'{cfg.time_budget_s / 60:g} min'})")
-    if args.actors is not None:
-        changed = changed.with_overrides([f"cluster.num_actors={args.actors}"])
-        print(f"--resume: {args.actors} local actor processes (was {cfg.cluster.num_actors})")
-    if changed != cfg:
-        changed.save(run_dir / "config.json")  # every role of the resumed run reads it there
-    return changed
+def _run_choices(args: argparse.Namespace) -> RunChoices:
+    """The run config's arguments (_add_config_arguments) of train and prepare."""
+    from navistar.runners.start import RunChoices
 
-
-def _run_id(args: argparse.Namespace, run_dir: Path) -> str:
-    """The run's Zenoh id (--run-id, or the folder's name), checked before anything is written."""
-    from protocol.keys import check_id
-
-    run_id = args.run_id or run_dir.name.replace(" ", "-")[:64]
-    try:
-        return check_id("--run-id" if args.run_id else "--run-id (the run folder's name)", run_id)
-    except ValueError as err:
-        raise ConfigError(f"{err}{'' if args.run_id else '; pass --run-id'}") from None
-
-
-def _train(args: argparse.Namespace, run_dir: Path, started: Callable[[], None]) -> int:
-    """``navistar train``; ``started`` is called once the run's work begins (an error before it ran nothing)."""
-    from navistar.training import TrainConfig
-
-    last = run_dir / "checkpoints" / "last.pt"
-    if args.resume:
-        if not (run_dir / "config.json").is_file():
-            raise ConfigError(f"--resume: {str(run_dir)!r} holds no run (no config.json); drop --resume to start one")
-        if not last.is_file():
-            raise ConfigError(f"--resume: {str(run_dir)!r} has no checkpoint yet (checkpoints/last.pt), so there is "
-                              "nothing to continue; start a new run in another --run-dir")
-        cfg = TrainConfig.load(run_dir / "config.json")
-        if args.overrides or args.config:
-            raise ConfigError("--resume: the run's saved config.json is used; --set/--config are not allowed")
-    else:
-        cfg = train_config_from_args(args)
-        if (run_dir / "config.json").exists():
-            raise ConfigError(f"--run-dir: {str(run_dir)!r} already holds a run; use --resume or a new folder")
-    # Everything that can be refused is refused here, before a file is written or a process started.
-    run_id = None if args.serial else _run_id(args, run_dir)
-    if not args.serial:
-        from navistar.runners.cluster import check_listen
-
-        check_listen(cfg.cluster.listen)
-    if args.resume:  # a damaged checkpoint, or another run's (a STAR one in an MLP run), continues nothing
-        from navistar.runners.hooks import check_run_dir
-
-        check_run_dir(cfg, run_dir, resume=True)
-        cfg = _resume_changes(cfg, args, run_dir)
-    if args.serial:
-        import logging
-
-        from navistar.runners.serial import train
-
-        # One process: show our own milestones (reward-model versions, the PEBBLE switch), not libraries' chatter.
-        logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-        logging.getLogger("navistar").setLevel(logging.INFO)
-    else:
-        from navistar.runners.cluster import train
-    summary = train(cfg, run_dir, resume=args.resume, progress=not args.no_progress, started=started, run_id=run_id)
-    if summary["failure"] is not None:
-        print(f"navistar train: {summary['failure']}", file=sys.stderr)
-        return summary["exit_code"]
-    print(f"run folder: {summary['run_dir']}  checkpoint: {summary['checkpoint']}")
-    return 0
-
-
-# The protocol role (protocol/access.py) and the fixed id of each role command.
-CLI_ROLES = {"replay": "replay", "learner": "learner", "actor": "actor", "reward-model": "reward", "teacher": "source"}
-ROLE_IDS = {"replay": "replay-0", "learner": "learner-0", "reward-model": "reward-0"}
-
-
-def _role_common(args: argparse.Namespace):
-    from navistar.training import TrainConfig
-    from protocol import Keys
-    from runtime.session import client_config
-
-    run_dir = Path(args.run_dir)
-    cfg = TrainConfig.load(args.config or run_dir / "config.json")
-    zcfg = client_config(args.connect)
-    if zcfg.mode == "client":
-        zcfg = zcfg.replace(connect_timeout_s=args.connect_timeout)
-    credentials = args.credentials
-    if credentials is None:  # a role started beside its run folder finds its own file there
-        from deploy.credentials import credentials_path
-
-        node_id = getattr(args, "id", None) or ROLE_IDS[args.command]
-        default = credentials_path(run_dir, CLI_ROLES[args.command], node_id)
-        credentials = default if default.exists() else None
-    if credentials is not None:
-        zcfg = zcfg.with_credentials(credentials)
-    try:
-        keys = Keys(args.run_id or run_dir.name)
-    except ValueError as err:
-        raise ConfigError(f"--run-id: {err}") from None
-    return cfg, run_dir, keys, zcfg
+    return RunChoices(preset=args.preset, config=args.config, overrides=args.overrides, actors=args.actors,
+                      minutes=args.minutes)
 
 
 def cmd_role(args: argparse.Namespace) -> int:
-    import logging
-    import os
-    import traceback
+    """replay, learner, actor, reward-model and teacher: one role of a distributed run."""
+    from navistar.runners.role_process import RoleStart, run_role_process
 
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    try:
-        return _run_role(args)
-    except KeyboardInterrupt:
-        raise
-    except (ConfigError, FileNotFoundError, WriteError) as err:  # one line, as main() would print it, then leave
-        print(f"navistar {args.command}: error: {err}", file=sys.stderr, flush=True)
-        logging.shutdown()
-        os._exit(1 if isinstance(err, WriteError) else 2)
-    except Exception as err:
-        # An unexpected error must end the process: a Zenoh session left open would keep its threads, and the
-        # role, alive (half-alive: no work, no exit). Print it, then leave without waiting for them.
-        traceback.print_exc()
-        print(f"navistar {args.command}: fatal: {type(err).__name__}: {err}", file=sys.stderr, flush=True)
-        logging.shutdown()
-        sys.stdout.flush()
-        os._exit(1)
-
-
-def _run_role(args: argparse.Namespace) -> int:
-    """Hand each role its slice of the run config (roles never see the whole of it) and what the run's method
-    builder makes for it (navistar.builders)."""
-    from navistar.builders import run_builder
-    from navistar.runners import roles
-
-    cfg, run_dir, keys, zcfg = _role_common(args)
-    method = run_builder(cfg)
-    if args.command == "replay":
-        from replay.main import run_replay
-
-        return run_replay(roles.replay_config(cfg), run_dir / "replay",
-                          (cfg.env.history_length, cfg.env.num_humans + 1), keys, zcfg)
-    if args.command == "learner":
-        from learner.main import run_learner
-        from navistar.runners.hooks import Validation
-
-        validation = Validation(cfg, run_dir)  # val/* go to the learner's TensorBoard writer, closed with it
-        agent = method.make_agent(cfg.env, cfg.encoder, cfg.learner, cfg.seed)
-        return run_learner(agent, lambda agent, node: method.make_cluster_worker(agent, node, cfg),
-                           roles.learner_loop_config(cfg), run_dir, keys, zcfg, resume=args.resume,
-                           reward=roles.reward_plan(cfg), torch_threads=cfg.cluster.learner_torch_threads,
-                           hooks=(validation,))
-    if args.command == "reward-model":
-        from reward_model.main import run_reward_model
-
-        return run_reward_model(cfg.reward, run_dir / "reward_model", cfg.env.num_humans + 1, cfg.env.time_step,
-                                keys, zcfg)
-    if args.command == "teacher":
-        from reward_model.main import run_teacher
-
-        return run_teacher(cfg.reward.teacher, keys, zcfg, source_id=args.id)
-    from actors.main import actor_seed, run_actor
-
-    index = int(args.id.rsplit("-", 1)[-1]) if args.id.rsplit("-", 1)[-1].isdigit() else 0
-    seed = actor_seed(cfg.seed, index, int(os.environ.get("NAVISTAR_RESTARTS", "0")))
-    policy = method.make_policy(cfg.env, cfg.encoder, cfg.learner, seed=seed)
-    return run_actor(cfg.env, policy, roles.actor_config(cfg), keys, zcfg, args.id, seed,
-                     wait_for=roles.actor_waits_for(cfg))
+    return run_role_process(RoleStart(
+        command=args.command, run_dir=Path(args.run_dir), connect=args.connect, config=args.config,
+        run_id=args.run_id, connect_timeout=args.connect_timeout, credentials=args.credentials,
+        node_id=getattr(args, "id", None), resume=getattr(args, "resume", False)))
 
 
 def cmd_label(args: argparse.Namespace) -> int:
-    from protocol import Keys
-    from reward_model.labeller import run_labeller
-    from runtime.session import client_config
+    from navistar import labelling
+    from navistar.runners.role_process import client_session
 
-    zcfg = client_config(args.connect)
-    if zcfg.mode == "client":
-        zcfg = zcfg.replace(connect_timeout_s=args.connect_timeout)
-    if args.credentials:
-        zcfg = zcfg.with_credentials(args.credentials)
+    zcfg = client_session(args.connect, args.connect_timeout, args.credentials or None)
     if args.web:
-        return _label_on_the_web(args, Keys(args.run_id), zcfg)
-    accepted = run_labeller(Keys(args.run_id), zcfg, args.id, args.out, gif=args.gif,
-                            find_run_s=args.connect_timeout)
-    print(f"{accepted} labels stored")
-    return 0
+        return labelling.label_on_the_web(
+            args.run_id, zcfg, args.id, args.web, args.out, labellers=args.labellers, accounts=args.accounts,
+            tls_cert=args.tls_cert, tls_key=args.tls_key, run_config=args.run_config, share=args.share,
+            find_run_s=args.connect_timeout)
+    return labelling.label_in_terminal(args.run_id, zcfg, args.id, args.out, gif=args.gif,
+                                       find_run_s=args.connect_timeout)
 
 
-def _label_on_the_web(args: argparse.Namespace, keys, zcfg) -> int:
-    """``navistar label --web``: serve the labelling page to the people of --labellers (reward_model/web.py)."""
-    from reward_model.web import load_accounts, serve_web_labeller
-    from runtime.node import Node
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    from navistar.policies import evaluate_command
 
-    host, _, port = args.web.rpartition(":")
-    if not host or not port.isdigit() or not 0 <= int(port) <= 65535:
-        raise ConfigError(f"--web: {args.web!r} must be HOST:PORT, e.g. 127.0.0.1:8765")
-    host = host.strip("[]")
-    loopback = host in ("127.0.0.1", "localhost", "::1")
-    if bool(args.tls_cert) != bool(args.tls_key):
-        raise ConfigError("--tls-cert/--tls-key: give both (the page's certificate and its key) or neither")
-    tls = (args.tls_cert, args.tls_key) if args.tls_cert else None
-    if tls is None and not loopback:  # tokens and labels must not cross a network in clear text
-        from deploy.credentials import web_certificate
-
-        tls = tuple(str(p) for p in web_certificate(Path(args.out) / "tls", host))
-        print(f"HTTPS with a self-signed certificate made in {Path(args.out) / 'tls'} (give your own with "
-              "--tls-cert/--tls-key); browsers ask once to trust it")
-    accounts_path = Path(args.accounts) if args.accounts else Path(args.out) / "labellers.json"
-    try:
-        accounts = load_accounts(accounts_path, args.labellers)
-    except ValueError as err:
-        raise ConfigError(str(err)) from None
-    if not 0 <= args.share <= 1:
-        raise ConfigError(f"--share: must be in [0, 1], got {args.share}")
-    env_cfg = None
-    if args.run_config:
-        from navistar.training import TrainConfig
-
-        env_cfg = TrainConfig.load(args.run_config).env
-    node = Node("source", args.id, keys, zcfg)
-    scheme = "https" if tls else "http"
-    shown = f"[{host}]" if ":" in host else host
-    for name, token in accounts.items():
-        print(f"{name}: {scheme}://{shown}:{port}/login?token={token}")
-    print(f"accounts (tokens) in {accounts_path}; Ctrl-C stops", flush=True)
-    try:
-        accepted = serve_web_labeller(node, args.id, accounts, host, int(port), env_cfg, tls, args.share,
-                                      find_run_s=args.connect_timeout)
-    finally:
-        node.close()
-    print(f"{accepted} labels stored")
-    return 0
+    return evaluate_command(_scenario(args), args.policy, args.checkpoint, episodes=args.episodes,
+                            stream=args.stream, num_envs=args.num_envs, progress=not args.no_progress,
+                            fsc_reading=args.fsc_reading, json_path=args.json)
 
 
-def cmd_add_digest(args: argparse.Namespace) -> int:
-    from learner.checkpoint import add_digest
+def cmd_render(args: argparse.Namespace) -> int:
+    from navistar.policies import render_command
 
-    print(f"added a sha256 digest to {add_digest(args.checkpoint)}")
-    return 0
+    return render_command(_scenario(args), args.policy, args.checkpoint, cases=args.cases, stream=args.stream,
+                          out=args.out)
+
+
+def _scenario(args: argparse.Namespace) -> Scenario:
+    """The scenario arguments (_env_arguments) of evaluate and render."""
+    from navistar.policies import Scenario
+
+    return Scenario(preset=args.preset, env_config=args.env_config, scenario=args.scenario, humans=args.humans,
+                    fov=args.fov, overrides=args.overrides)
 
 
 def cmd_attention(args: argparse.Namespace) -> int:
@@ -502,61 +131,69 @@ def cmd_attention(args: argparse.Namespace) -> int:
     return 0
 
 
-def _integer_at_least(minimum: int, message: str) -> Callable[[str], int]:
-    """An argparse type: an integer >= ``minimum`` (a bad value is argparse's one-line usage error, exit 2)."""
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-        if value < minimum:
-            raise argparse.ArgumentTypeError(message.format(value))
-        return value
-    return parse
+def cmd_benchmark(args: argparse.Namespace) -> int:
+    from navistar import benchmark
+
+    out = Path(args.out)
+    benchmark.check_modes(cell_index=args.cell_index, cell=args.cell, merge_only=args.merge, plan_only=args.plan,
+                          spec=args.spec, kubernetes=args.kubernetes)
+    if args.cell_index is not None or args.cell:
+        return benchmark.work_one_cell(out, index=args.cell_index, name=args.cell, spec_path=args.spec)
+    if args.merge:
+        return benchmark.merge_table(out, progress=not args.no_progress)
+    sweep = dict(settings=args.settings, baselines=args.baselines, train=args.train, seeds=args.seeds,
+                 minutes=args.minutes, preset_name=args.preset, overrides=args.overrides, serial=args.serial,
+                 episodes=args.episodes, num_envs=args.num_envs)
+    if args.plan:
+        return benchmark.plan_sweep(out, kubernetes=args.kubernetes, **sweep)
+    return benchmark.run_and_report(out, runs=Path(args.runs) if args.runs else None, workers=args.workers,
+                                    progress=not args.no_progress, **sweep)
 
 
-_positive_int = _integer_at_least(1, "must be >= 1, got {}")
-_case_index = _integer_at_least(0, "a case index is >= 0, got {}")
+def cmd_curves(args: argparse.Namespace) -> int:
+    from navistar.curves import plot_curves
+
+    lines = plot_curves(args.runs, args.out, title=args.title)
+    for name, seeds in lines.items():
+        print(f"  {name}: {seeds} run(s)")
+    print(f"wrote {args.out} ({len(lines)} line(s))")
+    return 0
 
 
-def _positive_float(text: str) -> float:
-    """argparse type: a finite number > 0."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not (value > 0 and value != float("inf")):
-        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
-    return value
+def cmd_spare(args: argparse.Namespace) -> int:
+    from navistar.runners.spare import wait_for_role
+
+    role_argv = wait_for_role()  # None: not needed
+    return 0 if role_argv is None else main(role_argv)
 
 
-def _add_config_arguments(parser: argparse.ArgumentParser) -> None:
-    """The run config's arguments, shared by train and prepare."""
-    parser.add_argument("--preset", default="quick",
-                        help="training preset: quick (default; STAR encoder at CPU sizes, CrowdNav scenario, ~30 min "
-                             "on 2 CPU cores; SAC on the learned reward: NaviSTAR), quick-mlp (the same with the MLP "
-                             "encoder: the paper's ablation), quick-sarl / quick-cadrl (CrowdNav's value-network "
-                             "baselines, handcrafted reward), quick-ppo (STAR+PPO; with --set encoder.kind=srnn "
-                             "DSRNN's SRNN), paper-cpu (NaviSTAR on the paper's open space at quick's sizes, a "
-                             "4-step history, the human-like teacher, 40k env steps), navistar (the paper: STAR at "
-                             "official sizes, learned reward, paper scenario; wants a GPU learner) or default "
-                             "(every field's default)")
-    parser.add_argument("--config", metavar="FILE", help="training config JSON (e.g. a run's config.json)")
-    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                        help="override a field, e.g. --set env.num_humans=10 --set encoder.kind=star")
-    parser.add_argument("--actors", type=int,
-                        help="actors (cluster.num_actors): processes, or with --serial actors in this process")
-    parser.add_argument("--minutes", type=float, help="wall-clock budget (time_budget_s = 60 x minutes)")
+def cmd_add_digest(args: argparse.Namespace) -> int:
+    from learner.checkpoint import add_digest
+
+    print(f"added a sha256 digest to {add_digest(args.checkpoint)}")
+    return 0
 
 
+def cmd_config(args: argparse.Namespace) -> int:
+    from navistar.training import config_listing
+
+    print(config_listing(args.section, args.preset, as_json=args.json))
+    return 0
+
+
+# ------------------------------------------------------------------------------------------------ the parser
 def build_parser() -> argparse.ArgumentParser:
-    from navistar.metrics import DEFAULT_FSC_READING, FSC_READINGS
-    from navistar.training import TRAIN_PRESETS
-
     parser = argparse.ArgumentParser(prog="navistar", description=DESCRIPTION,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for add in (_add_train_parser, _add_prepare_parser, _add_role_parsers, _add_label_parser, _add_evaluate_parser,
+                _add_render_parser, _add_attention_parser, _add_benchmark_parser, _add_curves_parser,
+                _add_spare_parser, _add_add_digest_parser, _add_config_parser):
+        add(sub)
+    return parser
 
+
+def _add_train_parser(sub: argparse._SubParsersAction) -> None:
     tr = sub.add_parser(
         "train", help="train NaviSTAR (SAC + STAR encoder) on a local cluster or in one process",
         formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -578,6 +215,8 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--no-progress", action="store_true", help="hide progress bars")
     tr.set_defaults(func=cmd_train)
 
+
+def _add_prepare_parser(sub: argparse._SubParsersAction) -> None:
     pp = sub.add_parser(
         "prepare", help="write a run folder's config.json and credentials without starting it (Kubernetes, Slurm)",
         formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -594,6 +233,9 @@ def build_parser() -> argparse.ArgumentParser:
                          "for kubectl apply -f; needs a tls/ cluster.listen and cluster.remote_actors > 0)")
     pp.set_defaults(func=cmd_prepare)
 
+
+def _add_role_parsers(sub: argparse._SubParsersAction) -> None:
+    """replay, learner, actor, reward-model, teacher: one parser each, the same options."""
     for role, text in (("replay", "the replay service (stores transitions, serves sample batches)"),
                        ("learner", "the SAC learner (samples from replay, publishes policy weights)"),
                        ("actor", "an actor (steps environments, streams transitions)"),
@@ -623,6 +265,8 @@ def build_parser() -> argparse.ArgumentParser:
             rp.add_argument("--resume", action="store_true", help="start from RUN_DIR/checkpoints/last.pt")
         rp.set_defaults(func=cmd_role)
 
+
+def _add_label_parser(sub: argparse._SubParsersAction) -> None:
     lb = sub.add_parser("label", help="label preference queries of a running reward model in the terminal",
                         description="Be a preference source: for each query, write both segments side by side "
                                     "to OUT/<query>.png, print its path and a summary, and read l (left better), "
@@ -656,6 +300,10 @@ def build_parser() -> argparse.ArgumentParser:
                          "a second opinion (agreement between people; default 0.2)")
     lb.set_defaults(func=cmd_label)
 
+
+def _add_evaluate_parser(sub: argparse._SubParsersAction) -> None:
+    from navistar.metrics import DEFAULT_FSC_READING, FSC_READINGS
+
     ev = sub.add_parser("evaluate", help="evaluate a policy on test cases and print the metrics table",
                         description="Run a policy on held-out cases (test cases by default, the same 500 "
                                     "for every run) and print the paper's metrics.")
@@ -674,6 +322,8 @@ def build_parser() -> argparse.ArgumentParser:
     _env_arguments(ev)
     ev.set_defaults(func=cmd_evaluate)
 
+
+def _add_render_parser(sub: argparse._SubParsersAction) -> None:
     rd = sub.add_parser("render", help="write GIFs of a policy playing test cases",
                         description="Play chosen cases with a policy and save one GIF per case.")
     rd.add_argument("--policy", default="orca", help="policy: orca or still")
@@ -684,6 +334,8 @@ def build_parser() -> argparse.ArgumentParser:
     _env_arguments(rd)
     rd.set_defaults(func=cmd_render)
 
+
+def _add_attention_parser(sub: argparse._SubParsersAction) -> None:
     at = sub.add_parser("attention", help="draw the STAR encoder's attention maps at one step of an episode",
                         description="Play a case with a trained STAR policy up to --step and save a PNG of the "
                                     "spatial, temporal, cross-modal and self-attention maps there.")
@@ -694,6 +346,8 @@ def build_parser() -> argparse.ArgumentParser:
     at.add_argument("--out", default="attention.png", help="output PNG (default attention.png)")
     at.set_defaults(func=cmd_attention)
 
+
+def _add_benchmark_parser(sub: argparse._SubParsersAction) -> None:
     from navistar.table1 import BASELINES, SETTING_NAMES, TRAINABLE
 
     bm = sub.add_parser("benchmark", help="the paper's Table I: methods x settings on the test cases, beside the "
@@ -730,7 +384,12 @@ def build_parser() -> argparse.ArgumentParser:
     bm.add_argument("--episodes", type=_positive_int, default=500, help="test cases per cell (default 500)")
     bm.add_argument("--num-envs", type=_positive_int, default=16, help="environments stepped together")
     bm.add_argument("--no-progress", action="store_true", help="no progress bars")
-    where = bm.add_argument_group(
+    _add_benchmark_placement_arguments(bm)
+    bm.set_defaults(func=cmd_benchmark)
+
+
+def _add_benchmark_placement_arguments(parser: argparse.ArgumentParser) -> None:
+    where = parser.add_argument_group(
         "where the cells run",
         "A cell is a --baselines method (ORCA, the stand-still robot) in a setting, a --train method in a "
         "setting with one seed, or a --runs run; each has its folder OUT/cells/NAME (log, run folder, "
@@ -754,8 +413,9 @@ def build_parser() -> argparse.ArgumentParser:
                        help="run the cell OUT/cells/NAME (what --workers starts in each worker process)")
     where.add_argument("--merge", action="store_true",
                        help="run no cell: merge the finished ones of OUT's sweep into the table and name the rest")
-    bm.set_defaults(func=cmd_benchmark)
 
+
+def _add_curves_parser(sub: argparse._SubParsersAction) -> None:
     cv = sub.add_parser("curves", help="learning curves of training runs: validation success (and return) against "
                                        "env steps, a line per method and setting (mean over seeds, range as a band)",
                         description="Read each run's curve.csv (validation every eval_interval env steps) and draw "
@@ -767,6 +427,8 @@ def build_parser() -> argparse.ArgumentParser:
     cv.add_argument("--title", default="", help="the figure's title (default: what the band is)")
     cv.set_defaults(func=cmd_curves)
 
+
+def _add_spare_parser(sub: argparse._SubParsersAction) -> None:
     sp = sub.add_parser("spare", help="(started by the supervisor) a warm process that becomes a restarted role",
                         description="Import torch, TorchRL and the roles' code, then wait on stdin for the role "
                                     "to become: the supervisor keeps one ready (cluster.warm_spares) so that a "
@@ -774,12 +436,18 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--run-dir", required=True, help="the run folder (names the spare's run in ps)")
     sp.set_defaults(func=cmd_spare)
 
+
+def _add_add_digest_parser(sub: argparse._SubParsersAction) -> None:
     ad = sub.add_parser("add-digest", help="give a trusted checkpoint written without a sha256 digest its digest",
                         description="Checkpoints carry a sha256 digest of their values and are refused without it "
                                     "(a damaged tensor would otherwise load silently). One written before digests "
                                     "existed, that you trust, gets its digest here, in place.")
     ad.add_argument("checkpoint", help="the checkpoint (.pt)")
     ad.set_defaults(func=cmd_add_digest)
+
+
+def _add_config_parser(sub: argparse._SubParsersAction) -> None:
+    from navistar.training import TRAIN_PRESETS
 
     cf = sub.add_parser("config", help="list configuration fields, defaults and docs")
     cf.add_argument("--section", choices=["env", "train"], default="train",
@@ -789,114 +457,73 @@ def build_parser() -> argparse.ArgumentParser:
                          "every field's default")
     cf.add_argument("--json", action="store_true", help="print the values as JSON instead")
     cf.set_defaults(func=cmd_config)
-    return parser
+
+
+# ------------------------------------------------------------------------------------------------ argument types
+def _integer_at_least(minimum: int, message: str) -> Callable[[str], int]:
+    """An argparse type: an integer >= ``minimum`` (a bad value is argparse's one-line usage error, exit 2)."""
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+        if value < minimum:
+            raise argparse.ArgumentTypeError(message.format(value))
+        return value
+    return parse
+
+
+_positive_int = _integer_at_least(1, "must be >= 1, got {}")
+_case_index = _integer_at_least(0, "a case index is >= 0, got {}")
+
+
+def _positive_float(text: str) -> float:
+    """argparse type: a finite number > 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not (value > 0 and value != float("inf")):
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
+    return value
 
 
 def _seed(text: str) -> int:
     return _integer_at_least(0, "a seed is >= 0, got {}")(text)
 
 
-def cmd_benchmark(args: argparse.Namespace) -> int:
-    from navistar import sweep
-    from navistar.benchmark import run_benchmark
-
-    out = Path(args.out)
-    single = [name for name, given in (("--cell-index", args.cell_index is not None), ("--cell", args.cell),
-                                       ("--merge", args.merge), ("--plan", args.plan)) if given]
-    if len(single) > 1:
-        raise ConfigError(f"{single[0]} and {single[1]}: choose one")
-    if args.spec and args.cell_index is None:
-        raise ConfigError("--spec: only with --cell-index")
-    if args.kubernetes and not args.plan:
-        raise ConfigError("--kubernetes: only with --plan")
-    if args.cell_index is not None or args.cell:
-        spec = sweep.load_spec(out, Path(args.spec) if args.spec else None)
-        if args.cell:
-            cell, label = sweep.cell_by_name(out, args.cell), "cell"
-        else:
-            cell, label = sweep.cell_by_index(spec, args.cell_index), f"cell {args.cell_index}"
-        code = sweep.work_cell_logged(out, spec, cell, label)
-        if args.cell_index is not None:  # an array's task: the table is whole when its last cell ends
-            sweep.merge(out, spec, sweep.sweep_cells(spec), progress=False)
-        return code
-    if args.merge:
-        spec = sweep.load_spec(out)
-        rows = sweep.merge(out, spec, sweep.all_cells(spec), progress=not args.no_progress)
-        print((out / "table1.md").read_text())
-        return 0 if rows else 1
-    if args.plan:
-        spec = sweep.SweepSpec(settings=tuple(args.settings), baselines=tuple(args.baselines),
-                               train=tuple(args.train), seeds=tuple(args.seeds),
-                               minutes=args.minutes, preset=args.preset, overrides=tuple(args.overrides),
-                               serial=args.serial, episodes=args.episodes, num_envs=args.num_envs)
-        cells = sweep.plan(out, spec)
-        for i, cell in enumerate(cells):
-            print(f"{i:4d} {cell.name}")
-        print(f"planned {len(cells)} cells in {out / 'sweep.json'} (index -> name: {out / 'cells.txt'}); run them "
-              f"with `sbatch --array=0-{len(cells) - 1} deploy/slurm/benchmark.sbatch {out}`, a Kubernetes Indexed "
-              f"Job of {len(cells)} completions (deploy/k8s/benchmark.yaml), or `navistar benchmark --out {out} "
-              "--workers N` with the same options")
-        if args.kubernetes:
-            from deploy.kubernetes import write_sweep_objects
-
-            path = write_sweep_objects((out / "sweep.json").read_text(), Path(args.kubernetes))
-            print(f"Kubernetes: `kubectl apply -f {path}` (ConfigMap navistar-sweep), then deploy/k8s/benchmark.yaml "
-                  f"with completions: {len(cells)}")
-        return 0
-    rows = run_benchmark(out, settings=args.settings, runs=Path(args.runs) if args.runs else None,
-                         train=args.train, minutes=args.minutes, preset_name=args.preset, overrides=args.overrides,
-                         episodes=args.episodes, num_envs=args.num_envs, progress=not args.no_progress,
-                         seeds=args.seeds, workers=args.workers, serial=args.serial, baselines=args.baselines)
-    print((out / "table1.md").read_text())
-    failed = any((sweep.cell_dir(out, c) / "failed.json").exists() for c in sweep.all_cells(sweep.load_spec(out)))
-    return 1 if failed or not rows else 0
+def _add_config_arguments(parser: argparse.ArgumentParser) -> None:
+    """The run config's arguments, shared by train and prepare."""
+    parser.add_argument("--preset", default="quick",
+                        help="training preset: quick (default; STAR encoder at CPU sizes, CrowdNav scenario, ~30 min "
+                             "on 2 CPU cores; SAC on the learned reward: NaviSTAR), quick-mlp (the same with the MLP "
+                             "encoder: the paper's ablation), quick-sarl / quick-cadrl (CrowdNav's value-network "
+                             "baselines, handcrafted reward), quick-ppo (STAR+PPO; with --set encoder.kind=srnn "
+                             "DSRNN's SRNN), paper-cpu (NaviSTAR on the paper's open space at quick's sizes, a "
+                             "4-step history, the human-like teacher, 40k env steps), navistar (the paper: STAR at "
+                             "official sizes, learned reward, paper scenario; wants a GPU learner) or default "
+                             "(every field's default)")
+    parser.add_argument("--config", metavar="FILE", help="training config JSON (e.g. a run's config.json)")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a field, e.g. --set env.num_humans=10 --set encoder.kind=star")
+    parser.add_argument("--actors", type=int,
+                        help="actors (cluster.num_actors): processes, or with --serial actors in this process")
+    parser.add_argument("--minutes", type=float, help="wall-clock budget (time_budget_s = 60 x minutes)")
 
 
-def cmd_curves(args: argparse.Namespace) -> int:
-    from navistar.curves import plot_curves
+def _env_arguments(parser: argparse.ArgumentParser) -> None:
+    from crowd_env.config import PRESETS
 
-    lines = plot_curves(args.runs, args.out, title=args.title)
-    for name, seeds in lines.items():
-        print(f"  {name}: {seeds} run(s)")
-    print(f"wrote {args.out} ({len(lines)} line(s))")
-    return 0
-
-
-def cmd_spare(args: argparse.Namespace) -> int:
-    """A warm spare (deploy.supervisor.SparePool): import what every role needs, then wait for the one JSON line
-    that says which role to become ({"argv": ..., "env": ..., "log": ...}); EOF: not needed, exit."""
-    import time
-
-    started = time.monotonic()
-    import tensordict  # noqa: F401 - the seconds a restarted role would otherwise spend importing
-    import torch  # noqa: F401
-    import torchrl  # noqa: F401
-
-    import actors.main  # noqa: F401
-    import learner.main  # noqa: F401
-    import replay.main  # noqa: F401
-    import reward_model.server
-    import reward_model.service  # noqa: F401
-
-    print(f"spare {os.getpid()} ready (imports took {time.monotonic() - started:.1f} s)", flush=True)
-    line = sys.stdin.readline()
-    if not line:
-        return 0
-    order = json.loads(line)
-    argv, env, log_path = order["argv"], order["env"], order["log"]
-    prefix = [sys.executable, "-m", "navistar.cli"]
-    if argv[:3] != prefix or not isinstance(env, dict) or not isinstance(log_path, str):
-        print(f"navistar spare: error: not a role command line: {argv!r}", file=sys.stderr)
-        return 2
-    fd = os.open(log_path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
-    os.dup2(fd, 1)
-    os.dup2(fd, 2)
-    os.close(fd)
-    devnull = os.open(os.devnull, os.O_RDONLY)
-    os.dup2(devnull, 0)
-    os.close(devnull)
-    os.environ.update({str(k): str(v) for k, v in env.items()})
-    return main(argv[3:])
+    group = parser.add_argument_group("scenario")
+    group.add_argument("--preset", default="crowdnav", choices=sorted(PRESETS),
+                       help="named scenario: crowdnav (5 humans, circle radius 4) or the paper's "
+                            "open space (paper, paper-10h/15h/20h, paper-fov90/180/360); default crowdnav")
+    group.add_argument("--scenario", choices=["circle_crossing", "square_crossing"], help="human placement")
+    group.add_argument("--humans", type=int, help="number of humans")
+    group.add_argument("--fov", type=float, help="robot field of view in degrees, in (0, 360]")
+    group.add_argument("--env-config", metavar="FILE", help="environment config JSON (see `navistar config`)")
+    group.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                       help="override an environment field, e.g. --set robot_visible=true (repeatable)")
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -19,9 +19,9 @@ from learner.config import LearnerConfig
 from navistar.runners.cluster_config import ClusterConfig
 from networks.config import EncoderConfig
 from reward_model.config import NO_OUTCOME_PRIOR, RewardModelConfig
-from runtime.config import Config, ConfigError, doc
+from runtime.config import Config, ConfigError, describe, doc
 
-__all__ = ["TRAIN_PRESETS", "TrainConfig"]
+__all__ = ["TRAIN_PRESETS", "TrainConfig", "config_listing"]
 
 
 log = logging.getLogger("navistar.training")
@@ -328,3 +328,19 @@ def _merge(base: dict[str, Any], changes: dict[str, Any]) -> dict[str, Any]:
         else:
             out[key] = value
     return out
+
+
+def config_listing(section: str = "train", preset_name: str | None = None, as_json: bool = False) -> str:
+    """``navistar config``: every field of the run config (``section`` "train") or of its environment ("env"), with
+    its default (with ``preset_name``: that preset's value) and meaning; ``as_json``: the values as JSON."""
+    train = TrainConfig.preset(preset_name) if preset_name else TrainConfig()
+    config = train if section == "train" else train.env
+    if as_json:
+        return config.to_json()
+    if section == "train":
+        head = "# training run (TrainConfig); override with navistar train --set KEY=VALUE or --config FILE"
+    else:
+        head = "# environment (EnvConfig); override with --set KEY=VALUE or --env-config FILE"
+    origin = (f"# the {preset_name} preset's values" if preset_name else
+              "# every field's default (navistar train starts from the quick preset: navistar config --preset quick)")
+    return "\n".join([head, origin, "\n".join(describe(config))])

@@ -47,7 +47,7 @@ def test_imports_only_go_down(package):
 def test_protocol_imports_nothing_of_the_project():
     assert not any(project_imports("protocol").values())
     # the scanner sees imports in functions too (else the checks above would pass on anything)
-    assert {"actors", "learner", "replay", "reward_model"} <= project_imports("navistar")["navistar/cli.py"]
+    assert {"actors", "learner", "replay", "reward_model"} <= project_imports("navistar")["navistar/runners/spare.py"]
 
 
 @pytest.mark.parametrize("role", sorted(ROLES))
