@@ -23,6 +23,7 @@ import torch
 from learner.agent import AgentBase
 from learner.config import LearnerLoopConfig
 from learner.service import LearnerWorker, OnPolicyWorker
+from networks.exploration import critic_reset_due, learner_waits_for_reward
 from protocol import Keys
 from runtime.files import WriteError, atomic_write_text, check_writable
 from runtime.interfaces import WeightsSource
@@ -40,8 +41,8 @@ class RewardPlan:
     """A learned reward for the learner to relabel its batches with (the run config decides it).
 
     ``make(resumed_version)`` builds the reward function (a :class:`networks.reward.LearnedReward`);
-    a fresh learner explores (PEBBLE) until ``first_round_due`` env steps, then waits for the first
-    weights; ``reset_critic``: re-initialise the Q heads when the first learned reward arrives.
+    a fresh learner explores (PEBBLE, :mod:`networks.exploration`) until ``first_round_due`` env steps, then
+    waits for the first weights; ``reset_critic``: re-initialise the Q heads when the first learned reward arrives.
     """
 
     make: Callable[[int], Any]
@@ -238,12 +239,10 @@ class LearnerLoop:
         return {**self.worker.stats(), **self.hook_stats}
 
     def _waits_for_reward(self) -> bool:
-        # A resumed learner waits for the (restarting) reward model rather than learn a zero reward; a fresh
-        # one explores (PEBBLE) only until the first feedback round, then waits for r̂, which also pauses the
-        # actors (the replay's ratio): a slow teacher must not stretch the exploration phase or let the run
-        # end before the method's reward was ever used.
+        # PEBBLE's phase ends at the first feedback round (networks.exploration, which says why it waits).
         assert self.plan is not None
-        if self.reward.version != 0 or not (self.resumed_reward or self.worker.env_steps >= self.plan.first_round_due):
+        if not learner_waits_for_reward(self.reward.version, self.resumed_reward, self.worker.env_steps,
+                                        self.plan.first_round_due):
             return False
         if not self.waiting_logged:
             log.info("learner waits for the first learned reward (%d env steps; the first feedback round is due "
@@ -261,7 +260,7 @@ class LearnerLoop:
         except ValueError as err:  # another architecture: keep the current reward
             self.reject("schema", str(err))
             return False
-        if loaded and self.plan.reset_critic and previous == 0 and self.reward.version > 0:
+        if loaded and critic_reset_due(self.plan.reset_critic, previous, self.reward.version):
             self.agent.reset_critic()  # PEBBLE: the exploration phase's Q values are for another reward
             log.info("first learned reward (v%d) replaces the exploration reward: Q heads re-initialised",
                      self.reward.version)

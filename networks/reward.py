@@ -303,8 +303,8 @@ class LearnedReward:
                  outcome_bound: float | None = None, sac_scale: float = 1.0, outcome_scaling: str = "clamp",
                  outcome_ratio_cap: float = 4.0) -> None:
         self.model = RewardEnsemble(feature_dim(num_agents), members, hidden).eval()
-        # PEBBLE pre-training: until the first weights, SAC gets this reward (e.g. a
-        # networks.exploration.StateEntropyReward) instead of zero.
+        # PEBBLE pre-training (networks.exploration): until the first weights, SAC gets this reward (a
+        # StateEntropyReward) instead of zero.
         self.exploration = exploration
         self.version = 0
         self._lock = threading.Lock()

@@ -5,9 +5,12 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import field
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 from runtime.config import Config, ConfigError, doc
+
+if TYPE_CHECKING:
+    from networks.exploration import Pretraining
 
 
 @dataclasses.dataclass(frozen=True)
@@ -240,9 +243,17 @@ class RewardModelConfig(Config):
         self._require(self.seed >= 0, "seed", "must be >= 0")
 
     @property
+    def pretraining(self) -> Pretraining:
+        """This config's PEBBLE schedule (:class:`networks.exploration.Pretraining`; imported here: no torch for
+        a process that only reads the config)."""
+        from networks.exploration import Pretraining
+
+        return Pretraining(self.unsupervised_steps, self.first_round_steps, self.entropy_k, self.reset_critic)
+
+    @property
     def first_round_due(self) -> int:
         """Env steps before the first feedback round: PEBBLE's exploration phase, at least ``first_round_steps``."""
-        return max(self.first_round_steps, self.unsupervised_steps)
+        return self.pretraining.first_round_due
 
     def learned_reward(self, num_agents: int, resumed_version: int = 0, discounted_horizon: float | None = None):
         """The learner's :class:`networks.reward.LearnedReward` for this config.
@@ -251,11 +262,9 @@ class RewardModelConfig(Config):
         checkpoint already trained on a learned reward (``resumed_version`` > 0). ``discounted_horizon``
         (sum of gamma^t over an episode's steps) sets the outcome-dominance bound; None: no dominance.
         """
-        from networks.exploration import StateEntropyReward
         from networks.reward import LearnedReward
 
-        explore = self.unsupervised_steps > 0 and resumed_version == 0
-        exploration = StateEntropyReward(self.entropy_k) if explore else None
+        exploration = self.pretraining.intrinsic_reward(resumed_version)
         dominant = self.outcome_dominance and discounted_horizon is not None and self.step_cost is not None
         return LearnedReward(num_agents, self.members, self.hidden, step_cost=self.step_cost,
                              exploration=exploration,
@@ -272,4 +281,4 @@ class RewardModelConfig(Config):
 
     def resets_critic_on(self, previous_version: int, version: int) -> bool:
         """Whether the learner re-initialises its Q heads when the reward goes from one version to the next."""
-        return self.unsupervised_steps > 0 and self.reset_critic and previous_version == 0 and version > 0
+        return self.pretraining.resets_critic_on(previous_version, version)
