@@ -4,7 +4,8 @@ import importlib
 from typing import Any
 
 __all__ = [
-    "ConstantReward", "EnvironmentReward", "LearnerConfig", "Policy", "RewardFunction", "SacAgent",
+    "ConstantReward", "EnvironmentReward", "LearnerConfig", "Policy", "PpoConfig", "RewardFunction", "SacAgent",
+    "SacConfig",
     "batch_from_message", "load_checkpoint", "obs_to_tensors", "save_checkpoint",
 ]
 
@@ -13,7 +14,8 @@ __all__ = [
 _HOMES = {"Policy": "learner.agent", "SacAgent": "learner.agent",
           "batch_from_message": "learner.batches", "obs_to_tensors": "learner.batches",
           "load_checkpoint": "learner.checkpoint", "save_checkpoint": "learner.checkpoint",
-          "LearnerConfig": "learner.config", "ConstantReward": "learner.rewards",
+          "LearnerConfig": "learner.config", "SacConfig": "learner.config", "PpoConfig": "learner.config",
+          "ConstantReward": "learner.rewards",
           "EnvironmentReward": "learner.rewards", "RewardFunction": "learner.rewards"}
 
 

@@ -136,11 +136,13 @@ def read_resumable(path: str | Path, env: EnvConfig, encoder: EncoderConfig, lea
     A learner placement change (device, precision, compile) resumes the same run."""
     payload = _read_checkpoint(path)
     placement = LearnerConfig.PLACEMENT_FIELDS
-    for key, section, mine in (("env_config", "env", env.to_dict()), ("encoder_config", "encoder", encoder.to_dict()),
-                               ("learner_config", "learner", learner.to_dict())):
+    for key, section, config in (("env_config", "env", env), ("encoder_config", "encoder", encoder),
+                                 ("learner_config", "learner", learner)):
         theirs = payload.get(key)
         if not isinstance(theirs, dict):
             raise CheckpointError(f"checkpoint {str(path)!r}: it has no {key}")
+        # Field by field, sections included (learner.sac.alpha_init), with a checkpoint's old names in their place now.
+        theirs, mine = _flat_fields(type(config).current_names(theirs)), _flat_fields(config.to_dict())
         differ = sorted(name for name in set(theirs) | set(mine)
                         if not (key == "learner_config" and name in placement) and theirs.get(name) != mine.get(name))
         if differ:
@@ -149,6 +151,17 @@ def read_resumable(path: str | Path, env: EnvConfig, encoder: EncoderConfig, lea
             raise CheckpointError(f"checkpoint {str(path)!r}: another run's, this run cannot continue it: "
                                   f"{shown}{more}")
     return payload
+
+
+def _flat_fields(table: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    """A config table's fields by dotted name: {"sac": {"tau": 1}} -> {"sac.tau": 1}."""
+    out: dict[str, Any] = {}
+    for name, value in table.items():
+        if isinstance(value, dict):
+            out.update(_flat_fields(value, f"{prefix}{name}."))
+        else:
+            out[f"{prefix}{name}"] = value
+    return out
 
 
 class EncoderActorAgent(AgentBase):
@@ -296,7 +309,7 @@ class SacAgent(EncoderActorAgent):
         # Fused Adam over the flat tensors: one kernel per group.
         self.actor_optim = torch.optim.Adam([self._flat_actor.data], lr=cfg.actor_lr, fused=True)
         self.critic_optim = torch.optim.Adam([f.data for f in self._critic_flats], lr=cfg.critic_lr, fused=True)
-        self.alpha_optim = torch.optim.Adam([self.loss.log_alpha], lr=cfg.alpha_lr, fused=True)
+        self.alpha_optim = torch.optim.Adam([self.loss.log_alpha], lr=cfg.sac.alpha_lr, fused=True)
         self.reward_fn: RewardFunction = reward_fn or EnvironmentReward()
         self.num_updates = 0
         self.loaded_reward_version = 0  # of the checkpoint this agent resumed; kept in later checkpoints
@@ -316,7 +329,7 @@ class SacAgent(EncoderActorAgent):
             self.encoder.train(was_training)
         qnet = self.loss.qvalue_network
         out = []
-        for i in range(self.config.num_qvalue_nets):
+        for i in range(self.config.sac.num_qvalue_nets):
             td = TensorDict({FEATURES: features, "action": batch.get("action")}, batch_size=batch.batch_size)
             with self.loss.qvalue_network_params[i].to_module(qnet):
                 out.append(qnet(td).get("state_action_value").squeeze(-1))
@@ -414,7 +427,7 @@ class SacAgent(EncoderActorAgent):
 
         # Actor and temperature, on detached features (no gradient into the encoder). The temperature's gradient
         # reads only the actor's log-probabilities, so both are computed before either step (one all-reduce).
-        if self.num_updates % cfg.actor_update_interval == 0:
+        if self.num_updates % cfg.sac.actor_update_interval == 0:
             loss_actor, log_prob = self._actor_graph(features)
             self._flat_actor.zero_grad()
             loss_actor.backward()

@@ -1,4 +1,4 @@
-"""Hyper-parameters of the learner: SAC (heads, optimisers, targets, replay), or PPO for the STAR+PPO baseline."""
+"""Hyper-parameters of the learner: what SAC and PPO share, and each one's own section (``sac``, ``ppo``)."""
 
 from __future__ import annotations
 
@@ -15,8 +15,59 @@ if TYPE_CHECKING:
 
 
 @dataclasses.dataclass(frozen=True)
+class SacConfig(Config):
+    """What only SAC has: the twin Q heads, the actor's schedule, the entropy temperature."""
+
+    num_qvalue_nets: int = field(default=2, metadata=doc("number of Q heads (clipped double-Q: 2)"))
+    actor_update_interval: int = field(
+        default=1, metadata=doc("update the actor and temperature every this many gradient updates")
+    )
+    alpha_lr: float = field(default=3e-4, metadata=doc("Adam learning rate of log(temperature)"))
+    alpha_init: float = field(default=0.1, metadata=doc("initial entropy temperature"))
+    target_entropy: float | None = field(
+        default=None, metadata=doc("entropy target of the temperature; null = -action_dim (-2)")
+    )
+    loss_function: Literal["l2", "smooth_l1", "l1"] = field(
+        default="l2", metadata=doc("TD-error loss of the Q heads: l2, smooth_l1 or l1")
+    )
+
+    def validate(self) -> None:
+        self._require(self.num_qvalue_nets >= 1, "num_qvalue_nets", "must be >= 1")
+        self._require(self.actor_update_interval >= 1, "actor_update_interval", "must be >= 1")
+        self._require(math.isfinite(self.alpha_lr) and self.alpha_lr > 0, "alpha_lr", "must be > 0")
+        self._require(math.isfinite(self.alpha_init) and self.alpha_init > 0, "alpha_init", "must be > 0")
+        self._require(
+            self.target_entropy is None or math.isfinite(self.target_entropy),
+            "target_entropy", "must be finite or null",
+        )
+
+
+@dataclasses.dataclass(frozen=True)
+class PpoConfig(Config):
+    """What only PPO has (Table I's STAR+PPO and SRNN baselines): rollouts, epochs, the clip, the advantage."""
+
+    rollout: int = field(
+        default=2048, metadata=doc("transitions of the current policy per iteration (then they are dropped)")
+    )
+    epochs: int = field(default=4, metadata=doc("passes over each rollout, in minibatches of learner.batch_size"))
+    clip: float = field(default=0.2, metadata=doc("clip range of the probability ratio"))
+    gae_lambda: float = field(default=0.95, metadata=doc("lambda of the generalised advantage estimate"))
+    entropy_coeff: float = field(default=0.0, metadata=doc("weight of the entropy bonus"))
+    critic_coeff: float = field(default=0.5, metadata=doc("weight of the value loss"))
+
+    def validate(self) -> None:
+        self._require(self.epochs >= 1, "epochs", "must be >= 1")
+        self._require(0.0 < self.clip < 1.0, "clip", "must be in (0, 1)")
+        self._require(0.0 <= self.gae_lambda <= 1.0, "gae_lambda", "must be in [0, 1]")
+        for name in ("entropy_coeff", "critic_coeff"):
+            value = getattr(self, name)
+            self._require(math.isfinite(value) and value >= 0, name, "must be >= 0")
+
+
+@dataclasses.dataclass(frozen=True)
 class LearnerConfig(Config):
-    """Soft actor-critic on top of a shared observation encoder (see docs/learner.md); ``algorithm=ppo``: PPO."""
+    """The learner's method (see docs/learner.md): SAC on top of a shared observation encoder, or
+    ``algorithm=ppo``. The fields here are both methods'; ``sac`` and ``ppo`` hold each one's own."""
 
     algorithm: Literal["sac", "ppo"] = field(
         default="sac",
@@ -27,31 +78,20 @@ class LearnerConfig(Config):
         default=(256, 256), metadata=doc("hidden widths of the actor head (features -> tanh-normal)")
     )
     critic_hidden: tuple[int, ...] = field(
-        default=(256, 256), metadata=doc("hidden widths of each Q head ([features, action] -> Q)")
+        default=(256, 256), metadata=doc("hidden widths of each Q head ([features, action] -> Q); ppo: the value head")
     )
-    num_qvalue_nets: int = field(default=2, metadata=doc("number of Q heads (clipped double-Q: 2)"))
     gamma: float = field(default=0.99, metadata=doc("discount factor per environment step"))
     tau: float = field(
-        default=0.005, metadata=doc("Polyak rate of the target Q heads and the target encoder")
+        default=0.005, metadata=doc("Polyak rate of the targets (SAC: Q heads and encoder; cadrl/sarl: the value "
+                                    "network)")
     )
     target_update_interval: int = field(
         default=1, metadata=doc("update the targets every this many gradient updates")
     )
-    actor_update_interval: int = field(
-        default=1, metadata=doc("update the actor and temperature every this many gradient updates")
-    )
-    batch_size: int = field(default=256, metadata=doc("transitions per gradient update"))
+    batch_size: int = field(default=256, metadata=doc("transitions per gradient update (ppo: per minibatch)"))
     actor_lr: float = field(default=3e-4, metadata=doc("Adam learning rate of the actor head"))
     critic_lr: float = field(
-        default=3e-4, metadata=doc("Adam learning rate of the Q heads and the shared encoder")
-    )
-    alpha_lr: float = field(default=3e-4, metadata=doc("Adam learning rate of log(temperature)"))
-    alpha_init: float = field(default=0.1, metadata=doc("initial entropy temperature"))
-    target_entropy: float | None = field(
-        default=None, metadata=doc("entropy target of the temperature; null = -action_dim (-2)")
-    )
-    loss_function: Literal["l2", "smooth_l1", "l1"] = field(
-        default="l2", metadata=doc("TD-error loss of the Q heads: l2, smooth_l1 or l1")
+        default=3e-4, metadata=doc("Adam learning rate of the Q heads (ppo: the value head) and the shared encoder")
     )
     max_grad_norm: float = field(
         default=10.0, metadata=doc("clip each optimiser's gradient norm to this; 0 = no clipping")
@@ -60,14 +100,8 @@ class LearnerConfig(Config):
         default=1.0, metadata=doc("multiplies the reward function's output in the TD target")
     )
     replay_capacity: int = field(default=200_000, metadata=doc("replay buffer size (transitions)"))
-    ppo_rollout: int = field(
-        default=2048, metadata=doc("ppo: transitions of the current policy per iteration (then they are dropped)")
-    )
-    ppo_epochs: int = field(default=4, metadata=doc("ppo: passes over each rollout, in minibatches of batch_size"))
-    ppo_clip: float = field(default=0.2, metadata=doc("ppo: clip range of the probability ratio"))
-    gae_lambda: float = field(default=0.95, metadata=doc("ppo: lambda of the generalised advantage estimate"))
-    ppo_entropy_coeff: float = field(default=0.0, metadata=doc("ppo: weight of the entropy bonus"))
-    ppo_critic_coeff: float = field(default=0.5, metadata=doc("ppo: weight of the value loss"))
+    sac: SacConfig = field(default_factory=SacConfig, metadata=doc("SAC's own settings"))
+    ppo: PpoConfig = field(default_factory=PpoConfig, metadata=doc("PPO's own settings"))
     device: str = field(
         default="auto",
         metadata=doc("where the learner's networks and batches live: auto (cuda if present, else cpu), cpu, "
@@ -88,26 +122,26 @@ class LearnerConfig(Config):
 
     # Fields that say where and how the same maths runs: a checkpoint resumes under other values.
     PLACEMENT_FIELDS: ClassVar[tuple[str, ...]] = ("device", "precision", "compile")
+    # Each method's own fields were flat here before the sac / ppo sections: older configs and overrides still load.
+    MOVED_FIELDS: ClassVar[dict[str, str]] = {
+        **{name: f"sac.{name}" for name in ("num_qvalue_nets", "actor_update_interval", "alpha_lr", "alpha_init",
+                                            "target_entropy", "loss_function")},
+        **{f"ppo_{name}": f"ppo.{name}" for name in ("rollout", "epochs", "clip", "entropy_coeff", "critic_coeff")},
+        "gae_lambda": "ppo.gae_lambda",
+    }
 
     def validate(self) -> None:
         for name in ("actor_hidden", "critic_hidden"):
             widths = getattr(self, name)
             self._require(len(widths) >= 1, name, "needs at least one hidden layer")
             self._require(all(w > 0 for w in widths), name, "widths must be > 0")
-        self._require(self.num_qvalue_nets >= 1, "num_qvalue_nets", "must be >= 1")
         self._require(0.0 <= self.gamma < 1.0, "gamma", "must be in [0, 1)")
         self._require(0.0 < self.tau <= 1.0, "tau", "must be in (0, 1]")
         self._require(self.target_update_interval >= 1, "target_update_interval", "must be >= 1")
-        self._require(self.actor_update_interval >= 1, "actor_update_interval", "must be >= 1")
         self._require(self.batch_size >= 1, "batch_size", "must be >= 1")
-        for name in ("actor_lr", "critic_lr", "alpha_lr"):
+        for name in ("actor_lr", "critic_lr"):
             value = getattr(self, name)
             self._require(math.isfinite(value) and value > 0, name, "must be > 0")
-        self._require(math.isfinite(self.alpha_init) and self.alpha_init > 0, "alpha_init", "must be > 0")
-        self._require(
-            self.target_entropy is None or math.isfinite(self.target_entropy),
-            "target_entropy", "must be finite or null",
-        )
         self._require(self.max_grad_norm >= 0, "max_grad_norm", "must be >= 0 (0 = off)")
         self._require(
             math.isfinite(self.reward_scale) and self.reward_scale > 0, "reward_scale", "must be > 0"
@@ -116,14 +150,12 @@ class LearnerConfig(Config):
             self.replay_capacity >= self.batch_size, "replay_capacity", "must be >= batch_size"
         )
         if self.algorithm == "ppo":
-            self._require(self.ppo_rollout >= self.batch_size, "ppo_rollout", "must be >= batch_size (a minibatch)")
-            self._require(self.replay_capacity >= self.ppo_rollout, "replay_capacity", "must be >= ppo_rollout")
-        self._require(self.ppo_epochs >= 1, "ppo_epochs", "must be >= 1")
-        self._require(0.0 < self.ppo_clip < 1.0, "ppo_clip", "must be in (0, 1)")
-        self._require(0.0 <= self.gae_lambda <= 1.0, "gae_lambda", "must be in [0, 1]")
-        for name in ("ppo_entropy_coeff", "ppo_critic_coeff"):
-            value = getattr(self, name)
-            self._require(math.isfinite(value) and value >= 0, name, "must be >= 0")
+            if self.ppo.rollout < self.batch_size:
+                raise ConfigError(f"ppo.rollout: must be >= batch_size {self.batch_size} (a minibatch), "
+                                  f"got {self.ppo.rollout}")
+            if self.replay_capacity < self.ppo.rollout:
+                raise ConfigError(f"replay_capacity: must be >= ppo.rollout {self.ppo.rollout}, "
+                                  f"got {self.replay_capacity}")
         self._require(
             self.device in ("auto", "cpu", "cuda") or re.fullmatch(r"cuda:\d+", self.device) is not None,
             "device", "must be auto, cpu, cuda or cuda:N",

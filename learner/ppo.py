@@ -4,7 +4,7 @@ PPO learns from the transitions of its current policy only. One iteration (run b
 :class:`learner.service.OnPolicyWorker`): the learner publishes policy version v, reads the
 transitions the actors made with v from the replay, :meth:`PpoAgent.prepare` computes their values,
 behaviour log-probabilities and GAE advantages once, then :meth:`PpoAgent.update` takes one minibatch
-step at a time, ``ppo_epochs`` passes over the rollout; then v + (updates made) is published and the
+step at a time, ``ppo.epochs`` passes over the rollout; then v + (updates made) is published and the
 rollout dropped. The actor head is SAC's tanh-normal one, so actors act with either learner's weights
 unchanged. The encoder feeds both heads and is trained by both losses (SAC's is trained by the critic
 only); it runs without dropout, since the probability ratio must compare one function. docs/baselines.md.
@@ -82,9 +82,9 @@ class PpoAgent(EncoderActorAgent):
         self.critic = ValueOperator(MLP(in_features=self.encoder.feature_dim, out_features=1,
                                         num_cells=list(cfg.critic_hidden), activation_class=nn.ReLU),
                                     in_keys=[FEATURES]).to(self.device)
-        self.loss = ClipPPOLoss(self.actor, self.critic, clip_epsilon=cfg.ppo_clip,
-                                entropy_bonus=cfg.ppo_entropy_coeff > 0, entropy_coeff=cfg.ppo_entropy_coeff or None,
-                                critic_coeff=cfg.ppo_critic_coeff or None, normalize_advantage=True,
+        self.loss = ClipPPOLoss(self.actor, self.critic, clip_epsilon=cfg.ppo.clip,
+                                entropy_bonus=cfg.ppo.entropy_coeff > 0, entropy_coeff=cfg.ppo.entropy_coeff or None,
+                                critic_coeff=cfg.ppo.critic_coeff or None, normalize_advantage=True,
                                 functional=False)
         self.loss.set_keys(sample_log_prob=LOG_PROB)
         self._encode_online, self._encode_target = self._maybe_compile(self.encoder), None
@@ -116,7 +116,7 @@ class PpoAgent(EncoderActorAgent):
         dist = self.actor.get_dist(TensorDict({ACTOR_FEATURES: features}, batch_size=batch.batch_size))
         advantage = gae(reward, value.squeeze(-1).cpu().numpy(), next_value.squeeze(-1).cpu().numpy(),
                         np.asarray(arrays["terminated"], np.float32), np.asarray(arrays["truncated"], np.float32),
-                        np.asarray(arrays["step"]), successors(arrays), cfg.gamma, cfg.gae_lambda)
+                        np.asarray(arrays["step"]), successors(arrays), cfg.gamma, cfg.ppo.gae_lambda)
         advantage = torch.as_tensor(advantage, dtype=torch.float32, device=self.device).unsqueeze(-1)
         return TensorDict({**{k: batch.get(k) for k in OBS_KEYS}, "action": action, LOG_PROB: dist.log_prob(action),
                            "advantage": advantage, "value_target": advantage + value,

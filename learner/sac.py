@@ -52,10 +52,10 @@ def build_loss(actor: ProbabilisticActor, qvalue: ValueOperator, cfg: LearnerCon
     loss = SACLoss(
         actor,
         qvalue,
-        num_qvalue_nets=cfg.num_qvalue_nets,
-        loss_function=cfg.loss_function,
-        alpha_init=cfg.alpha_init,
-        target_entropy="auto" if cfg.target_entropy is None else cfg.target_entropy,
+        num_qvalue_nets=cfg.sac.num_qvalue_nets,
+        loss_function=cfg.sac.loss_function,
+        alpha_init=cfg.sac.alpha_init,
+        target_entropy="auto" if cfg.sac.target_entropy is None else cfg.sac.target_entropy,
         action_spec=action_spec(v_pref),
         delay_qvalue=True,
     )

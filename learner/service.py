@@ -143,7 +143,7 @@ class OnPolicyWorker(_Worker):
         self.source, self.weights = source, weights
         self.read_timeout_s, self.republish_s = read_timeout_s, republish_s
         cfg, env = agent.config, agent.env_config
-        self.rollout_size = cfg.ppo_rollout
+        self.rollout_size = cfg.ppo.rollout
         self.max_read = max_transitions("sample", env.history_length, env.num_humans + 1)
         self.dropped = 0  # transitions the reads skipped: made by an older policy (or the warm-up) than the current
         self._cursor = 0
@@ -190,7 +190,7 @@ class OnPolicyWorker(_Worker):
         self._parts, self._collected = [], 0
         self._rollout = self.agent.prepare(batch_from_message(Message("sample", {}, arrays)), arrays)
         size, batch = len(arrays["reward"]), self.agent.config.batch_size
-        order = [torch.randperm(size) for _ in range(self.agent.config.ppo_epochs)]
+        order = [torch.randperm(size) for _ in range(self.agent.config.ppo.epochs)]
         # popped from the end: epoch by epoch, minibatches of batch_size (a last partial one is left out)
         self._minibatches = [perm[i:i + batch] for perm in order for i in range(0, size - batch + 1, batch)][::-1]
         return True

@@ -246,7 +246,7 @@ TRAIN_PRESETS: dict[str, dict[str, Any]] = {
     # 0.24-0.68 after 480k; hence 1e-4. PPO collects ~900 env steps/s here: the 10^7-step
     # budget keeps the wall clock (time_budget_s) the binding one.
     "quick-ppo": {
-        "learner": {"algorithm": "ppo", "batch_size": 256, "ppo_rollout": 2048, "ppo_epochs": 4,
+        "learner": {"algorithm": "ppo", "batch_size": 256, "ppo": {"rollout": 2048, "epochs": 4},
                     "actor_lr": 1e-4, "critic_lr": 1e-4, "max_grad_norm": 0.5},
         "reward": {"kind": "handcrafted"},
         "warmup_steps": 0,

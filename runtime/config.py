@@ -9,6 +9,9 @@ class's ``validate`` hook, so a bad value fails immediately with a
 Configs round-trip through plain dicts/JSON (``to_dict`` / ``from_dict``;
 unknown keys are errors, not silently ignored) and accept dotted overrides
 (``with_overrides(["env.num_humans=10"])``) so the CLI and files share one path.
+
+A field that moved into a section (``learner.tau`` -> ``learner.sac.tau``) is named in its class's
+``MOVED_FIELDS``: configs saved before the move load, and overrides by the old name apply, to the new place.
 """
 
 from __future__ import annotations
@@ -96,6 +99,9 @@ class Config:
     """Base class: type-checked, validated, serialisable frozen dataclass."""
 
     _path: ClassVar[str] = ""
+    # Old field name -> its dotted place in this class now (e.g. "tau" -> "sac.tau"): saved configs and overrides
+    # written before a field moved into a section still mean it.
+    MOVED_FIELDS: ClassVar[dict[str, str]] = {}
 
     def __post_init__(self) -> None:
         hints = typing.get_type_hints(type(self))
@@ -135,6 +141,7 @@ class Config:
     def from_dict(cls: type[C], data: dict[str, Any], _path: str = "") -> C:
         if not isinstance(data, dict):
             raise ConfigError(f"{_path or cls.__name__}: expected a table, got {data!r}")
+        data = cls.current_names(data, _path)
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(data) - names)
         if unknown:
@@ -156,6 +163,39 @@ class Config:
             if _path and not str(err).startswith(_path):
                 raise ConfigError(f"{_path}.{err}") from None
             raise
+
+    @classmethod
+    def current_names(cls, data: dict[str, Any], path: str = "") -> dict[str, Any]:
+        """``data`` with every old name of :attr:`MOVED_FIELDS` moved to its new place (given under both names,
+        the old name's value wins: it is what a preset or file of old names changed over the defaults)."""
+        old = [name for name in cls.MOVED_FIELDS if name in data]
+        if not old:
+            return data
+        data = dict(data)  # the caller's tables stay as they were
+        for name in old:
+            *sections, leaf = cls.MOVED_FIELDS[name].split(".")
+            node = data
+            for section in sections:
+                child = node.get(section, {})
+                if not isinstance(child, dict):
+                    raise ConfigError(f"{path + '.' if path else ''}{section}: expected a table, got {child!r}")
+                node[section] = node = dict(child)
+            node[leaf] = data.pop(name)  # over the section's value: a preset or file of old names over defaults
+        return data
+
+    @classmethod
+    def current_key(cls, key: str) -> str:
+        """The dotted ``key`` with every old name (:attr:`MOVED_FIELDS`, in any section) replaced by its place now."""
+        parts, out, owner = key.split("."), [], cls
+        while parts:
+            part = parts.pop(0)
+            if owner is not None and part in owner.MOVED_FIELDS:
+                parts = owner.MOVED_FIELDS[part].split(".") + parts
+                continue
+            out.append(part)
+            hint = typing.get_type_hints(owner).get(part) if owner is not None else None
+            owner = hint if _is_config_type(hint) else None
+        return ".".join(out)
 
     def to_json(self) -> str:
         return json.dumps(self.to_dict(), indent=2, sort_keys=True)
@@ -194,6 +234,7 @@ class Config:
                 value = json.loads(raw)
             except json.JSONDecodeError:
                 value = raw
+            key = type(self).current_key(key)
             node = data
             parts = key.split(".")
             for part in parts[:-1]:

@@ -29,7 +29,7 @@ def tiny(*overrides: str) -> TrainConfig:
 
 @pytest.mark.parametrize(("overrides", "agent", "worker", "policy", "name"), [
     ((), SacAgent, LearnerWorker, NetworkPolicy, "SAC"),
-    (("learner.algorithm=ppo", "learner.ppo_rollout=32"), PpoAgent, OnPolicyWorker, NetworkPolicy, "PPO"),
+    (("learner.algorithm=ppo", "learner.ppo.rollout=32"), PpoAgent, OnPolicyWorker, NetworkPolicy, "PPO"),
     (("encoder.kind=sarl",), ValueAgent, LearnerWorker, ValuePolicy, "SARL"),
 ])
 def test_each_method_has_its_builder(tmp_path, overrides, agent, worker, policy, name):

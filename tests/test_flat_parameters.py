@@ -40,7 +40,7 @@ class PerTensorUpdate:
         self.agent = agent
         self.critic = torch.optim.Adam(agent.critic_params, lr=cfg.critic_lr)
         self.actor = torch.optim.Adam(agent.actor_params, lr=cfg.actor_lr)
-        self.alpha = torch.optim.Adam([agent.loss.log_alpha], lr=cfg.alpha_lr)
+        self.alpha = torch.optim.Adam([agent.loss.log_alpha], lr=cfg.sac.alpha_lr)
         self.soft = SoftUpdate(agent.loss, tau=cfg.tau)
 
     def __call__(self, batch) -> dict[str, float]:

@@ -16,7 +16,11 @@ from learner import (
     batch_from_message,
     load_checkpoint,
 )
+from learner.agent import read_resumable
+from learner.checkpoint import DIGEST_KEY, CheckpointError, digest
+from learner.config import PpoConfig, SacConfig
 from navistar.builders import load_policy
+from navistar.training import TrainConfig
 from networks.config import EncoderConfig
 from runtime.config import ConfigError
 from tests.conftest import random_experience
@@ -179,7 +183,9 @@ def test_failed_write_keeps_previous_checkpoint(batch, tmp_path, monkeypatch):
         ({"actor_hidden": []}, "actor_hidden"),
         ({"critic_lr": -1.0}, "critic_lr"),
         ({"replay_capacity": 8, "batch_size": 16}, "replay_capacity"),
-        ({"loss_function": "huber"}, "loss_function"),
+        ({"loss_function": "huber"}, "sac.loss_function"),  # an old name: the message names its place now
+        ({"sac": {"alpha_init": 0.0}}, "sac.alpha_init"),
+        ({"ppo": {"clip": 1.0}}, "ppo.clip"),
     ],
 )
 def test_invalid_learner_config_names_the_field(changes, field):
@@ -188,9 +194,46 @@ def test_invalid_learner_config_names_the_field(changes, field):
 
 
 def test_learner_config_roundtrip():
-    cfg = LearnerConfig(actor_hidden=(64, 64), target_entropy=-1.0)
+    cfg = LearnerConfig(actor_hidden=(64, 64), sac=SacConfig(target_entropy=-1.0))
     assert LearnerConfig.from_dict(cfg.to_dict()) == cfg
     assert cfg.with_overrides(["gamma=0.9"]).gamma == 0.9
+
+
+def test_a_learner_config_of_the_old_flat_names_loads_into_the_sections():
+    """Configs, checkpoints and command lines from before the sac / ppo sections keep their meaning."""
+    flat = {"algorithm": "ppo", "alpha_init": 0.2, "num_qvalue_nets": 3, "ppo_rollout": 4096, "gae_lambda": 0.9,
+            "batch_size": 128}
+    cfg = LearnerConfig.from_dict(flat)
+    assert (cfg.sac.alpha_init, cfg.sac.num_qvalue_nets, cfg.ppo.rollout, cfg.ppo.gae_lambda) == (0.2, 3, 4096, 0.9)
+    assert cfg.ppo.epochs == PpoConfig().epochs and flat["ppo_rollout"] == 4096  # the rest default; input untouched
+    assert cfg.with_overrides(["ppo_epochs=2", "sac.alpha_lr=1e-3"]).ppo.epochs == 2
+    train = TrainConfig.quick().with_overrides(["learner.target_entropy=-1.5", "learner.ppo_clip=0.1"])
+    assert (train.learner.sac.target_entropy, train.learner.ppo.clip) == (-1.5, 0.1)
+    # an old name beside its section: the old name's value (a preset or file of old names over the defaults)
+    assert LearnerConfig.from_dict({"sac": {"alpha_init": 0.5}, "alpha_init": 0.25}).sac.alpha_init == 0.25
+    with pytest.raises(ConfigError, match=r"^learner\.ppo\.clip: must be in \(0, 1\)"):
+        TrainConfig.quick().with_overrides(["learner.ppo_clip=2"])
+    with pytest.raises(ConfigError, match=r"^sac\.tau: unknown field"):  # tau stayed shared (value networks use it)
+        cfg.with_overrides(["sac.tau=0.1"])
+
+
+def test_a_checkpoint_of_the_old_flat_names_resumes_and_a_changed_section_field_is_named(tmp_path):
+    agent = SacAgent(EnvConfig(num_humans=2), EncoderConfig(kind="mlp", mlp_width=8), LEARNER)
+    path = agent.save_checkpoint(tmp_path / "old.pt")
+    payload = torch.load(path, weights_only=True)
+    flat = {key: value for key, value in payload["learner_config"].items() if key not in ("sac", "ppo")}
+    flat.update({name: payload["learner_config"]["sac"][place.split(".")[1]]
+                 for name, place in LearnerConfig.MOVED_FIELDS.items() if place.startswith("sac.")})
+    flat.update({name: payload["learner_config"]["ppo"][place.split(".")[1]]
+                 for name, place in LearnerConfig.MOVED_FIELDS.items() if place.startswith("ppo.")})
+    payload["learner_config"] = flat  # as a checkpoint written before the sections held it
+    payload[DIGEST_KEY] = digest(payload)
+    torch.save(payload, path)
+    read_resumable(path, agent.env_config, agent.encoder_config, LEARNER)  # continues
+    assert SacAgent.from_checkpoint(path)[0].config == LEARNER
+    other = LEARNER.replace(sac=SacConfig(alpha_init=0.3))
+    with pytest.raises(CheckpointError, match=r"learner\.sac\.alpha_init=0\.1 \(run: 0\.3\)"):
+        read_resumable(path, agent.env_config, agent.encoder_config, other)
 
 
 # --------------------------------------------------------------------------- placement (device, precision)

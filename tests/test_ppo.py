@@ -129,8 +129,8 @@ def test_the_on_policy_request_fields_are_validated():
 
 def _ppo_config(**learner) -> TrainConfig:
     return TrainConfig.preset("quick-ppo").with_overrides([
-        "env.num_humans=3", "env.time_limit=5.0", "num_envs=4", "learner.batch_size=32", "learner.ppo_rollout=64",
-        "learner.ppo_epochs=2", "learner.replay_capacity=2000", "cluster.num_actors=1", "cluster.warm_spares=0",
+        "env.num_humans=3", "env.time_limit=5.0", "num_envs=4", "learner.batch_size=32", "learner.ppo.rollout=64",
+        "learner.ppo.epochs=2", "learner.replay_capacity=2000", "cluster.num_actors=1", "cluster.warm_spares=0",
         "eval_interval=0", "test_episodes=0", *[f"learner.{k}={v}" for k, v in learner.items()]])
 
 
@@ -181,11 +181,11 @@ def test_ppo_configs_are_checked():
         cfg.with_overrides(["reward.kind=learned"])
     with pytest.raises(ConfigError, match=r"^learner\.algorithm: ppo"):
         cfg.with_overrides(["encoder.kind=sarl"])
-    with pytest.raises(ConfigError, match=r"ppo_rollout"):
-        cfg.with_overrides(["learner.ppo_rollout=100"])  # below batch_size 256
-    with pytest.raises(ConfigError, match=r"gae_lambda"):
-        cfg.with_overrides(["learner.gae_lambda=1.5"])
-    assert TrainConfig.quick().with_overrides(["learner.batch_size=4096"]).learner.ppo_rollout == 2048  # sac
+    with pytest.raises(ConfigError, match=r"^learner\.ppo\.rollout: must be >= batch_size 256"):
+        cfg.with_overrides(["learner.ppo.rollout=100"])  # below batch_size 256
+    with pytest.raises(ConfigError, match=r"^learner\.ppo\.gae_lambda: must be in \[0, 1\]"):
+        cfg.with_overrides(["learner.ppo.gae_lambda=1.5"])
+    assert TrainConfig.quick().with_overrides(["learner.batch_size=4096"]).learner.ppo.rollout == 2048  # sac
 
 
 @pytest.mark.parametrize("encoder", ["star", "srnn"])
@@ -211,8 +211,8 @@ def test_the_benchmark_trains_srnn_with_ppo_through_the_cluster_into_the_papers_
 
     out = tmp_path / "bench"
     rows = run_benchmark(out, settings=("fov90",), train=("srnn-ppo",), minutes=0.15, episodes=2, num_envs=2,
-                         overrides=["num_envs=4", "learner.batch_size=32", "learner.ppo_rollout=64",
-                                    "learner.ppo_epochs=2", "learner.replay_capacity=5000", "cluster.warm_spares=0"],
+                         overrides=["num_envs=4", "learner.batch_size=32", "learner.ppo.rollout=64",
+                                    "learner.ppo.epochs=2", "learner.replay_capacity=5000", "cluster.warm_spares=0"],
                          progress=False)
     cell = next(r for r in rows if r["method"] == "SRNN")
     assert cell["setting"] == "fov90" and int(cell["episodes"]) == 2 and cell["paper_social_score"]
