@@ -48,7 +48,7 @@ from actors.worker import ActorConfig, ActorWorker  # noqa: E402
 from crowd_env.config import EnvConfig, preset  # noqa: E402
 from learner import LearnerConfig, SacAgent, batch_from_message  # noqa: E402
 from navistar.training import TrainConfig  # noqa: E402
-from networks.config import EncoderConfig  # noqa: E402
+from networks.config import EncoderConfig, MlpConfig  # noqa: E402
 from replay.store import ReplayConfig, ReplayStore  # noqa: E402
 from runtime.transport import InProcessHub  # noqa: E402
 
@@ -81,7 +81,7 @@ class FilledReplay:
                                          memory_mapped=False))
         self.hub, self.batch = InProcessHub(store), batch
         actor = ActorWorker("bench", env_cfg, ActorConfig(num_envs=32, send_every=1, warmup_policy="random"),
-                            NetworkPolicy(env_cfg, EncoderConfig(kind="mlp", mlp_width=8), (8,)), self.hub,
+                            NetworkPolicy(env_cfg, EncoderConfig(kind="mlp", mlp=MlpConfig(width=8)), (8,)), self.hub,
                             self.hub.weights_source(), seed=0)
         while store.inserts < capacity:
             actor.step()

@@ -17,7 +17,7 @@ from crowd_env.config import PRESETS as ENV_PRESETS
 from crowd_env.config import SPARSE_REWARD, EnvConfig
 from learner.config import LearnerConfig
 from navistar.runners.cluster_config import ClusterConfig
-from networks.config import EncoderConfig
+from networks.config import EncoderConfig, MlpConfig
 from reward_model.config import NO_OUTCOME_PRIOR, RewardModelConfig
 from runtime.config import Config, ConfigError, describe, doc
 
@@ -179,7 +179,7 @@ TRAIN_PRESETS: dict[str, dict[str, Any]] = {
     # quadruple the encoder's work for little gain with ORCA humans.
     "quick": {
         "env": {"history_length": 1},
-        "encoder": {"kind": "star", "d_model": 32, "num_heads": 2, "ff_dim": 64},
+        "encoder": {"kind": "star", "star": {"d_model": 32, "num_heads": 2, "ff_dim": 64}},
         "learner": {"actor_hidden": [256, 256], "critic_hidden": [256, 256], "batch_size": 128,
                     "replay_capacity": 300_000},
         "num_envs": 8,
@@ -215,7 +215,7 @@ TRAIN_PRESETS: dict[str, dict[str, Any]] = {
     # The paper's MLP-encoder ablation of quick (what quick was before STAR learned on a CPU): MLP width 64,
     # batch 256; every other setting as in quick.
     "quick-mlp": {
-        "encoder": EncoderConfig(kind="mlp", mlp_width=64).to_dict(),
+        "encoder": EncoderConfig(kind="mlp", mlp=MlpConfig(width=64)).to_dict(),
         "learner": {"batch_size": 256},
     },
     # The value-network baselines of Table I on quick's scenario and budget, trained CrowdNav's way where it
@@ -282,7 +282,7 @@ TRAIN_PRESETS: dict[str, dict[str, Any]] = {
     # NaviSTAR as the paper trains it: STAR encoder at the official sizes, SAC on the learned
     # (preference) reward with the scripted teacher, the paper's open space (10 humans, 8 m circle,
     # 18 m goal, 4-step history). Sized for many cores: STAR-paper runs ~0.1 updates/s on one CPU core
-    # (bench/learner_speed.py), so on a laptop use `quick` (or this with --set encoder.d_model=64 ...).
+    # (bench/learner_speed.py), so on a laptop use `quick` (or this with --set encoder.star.d_model=64 ...).
     # Where each setting comes from (shared/REFERENCE.md):
     # - learning rate 4e-5 (actor and critic) and a budget of 10^4 episodes: the paper, §IV ("using a
     #   learning rate of 4e-5 and training for 1e4 episodes"); the temperature's rate stays 3e-4

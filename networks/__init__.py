@@ -8,10 +8,14 @@ from typing import Any
 __all__ = [
     "PRESETS",
     "EncoderConfig",
+    "MlpConfig",
     "MlpEncoder",
     "ObservationEncoder",
+    "SrnnConfig",
     "SrnnEncoder",
+    "StarConfig",
     "StarEncoder",
+    "ValueNetworkConfig",
     "build_encoder",
     "plot_attention_maps",
     "register_encoder",
@@ -20,7 +24,9 @@ __all__ = [
 
 # Lazy: a config module (networks.config, read by every role's CLI) must not pull in torch, nor anything
 # matplotlib; what a name needs is imported on first use.
-_HOMES = {"PRESETS": "networks.config", "EncoderConfig": "networks.config", "build_encoder": "networks.encoders",
+_HOMES = {"PRESETS": "networks.config", "EncoderConfig": "networks.config", "StarConfig": "networks.config",
+          "SrnnConfig": "networks.config", "MlpConfig": "networks.config", "ValueNetworkConfig": "networks.config",
+          "build_encoder": "networks.encoders",
           "register_encoder": "networks.encoders",
           "ObservationEncoder": "networks.base", "MlpEncoder": "networks.mlp", "StarEncoder": "networks.star",
           "SrnnEncoder": "networks.srnn",

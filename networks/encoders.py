@@ -53,6 +53,6 @@ def build_encoder(cfg: EncoderConfig, history_length: int, num_agents: int) -> O
     return build(cfg, history_length, num_agents)
 
 
-register_encoder("star", lambda cfg, history, agents: StarEncoder(cfg, history, agents))
-register_encoder("srnn", lambda cfg, history, agents: SrnnEncoder(cfg, history))
-register_encoder("mlp", lambda cfg, history, agents: MlpEncoder(history, width=cfg.mlp_width))
+register_encoder("star", lambda cfg, history, agents: StarEncoder(cfg.star, history, agents))
+register_encoder("srnn", lambda cfg, history, agents: SrnnEncoder(cfg.srnn, history))
+register_encoder("mlp", lambda cfg, history, agents: MlpEncoder(history, width=cfg.mlp.width))

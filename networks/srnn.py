@@ -30,7 +30,7 @@ import torch
 from torch import nn
 
 from networks.base import ObservationEncoder
-from networks.config import EncoderConfig
+from networks.config import SrnnConfig
 
 EDGE_FEATURES = 3  # relative px, py (or the robot's vx, vy) and a visibility flag
 NODE_FEATURES = 6  # goal relative to the robot at that step (2), v_pref, radius, cos / sin heading
@@ -39,22 +39,22 @@ NODE_FEATURES = 6  # goal relative to the robot at that step (2), v_pref, radius
 class SrnnEncoder(ObservationEncoder):
     """Robot node, temporal and spatial edge GRUs, edge attention (see the module docstring)."""
 
-    def __init__(self, cfg: EncoderConfig, history_length: int) -> None:
+    def __init__(self, cfg: SrnnConfig, history_length: int) -> None:
         super().__init__()
         self.history_length = history_length
-        emb, edge, node = cfg.srnn_embedding, cfg.srnn_edge_rnn, cfg.srnn_node_rnn
+        emb, edge, node = cfg.embedding, cfg.edge_rnn, cfg.node_rnn
         self.temporal_embed = nn.Sequential(nn.Linear(EDGE_FEATURES, emb), nn.ReLU())
         self.spatial_embed = nn.Sequential(nn.Linear(EDGE_FEATURES, emb), nn.ReLU())
         self.temporal_rnn = nn.GRU(emb, edge, batch_first=True)
         self.spatial_rnn = nn.GRU(emb, edge, batch_first=True)
-        self.attn_temporal = nn.Linear(edge, cfg.srnn_attention)
-        self.attn_spatial = nn.Linear(edge, cfg.srnn_attention)
-        self.attention_size = cfg.srnn_attention
+        self.attn_temporal = nn.Linear(edge, cfg.attention)
+        self.attn_spatial = nn.Linear(edge, cfg.attention)
+        self.attention_size = cfg.attention
         self.node_embed = nn.Sequential(nn.Linear(NODE_FEATURES, emb), nn.ReLU())
         self.edges_embed = nn.Sequential(nn.Linear(2 * edge, emb), nn.ReLU())
         self.node_rnn = nn.GRU(2 * emb, node, batch_first=True)
-        self.output = nn.Linear(node, cfg.srnn_output)
-        self.feature_dim = cfg.srnn_output
+        self.output = nn.Linear(node, cfg.output)
+        self.feature_dim = cfg.output
         for rnn in (self.temporal_rnn, self.spatial_rnn, self.node_rnn):  # DSRNN's GRU initialisation
             for name, param in rnn.named_parameters():
                 if "weight" in name:

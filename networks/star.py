@@ -43,7 +43,7 @@ from torch import nn
 from torch.nn.functional import scaled_dot_product_attention
 
 from networks.base import ObservationEncoder
-from networks.config import EncoderConfig
+from networks.config import StarConfig
 
 
 # --------------------------------------------------------------------------- helpers
@@ -364,7 +364,8 @@ class CrossModalLayer(nn.Module):
 
 # --------------------------------------------------------------------------- encoder
 class StarEncoder(ObservationEncoder):
-    """NaviSTAR spatio-temporal graph transformer encoder; ``feature_dim`` = ``cfg.d_model``.
+    """NaviSTAR spatio-temporal graph transformer encoder; ``cfg``: the ``encoder.star`` section,
+    ``feature_dim`` = ``cfg.d_model``.
 
     Works for any batch size, history length and agent count (the type and
     step encodings do not depend on them); ``history_length`` / ``num_agents``
@@ -373,7 +374,7 @@ class StarEncoder(ObservationEncoder):
 
     def __init__(
         self,
-        cfg: EncoderConfig,
+        cfg: StarConfig,
         history_length: int,
         num_agents: int,
         agent_features: int = 5,

@@ -50,7 +50,7 @@ def random_experience(env, transitions: int, seed: int = 0, num_envs: int = 8):
     random actions: the learner's batches in the protocol's layout (``hub.sample(n)``)."""
     from actors.policy import NetworkPolicy
     from actors.worker import ActorConfig, ActorWorker
-    from networks.config import EncoderConfig
+    from networks.config import EncoderConfig, MlpConfig
     from replay.store import ReplayConfig, ReplayStore
     from runtime.transport import InProcessHub
 
@@ -58,7 +58,7 @@ def random_experience(env, transitions: int, seed: int = 0, num_envs: int = 8):
                                      memory_mapped=False), seed=seed)
     hub = InProcessHub(store)
     actor = ActorWorker("a0", env, ActorConfig(num_envs=num_envs, send_every=1, warmup_policy="random"),
-                        NetworkPolicy(env, EncoderConfig(kind="mlp", mlp_width=8), (8,)), hub,
+                        NetworkPolicy(env, EncoderConfig(kind="mlp", mlp=MlpConfig(width=8)), (8,)), hub,
                         hub.weights_source(), seed=seed)
     while store.inserts < transitions:
         actor.step()

@@ -12,9 +12,9 @@ from navistar.benchmark import run_benchmark
 from navistar.builders import agent_class
 from navistar.table1 import PAPER_FSC, setting_of
 from navistar.training import TrainConfig
-from networks.config import EncoderConfig
+from networks.config import EncoderConfig, MlpConfig, SrnnConfig
 
-SMALL_MLP = EncoderConfig(kind="mlp", mlp_width=16)
+SMALL_MLP = EncoderConfig(kind="mlp", mlp=MlpConfig(width=16))
 
 
 def trained_run(run_dir, env, encoder=SMALL_MLP, reward="handcrafted") -> None:
@@ -39,8 +39,8 @@ def test_benchmark_fills_cells_from_orca_and_found_runs_and_resumes(tmp_path, ca
     runs = tmp_path / "runs"
     trained_run(runs / "fov90-mlp", preset("paper", fov_deg=90.0, history_length=1))
     trained_run(runs / "elsewhere", preset("crowdnav", history_length=1))  # no Table I setting: not a cell
-    small_srnn = EncoderConfig(kind="srnn", srnn_node_rnn=8, srnn_edge_rnn=8, srnn_embedding=8, srnn_attention=8,
-                               srnn_output=8)
+    small_srnn = EncoderConfig(kind="srnn", srnn=SrnnConfig(node_rnn=8, edge_rnn=8, embedding=8, attention=8,
+                                                              output=8))
     trained_run(runs / "fov90-navisrnn", preset("paper", fov_deg=90.0, history_length=2), small_srnn, "learned")
     trained_run(runs / "fov90-sarl", preset("paper", fov_deg=90.0, history_length=1), EncoderConfig(kind="sarl"))
     out = tmp_path / "bench"

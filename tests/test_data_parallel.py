@@ -14,11 +14,11 @@ import torch.distributions.normal as normal_module
 from crowd_env import EnvConfig
 from learner import LearnerConfig, SacAgent, batch_from_message
 from learner.data_parallel import init_replica_group, make_replica, shard
-from networks.config import EncoderConfig
+from networks.config import EncoderConfig, StarConfig
 from tests.conftest import random_experience
 
 ENV = EnvConfig(time_limit=5.0, history_length=1)
-ENCODER = EncoderConfig(kind="star", d_model=16, num_heads=2, ff_dim=32)
+ENCODER = EncoderConfig(kind="star", star=StarConfig(d_model=16, num_heads=2, ff_dim=32))
 # max_grad_norm 0.5: the clipping acts, on the averaged gradient
 LEARNER = LearnerConfig(actor_hidden=(32,), critic_hidden=(32,), batch_size=32, max_grad_norm=0.5)
 BATCH, UPDATES, WORLD = 32, 2, 2

@@ -9,7 +9,7 @@ from torch import nn
 from navistar.runners.serial import train
 from navistar.training import TrainConfig
 from networks.base import ObservationEncoder
-from networks.config import EncoderConfig
+from networks.config import EncoderConfig, StarConfig
 from networks.encoders import build_encoder, register_encoder, unregister_encoder
 from runtime.config import ConfigError
 
@@ -31,13 +31,13 @@ class RobotStateEncoder(ObservationEncoder):
 
 @pytest.fixture
 def toy_kind():
-    register_encoder("robot_state", lambda cfg, history, agents: RobotStateEncoder(cfg.d_model))
+    register_encoder("robot_state", lambda cfg, history, agents: RobotStateEncoder(cfg.star.d_model))
     yield "robot_state"
     unregister_encoder("robot_state")
 
 
 def test_a_registered_encoder_is_valid_and_built_and_an_unknown_one_is_refused_in_one_line(toy_kind):
-    encoder = build_encoder(EncoderConfig(kind=toy_kind, d_model=12), history_length=1, num_agents=6)
+    encoder = build_encoder(EncoderConfig(kind=toy_kind, star=StarConfig(d_model=12)), history_length=1, num_agents=6)
     assert isinstance(encoder, RobotStateEncoder) and encoder.feature_dim == 12
     with pytest.raises(ConfigError, match=r"^kind: must be one of \['star', 'srnn', 'mlp', 'robot_state', 'cadrl', "
                                           r"'sarl'\], got 'nope'$"):

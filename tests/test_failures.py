@@ -69,9 +69,9 @@ def test_train_on_a_full_disk_is_one_line_and_leaves_nothing(small_disk, capsys)
 def test_checkpoint_on_a_full_disk_keeps_the_previous_one(small_disk):
     from crowd_env import EnvConfig
     from learner import LearnerConfig, SacAgent, load_checkpoint
-    from networks.config import EncoderConfig
+    from networks.config import EncoderConfig, MlpConfig
 
-    agent = SacAgent(EnvConfig(), EncoderConfig(kind="mlp", mlp_width=8),
+    agent = SacAgent(EnvConfig(), EncoderConfig(kind="mlp", mlp=MlpConfig(width=8)),
                      LearnerConfig(actor_hidden=(8,), critic_hidden=(8,), batch_size=8, replay_capacity=8))
     path = agent.save_checkpoint(small_disk / "last.pt")
     before = path.read_bytes()

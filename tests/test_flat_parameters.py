@@ -12,12 +12,12 @@ from crowd_env import EnvConfig
 from learner import LearnerConfig, SacAgent, batch_from_message
 from learner.agent import flat_optimizer_state
 from learner.flat import FlatParameters, clip_flat_grads
-from networks.config import EncoderConfig
+from networks.config import EncoderConfig, StarConfig
 from tests.conftest import random_experience
 
 ENV = EnvConfig(time_limit=5.0)
-STAR = EncoderConfig(kind="star", d_model=16, num_heads=2, ff_dim=16, spatial_layers=1, temporal_layers=1,
-                     cross_layers=1, self_layers=1)
+STAR = EncoderConfig(kind="star", star=StarConfig(d_model=16, num_heads=2, ff_dim=16, spatial_layers=1,
+                                                 temporal_layers=1, cross_layers=1, self_layers=1))
 LEARNER = LearnerConfig(actor_hidden=(32,), critic_hidden=(32,), batch_size=32, actor_lr=1e-3, critic_lr=1e-3,
                         max_grad_norm=0.5)  # small enough that the clip acts
 

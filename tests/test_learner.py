@@ -21,12 +21,12 @@ from learner.checkpoint import DIGEST_KEY, CheckpointError, digest
 from learner.config import PpoConfig, SacConfig
 from navistar.builders import load_policy
 from navistar.training import TrainConfig
-from networks.config import EncoderConfig
+from networks.config import EncoderConfig, MlpConfig
 from runtime.config import ConfigError
 from tests.conftest import random_experience
 
 ENV = EnvConfig(time_limit=5.0)
-ENCODER = EncoderConfig(kind="mlp", mlp_width=16)
+ENCODER = EncoderConfig(kind="mlp", mlp=MlpConfig(width=16))
 LEARNER = LearnerConfig(actor_hidden=(32,), critic_hidden=(32,), batch_size=32, replay_capacity=256,
                         actor_lr=1e-3, critic_lr=1e-3)
 
@@ -218,7 +218,7 @@ def test_a_learner_config_of_the_old_flat_names_loads_into_the_sections():
 
 
 def test_a_checkpoint_of_the_old_flat_names_resumes_and_a_changed_section_field_is_named(tmp_path):
-    agent = SacAgent(EnvConfig(num_humans=2), EncoderConfig(kind="mlp", mlp_width=8), LEARNER)
+    agent = SacAgent(EnvConfig(num_humans=2), EncoderConfig(kind="mlp", mlp=MlpConfig(width=8)), LEARNER)
     path = agent.save_checkpoint(tmp_path / "old.pt")
     payload = torch.load(path, weights_only=True)
     flat = {key: value for key, value in payload["learner_config"].items() if key not in ("sac", "ppo")}

@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import functools
 import math
+import re
 
 import pytest
 import torch
 
+from navistar.training import TrainConfig
 from networks import (
     EncoderConfig,
     MlpEncoder,
@@ -16,6 +18,7 @@ from networks import (
     build_encoder,
     plot_attention_maps,
 )
+from networks.config import MlpConfig, SrnnConfig, StarConfig
 from networks.star import ChebGraphConv, chebyshev_terms, gaussian_adjacency, scaled_laplacian
 from runtime.config import ConfigError
 
@@ -72,12 +75,12 @@ def test_star_output_shape(preset):
     agents, visible, robot = make_batch()
     out = enc(agents, visible, robot)
     assert out.shape == (5, enc.feature_dim)
-    assert enc.feature_dim == EncoderConfig.preset(preset).d_model
+    assert enc.feature_dim == EncoderConfig.preset(preset).star.d_model
     assert torch.isfinite(out).all()
 
 
 def test_mlp_kind_and_shape():
-    enc = build_encoder(EncoderConfig(kind="mlp", mlp_width=48), T, M)
+    enc = build_encoder(EncoderConfig(kind="mlp", mlp=MlpConfig(width=48)), T, M)
     assert isinstance(enc, MlpEncoder)
     agents, visible, robot = make_batch()
     assert enc(agents, visible, robot).shape == (5, 48) and enc.feature_dim == 48
@@ -93,7 +96,7 @@ def test_any_batch_size_and_batch_independence(B):
 
 
 def test_paper_preset_sizes():
-    cfg = EncoderConfig.paper()
+    cfg = EncoderConfig.paper().star
     assert (cfg.d_model, cfg.ff_dim, cfg.num_heads, cfg.dropout) == (128, 1024, 8, 0.1)
     assert cfg.spatial_layers == cfg.temporal_layers == cfg.cross_layers == cfg.self_layers == 3
     assert EncoderConfig() == EncoderConfig.small()
@@ -196,14 +199,13 @@ def srnn(history: int = T) -> SrnnEncoder:
 
 
 def test_srnn_has_dsrnn_sizes_and_any_window():
-    cfg = EncoderConfig(kind="srnn")
-    assert (cfg.srnn_node_rnn, cfg.srnn_edge_rnn, cfg.srnn_embedding, cfg.srnn_attention, cfg.srnn_output) == (
-        128, 256, 64, 64, 256)
+    cfg = EncoderConfig(kind="srnn").srnn
+    assert (cfg.node_rnn, cfg.edge_rnn, cfg.embedding, cfg.attention, cfg.output) == (128, 256, 64, 64, 256)
     for history in (1, T):
         agents, visible, robot = make_batch(T=history)
         out = srnn(history)(agents, visible, robot)
         assert out.shape == (5, 256) and torch.isfinite(out).all()
-    small = build_encoder(EncoderConfig(kind="srnn", srnn_edge_rnn=32, srnn_output=48), T, M)
+    small = build_encoder(EncoderConfig(kind="srnn", srnn=SrnnConfig(edge_rnn=32, output=48)), T, M)
     assert small(*make_batch()).shape == (5, 48) and small.feature_dim == 48
 
 
@@ -246,7 +248,7 @@ def test_srnn_with_nobody_seen_is_finite_and_every_parameter_learns():
 # --------------------------------------------------------------------------- attention maps
 def test_attention_maps_shapes_and_normalisation():
     enc = star()
-    B, H, L = 5, enc.cfg.num_heads, T * M
+    B, H, L = 5, enc.cfg.num_heads, T * M  # enc.cfg: the encoder.star section
     agents, visible, robot = make_batch(B=B)
     _, maps = enc(agents, visible, robot, return_attention=True)
     assert set(maps) == {"spatial", "temporal", "cross_spatial", "cross_temporal", "self"}
@@ -348,23 +350,26 @@ def test_chebyshev_graph_conv_by_hand():
 @pytest.mark.parametrize(
     ("changes", "field_name"),
     [
-        ({"d_model": 30, "num_heads": 4}, "num_heads"),
-        ({"num_heads": 0}, "num_heads"),
-        ({"cheb_order": 0}, "cheb_order"),
+        ({"star": {"d_model": 30, "num_heads": 4}}, "star.num_heads"),
+        ({"star": {"num_heads": 0}}, "star.num_heads"),
+        ({"star": {"cheb_order": 0}}, "star.cheb_order"),
         ({"kind": "gru"}, "kind"),
-        ({"kind": "srnn", "srnn_edge_rnn": 0}, "srnn_edge_rnn"),
-        ({"d_model": 0}, "d_model"),
-        ({"spatial_layers": 0}, "spatial_layers"),
-        ({"kernel_sigma": 0.0}, "kernel_sigma"),
-        ({"dropout": 1.0}, "dropout"),
-        ({"cheb_lambda_max": "power"}, "cheb_lambda_max"),
+        ({"kind": "srnn", "srnn": {"edge_rnn": 0}}, "srnn.edge_rnn"),
+        ({"star": {"d_model": 0}}, "star.d_model"),
+        ({"star": {"spatial_layers": 0}}, "star.spatial_layers"),
+        ({"star": {"kernel_sigma": 0.0}}, "star.kernel_sigma"),
+        ({"star": {"dropout": 1.0}}, "star.dropout"),
+        ({"star": {"cheb_lambda_max": "power"}}, "star.cheb_lambda_max"),
+        ({"mlp": {"width": 0}}, "mlp.width"),
+        ({"value_network": {"epsilon_end": 2.0}}, "value_network.epsilon_end"),
+        ({"srnn_edge_rnn": 0}, "srnn.edge_rnn"),  # an old flat name: the message names its place now
     ],
 )
 def test_invalid_config_names_the_field(changes, field_name):
-    with pytest.raises(ConfigError, match=rf"^{field_name}:"):
-        EncoderConfig(**changes)
-    with pytest.raises(ConfigError, match=field_name):
+    with pytest.raises(ConfigError, match=rf"^{re.escape(field_name)}:"):
         EncoderConfig.from_dict(changes)
+    with pytest.raises(ConfigError, match=rf"^encoder\.{re.escape(field_name)}:"):
+        TrainConfig.from_dict({"encoder": changes})
 
 
 def test_config_round_trip_and_presets():
@@ -373,9 +378,23 @@ def test_config_round_trip_and_presets():
     assert EncoderConfig.preset("paper", cheb_order=3) == cfg
     with pytest.raises(ConfigError, match="preset"):
         EncoderConfig.preset("huge")
-    assert cfg.with_overrides(["num_heads=4"]).num_heads == 4
-    with pytest.raises(ConfigError, match="num_heads"):
-        cfg.with_overrides(["num_heads=3"])
+    assert cfg.with_overrides(["star.num_heads=4"]).star.num_heads == 4
+    with pytest.raises(ConfigError, match=r"^star\.num_heads: must divide d_model \(128\)"):
+        cfg.with_overrides(["star.num_heads=3"])
+    with pytest.raises(ConfigError, match=r"^srnn\.d_model: unknown field"):  # a field of another kind's section
+        cfg.with_overrides(["srnn.d_model=8"])
+
+
+def test_encoder_fields_by_their_old_flat_names_land_in_their_sections():
+    """Configs, checkpoints and --set lines from before the per-kind sections keep their meaning."""
+    flat = {"kind": "srnn", "d_model": 32, "num_heads": 2, "srnn_output": 48, "mlp_width": 24, "epsilon_end": 0.2}
+    cfg = EncoderConfig.from_dict(flat)
+    assert (cfg.star.d_model, cfg.star.num_heads, cfg.srnn.output, cfg.mlp.width) == (32, 2, 48, 24)
+    assert cfg.value_network.epsilon_end == 0.2 and cfg.epsilon(10**9) == 0.2
+    assert EncoderConfig.paper(d_model=64).star == StarConfig(**{**EncoderConfig.paper().star.to_dict(), "d_model": 64})
+    assert cfg.with_overrides(["cheb_order=3"]).star.cheb_order == 3
+    with pytest.raises(ConfigError, match=r"^star\.num_heads: must divide d_model \(32\)"):
+        EncoderConfig.from_dict({"d_model": 32, "num_heads": 3})
 
 
 # --------------------------------------------------------------------------- fast path vs reference
@@ -402,11 +421,11 @@ def test_fast_path_matches_reference(preset, changes, history, agents):
     """The optimised encoder computes today's maths: features and every gradient agree."""
     torch.manual_seed(0)
     cfg = EncoderConfig.preset(preset, **changes)
-    reference = StarEncoder(cfg, history, agents, reference=True).train()
-    fast = StarEncoder(cfg, history, agents).train()
+    reference = StarEncoder(cfg.star, history, agents, reference=True).train()
+    fast = StarEncoder(cfg.star, history, agents).train()
     fast.load_state_dict(reference.state_dict())
     batch = make_batch(B=16, T=history, M=agents)
-    weights = torch.randn(16, cfg.d_model, generator=torch.Generator().manual_seed(3))
+    weights = torch.randn(16, cfg.star.d_model, generator=torch.Generator().manual_seed(3))
     out_ref, grads_ref = _features_and_grads(reference, batch, weights)
     out_fast, grads_fast = _features_and_grads(fast, batch, weights)
     feature_diff = (out_ref - out_fast).abs().max().item()
@@ -423,7 +442,7 @@ def test_fast_path_matches_reference(preset, changes, history, agents):
 
 def test_fast_path_invalid_rows_stay_finite():
     """Only the robot visible (no valid key for any human query): fast-path output and gradients finite."""
-    enc = StarEncoder(EncoderConfig.small(), 3, 6).train()
+    enc = StarEncoder(EncoderConfig.small().star, 3, 6).train()
     agents, visible, robot = make_batch(B=4, T=3, M=6)
     visible[:] = 0
     visible[:, -1, 0] = 1

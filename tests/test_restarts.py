@@ -14,11 +14,11 @@ from learner import LearnerConfig, SacAgent
 from learner.config import LearnerLoopConfig
 from learner.main import LearnerLoop
 from learner.service import LearnerWorker
-from networks.config import EncoderConfig
+from networks.config import EncoderConfig, MlpConfig
 from tests.conftest import random_experience
 
 ENV = EnvConfig(time_limit=5.0)
-ENCODER = EncoderConfig(kind="mlp", mlp_width=8)
+ENCODER = EncoderConfig(kind="mlp", mlp=MlpConfig(width=8))
 LEARNER = LearnerConfig(actor_hidden=(16,), critic_hidden=(16,), batch_size=16, replay_capacity=256)
 
 

@@ -105,7 +105,7 @@ def test_presets_and_validation():
     assert TrainConfig.preset("quick", seed=3).seed == 3
     assert set(TRAIN_PRESETS) >= {"default", "quick", "quick-mlp"}
     # The default training is STAR (the method); the MLP encoder is the named ablation on the same settings.
-    assert quick.encoder.kind == "star" and quick.encoder.spatial_layers == 1 and quick.encoder.cross_layers == 1
+    assert quick.encoder.kind == "star" and quick.encoder.star.spatial_layers == quick.encoder.star.cross_layers == 1
     # ...on NaviSTAR's learned reward with the scripted teacher (the handcrafted reward is the ablation switch),
     # its outcomes scaled by their learned ratio from the handcrafted reward's scale (docs/reward_model.md,
     # "How large the outcomes are").
@@ -125,7 +125,7 @@ def test_presets_and_validation():
         TrainConfig.from_dict({"learner": {"gamma": 2.0}})
     assert TrainConfig.from_dict(json.loads(quick.to_json())) == quick
     paper = TrainConfig.preset("navistar")  # the paper's method and scenario
-    assert (paper.encoder.kind, paper.encoder.d_model, paper.reward.kind) == ("star", 128, "learned")
+    assert (paper.encoder.kind, paper.encoder.star.d_model, paper.reward.kind) == ("star", 128, "learned")
     assert (paper.env.num_humans, paper.env.circle_radius, paper.env.goal_distance) == (10, 8.0, 18.0)
     # the paper's training settings (lr 4e-5, 10^4 episodes) and PEBBLE's exploration after the ORCA warm-up
     assert (paper.learner.actor_lr, paper.learner.critic_lr, paper.total_episodes) == (4e-5, 4e-5, 10_000)
