@@ -12,7 +12,8 @@ each one ``torch.compile`` graph: encoder passes, heads, TorchRL's losses and th
 learner's torch threads. The machine's own reference (one thread on a 256x256 matmul chain,
 ``bench/results.py``) is measured before and after.
 
-Rows: the ``quick`` preset's STAR (T=1, d_model 32, 2 heads, batch 128), STAR small (T=4) and paper, DSRNN's
+Rows: the ``quick`` preset's STAR (T=1, d_model 32, 2 heads, batch 128), the ``paper-cpu`` preset's (the same
+at T=4: the temporal stage and 2*4*(N+1) fused tokens), STAR small (T=4) and paper, DSRNN's
 structural RNN at T=4 and at the quick preset's T=1 / batch 128, the MLP (width 128) and the ``quick-mlp``
 preset's MLP. ``--humans 10`` is the paper's scenario size.
 
@@ -59,9 +60,11 @@ COLUMNS = ("date", "commit", "reference_gflops", "encoder", "humans", "T", "batc
 
 QUICK_STAR = TrainConfig.preset("quick")
 QUICK_MLP = TrainConfig.preset("quick-mlp")
+PAPER_CPU = TrainConfig.preset("paper-cpu")  # the paper's claims at a CPU budget: quick's STAR at T=4
 # name -> (encoder, observation window T or None for 4, batch or None for --batch)
 CONFIGS: dict[str, tuple[EncoderConfig, int | None, int | None]] = {
     "STAR quick": (QUICK_STAR.encoder, QUICK_STAR.env.history_length, QUICK_STAR.learner.batch_size),
+    "STAR paper-cpu": (PAPER_CPU.encoder, PAPER_CPU.env.history_length, PAPER_CPU.learner.batch_size),
     "STAR small": (EncoderConfig.small(), None, None),
     "STAR paper": (EncoderConfig.paper(), None, None),
     "SRNN (DSRNN)": (EncoderConfig(kind="srnn"), None, None),
