@@ -7,24 +7,12 @@ import subprocess
 import sys
 
 from crowd_env.config import preset
-from learner.config import LearnerConfig
 from navistar.benchmark import run_benchmark
-from navistar.builders import agent_class
 from navistar.table1 import PAPER_FSC, setting_of
-from navistar.training import TrainConfig
 from networks.config import EncoderConfig, MlpConfig, SrnnConfig
+from tests.conftest import trained_run
 
 SMALL_MLP = EncoderConfig(kind="mlp", mlp=MlpConfig(width=16))
-
-
-def trained_run(run_dir, env, encoder=SMALL_MLP, reward="handcrafted") -> None:
-    """A run folder as navistar train leaves it (config.json, checkpoints/last.pt), untrained weights."""
-    cfg = TrainConfig().replace(env=env, encoder=encoder,
-                                learner=LearnerConfig(actor_hidden=(16,), critic_hidden=(16,)))
-    cfg = cfg.with_overrides([f"reward.kind={reward}"])
-    run_dir.mkdir(parents=True)
-    cfg.save(run_dir / "config.json")
-    agent_class(cfg.encoder)(cfg.env, cfg.encoder, cfg.learner).save_checkpoint(run_dir / "checkpoints" / "last.pt")
 
 
 def test_setting_of_names_the_paper_settings_only():

@@ -9,7 +9,6 @@ import subprocess
 import sys
 import threading
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -22,42 +21,15 @@ from deploy.supervisor import Supervisor
 from learner.agent import SacAgent
 from learner.service import LearnerWorker, policy_parameters
 from navistar.cluster import actor_config, launch, replay_config
-from navistar.training import TrainConfig
 from protocol import Keys, Message, decode, encode
 from protocol.messages import weights_message
 from replay.store import ReplayStore
 from runtime.node import Node
 from runtime.session import ZenohConfig, open_session
 from runtime.transport import InProcessHub, ZenohReplayPace, ZenohWeightsSource, poll
-from tests.conftest import free_port
+from tests.conftest import TINY, free_port, processes_mentioning, tiny
 
 pytestmark = pytest.mark.cluster  # Zenoh sessions or role processes (run the fast tests with -m 'not cluster')
-
-TINY = [
-    "env.num_humans=3", "encoder.kind=mlp", "encoder.mlp_width=32", "learner.actor_hidden=[32,32]",
-    "learner.critic_hidden=[32,32]", "learner.batch_size=32", "warmup_steps=200", "num_envs=4",
-    "test_episodes=0", "eval_interval=0", "cluster.publish_every=10", "cluster.restart_delay_s=0.5",
-    "cluster.warm_spares=0",  # a spare's imports would cost each short test run seconds of CPU (test below)
-    "reward.kind=handcrafted",  # the quick preset's learned reward adds two roles; tests that want it say so
-]
-
-
-def tiny(**changes) -> TrainConfig:
-    return TrainConfig.quick().with_overrides(TINY).replace(**{"time_budget_s": None, **changes})
-
-
-def processes_mentioning(text: str) -> list[int]:
-    pids = []
-    for entry in Path("/proc").iterdir():
-        if entry.name.isdigit() and int(entry.name) != os.getpid():
-            try:
-                cmdline = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode()
-            except OSError:
-                continue
-            if text in cmdline:
-                pids.append(int(entry.name))
-    return pids
-
 
 def test_roles_run_in_one_process_and_weights_reach_the_actor():
     cfg = tiny()
@@ -200,7 +172,7 @@ def test_ctrl_c_stops_the_cluster_cleanly(tmp_path):
 def test_every_key_survives_fuzzing(zenoh_pair, tmp_path):
     """Random and mutated payloads on every subscribed key: counted as rejections, receivers keep working."""
     from replay.server import ReplayServer
-    from tests.test_protocol import transitions
+    from tests.conftest import transitions
 
     listen, connect = zenoh_pair
     # As in a cluster: a router (the supervisor's role) and every participant a client of it.

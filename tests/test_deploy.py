@@ -13,8 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.conftest import free_port
-from tests.test_cluster import TINY, processes_mentioning
+from tests.conftest import TINY, free_port, processes_mentioning
 
 pytestmark = pytest.mark.cluster
 

@@ -142,7 +142,7 @@ def test_a_crash_looping_role_ends_the_run_with_its_reason(small_disk):
     out = done.stdout + done.stderr
     assert "replay/replay-0 crash-loops (3 exits within 10 s of starting); not restarting it" in out, out
     assert "only 2 MiB are free; lower learner.replay_capacity" in out, out
-    from tests.test_cluster import processes_mentioning
+    from tests.conftest import processes_mentioning
 
     assert processes_mentioning(str(run_dir)) == []
 
@@ -152,7 +152,7 @@ def test_learner_stops_cleanly_when_its_checkpoint_can_no_longer_be_written(smal
     """Disk fills (or turns read-only) mid-run: the learner names the cause and the file, the previous checkpoint
     stays, the run exits 1 and no process outlives it (the supervisor survives its own failing curve writes)."""
     from learner import load_checkpoint
-    from tests.test_cluster import processes_mentioning
+    from tests.conftest import processes_mentioning
 
     run_dir = small_disk / "run"
     cmd = [sys.executable, "-m", "navistar.cli", "train", "--minutes", "2", "--run-dir", str(run_dir), "--no-progress",

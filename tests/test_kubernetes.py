@@ -18,8 +18,7 @@ import yaml
 
 from deploy.kubernetes import run_objects
 from navistar.cli import build_parser
-from tests.conftest import free_port
-from tests.test_cluster import TINY, processes_mentioning
+from tests.conftest import TINY, free_port, processes_mentioning
 
 kubernetes_validate = pytest.importorskip("kubernetes_validate")  # a dev dependency (pyproject.toml)
 

@@ -22,8 +22,7 @@ import pytest
 
 from deploy.credentials import credentials_path
 from runtime.transport import poll
-from tests.conftest import free_port
-from tests.test_cluster import TINY, processes_mentioning
+from tests.conftest import TINY, free_port, processes_mentioning
 
 pytestmark = pytest.mark.cluster  # Zenoh sessions or role processes (run the fast tests with -m 'not cluster')
 

@@ -19,8 +19,7 @@ from navistar.runners.hooks import final_test
 from navistar.runners.serial import train
 from protocol.schemas import TRANSITION_ARRAYS
 from replay.store import ReplayStore
-from tests.conftest import free_port
-from tests.test_cluster import tiny
+from tests.conftest import free_port, tiny
 
 pytestmark = pytest.mark.cluster
 

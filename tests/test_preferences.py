@@ -24,8 +24,7 @@ from reward_model.store import LabelStore
 from runtime.node import Node
 from runtime.session import ZenohConfig, open_session
 from runtime.transport import ZenohWeightsSource, poll
-from tests.conftest import free_port
-from tests.test_reward_model import rollout
+from tests.conftest import free_port, rollout
 
 pytestmark = pytest.mark.cluster  # Zenoh sessions or role processes (run the fast tests with -m 'not cluster')
 
@@ -208,7 +207,7 @@ def test_learned_reward_cluster_launch_advances_the_learners_reward_version(tmp_
     """navistar train with reward.kind=learned (and PEBBLE pre-training): reward model + scripted teacher join."""
     from learner.checkpoint import load_checkpoint
     from navistar.cluster import launch
-    from tests.test_cluster import processes_mentioning, tiny
+    from tests.conftest import processes_mentioning, tiny
 
     run_dir = tmp_path / "run"
     cfg = tiny(total_env_steps=4000, updates_per_step=0.25).with_overrides([
@@ -255,7 +254,7 @@ def test_without_labels_the_learner_explores_then_waits_and_the_actors_pause(tmp
     feedback round instead of exploring on (or finishing) without the method's reward, and the actors pause."""
     from learner.checkpoint import load_checkpoint
     from navistar.cluster import launch
-    from tests.test_cluster import processes_mentioning, tiny
+    from tests.conftest import processes_mentioning, tiny
 
     run_dir = tmp_path / "run"
     cfg = tiny(total_env_steps=1_000_000, updates_per_step=0.25, time_budget_s=40.0).with_overrides([

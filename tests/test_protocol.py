@@ -11,6 +11,7 @@ import pytest
 from protocol import SCHEMA_VERSION, Keys, Message, ProtocolError, RejectionCounter, decode, encode
 from protocol.codec import PREFIX
 from runtime.session import ZenohConfig
+from tests.conftest import transitions
 
 
 @pytest.fixture(autouse=True, params=["compiled", "python"])
@@ -26,21 +27,7 @@ def codec_path(request):
     codec.use_compiled_path(before)
 
 
-def transitions(b=4, t=3, a=6, seed=0) -> Message:
-    rng = np.random.default_rng(seed)
 
-    def f32(*shape):
-        return rng.normal(size=shape).astype(np.float32)
-
-    obs = {"agents": f32(b, t, a, 5), "visible": rng.integers(0, 2, (b, t, a)).astype(np.uint8), "robot": f32(b, 8)}
-    arrays = {
-        **obs, **{f"next_{k}": v.copy() for k, v in obs.items()},
-        "action": f32(b, 2), "reward": f32(b), "reward_components": f32(b, 5),
-        "terminated": rng.integers(0, 2, b).astype(np.uint8), "truncated": np.zeros(b, np.uint8),
-        "episode_id": np.arange(b, dtype=np.int64), "step": np.arange(b, dtype=np.int32),
-        "policy_version": np.full(b, 3, dtype=np.int64),
-    }
-    return Message("transitions", {"actor_id": "actor-0", "seq": 7, "sent_at": 1.5}, arrays)
 
 
 def weights() -> Message:

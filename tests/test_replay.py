@@ -15,7 +15,7 @@ from replay.server import ReplayServer
 from replay.store import ReplayConfig, ReplayStore
 from runtime.node import Node
 from runtime.transport import ZenohBatchSource, ZenohExperienceSink, ZenohReplayPace, poll
-from tests.test_protocol import transitions
+from tests.conftest import transitions
 
 pytestmark = pytest.mark.cluster  # Zenoh sessions or role processes (run the fast tests with -m 'not cluster')
 

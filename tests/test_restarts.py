@@ -315,7 +315,7 @@ def test_a_client_role_says_when_its_router_is_gone_and_when_it_is_back(caplog):
 def test_messages_that_never_reached_the_replay_are_counted_across_its_restart(tmp_path):
     from protocol.messages import transitions_message
     from replay.store import ReplayConfig, ReplayStore
-    from tests.test_protocol import transitions
+    from tests.conftest import transitions
 
     cfg = ReplayConfig(capacity=100, min_size_to_sample=1, samples_per_insert=0)
     arrays = transitions(b=4, t=2, a=3).arrays

@@ -9,11 +9,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from actors.episodes import EpisodeTracker
-from crowd_env.cases import CaseCounter
 from crowd_env.config import EnvConfig
-from crowd_env.orca_policy import OrcaPolicy
-from crowd_env.sim import CrowdSimBatch
 from networks.reward import (
     LearnedReward,
     RewardEnsemble,
@@ -33,25 +29,9 @@ from reward_model.service import RewardModel
 from reward_model.store import LabelStore
 from reward_model.teacher import ScriptedTeacher, segment_returns, step_rewards
 from runtime.config import ConfigError
+from tests.conftest import rollout
 
 ENV = EnvConfig(num_humans=3, history_length=1)
-
-
-def rollout(steps: int, num_envs: int = 4, seed: int = 0, random_share: float = 0.5):
-    rng = np.random.default_rng(seed)
-    sim = CrowdSimBatch(ENV, num_envs, cases=CaseCounter("train", 0, seed))
-    obs = sim.reset()
-    orca = OrcaPolicy(ENV)
-    tracker = EpisodeTracker(num_envs)
-    out = []
-    for _ in range(steps):
-        a = orca(obs)
-        rand = rng.random(num_envs) < random_share
-        a[rand] = rng.uniform(-1, 1, (int(rand.sum()), 2))
-        result = sim.step(a)
-        out.append(tracker.arrays(obs, a, result))
-        obs = sim.obs
-    return out
 
 
 # ------------------------------------------------------------------ Bradley-Terry

@@ -26,9 +26,7 @@ from runtime.config import ConfigError
 from runtime.node import Node
 from runtime.session import ConnectError, ZenohConfig, open_session
 from runtime.transport import ZenohReplayPace, ZenohWeightsSource, poll
-from tests.conftest import free_port
-from tests.test_cluster import TINY, processes_mentioning, tiny
-from tests.test_reward_model import rollout
+from tests.conftest import TINY, free_port, processes_mentioning, rollout, tiny
 
 pytestmark = pytest.mark.cluster  # Zenoh sessions or role processes (run the fast tests with -m 'not cluster')
 

@@ -20,8 +20,7 @@ import pytest
 from crowd_env.config import preset
 from navistar.sweep import SweepSpec, cell_dir, mean_ci95, merge, sweep_cells
 from runtime.config import ConfigError
-from tests.test_benchmark import trained_run
-from tests.test_cluster import processes_mentioning
+from tests.conftest import processes_mentioning, trained_run
 
 REPO = Path(__file__).resolve().parents[1]
 # A training run of a few seconds in one process (the sweep's --serial), on the paper's environment.

@@ -33,8 +33,7 @@ from protocol.messages import preference_label_message
 from reward_model.store import LabelStore
 from runtime.session import ZenohConfig, open_session
 from runtime.transport import poll
-from tests.conftest import free_port
-from tests.test_cluster import TINY, processes_mentioning
+from tests.conftest import TINY, free_port, processes_mentioning
 
 pytestmark = pytest.mark.cluster
 
