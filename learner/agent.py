@@ -96,6 +96,22 @@ class AgentBase:
             path,
         )
 
+    def save_policy(self, path: str | Path, extra: dict[str, Any] | None = None) -> Path:
+        """Atomically write a **released policy**: the configs and only the weights acting needs
+        (:meth:`policy_modules`; no critic, targets or optimiser state: STAR quick 0.55 MB of 4.26). It
+        evaluates and renders like a checkpoint (:meth:`from_checkpoint`); it cannot resume training."""
+        return _write_checkpoint(
+            {
+                "env_config": self.env_config.to_dict(),
+                "encoder_config": self.encoder_config.to_dict(),
+                "learner_config": self.config.to_dict(),
+                "policy": {name: module.state_dict() for name, module in self.policy_modules().items()},
+                "reward_version": max(int(self.reward_fn.version), self.loaded_reward_version),
+                "extra": extra or {},
+            },
+            path,
+        )
+
     def load_checkpoint(self, path: str | Path) -> dict[str, Any]:
         """Restore this agent from ``path`` (same configs required).
 
@@ -126,7 +142,15 @@ class AgentBase:
         encoder_config = EncoderConfig.from_dict(payload["encoder_config"])
         agent = cls(EnvConfig.from_dict(payload["env_config"]), encoder_config, learner_config,
                           reward_fn=reward_fn)
-        agent.load_state_dict(payload["agent"])
+        if is_released_policy(payload):  # acting weights only (save_policy): the rest stays as built
+            modules = agent.policy_modules()
+            if set(payload["policy"]) != set(modules):
+                raise CheckpointError(f"checkpoint {str(path)!r}: a released policy with parts "
+                                      f"{sorted(payload['policy'])}, but this method acts with {sorted(modules)}")
+            for name, module in modules.items():
+                module.load_state_dict(payload["policy"][name])
+        else:
+            agent.load_state_dict(payload["agent"])
         return agent, payload["extra"]
 
 
@@ -135,6 +159,9 @@ def read_resumable(path: str | Path, env: EnvConfig, encoder: EncoderConfig, lea
     :class:`learner.checkpoint.CheckpointError` naming the fields that differ (e.g. a STAR checkpoint in an MLP run).
     A learner placement change (device, precision, compile) resumes the same run."""
     payload = _read_checkpoint(path)
+    if is_released_policy(payload):
+        raise CheckpointError(f"checkpoint {str(path)!r}: a released policy (the weights acting needs, no critic "
+                              "or optimiser state): it evaluates and renders, but no run can continue it")
     placement = LearnerConfig.PLACEMENT_FIELDS
     for key, section, config in (("env_config", "env", env), ("encoder_config", "encoder", encoder),
                                  ("learner_config", "learner", learner)):
@@ -151,6 +178,12 @@ def read_resumable(path: str | Path, env: EnvConfig, encoder: EncoderConfig, lea
             raise CheckpointError(f"checkpoint {str(path)!r}: another run's, this run cannot continue it: "
                                   f"{shown}{more}")
     return payload
+
+
+def is_released_policy(payload: dict[str, Any]) -> bool:
+    """Whether a checkpoint's ``payload`` is a released policy (:meth:`AgentBase.save_policy`), not a training
+    checkpoint."""
+    return "policy" in payload and "agent" not in payload
 
 
 def _flat_fields(table: dict[str, Any], prefix: str = "") -> dict[str, Any]:

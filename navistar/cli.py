@@ -41,6 +41,9 @@ Commands:
              the mean over seeds of a method with their range as a band
   config     list every configuration field with its default and meaning
   add-digest give a trusted checkpoint from before digests its sha256 digest
+  export-policy
+             write a checkpoint's acting weights alone (a released policy, about
+             an eighth of the size): it evaluates and renders, it cannot resume training
   replay, learner, actor, reward-model, teacher
              run one role of a distributed training run by hand (e.g. actors on
              another machine): navistar actor --connect tls/HOST:PORT --run-dir DIR
@@ -174,6 +177,14 @@ def cmd_add_digest(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_export_policy(args: argparse.Namespace) -> int:
+    from navistar.policies import export_policy
+
+    out, size, source_size = export_policy(args.checkpoint, args.out)
+    print(f"released policy {out} ({size / 1e6:.2f} MB; the checkpoint: {source_size / 1e6:.2f} MB)")
+    return 0
+
+
 def cmd_config(args: argparse.Namespace) -> int:
     from navistar.training import config_listing
 
@@ -188,7 +199,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for add in (_add_train_parser, _add_prepare_parser, _add_role_parsers, _add_label_parser, _add_evaluate_parser,
                 _add_render_parser, _add_attention_parser, _add_benchmark_parser, _add_curves_parser,
-                _add_spare_parser, _add_add_digest_parser, _add_config_parser):
+                _add_spare_parser, _add_add_digest_parser, _add_export_policy_parser, _add_config_parser):
         add(sub)
     return parser
 
@@ -444,6 +455,18 @@ def _add_add_digest_parser(sub: argparse._SubParsersAction) -> None:
                                     "existed, that you trust, gets its digest here, in place.")
     ad.add_argument("checkpoint", help="the checkpoint (.pt)")
     ad.set_defaults(func=cmd_add_digest)
+
+
+def _add_export_policy_parser(sub: argparse._SubParsersAction) -> None:
+    ex = sub.add_parser("export-policy", help="write a checkpoint's acting weights alone (a released policy)",
+                        description="Write the configs and only the weights a policy acts with (encoder and actor "
+                                    "head; CADRL/SARL: the value network) from a training checkpoint: no critic, "
+                                    "targets or optimiser state (STAR quick: 0.55 of 4.26 MB). `navistar evaluate`, "
+                                    "`render`, `attention` and `benchmark --runs` read it like a checkpoint; a run "
+                                    "cannot resume from it.")
+    ex.add_argument("checkpoint", help="the training checkpoint (.pt), e.g. RUN_DIR/checkpoints/best.pt")
+    ex.add_argument("out", help="the released policy's file (.pt); refused if it exists")
+    ex.set_defaults(func=cmd_export_policy)
 
 
 def _add_config_parser(sub: argparse._SubParsersAction) -> None:

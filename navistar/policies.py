@@ -114,3 +114,19 @@ def render_command(scenario: Scenario, policy: str = "orca", checkpoint: str | N
     for path in render_episodes(played, env_cfg, [Case(stream, i) for i in cases], out):
         print(path)
     return 0
+
+
+def export_policy(checkpoint: str | Path, out: str | Path) -> tuple[Path, int, int]:
+    """Write ``checkpoint``'s released policy (:meth:`learner.agent.AgentBase.save_policy`) to ``out``; returns
+    (its path, its size, the checkpoint's size). ``out`` must not exist (a release is never overwritten)."""
+    from navistar.builders import agent_from_checkpoint
+
+    checkpoint, out = Path(checkpoint), Path(out)
+    if not checkpoint.is_file():
+        raise FileNotFoundError(f"checkpoint {str(checkpoint)!r} does not exist")
+    if out.exists():
+        raise ConfigError(f"{out}: already exists (a released policy is never overwritten; name another file)")
+    check_writable(out)
+    agent, extra = agent_from_checkpoint(checkpoint, device="cpu")
+    written = agent.save_policy(out, extra={**extra, "released_from": checkpoint.name})
+    return written, written.stat().st_size, checkpoint.stat().st_size
