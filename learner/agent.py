@@ -27,6 +27,7 @@ from learner.sac import ACTOR_FEATURES, FEATURES, build_actor, build_loss, build
 from networks.config import EncoderConfig
 from networks.encoders import build_encoder
 from networks.policy import encoder_actor_modules, sample_action
+from runtime.config import flat_fields
 
 Policy = Callable[[dict[str, np.ndarray]], np.ndarray]
 log = logging.getLogger("navistar.learner")
@@ -169,7 +170,7 @@ def read_resumable(path: str | Path, env: EnvConfig, encoder: EncoderConfig, lea
         if not isinstance(theirs, dict):
             raise CheckpointError(f"checkpoint {str(path)!r}: it has no {key}")
         # Field by field, sections included (learner.sac.alpha_init), with a checkpoint's old names in their place now.
-        theirs, mine = _flat_fields(type(config).current_names(theirs)), _flat_fields(config.to_dict())
+        theirs, mine = flat_fields(type(config).current_names(theirs)), flat_fields(config.to_dict())
         differ = sorted(name for name in set(theirs) | set(mine)
                         if not (key == "learner_config" and name in placement) and theirs.get(name) != mine.get(name))
         if differ:
@@ -184,17 +185,6 @@ def is_released_policy(payload: dict[str, Any]) -> bool:
     """Whether a checkpoint's ``payload`` is a released policy (:meth:`AgentBase.save_policy`), not a training
     checkpoint."""
     return "policy" in payload and "agent" not in payload
-
-
-def _flat_fields(table: dict[str, Any], prefix: str = "") -> dict[str, Any]:
-    """A config table's fields by dotted name: {"sac": {"tau": 1}} -> {"sac.tau": 1}."""
-    out: dict[str, Any] = {}
-    for name, value in table.items():
-        if isinstance(value, dict):
-            out.update(_flat_fields(value, f"{prefix}{name}."))
-        else:
-            out[f"{prefix}{name}"] = value
-    return out
 
 
 class EncoderActorAgent(AgentBase):

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from runtime.config import ConfigError
+from runtime.config import ConfigError, flat_fields
 
 # What a figure panel shows: curve.csv's column and the axis label.
 PANELS = (("val_success_rate", "validation success rate"),
@@ -80,14 +80,9 @@ def read_run(folder: Path) -> Run:
     return Run(folder, config if isinstance(config, dict) else None, sorted(rows, key=lambda r: r["env_steps"]))
 
 
-def _flat(data: dict[str, Any], prefix: str = "") -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for key, value in data.items():
-        if isinstance(value, dict):
-            out.update(_flat(value, f"{prefix}{key}."))
-        else:
-            out[f"{prefix}{key}"] = json.dumps(value) if isinstance(value, list) else value
-    return out
+def _flat(data: dict[str, Any]) -> dict[str, Any]:
+    """A run config's fields by dotted name, lists as JSON text (hashable, comparable)."""
+    return {key: json.dumps(value) if isinstance(value, list) else value for key, value in flat_fields(data).items()}
 
 
 def _identity(run: Run) -> dict[str, Any]:

@@ -247,6 +247,17 @@ class Config:
         return type(self).from_dict(data)
 
 
+def flat_fields(table: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    """A config table's fields by dotted name, sections included: {"sac": {"tau": 1}} -> {"sac.tau": 1}."""
+    out: dict[str, Any] = {}
+    for name, value in table.items():
+        if isinstance(value, dict):
+            out.update(flat_fields(value, f"{prefix}{name}."))
+        else:
+            out[f"{prefix}{name}"] = value
+    return out
+
+
 def describe(config: type[Config] | Config, prefix: str = "") -> list[str]:
     """One line per field, ``dotted.name = value  # doc``, recursing into sections: a class's defaults, or an
     instance's values (e.g. a preset's)."""

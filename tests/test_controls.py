@@ -16,22 +16,12 @@ from navistar.sweep import SETTINGS, SweepSpec, sweep_cells, train_config
 from navistar.table1 import BASELINES, METHOD_CHANGES, TRAINABLE, method_of, rank_key, ranks
 from navistar.training import TRAIN_PRESETS, TrainConfig
 from reward_model.config import NO_OUTCOME_PRIOR
-from runtime.config import ConfigError
+from runtime.config import ConfigError, flat_fields
 
 
 def read_csv(path):
     with open(path, newline="") as fh:
         return list(csv.DictReader(fh))
-
-
-def _flat(data, prefix=""):
-    out = {}
-    for key, value in data.items():
-        if isinstance(value, dict):
-            out.update(_flat(value, f"{prefix}{key}."))
-        else:
-            out[f"{prefix}{key}"] = value
-    return out
 
 
 # ------------------------------------------------------------------------------------------- the stand-still row
@@ -100,7 +90,7 @@ def test_the_benchmark_cli_takes_the_stand_still_baseline(tmp_path, capsys):
 
 # ------------------------------------------------------------------------------------------------ the controls
 def test_the_control_presets_are_paper_cpu_with_one_change_each():
-    base = _flat(TrainConfig.preset("paper-cpu").to_dict())
+    base = flat_fields(TrainConfig.preset("paper-cpu").to_dict())
     expected = {
         "paper-cpu-sparse": {"reward.kind": "handcrafted", **{f"env.reward.{k}": v for k, v in SPARSE_REWARD.items()}},
         "paper-cpu-no-prior": {f"reward.{k}": v for k, v in NO_OUTCOME_PRIOR.items()},
@@ -109,7 +99,7 @@ def test_the_control_presets_are_paper_cpu_with_one_change_each():
     for name, changes in expected.items():
         assert name in TRAIN_PRESETS
         cfg = TrainConfig.preset(name)
-        mine = _flat(cfg.to_dict())
+        mine = flat_fields(cfg.to_dict())
         differing = {k: mine[k] for k in mine if mine[k] != base[k]}
         assert differing == {k: v for k, v in changes.items() if base[k] != v}, (name, differing)
         assert cfg.total_env_steps == 40_000 and cfg.env.history_length == 4 and cfg.time_budget_s is None
