@@ -97,7 +97,7 @@ class Person(threading.Thread):
             while not self.stop.is_set():
                 current = driver.execute_script("return window.navistar.current")
                 if self.screenshot and time.time() >= self.screenshot[0] and current and driver.execute_script(
-                        "const c = document.getElementById('clip'); return c.complete && c.naturalWidth > 0"):
+                        "return window.navistar.drawn > 0"):
                     time.sleep(1.5)  # a few frames into the clip
                     driver.save_screenshot(self.screenshot[1])
                     self.screenshot = None

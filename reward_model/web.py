@@ -1,13 +1,14 @@
 """The web labeller: people label in a browser (``navistar label --web``).
 
-One process joins the run as one preference source (its Zenoh credentials, e.g. ``source.human-0``) and serves
-a page (Starlette on uvicorn) to several people, each logging in with their own token. For each person it keeps
-the query on screen and the next one, fetched from the reward model and drawn (both segments side by side, as an
-animated GIF by the project's renderer, :func:`crowd_env.render.draw_frame`: robot with trail and FOV, humans,
-goal) while they decide. Every label goes to the reward model like any source's, with the person's name as
-``labeller``: it is stored as ``<person>@<source id>``. Each fetch hands out a query no one else holds, so two
-people never get the same query from the reward model; a share of the labelled ones (``share``) is shown to
-someone else too, whose label comes back as a second opinion (agreement between people).
+One process joins the run as one preference source (its Zenoh credentials, e.g. ``source.human-0``) and serves a
+page (Starlette on uvicorn) to several people, each logging in with their own token. For each person it keeps
+the query on screen and the next one, fetched from the reward model while they decide. The page draws both
+segments side by side, animated in a canvas from the query's scene (:func:`query_scene`: robot with trail and
+FOV, the humans it saw, goal; the elements and colours of :mod:`crowd_env.render`). Every label goes to the
+reward model like any source's, with the person's name as ``labeller``: it is stored as
+``<person>@<source id>``. Each fetch hands out a query no one else holds, so two people never get the same query
+from the reward model; a share of the labelled ones (``share``) is shown to someone else too, whose label comes
+back as a second opinion (agreement between people).
 
 Nobody stalls anything: a person holds at most two queries; one not answered within ``expires_in`` is dropped
 here and re-offered by the reward model to whoever asks next; a person who has not answered for ``idle_after_s``
@@ -18,14 +19,13 @@ HTTP surface (JSON unless said): ``GET /`` the page (a login form without a sess
 ``POST /login`` (form ``token``) sets an HttpOnly, SameSite=Strict session cookie (Secure over HTTPS);
 ``GET /api/queue`` the person's current and next query, the run's figures; ``POST /api/label``
 ``{"query_id", "label"}`` the reward model's acknowledgement (after its durable write) and the new queue;
-``GET /clip/<query_id>.gif`` a query's animation (only to the person holding it). Bad requests get 400/401/404
+``GET /scene/<query_id>.json`` a query's scene (only to the person holding it). Bad requests get 400/401/404
 with ``{"error": "<what was wrong>"}``.
 """
 
 from __future__ import annotations
 
 import hmac
-import io
 import json
 import logging
 import math
@@ -39,7 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
-from protocol import Message, encode
+from protocol import Message
 from reward_model.labeller import KEYS, reconstruct, summary, summary_text
 from reward_model.sources import PreferenceClient
 from runtime.node import Node
@@ -52,7 +52,7 @@ SESSION_COOKIE = "navistar_session"
 
 @dataclass
 class Prepared:
-    """A query ready to show: its meta, summaries and the drawn clip."""
+    """A query ready to show: its meta, summaries and its scene (JSON bytes)."""
 
     query_id: str
     offer: int
@@ -60,12 +60,12 @@ class Prepared:
     labels: int
     budget: int
     summaries: tuple[str, str]
-    clip: bytes
+    scene: bytes
     shared_from: str = ""  # a second opinion: who labelled it first
 
     def view(self, now: float) -> dict:
         remaining = math.inf if self.shared_from else max(self.deadline - now, 0.0)
-        return {"query_id": self.query_id, "clip": f"/clip/{self.query_id}.gif", "offer": self.offer,
+        return {"query_id": self.query_id, "scene": f"/scene/{self.query_id}.json", "offer": self.offer,
                 "expires_in_s": None if self.shared_from else round(remaining, 1), "labels": self.labels,
                 "budget": self.budget, "left": self.summaries[0], "right": self.summaries[1],
                 "second_opinion": bool(self.shared_from)}
@@ -133,81 +133,53 @@ def segment_frames(arrays: Mapping[str, np.ndarray], time_step: float) -> tuple[
     return frames, rec["goal"], radius
 
 
-def render_query_clip(query: Message, env_cfg, every: int = 3, dpi: int = 56) -> bytes:
-    """Both segments of ``query`` side by side, stepping in sync, as GIF bytes (the project's renderer); every
-    ``every``-th step, played in real time (``time_step`` per step)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    from PIL import Image
-
-    from crowd_env.render import draw_frame
-
+def query_scene(query: Message, env_cfg) -> dict:
+    """Both segments of ``query`` as the page draws them (a canvas, stepping in sync, in real time): per side its
+    frames (robot position and heading, the humans seen at that step, ``None`` for the others, time), goal and
+    humans' radii; one square view around everything, the robot's radius and FOV. The same elements and colours
+    as :mod:`crowd_env.render` (the ``render`` command's GIFs); drawn in the browser because matplotlib took
+    1-4 s per clip here, seconds more while training shares the CPU, and the next query waited on it."""
     dt = float(query.meta["time_step"])
-    sides = []
+    sides, points = [], []
     for side in (0, 1):
         arrays = {k: np.asarray(v[side]) for k, v in query.arrays.items()}
         k = max(int((np.asarray(arrays["valid"]) != 0).sum()), 1)
         frames, goal, radius = segment_frames({n: v[:k] for n, v in arrays.items()}, dt)
-        sides.append((frames, goal, radius))
-    points = np.concatenate([np.stack([f["robot_pos"] for f in fr] + [g])
-                             for fr, g, _ in sides] + [f["human_pos"][f["visible"]] for fr, _, _ in sides
-                                                       for f in fr])
-    lo, hi = points.min(axis=0) - 1.0, points.max(axis=0) + 1.0
-    half = max(hi - lo) / 2
-    centre = (lo + hi) / 2
-    limits = (centre[0] - half, centre[0] + half, centre[1] - half, centre[1] + half)
-    steps = max(len(fr) for fr, _, _ in sides)
-    fig, axes = plt.subplots(1, 2, figsize=(9, 4.6), dpi=dpi)
-    fig.subplots_adjust(left=0.01, right=0.99, bottom=0.01, top=0.93, wspace=0.04)
-    images = []
-    try:
-        for t in range(0, steps, every):
-            for ax, name, (fr, goal, radius) in zip(axes, ("LEFT", "RIGHT"), sides, strict=True):
-                shown = min(t, len(fr) - 1)
-                draw_frame(ax, env_cfg, fr, shown, goal, radius, f"{name}  step {shown + 1}/{len(fr)}", limits)
-                ax.set_xticks([])  # ticks are most of a frame's drawing time, and a segment's frame is its own
-                ax.set_yticks([])
-                ax.set_xlabel("")
-                ax.set_ylabel("")
-            fig.canvas.draw()
-            images.append(Image.fromarray(np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()))
-    finally:
-        plt.close(fig)
-    out = io.BytesIO()
-    frame_ms = int(1000 * every * float(query.meta["time_step"]))
-    images[0].save(out, format="GIF", save_all=True, append_images=images[1:], duration=frame_ms, loop=0)
-    return out.getvalue()
+        points += [goal, *(f["robot_pos"] for f in frames), *(h for f in frames for h in f["human_pos"][f["visible"]])]
+        sides.append({"goal": _rounded(goal), "radius": _rounded(radius), "frames": [
+            {"robot": _rounded(f["robot_pos"]), "heading": round(float(f["robot_heading"]), 4), "time": round(
+                float(f["time"]), 3), "humans": [_rounded(h) if seen else None
+                                                 for h, seen in zip(f["human_pos"], f["visible"], strict=True)]}
+            for f in frames]})
+    stacked = np.stack(points)
+    lo, hi = stacked.min(axis=0) - 1.0, stacked.max(axis=0) + 1.0
+    half, centre = float(max(hi - lo)) / 2, (lo + hi) / 2
+    return {"time_step": dt, "fov_deg": float(env_cfg.fov_deg), "robot_radius": float(env_cfg.robot_radius),
+            "view": [round(float(centre[0]) - half, 3), round(float(centre[0]) + half, 3),
+                     round(float(centre[1]) - half, 3), round(float(centre[1]) + half, 3)],
+            "sides": sides}
 
 
-def _warm_up() -> None:
-    import matplotlib.pyplot  # noqa: F401
+def _rounded(values) -> list[float] | float:
+    array = np.asarray(values, np.float64)
+    return round(float(array), 3) if array.ndim == 0 else [round(float(v), 3) for v in array.ravel()]
 
-    import crowd_env.render  # noqa: F401
 
-
-def draw_query(frame: bytes, env_cfg) -> tuple[bytes, tuple[str, str]]:
-    """(GIF clip, the two sides' summaries) of an encoded ``preference_query``; runs in a render process, which
-    decodes (and so validates) the frame itself."""
-    from protocol import decode
-
-    query = decode(frame, "preference_query")
+def prepare_query(query: Message, env_cfg) -> tuple[bytes, tuple[str, str]]:
+    """(the scene as JSON bytes, the two sides' summaries) of a decoded, validated ``preference_query``."""
     summaries = []
     for side, name in ((0, "left"), (1, "right")):
         arrays = {k: v[side] for k, v in query.arrays.items()}
         summaries.append(summary_text(name, summary(arrays)).strip())
-    return render_query_clip(query, env_cfg), (summaries[0], summaries[1])
+    scene = json.dumps(query_scene(query, env_cfg), separators=(",", ":"), allow_nan=False).encode()
+    return scene, (summaries[0], summaries[1])
 
 
 class WebLabeller:
     """The labelling state of every person, over one :class:`PreferenceClient` (see the module docstring)."""
 
     def __init__(self, client: PreferenceClient, accounts: Mapping[str, str], env_cfg=None, share: float = 0.2,
-                 idle_after_s: float = 60.0, margin_s: float = 2.0, render_workers: int = 2) -> None:
-        import multiprocessing
-        from concurrent.futures import ProcessPoolExecutor
-
+                 idle_after_s: float = 60.0, margin_s: float = 2.0) -> None:
         from crowd_env.config import EnvConfig
 
         self.client, self.node = client, client.node
@@ -216,17 +188,11 @@ class WebLabeller:
         self.share, self.idle_after_s, self.margin_s = share, idle_after_s, margin_s
         self.people = {name: Person(name) for name in accounts}
         self.sessions: dict[str, str] = {}  # session id -> person
-        self.shared: dict[str, tuple[Prepared, set[str]]] = {}  # query id -> (its clip, who labelled it)
+        self.shared: dict[str, tuple[Prepared, set[str]]] = {}  # query id -> (its scene, who labelled it)
         self.run_status: dict[str, float] = {}
         self.waiting = "asking the reward model for a query ..."
         self._lock = threading.RLock()
         self._wake = threading.Event()
-        # Drawing a clip takes 1-4 s of matplotlib: in processes of their own, so several people's next queries
-        # are drawn at once and the page's requests never wait behind the GIL (spawned: this one runs Zenoh).
-        self._pool = ProcessPoolExecutor(max_workers=render_workers, mp_context=multiprocessing.get_context("spawn"))
-        self._drawing: dict[str, object] = {}  # person -> the future of the clip being drawn for them
-        for _ in range(render_workers):  # start them now: a spawned process imports matplotlib in seconds
-            self._pool.submit(_warm_up)
         self.node.subscribe(self.node.keys.status("reward", "*"), self._on_reward_status)
         self._worker = threading.Thread(target=self._prepare_loop, name="web-prepare", daemon=True)
         self._worker.start()
@@ -271,8 +237,7 @@ class WebLabeller:
             self._wake.set()
             return {"you": person.name, "current": person.current.view(now) if person.current else None,
                     "next": person.next.view(now) if person.next else None,
-                    "waiting": None if person.current else (
-                        "drawing your next query ..." if person.name in self._drawing else self.waiting),
+                    "waiting": None if person.current else self.waiting,
                     "accepted": person.accepted,
                     "refused": person.refused, "run": self.figures()}
 
@@ -338,11 +303,9 @@ class WebLabeller:
     def _prepare_loop(self) -> None:
         while not self.node.stop.is_set():
             now = time.monotonic()
-            with self._lock:
-                wanting = [p for p in self._needs_work(now) if p.name not in self._drawing]
             started = False
-            for person in sorted(wanting, key=lambda p: (p.current is not None, p.last_seen)):  # empty-handed first
-                shared = self._shared_for(person.name)
+            for person in sorted(self._needs_work(now), key=lambda p: (p.current is not None, p.last_seen)):
+                shared = self._shared_for(person.name)  # empty-handed people first
                 if shared is not None:
                     self._give(person, shared)
                     started = True
@@ -351,27 +314,19 @@ class WebLabeller:
                 if message is None:
                     break
                 started = True
-                deadline = now + float(message.meta["expires_in"])
-                future = self._pool.submit(draw_query, encode(message), self.env_cfg)
-                with self._lock:
-                    self._drawing[person.name] = future
-                future.add_done_callback(lambda f, p=person, m=message, d=deadline: self._drawn(p, m, d, f))
+                self._prepare(person, message, now + float(message.meta["expires_in"]))
             if not started:
                 self._wake.wait(0.5)
                 self._wake.clear()
-        self._pool.shutdown(wait=False, cancel_futures=True)
 
-    def _drawn(self, person: Person, message: Message, deadline: float, future) -> None:
-        with self._lock:
-            self._drawing.pop(person.name, None)
+    def _prepare(self, person: Person, message: Message, deadline: float) -> None:
         try:
-            clip, summaries = future.result()
-        except Exception as err:  # a query it cannot draw: say so; the reward model re-offers it after its timeout
-            log.error("web labeller: could not draw query %s: %s", message.meta["query_id"], err)
+            scene, summaries = prepare_query(message, self.env_cfg)
+        except (ValueError, KeyError, IndexError) as err:  # one it cannot show: the reward model re-offers it later
+            log.error("web labeller: could not prepare query %s: %s", message.meta["query_id"], err)
             return
         self._give(person, Prepared(message.meta["query_id"], int(message.meta["offer"]), deadline,
-                                    int(message.meta["labels"]), int(message.meta["budget"]), summaries, clip))
-        self._wake.set()
+                                    int(message.meta["labels"]), int(message.meta["budget"]), summaries, scene))
 
     def _give(self, person: Person, prepared: Prepared) -> None:
         with self._lock:
@@ -392,7 +347,7 @@ class WebLabeller:
                 if name not in by:
                     by.add(name)  # reserved: no third person gets it meanwhile
                     return Prepared(shown.query_id, shown.offer, math.inf, shown.labels, shown.budget,
-                                    shown.summaries, shown.clip, shared_from=",".join(sorted(by - {name})))
+                                    shown.summaries, shown.scene, shared_from=",".join(sorted(by - {name})))
             return None
 
     def _fetch(self) -> Message | None:
@@ -484,7 +439,7 @@ def make_app(labeller: WebLabeller, secure: bool):
         status, answer = await run_in_threadpool(labeller.label, person, body["query_id"], body["label"])
         return JSONResponse(answer, status_code=status)
 
-    def clip(request: Request) -> Response:
+    def scene(request: Request) -> Response:
         person = who(request)
         if person is None:
             return unauthorised()
@@ -494,11 +449,11 @@ def make_app(labeller: WebLabeller, secure: bool):
         if shown is None:
             return JSONResponse({"error": f"query_id: {qid!r} is not a query shown to {person.name}"},
                                 status_code=404)
-        return Response(shown.clip, media_type="image/gif", headers={"Cache-Control": "private, max-age=600"})
+        return Response(shown.scene, media_type="application/json", headers={"Cache-Control": "private, max-age=600"})
 
     return Starlette(routes=[Route("/", page), Route("/login", login, methods=["GET", "POST"]),
                              Route("/api/queue", queue), Route("/api/label", label, methods=["POST"]),
-                             Route("/clip/{query_id}.gif", clip)])
+                             Route("/scene/{query_id}.json", scene)])
 
 
 def serve_web_labeller(node: Node, source_id: str, accounts: Mapping[str, str], host: str, port: int,
@@ -538,7 +493,7 @@ PAGE = r"""<!doctype html><html lang=en><head><meta charset=utf-8><title>navista
 <style>
 body{font:15px system-ui,sans-serif;margin:0 auto;max-width:1000px;padding:0 1em}
 header{display:flex;justify-content:space-between;align-items:baseline}
-#clip{width:100%;max-width:960px;aspect-ratio:9/4.6;background:#f4f4f4;display:block}
+#clip{width:100%;max-width:960px;aspect-ratio:960/490;background:#f4f4f4;display:block}
 .sides{display:flex;gap:1em}.sides div{flex:1;background:#fafafa;padding:.4em;font-size:13px}
 .buttons{margin:.8em 0;display:flex;gap:.6em}.buttons button{font-size:16px;padding:.5em 1em}
 #ack{min-height:1.4em}#ack.no{color:#b00}#ack.ok{color:#070}
@@ -547,7 +502,7 @@ td:first-child,th:first-child{text-align:left}
 </style></head><body>
 <header><h2>Which robot behaves better?</h2><span id=who></span></header>
 <p id=run>connecting to the run ...</p>
-<img id=clip alt="both segments, animated">
+<canvas id=clip width=960 height=490 aria-label="both segments, animated"></canvas>
 <div class=sides><div id=left></div><div id=right></div></div>
 <div class=buttons>
 <button id=b-left title="key L or Left arrow">&larr; Left better (L)</button>
@@ -563,22 +518,84 @@ const $ = id => document.getElementById(id);
 const nav = {current: null, next: null, answeredAt: null, timings: [], acks: [], answered: new Set()};
 window.navistar = nav;
 const fmt = (v, d=2) => v === null || v === undefined ? "-" : (typeof v === "number" ? v.toFixed(d) : v);
-function preload(q) { if (q) { const im = new Image(); im.src = q.clip; } }
+const GREEN = "#2ca02c", GOLD = "#ffd700", TRAIL = "#daa520", STAR = "red";
+nav.scenes = new Map();  // query id -> promise of its scene (fetched once: the next one while the current shows)
+nav.drawn = 0;  // frames drawn so far (the tests read it)
+function scene(q) {
+  if (!nav.scenes.has(q.query_id))
+    nav.scenes.set(q.query_id, fetch(q.scene).then(r => r.ok ? r.json() : Promise.reject(new Error(r.status))));
+  return nav.scenes.get(q.query_id);
+}
+function preload(q) { if (q) scene(q).catch(() => nav.scenes.delete(q.query_id)); }
+function star(ctx, x, y, r) {
+  ctx.beginPath();
+  for (let i = 0; i < 10; i++) { const a = -Math.PI / 2 + i * Math.PI / 5, rr = i % 2 ? r * 0.45 : r;
+                                 ctx.lineTo(x + rr * Math.cos(a), y + rr * Math.sin(a)); }
+  ctx.closePath(); ctx.fill();
+}
+// One side at step t, as crowd_env.render draws a frame: trail, goal, FOV wedge, robot, the humans it saw.
+function drawSide(ctx, sc, side, name, t, x0) {
+  const W = 480, H = 490, top = 22, size = Math.min(W - 8, H - top - 4), ox = x0 + (W - size) / 2, oy = top;
+  const [vx0, vx1, vy0, vy1] = sc.view, k = size / (vx1 - vx0);
+  const X = x => ox + (x - vx0) * k, Y = y => oy + (vy1 - y) * k;
+  const n = side.frames.length, s = Math.min(t, n - 1), f = side.frames[s];
+  ctx.fillStyle = "#fff"; ctx.fillRect(ox, oy, size, size);
+  ctx.strokeStyle = "#999"; ctx.lineWidth = 1; ctx.strokeRect(ox, oy, size, size);
+  ctx.save(); ctx.beginPath(); ctx.rect(ox, oy, size, size); ctx.clip();
+  ctx.globalAlpha = 0.7; ctx.strokeStyle = TRAIL; ctx.beginPath();
+  for (let i = 0; i <= s; i++) ctx.lineTo(X(side.frames[i].robot[0]), Y(side.frames[i].robot[1]));
+  ctx.stroke(); ctx.globalAlpha = 1;
+  ctx.fillStyle = STAR; star(ctx, X(side.goal[0]), Y(side.goal[1]), 9);
+  const rx = X(f.robot[0]), ry = Y(f.robot[1]);
+  if (sc.fov_deg < 360) {
+    const half = sc.fov_deg * Math.PI / 360;
+    ctx.globalAlpha = 0.15; ctx.fillStyle = GOLD; ctx.beginPath(); ctx.moveTo(rx, ry);
+    ctx.arc(rx, ry, 3.0 * k, -f.heading - half, -f.heading + half); ctx.closePath(); ctx.fill(); ctx.globalAlpha = 1;
+  }
+  ctx.lineWidth = 1; ctx.strokeStyle = "#000";
+  f.humans.forEach((h, i) => {
+    if (!h) return;
+    ctx.globalAlpha = 0.8; ctx.fillStyle = GREEN; ctx.beginPath();
+    ctx.arc(X(h[0]), Y(h[1]), side.radius[i] * k, 0, 2 * Math.PI); ctx.fill(); ctx.stroke(); ctx.globalAlpha = 1;
+    ctx.fillStyle = "#000"; ctx.font = "10px sans-serif"; ctx.textAlign = "center"; ctx.textBaseline = "middle";
+    ctx.fillText(String(i + 1), X(h[0]), Y(h[1]));
+  });
+  ctx.fillStyle = GOLD; ctx.beginPath(); ctx.arc(rx, ry, sc.robot_radius * k, 0, 2 * Math.PI); ctx.fill(); ctx.stroke();
+  ctx.restore();
+  ctx.fillStyle = "#000"; ctx.font = "13px system-ui,sans-serif"; ctx.textAlign = "center"; ctx.textBaseline = "top";
+  ctx.fillText(name + "  step " + (s + 1) + "/" + n + "  t = " + f.time.toFixed(2) + " s", x0 + W / 2, 3);
+}
+function draw(sc, t) {
+  const ctx = $("clip").getContext("2d");
+  ctx.fillStyle = "#f4f4f4"; ctx.fillRect(0, 0, 960, 490);
+  drawSide(ctx, sc, sc.sides[0], "LEFT", t, 0); drawSide(ctx, sc, sc.sides[1], "RIGHT", t, 480);
+  nav.drawn++;
+}
+function play(q, sc) {  // both sides in sync, in real time, holding the last step a second before looping
+  clearInterval(nav.player);
+  const steps = Math.max(sc.sides[0].frames.length, sc.sides[1].frames.length), hold = Math.ceil(1 / sc.time_step);
+  let t = 0;
+  draw(sc, 0);
+  nav.player = setInterval(() => { if (nav.current !== q) return; t = (t + 1) % (steps + hold); draw(sc, t); },
+                           1000 * sc.time_step);
+}
 function show(q) {
   nav.current = q;
   document.body.dataset.query = q ? q.query_id : "";
-  if (!q) { $("clip").removeAttribute("src"); $("clip").style.visibility = "hidden"; $("left").textContent = "";
+  for (const id of nav.scenes.keys())  // only the current and next query's scenes are kept
+    if (id !== (q || {}).query_id && id !== (nav.next || {}).query_id) nav.scenes.delete(id);
+  if (!q) { clearInterval(nav.player); $("clip").style.visibility = "hidden"; $("left").textContent = "";
             $("right").textContent = ""; return; }
-  $("clip").style.visibility = "visible";
-  $("clip").src = q.clip;
   $("left").textContent = q.left; $("right").textContent = q.right;
   nav.shownAt = performance.now();
-  if (nav.answeredAt !== null) {
-    const started = nav.answeredAt; nav.answeredAt = null;
-    const done = () => nav.timings.push(performance.now() - started);
-    if ($("clip").complete && $("clip").naturalWidth > 0) done();
-    else $("clip").addEventListener("load", done, {once: true});
-  }
+  const started = nav.answeredAt; nav.answeredAt = null;
+  scene(q).then(sc => {
+    if (nav.current !== q) return;
+    $("clip").style.visibility = "visible";
+    play(q, sc);
+    if (started !== null) nav.timings.push(performance.now() - started);
+  }).catch(e => { nav.scenes.delete(q.query_id); $("ack").className = "no";
+                  $("ack").textContent = "could not load this query's scene (" + e.message + ")"; });
 }
 function render(state) {
   $("who").textContent = "signed in as " + state.you + " (" + state.accepted + " stored)";
@@ -630,6 +647,6 @@ setInterval(() => { if (nav.current && nav.current.expires_in_s !== null) {
   const left = nav.current.expires_in_s - (performance.now() - nav.shownAt) / 1000;
   $("timer").textContent = left > 0 ? "answer within " + left.toFixed(0) + " s (then it goes to someone else)" :
                                       "this query went back to the queue"; } else $("timer").textContent = ""; }, 500);
-setInterval(refresh, 1500);
-refresh();
+// Poll the queue: every 1.5 s while a query shows, every 0.25 s while waiting for one.
+(function poll() { refresh().finally(() => setTimeout(poll, nav.current ? 1500 : 250)); })();
 </script></body></html>"""

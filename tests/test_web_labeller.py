@@ -210,8 +210,7 @@ def test_people_label_a_live_run_in_a_browser(tmp_path):
             from selenium.webdriver.support.ui import WebDriverWait
 
             WebDriverWait(alice.driver, 60, 0.1).until(lambda d: d.execute_script(
-                "const c = document.getElementById('clip'); return window.navistar.current && c.complete && "
-                "c.naturalWidth > 0"))
+                "return window.navistar.current && window.navistar.drawn > 0"))
             time.sleep(2.0)  # a few frames into the clip
             alice.driver.save_screenshot(screenshot)
         spy.close()
@@ -259,9 +258,8 @@ def test_people_label_a_live_run_in_a_browser(tmp_path):
           f"waited {rewarded - waiting[0] if waiting else 0:.1f} s for its first reward, "
           f"{rewarded - max(waiting[0] + deadline_s, first_label) if waiting else 0:.1f} s past the deadline or "
           "the first label")
-    # The targets are < 1 s and < 300 ms (met on this host when it is not loaded: 185-484 ms, median 4-63 ms);
-    # on a host shared with other heavy work they can be missed, so the test holds a bound three times wider,
-    # which a page that stopped preloading (seconds to draw a clip) or grew slow to load would still break.
+    # The targets are < 1 s and < 300 ms; on a host shared with other heavy work they can be missed, so the test
+    # holds a bound three times wider, which a page that stopped preloading or grew slow to load would break.
     median_next = sorted(next_ms)[len(next_ms) // 2]
     print(f"targets: page load < 1000 ms {'met' if max(load_ms) < 1000 else 'MISSED'}, next query < 300 ms "
           f"(median) {'met' if median_next < 300 else 'MISSED'}")
