@@ -1,12 +1,14 @@
 """The reward model's query scheduler: feedback rounds, the offer, expiry and re-offer of queries, the budget.
 
-A round is due every ``round_every_steps`` env steps of the run, the first at
-``cfg.first_round_due`` (after PEBBLE's exploration phase, :mod:`networks.exploration`)
-and queued up to ``round_lead_steps`` early. Its queries wait *ready*; one offered
-to a source is *out* until answered; an out query not answered within
+A round is due every ``round_every_steps`` env steps of the run (counted from the step
+the previous one was due at), the first at ``cfg.first_round_due`` (after PEBBLE's
+exploration phase, :mod:`networks.exploration`), and queued up to ``round_lead_steps``
+early. Its queries wait *ready*; one offered to a source is *out* until answered; an out query not answered within
 ``query_timeout_s`` goes back to ready, first in line, until its ``max_offers``-th
 offer, after which it *expires*. A round has a deadline, ``round_deadline_s`` after
-the step it was due at, when it trains with the labels it has.
+the step it was due at, when it trains with the labels it has; a round queued ahead
+while an earlier one's deadline is pending or running waits its turn (it never moves
+or cancels the earlier one's).
 
 Which pairs a round holds is not decided here (the service selects them with the
 ensemble), nor are messages built: this is bookkeeping the service drives under its lock.
@@ -48,7 +50,7 @@ class QueryScheduler:
         self.next_round_at = cfg.first_round_due  # PEBBLE: explore first
         self._run_steps_seen = False
         self.round_deadline: float | None = None  # monotonic s: the open round trains with what it has then
-        self.round_due_step: int | None = None  # env step the open round was due at (its deadline starts there)
+        self.pending_due: list[int] = []  # env steps of queued rounds whose deadline has not started, earliest first
 
     # ------------------------------------------------------------- the run's steps
     def count_steps(self, steps: int) -> None:
@@ -83,7 +85,9 @@ class QueryScheduler:
             return None
         n = min(cfg.queries_per_round - self.live, self.budget_left(labels))
         due = self.next_round_at
-        self.next_round_at = self.env_steps + cfg.round_every_steps
+        # From the due step, not from now: counted from a round queued round_lead_steps ahead, the next one
+        # fell due before the learner's wait for this one, and its later due step held this one's deadline off.
+        self.next_round_at = max(due, self.env_steps) + cfg.round_every_steps
         return n, due
 
     def queue_round(self, pairs: list[tuple[Segment, Segment]], due: int, now: float) -> None:
@@ -92,16 +96,15 @@ class QueryScheduler:
         for left, right in pairs:
             self.add(left, right)
         self.rounds += 1
-        self.round_due_step = due
-        self.round_deadline = now + self.cfg.round_deadline_s if self.env_steps >= due else None
-        if self.round_deadline is not None:
-            self.round_due_step = None
+        self.pending_due = sorted([*self.pending_due, due])
+        self.start_deadline_if_due(now)
 
     def start_deadline_if_due(self, now: float) -> None:
-        """A round queued ahead reached its step: its deadline starts now."""
-        if self.round_deadline is None and self.round_due_step is not None and self.env_steps >= self.round_due_step:
+        """The earliest queued round reached its step and no deadline runs: its deadline starts now (rounds whose
+        steps all passed meanwhile share it)."""
+        if self.round_deadline is None and self.pending_due and self.env_steps >= self.pending_due[0]:
             self.round_deadline = now + self.cfg.round_deadline_s
-            self.round_due_step = None
+            self.pending_due = [d for d in self.pending_due if d > self.env_steps]
 
     def deadline_passed(self, now: float, new_labels: int) -> bool:
         """True once (the deadline is then cleared) if the open round's deadline passed with new labels."""

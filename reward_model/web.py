@@ -11,13 +11,15 @@ from the reward model; a share of the labelled ones (``share``) is shown to some
 back as a second opinion (agreement between people).
 
 Nobody stalls anything: a person holds at most two queries; one not answered within ``expires_in`` is dropped
-here and re-offered by the reward model to whoever asks next; a person who has not answered for ``idle_after_s``
-gets no new work fetched (an open tab that only polls is not a person at work); the reward model trains on time
-without them (``reward.round_deadline_s``).
+here and re-offered by the reward model to whoever asks next; a person who held a query ``idle_after_s`` without
+answering gets no new work fetched until they answer or touch the page (an open tab that only polls is not a person
+at work; waiting for a first query is not idling); the reward model trains on time without them
+(``reward.round_deadline_s``).
 
 HTTP surface (JSON unless said): ``GET /`` the page (a login form without a session); ``GET /login?token=`` or
 ``POST /login`` (form ``token``) sets an HttpOnly, SameSite=Strict session cookie (Secure over HTTPS);
-``GET /api/queue`` the person's current and next query, the run's figures; ``POST /api/label``
+``GET /api/queue`` the person's current and next query, the run's figures (``?active=1``: the person used the page
+since the last poll); ``POST /api/label``
 ``{"query_id", "label"}`` the reward model's acknowledgement (after its durable write) and the new queue;
 ``GET /scene/<query_id>.json`` a query's scene (only to the person holding it). Bad requests get 400/401/404
 with ``{"error": "<what was wrong>"}``.
@@ -78,9 +80,25 @@ class Person:
     next: Prepared | None = None
     held: dict[str, Prepared] = field(default_factory=dict)  # query id -> what this person was shown lately
     last_seen: float = 0.0  # any request (the page polls while it is open)
-    last_active: float = 0.0  # logging in or answering: only people who do get new work fetched
+    # When this person was last given work they have not answered since (None: nothing waits on them). Only the
+    # time spent holding an unanswered query counts as idle: waiting for a first query, however long, does not.
+    holding_since: float | None = None
     accepted: int = 0
     refused: int = 0
+
+    def at_work(self, now: float, idle_after_s: float) -> bool:
+        """Whether new work is fetched for this person: not if they held a query ``idle_after_s`` unanswered (a
+        tab left open only polls), until they answer or touch the page again."""
+        return self.holding_since is None or now - self.holding_since < idle_after_s
+
+    def active(self, now: float) -> None:
+        """They answered, logged in or used the page: the idle clock restarts on what they still hold."""
+        self.holding_since = now if self.current is not None or self.next is not None else None
+
+    def given(self, now: float) -> None:
+        """They were given a query: the idle clock starts if nothing was waiting on them."""
+        if self.holding_since is None:
+            self.holding_since = now
 
 
 def load_accounts(path: Path, names: list[str]) -> dict[str, str]:
@@ -205,19 +223,24 @@ class WebLabeller:
                 sid = secrets.token_urlsafe(24)
                 with self._lock:
                     self.sessions[sid] = name
-                    self.people[name].last_seen = self.people[name].last_active = time.monotonic()
+                    self.people[name].last_seen = time.monotonic()
+                    self.people[name].active(time.monotonic())
                 log.info("web labeller: %s logged in", name)
                 self._wake.set()
                 return sid
         return None
 
-    def person(self, sid: str | None) -> Person | None:
+    def person(self, sid: str | None, active: bool = False) -> Person | None:
+        """The person of session ``sid`` (None if none); ``active``: the request came from their input."""
         with self._lock:
             name = self.sessions.get(sid or "")
             if name is None:
                 return None
             person = self.people[name]
             person.last_seen = time.monotonic()
+            if active:
+                person.active(person.last_seen)
+                self._wake.set()
             return person
 
     def _fresh(self, p: Prepared | None, now: float) -> bool:
@@ -247,7 +270,6 @@ class WebLabeller:
             return 400, {"error": f"label: must be one of {', '.join(LABELS)}, got {label!r}"}
         with self._lock:
             held = person.held.get(query_id)
-            person.last_active = time.monotonic()
         if held is None:
             return 404, {"error": f"query_id: {query_id!r} is not a query shown to {person.name}"}
         ack = self._send(query_id, label, person.name)
@@ -257,6 +279,7 @@ class WebLabeller:
             if person.next is not None and person.next.query_id == query_id:
                 person.next = None
             person.held.pop(query_id, None)
+            person.active(time.monotonic())
             if ack is None:
                 result = {"accepted": False, "reason": "no_answer",
                           "detail": "the reward model did not answer (restarting?); the query comes back later"}
@@ -296,7 +319,7 @@ class WebLabeller:
     # ------------------------------------------------------------- preparing
     def _needs_work(self, now: float) -> list[Person]:
         with self._lock:
-            return [p for p in self.people.values() if now - p.last_active < self.idle_after_s
+            return [p for p in self.people.values() if p.at_work(now, self.idle_after_s)
                     and p.name in self.sessions.values()
                     and (not self._fresh(p.current, now) or not self._fresh(p.next, now))]
 
@@ -338,6 +361,7 @@ class WebLabeller:
             else:  # both slots filled meanwhile (a shared query): it goes back to the reward model at its timeout
                 return
             person.held[prepared.query_id] = prepared
+            person.given(now)
             while len(person.held) > 16:
                 del person.held[next(iter(person.held))]
 
@@ -419,7 +443,7 @@ def make_app(labeller: WebLabeller, secure: bool):
         return signed_in(sid)
 
     def queue(request: Request) -> Response:  # sync: runs in the thread pool (it may take the state lock)
-        person = who(request)
+        person = labeller.person(request.cookies.get(SESSION_COOKIE), request.query_params.get("active") == "1")
         return JSONResponse(labeller.queue(person)) if person else unauthorised()
 
     async def label(request: Request) -> Response:
@@ -620,8 +644,13 @@ function sync(state) {
              ? state.next : null;
   preload(nav.next);
 }
+nav.input = false;  // a key, click or pointer move since the last poll: the person is at the page
+for (const kind of ["keydown", "pointerdown", "pointermove", "touchstart"])
+  document.addEventListener(kind, () => { nav.input = true; }, {passive: true});
 async function refresh() {
-  try { const res = await fetch("/api/queue"); if (res.status === 401) { location.reload(); return; }
+  const active = nav.input; nav.input = false;
+  try { const res = await fetch("/api/queue" + (active ? "?active=1" : ""));
+        if (res.status === 401) { location.reload(); return; }
         sync(await res.json()); } catch (e) { $("run").textContent = "the labeller does not answer: " + e; }
 }
 async function answer(label) {

@@ -449,6 +449,30 @@ def test_a_round_can_be_queued_ahead_of_the_step_the_learner_waits_at():
     assert early.maybe_train(now=130.9) is None and early.maybe_train(now=131.0) is not None
 
 
+def test_the_next_round_queued_ahead_does_not_hold_off_the_first_rounds_deadline():
+    """Rounds every 2,500 steps, queued 1,500 ahead, the first due at 4,000 (the quick preset's figures): the next
+    round was counted from the step the first was queued at, so it was queued at 3,600 with a due step of 5,100
+    that replaced the first's; the learner waited at 4,000 with the actors paused, 5,100 never came, and the first
+    version waited for every query of the round (119 s with two people in bench/web_labelling.py)."""
+    cfg = RewardModelConfig(segment_length=5, first_round_steps=4_000, unsupervised_steps=0, round_lead_steps=1_500,
+                            round_every_steps=2_500, queries_per_round=4, round_deadline_s=5.0, hidden=(16,),
+                            holdout_fraction=0.0, train_epochs=2, members=1)
+    model = RewardModel(cfg, 4, 0.25)
+    for arrays in rollout(40):
+        model.add_transitions(arrays, "a0")
+    model.observe_run_steps(2_600)
+    assert model.maybe_start_round(now=0.0) == 4  # the first round, queued ahead of its step
+    q = model.next_query("alice", now=0.0)
+    assert model.submit_label(encode(preference_label_message(q.meta["query_id"], "alice", "left"))).meta["accepted"]
+    model.observe_run_steps(3_700)
+    model.maybe_start_round(now=1.0)  # the next round is counted from 4,000: not yet in its lead window
+    assert model.stats()["rounds"] == 1
+    model.observe_run_steps(4_008)  # the learner waits here; the actors pause
+    assert model.maybe_train(now=2.0) is None  # due: the deadline starts
+    assert model.maybe_train(now=6.9) is None and model.maybe_train(now=7.0) is not None  # trains with 1 label
+    assert model.version == 1
+
+
 def test_labels_carry_who_gave_them_and_people_are_compared(tmp_path):
     """A label is stored under the sender its key names (a forged source_id is refused as ``key``) and the person
     behind a source serving several; other people's labels of a labelled query are second opinions, and the status

@@ -297,3 +297,28 @@ def test_web_labeller_input_errors_are_one_line_each(tmp_path):
                                str(tmp_path / "out"), *argv], capture_output=True, text=True, timeout=60, cwd=ROOT)
         assert done.returncode == 2 and len(done.stderr.strip().splitlines()) == 1, done.stderr
         assert expected in done.stderr and "Traceback" not in done.stderr, done.stderr
+
+
+def test_only_holding_a_query_unanswered_counts_as_idle():
+    """Waiting minutes for a first round is not idling; holding a query unanswered for idle_after_s is, and the
+    person is fetched work again once they answer or touch the page."""
+    from reward_model.web import Person, Prepared
+
+    def query(qid: str) -> Prepared:
+        return Prepared(qid, 1, 1e9, 0, 10, ("left", "right"), b"{}")
+
+    alice = Person("alice")
+    alice.active(0.0)  # logged in; the first round comes three minutes later
+    assert alice.at_work(180.0, 60.0)
+    alice.current = query("q1")
+    alice.given(180.0)
+    alice.next = query("q2")
+    alice.given(190.0)  # the clock runs from the first query she holds unanswered
+    assert alice.at_work(239.0, 60.0) and not alice.at_work(241.0, 60.0)
+    alice.current, alice.next = alice.next, None  # she answers q1: the clock restarts on q2
+    alice.active(250.0)
+    assert alice.at_work(309.0, 60.0) and not alice.at_work(311.0, 60.0)
+    alice.current = None  # q2 expired while she was away: still idle, nothing is fetched for an empty tab
+    assert not alice.at_work(900.0, 60.0)
+    alice.active(901.0)  # back at the page: she holds nothing, so nothing waits on her
+    assert alice.holding_since is None and alice.at_work(5000.0, 60.0)
