@@ -169,7 +169,7 @@ class RewardModelConfig(Config):
     )
     round_deadline_s: float = field(
         default=30.0,
-        metadata=doc("a feedback round short of labels this long after it was queued trains with the labels it has "
+        metadata=doc("a feedback round short of labels this long after its due step trains with the labels it has "
                      "(the first reward version too, which the learner waits for): no person who walks away holds "
                      "the run up longer; with people labelling, 5 keeps the learner's wait at 5 s"),
     )
