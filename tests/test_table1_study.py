@@ -1,0 +1,59 @@
+"""bench/table1_study.py: the study's accumulated rows become means and 95 % intervals per method and checkpoint
+rule (constructed rows with known answers), never pooling rows of another preset or budget."""
+
+from __future__ import annotations
+
+import csv
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+
+import table1_study
+
+FIELDS = ("preset", "budget_env_steps", "policy", "method", "setting", "seed", "success_rate", "collision_rate",
+          "timeout_rate", "nav_time", "discomfort_frequency", "social_score")
+
+
+def _row(method: str, seed: str, success: float, policy: str = "last.pt", budget: str = "40000",
+         preset: str = "paper-cpu") -> dict[str, str]:
+    return {"preset": preset, "budget_env_steps": budget, "policy": policy, "method": method, "setting": "fov360",
+            "seed": seed, "success_rate": str(success), "collision_rate": str(1 - success), "timeout_rate": "0",
+            "nav_time": "", "discomfort_frequency": "0.1", "social_score": "50"}
+
+
+def test_seeds_become_a_mean_and_a_students_t_interval(tmp_path):
+    rows = [_row("NaviSTAR", "0", 0.6), _row("NaviSTAR", "1", 0.8), _row("NaviSTAR", "2", 1.0),
+            _row("NaviSTAR", "0", 0.9, policy="best.pt (highest validation success, 100 val cases)"),
+            _row("NaviSTAR", "3", 0.1, budget="80000"),  # another budget: never pooled with 40k
+            _row("ORCA", "", 0.54, policy="")]
+    path = tmp_path / "runs.csv"
+    with path.open("w", newline="") as f:
+        writer = csv.DictWriter(f, FIELDS)
+        writer.writeheader()
+        writer.writerows(rows)
+    out = tmp_path / "table.md"
+    assert table1_study.main(["--runs", str(path), "--out", str(out)]) == 0
+    entries = {(e["method"], e["checkpoint"], e["budget"]): e for e in table1_study.summarise(rows)}
+    last = entries[("NaviSTAR", "last", "40000")]
+    assert last["seeds"] == ["0", "1", "2"]
+    mean, half = last["success_rate"]
+    # mean 0.8, sample sd 0.2, t(0.975, 2 dof) = 4.303: half-width 4.303 * 0.2 / sqrt(3)
+    assert mean == pytest.approx(0.8) and half == pytest.approx(4.303 * 0.2 / 3**0.5)
+    assert last["nav_time"] is None  # no value in any seed: shown as "-"
+    assert entries[("NaviSTAR", "best", "40000")]["success_rate"] == (pytest.approx(0.9), None)  # one seed
+    assert entries[("NaviSTAR", "last", "80000")]["seeds"] == ["3"]
+    assert entries[("ORCA", "-", "40000")]["seeds"] == []
+    text = out.read_text()
+    assert "| fov360 | NaviSTAR | last | 0, 1, 2 | 0.800 ± 0.497 |" in text and "| 0.900 |" in text
+
+
+def test_an_unreadable_or_empty_runs_file_is_one_clear_error(tmp_path, capsys):
+    for path, expected in ((tmp_path / "missing.csv", "cannot read"), (tmp_path / "empty.csv", "holds no rows")):
+        if path.name == "empty.csv":
+            path.write_text(",".join(FIELDS) + "\n")
+        with pytest.raises(SystemExit) as stop:
+            table1_study.main(["--runs", str(path), "--out", str(tmp_path / "t.md")])
+        assert stop.value.code == 2 and expected in capsys.readouterr().err
