@@ -2,6 +2,7 @@
 
     python bench/table1_study.py [--runs docs/results/table1_paper_cpu_runs.csv]
                                  [--out docs/results/table1_paper_cpu.md]
+                                 [--append OUT --commit REV --placement TEXT [--release DIR]]
 
 The study's runs accumulate over sessions (one row per cell and checkpoint, appended as each lands); this reads
 them all and prints, per setting, method and checkpoint rule (``last``: the run's last checkpoint, the benchmark's
@@ -9,12 +10,19 @@ rule; ``best``: its highest-validation checkpoint), the seeds, and the mean of e
 its 95 % confidence interval (Student's t; none for one seed). Rows that disagree on the preset or the env-step
 budget are never pooled: they are grouped apart. Writes the same table as Markdown to ``--out`` (overwritten; the
 rows are the record).
+
+``--append OUT`` first adds what a ``navistar benchmark`` folder trained: for each of ``OUT/cells/*/result.json``
+not yet in ``--runs`` a row for the cell as the benchmark tested it (its last checkpoint) and a row for its
+``best.pt``, evaluated here on the same test cases; ``--release DIR`` also exports each best checkpoint there
+(``navistar export-policy``: the configs and acting weights, so ``navistar evaluate DIR/FILE.pt`` reproduces the
+row). The machine's reference figure is measured once, when the rows are appended.
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import json
 import sys
 from collections import defaultdict
 from pathlib import Path
@@ -22,9 +30,18 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+sys.path.insert(0, str(ROOT / "bench"))
+
+from results import reference_gflops  # noqa: E402
+
 from navistar.sweep import mean_ci95  # noqa: E402
 
 RUNS = ROOT / "docs" / "results" / "table1_paper_cpu_runs.csv"
+COLUMNS = ("date", "commit", "preset", "budget_env_steps", "placement", "policy", "cell", "method", "setting", "seed",
+           "fov_deg", "num_humans", "episodes", "success_rate", "collision_rate", "timeout_rate", "nav_time",
+           "discomfort_frequency", "social_score", "updates", "env_steps", "train_s", "updates_per_s", "eval_s",
+           "reference_gflops", "released_policy")
+BEST_POLICY = "best.pt (highest validation success, 100 val cases)"
 METRICS = (("success_rate", "success", 3), ("collision_rate", "collision", 3), ("timeout_rate", "timeout", 3),
            ("nav_time", "nav time (s)", 2), ("discomfort_frequency", "discomfort freq.", 3),
            ("social_score", "F_SC", 1))
@@ -57,6 +74,67 @@ def summarise(rows: list[dict[str, str]]) -> list[dict]:
     return out
 
 
+def read_rows(path: Path) -> list[dict[str, str]]:
+    with path.open(newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def append_benchmark(runs: Path, out: Path, commit: str, placement: str, release: Path | None) -> list[dict]:
+    """Rows for the trained cells of benchmark folder ``out`` that ``runs`` lacks (the last checkpoint as the
+    benchmark tested it, and best.pt evaluated here), appended to ``runs``; returns them."""
+    import datetime
+    import time
+
+    from navistar.builders import load_policy
+    from navistar.evaluation import evaluate_policy
+    from navistar.policies import export_policy
+    from navistar.training import TrainConfig
+
+    spec = json.loads((out / "sweep.json").read_text())
+    have = {(r["cell"], checkpoint_rule(r["policy"])) for r in read_rows(runs)} if runs.exists() else set()
+    reference = round(reference_gflops(), 1)
+    new = []
+    for result_path in sorted(out.glob("cells/*/result.json")):
+        result = json.loads(result_path.read_text())
+        run_dir = result_path.parent / "run"
+        if result.get("method") in ("orca", "still", "run") or not (run_dir / "config.json").exists():
+            continue  # evaluated baselines and found runs carry no training of this study
+        cfg = TrainConfig.load(run_dir / "config.json")
+        common = {"date": datetime.date.today().isoformat(), "commit": commit,
+                  "preset": " ".join([spec["preset"], *spec.get("overrides", [])]),
+                  "budget_env_steps": cfg.total_env_steps, "placement": placement, "cell": result["cell"],
+                  "method": result["label"], "setting": result["setting"], "seed": result["seed"],
+                  "fov_deg": result["fov_deg"], "num_humans": result["num_humans"], "episodes": result["episodes"],
+                  **{k: result.get(k, "") for k in ("updates", "env_steps", "train_s", "updates_per_s")},
+                  "reference_gflops": reference}
+        best = run_dir / "checkpoints" / "best.pt"
+        released = ""
+        if release is not None and best.is_file():
+            path = release / f"{spec['preset'].replace('-', '_')}-{result['cell']}-best.pt"
+            released = str(path.relative_to(runs.parent)) if path.is_relative_to(runs.parent) else str(path)
+            if not path.exists():
+                export_policy(best, path)
+        if (result["cell"], "last") not in have:
+            new.append({**common, "policy": Path(result["checkpoint"]).name,
+                        **{c: result[c] for c, _, _ in METRICS}, "eval_s": result["eval_s"],
+                        "released_policy": ""})
+        if (result["cell"], "best") not in have and best.is_file():
+            policy, env = load_policy(best)
+            started = time.monotonic()
+            figures = evaluate_policy(policy, env, episodes=int(result["episodes"]), progress=False,
+                                      name=result["label"]).metrics
+            new.append({**common, "policy": BEST_POLICY, **{c: figures[c] for c, _, _ in METRICS},
+                        "eval_s": round(time.monotonic() - started, 2), "released_policy": released})
+    if new:
+        fresh = not runs.exists()
+        with runs.open("a", newline="") as f:
+            writer = csv.DictWriter(f, COLUMNS)
+            if fresh:
+                writer.writeheader()
+            writer.writerows(new)
+    return new
+
+
 def _cell(figure: tuple[float, float | None] | None, digits: int) -> str:
     if figure is None:
         return "-"
@@ -80,10 +158,22 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--runs", type=Path, default=RUNS, help="the study's rows (CSV)")
     parser.add_argument("--out", type=Path, default=RUNS.with_name("table1_paper_cpu.md"),
                         help="where the Markdown table goes (overwritten)")
+    parser.add_argument("--append", type=Path, metavar="OUT",
+                        help="first append the trained cells of this `navistar benchmark` folder (see above)")
+    parser.add_argument("--commit", help="with --append: the revision the cells ran at (required)")
+    parser.add_argument("--placement", help="with --append: how they ran, e.g. 'serial; 2 cells at a time'")
+    parser.add_argument("--release", type=Path, metavar="DIR",
+                        help="with --append: export each cell's best.pt policy into DIR")
     args = parser.parse_args(argv)
+    if args.append is not None:
+        if not (args.append / "sweep.json").is_file():
+            parser.error(f"--append: {args.append} is not a benchmark folder (no sweep.json)")
+        if not args.commit or not args.placement:
+            parser.error("--append: give --commit (the revision the cells ran at) and --placement")
+        for row in append_benchmark(args.runs, args.append, args.commit, args.placement, args.release):
+            print(f"appended {row['cell']} ({row['policy']}): success {row['success_rate']:.3f}", flush=True)
     try:
-        with args.runs.open(newline="") as f:
-            rows = list(csv.DictReader(f))
+        rows = read_rows(args.runs)
     except OSError as err:
         parser.error(f"--runs: cannot read {args.runs}: {err.strerror}")
     if not rows:

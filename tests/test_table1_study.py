@@ -57,3 +57,32 @@ def test_an_unreadable_or_empty_runs_file_is_one_clear_error(tmp_path, capsys):
         with pytest.raises(SystemExit) as stop:
             table1_study.main(["--runs", str(path), "--out", str(tmp_path / "t.md")])
         assert stop.value.code == 2 and expected in capsys.readouterr().err
+
+
+def test_a_benchmark_folders_trained_cells_are_appended_once_with_their_best_checkpoint(tmp_path):
+    """--append: a real (tiny) `navistar benchmark` cell becomes two rows (its last checkpoint as the benchmark
+    tested it, its best.pt evaluated on the same cases), its best policy is released, and a second --append adds
+    nothing."""
+    import subprocess
+
+    root = Path(__file__).resolve().parents[1]
+    out, runs, release = tmp_path / "bench", tmp_path / "runs.csv", tmp_path / "policies"
+    tiny = ["encoder.kind=mlp", "encoder.mlp.width=16", "learner.actor_hidden=[16]", "learner.critic_hidden=[16]",
+            "learner.batch_size=32", "warmup_steps=100", "num_envs=4", "eval_interval=150", "eval_episodes=2",
+            "env.history_length=1", "total_env_steps=300"]
+    done = subprocess.run([sys.executable, "-m", "navistar.cli", "benchmark", "--out", str(out), "--settings", "fov90",
+                           "--train", "mlp-handcrafted", "--baselines", "--serial", "--minutes", "2",
+                           *[a for o in tiny for a in ("--set", o)], "--episodes", "2", "--num-envs", "2",
+                           "--no-progress"], cwd=root, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
+    assert (out / "cells" / "mlp-handcrafted-fov90-seed0" / "run" / "checkpoints" / "best.pt").is_file()
+    argv = ["--runs", str(runs), "--out", str(tmp_path / "t.md"), "--append", str(out), "--commit", "abc1234",
+            "--placement", "serial", "--release", str(release)]
+    assert table1_study.main(argv) == 0
+    rows = table1_study.read_rows(runs)
+    assert [table1_study.checkpoint_rule(r["policy"]) for r in rows] == ["last", "best"]
+    assert {r["cell"] for r in rows} == {"mlp-handcrafted-fov90-seed0"} and {r["commit"] for r in rows} == {"abc1234"}
+    assert rows[0]["budget_env_steps"] == "300" and rows[0]["episodes"] == "2" and rows[0]["seed"] == "0"
+    assert float(rows[1]["eval_s"]) >= 0 and rows[1]["released_policy"].endswith("-best.pt")
+    assert (release / Path(rows[1]["released_policy"]).name).is_file()
+    assert table1_study.main(argv) == 0 and len(table1_study.read_rows(runs)) == 2  # nothing appended twice
