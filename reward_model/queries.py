@@ -6,9 +6,10 @@ exploration phase, :mod:`networks.exploration`), and queued up to ``round_lead_s
 early. Its queries wait *ready*; one offered to a source is *out* until answered; an out query not answered within
 ``query_timeout_s`` goes back to ready, first in line, until its ``max_offers``-th
 offer, after which it *expires*. A round has a deadline, ``round_deadline_s`` after
-the step it was due at, when it trains with the labels it has; a round queued ahead
-while an earlier one's deadline is pending or running waits its turn (it never moves
-or cancels the earlier one's).
+the step it was due at (or, queued ahead while an earlier round's deadline runs, when
+that one's clears: it never moves or cancels an earlier one's), when it trains with the
+labels it has. Training for any reason serves every round queued so far: their deadlines
+are done (else a finished round's deadline fired on the next round's first label).
 
 Which pairs a round holds is not decided here (the service selects them with the
 ensemble), nor are messages built: this is bookkeeping the service drives under its lock.
@@ -79,7 +80,7 @@ class QueryScheduler:
     # ------------------------------------------------------------------- rounds
     def take_round(self, segments: int, labels: int) -> tuple[int, int] | None:
         """If a round is due (and the pool has a pair): (queries it may add, env step it is due at), the next
-        one scheduled from now; None if none is due."""
+        one scheduled ``round_every_steps`` after this one's due step; None if none is due."""
         cfg = self.cfg
         if self.env_steps < self.next_round_at - cfg.round_lead_steps or segments < 2:
             return None
@@ -105,6 +106,11 @@ class QueryScheduler:
         if self.round_deadline is None and self.pending_due and self.env_steps >= self.pending_due[0]:
             self.round_deadline = now + self.cfg.round_deadline_s
             self.pending_due = [d for d in self.pending_due if d > self.env_steps]
+
+    def trained(self) -> None:
+        """The model trained on every label so far: the rounds queued until now are served, deadlines and all."""
+        self.round_deadline = None
+        self.pending_due = []
 
     def deadline_passed(self, now: float, new_labels: int) -> bool:
         """True once (the deadline is then cleared) if the open round's deadline passed with new labels."""

@@ -8,7 +8,7 @@ query; it is *out* until answered. An out query not answered within
 ``query_timeout_s`` goes back to ready (re-offered, possibly to another
 source); after ``max_offers`` offers it *expires*. Deadlines are checked on every
 pass of the service loop, not only when a source asks. Nothing here ever waits
-for a source: a round short of labels ``round_deadline_s`` after it was queued
+for a source: a round short of labels ``round_deadline_s`` after its due step
 trains with what it has (the first reward version too, which the learner waits for).
 
 Labels (:meth:`RewardModel.submit_label`) are checked (malformed, forged, unknown,
@@ -279,6 +279,7 @@ class RewardModel:
         """One training round on all labels (eq. 19); returns the new version's ``weights`` message."""
         with self._lock:
             self._labels_at_train = len(self.labels)
+            self.scheduler.trained()
             train = self._dataset(holdout=False)
             held = self._dataset(holdout=True)
         if train is None:

@@ -21,7 +21,7 @@ HTTP surface (JSON unless said): ``GET /`` the page (a login form without a sess
 ``GET /api/queue`` the person's current and next query, the run's figures (``?active=1``: the person used the page
 since the last poll); ``POST /api/label``
 ``{"query_id", "label"}`` the reward model's acknowledgement (after its durable write) and the new queue;
-``GET /scene/<query_id>.json`` a query's scene (only to the person holding it). Bad requests get 400/401/404
+``GET /scene/<query_id>.json`` a query's scene (only to a person it was shown to). Bad requests get 400/401/404
 with ``{"error": "<what was wrong>"}``.
 """
 
@@ -211,6 +211,7 @@ class WebLabeller:
         self.waiting = "asking the reward model for a query ..."
         self._lock = threading.RLock()
         self._wake = threading.Event()
+        self._fetch_again_at = 0.0  # monotonic s: a no_query's retry_after
         self.node.subscribe(self.node.keys.status("reward", "*"), self._on_reward_status)
         self._worker = threading.Thread(target=self._prepare_loop, name="web-prepare", daemon=True)
         self._worker.start()
@@ -260,7 +261,9 @@ class WebLabeller:
             self._wake.set()
             return {"you": person.name, "current": person.current.view(now) if person.current else None,
                     "next": person.next.view(now) if person.next else None,
-                    "waiting": None if person.current else self.waiting,
+                    "waiting": None if person.current else (
+                        self.waiting if person.at_work(now, self.idle_after_s) else
+                        "paused while you were away: press any key to get queries again"),
                     "accepted": person.accepted,
                     "refused": person.refused, "run": self.figures()}
 
@@ -325,27 +328,38 @@ class WebLabeller:
 
     def _prepare_loop(self) -> None:
         while not self.node.stop.is_set():
-            now = time.monotonic()
-            started = False
-            for person in sorted(self._needs_work(now), key=lambda p: (p.current is not None, p.last_seen)):
-                shared = self._shared_for(person.name)  # empty-handed people first
-                if shared is not None:
-                    self._give(person, shared)
-                    started = True
-                    continue
-                message = self._fetch()
-                if message is None:
-                    break
-                started = True
-                self._prepare(person, message, now + float(message.meta["expires_in"]))
+            try:
+                started = self._prepare_pass()
+            except Exception:  # this thread feeds everyone: a surprise is logged, never the end of the labelling
+                log.exception("web labeller: preparing queries failed; trying again")
+                started = False
             if not started:
                 self._wake.wait(0.5)
                 self._wake.clear()
 
+    def _prepare_pass(self) -> bool:
+        """Give work to who needs it, empty-handed people first; whether anything was given (False: wait)."""
+        now = time.monotonic()
+        started = False
+        for person in sorted(self._needs_work(now), key=lambda p: (p.current is not None, p.last_seen)):
+            shared = self._shared_for(person.name)
+            if shared is not None:
+                self._give(person, shared)
+                started = True
+                continue
+            if now < self._fetch_again_at:  # the reward model said when to ask again
+                break
+            message = self._fetch()
+            if message is None:
+                break
+            started = True
+            self._prepare(person, message, now + float(message.meta["expires_in"]))
+        return started
+
     def _prepare(self, person: Person, message: Message, deadline: float) -> None:
         try:
             scene, summaries = prepare_query(message, self.env_cfg)
-        except (ValueError, KeyError, IndexError) as err:  # one it cannot show: the reward model re-offers it later
+        except Exception as err:  # one it cannot show: the reward model re-offers it after its timeout
             log.error("web labeller: could not prepare query %s: %s", message.meta["query_id"], err)
             return
         self._give(person, Prepared(message.meta["query_id"], int(message.meta["offer"]), deadline,
@@ -381,6 +395,7 @@ class WebLabeller:
             return None
         if message.type == "no_query":
             self.waiting = f"no query to label now ({message.meta['reason']})"
+            self._fetch_again_at = time.monotonic() + min(float(message.meta["retry_after"]), 2.0)
             return None
         self.waiting = "asking the reward model for a query ..."
         return message
@@ -581,10 +596,10 @@ function drawSide(ctx, sc, side, name, t, x0) {
     if (!h) return;
     ctx.globalAlpha = 0.8; ctx.fillStyle = GREEN; ctx.beginPath();
     ctx.arc(X(h[0]), Y(h[1]), side.radius[i] * k, 0, 2 * Math.PI); ctx.fill(); ctx.stroke(); ctx.globalAlpha = 1;
-    ctx.fillStyle = "#000"; ctx.font = "10px sans-serif"; ctx.textAlign = "center"; ctx.textBaseline = "middle";
-    ctx.fillText(String(i + 1), X(h[0]), Y(h[1]));
   });
   ctx.fillStyle = GOLD; ctx.beginPath(); ctx.arc(rx, ry, sc.robot_radius * k, 0, 2 * Math.PI); ctx.fill(); ctx.stroke();
+  ctx.fillStyle = "#000"; ctx.font = "10px sans-serif"; ctx.textAlign = "center"; ctx.textBaseline = "middle";
+  f.humans.forEach((h, i) => { if (h) ctx.fillText(String(i + 1), X(h[0]), Y(h[1])); });  // above all, as render
   ctx.restore();
   ctx.fillStyle = "#000"; ctx.font = "13px system-ui,sans-serif"; ctx.textAlign = "center"; ctx.textBaseline = "top";
   ctx.fillText(name + "  step " + (s + 1) + "/" + n + "  t = " + f.time.toFixed(2) + " s", x0 + W / 2, 3);
@@ -597,6 +612,8 @@ function draw(sc, t) {
 }
 function play(q, sc) {  // both sides in sync, in real time, holding the last step a second before looping
   clearInterval(nav.player);
+  nav.drawnFor = q.query_id;
+  document.body.dataset.query = q.query_id;  // on screen: answerable
   const steps = Math.max(sc.sides[0].frames.length, sc.sides[1].frames.length), hold = Math.ceil(1 / sc.time_step);
   let t = 0;
   draw(sc, 0);
@@ -605,11 +622,12 @@ function play(q, sc) {  // both sides in sync, in real time, holding the last st
 }
 function show(q) {
   nav.current = q;
-  document.body.dataset.query = q ? q.query_id : "";
+  document.body.dataset.query = "";
   for (const id of nav.scenes.keys())  // only the current and next query's scenes are kept
     if (id !== (q || {}).query_id && id !== (nav.next || {}).query_id) nav.scenes.delete(id);
-  if (!q) { clearInterval(nav.player); $("clip").style.visibility = "hidden"; $("left").textContent = "";
-            $("right").textContent = ""; return; }
+  // Nothing of the previous query stays on screen while this one's scene loads (or if it cannot load).
+  clearInterval(nav.player); nav.drawnFor = null; $("clip").style.visibility = "hidden";
+  if (!q) { $("left").textContent = ""; $("right").textContent = ""; return; }
   $("left").textContent = q.left; $("right").textContent = q.right;
   nav.shownAt = performance.now();
   const started = nav.answeredAt; nav.answeredAt = null;
@@ -618,7 +636,7 @@ function show(q) {
     $("clip").style.visibility = "visible";
     play(q, sc);
     if (started !== null) nav.timings.push(performance.now() - started);
-  }).catch(e => { nav.scenes.delete(q.query_id); $("ack").className = "no";
+  }).catch(e => { nav.scenes.delete(q.query_id); $("ack").className = "no";  // the next poll tries again
                   $("ack").textContent = "could not load this query's scene (" + e.message + ")"; });
 }
 function render(state) {
@@ -640,6 +658,7 @@ function sync(state) {
   const cur = state.current && !nav.answered.has(state.current.query_id) ? state.current : null;
   if (!cur) { if (nav.current && !state.current) show(null); }
   else if (!nav.current || nav.current.query_id !== cur.query_id) show(cur);
+  else if (nav.drawnFor !== cur.query_id && !nav.scenes.has(cur.query_id)) show(cur);  // its scene failed: again
   nav.next = state.next && !nav.answered.has(state.next.query_id) && state.next.query_id !== (cur || {}).query_id
              ? state.next : null;
   preload(nav.next);
@@ -654,7 +673,7 @@ async function refresh() {
         sync(await res.json()); } catch (e) { $("run").textContent = "the labeller does not answer: " + e; }
 }
 async function answer(label) {
-  const q = nav.current; if (!q) return;
+  const q = nav.current; if (!q || nav.drawnFor !== q.query_id) return;  // nobody labels what they have not seen
   nav.answered.add(q.query_id);
   nav.answeredAt = performance.now();
   show(nav.next); nav.next = null;  // the next query at once; the label's acknowledgement follows

@@ -473,6 +473,33 @@ def test_the_next_round_queued_ahead_does_not_hold_off_the_first_rounds_deadline
     assert model.version == 1
 
 
+def test_a_round_answered_in_full_leaves_no_deadline_for_the_next_rounds_first_label():
+    """Round 1 is answered at once and trains; round 2 is queued later: its first label must not train a version
+    on one label through round 1's deadline, which was still armed (its deadline starts at its own due step)."""
+    cfg = RewardModelConfig(segment_length=5, first_round_steps=0, round_every_steps=1_000, queries_per_round=3,
+                            train_every_labels=3, round_deadline_s=5.0, hidden=(16,), holdout_fraction=0.0,
+                            train_epochs=2, members=1)
+    model = RewardModel(cfg, 4, 0.25)
+    for arrays in rollout(40):
+        model.add_transitions(arrays, "a0")
+
+    def answer(now: float) -> None:
+        q = model.next_query("teacher", now=now)
+        assert model.submit_label(encode(preference_label_message(q.meta["query_id"], "teacher", "left"))).meta[
+            "accepted"]
+
+    model.observe_run_steps(model.env_steps)  # the run's step count, from the start (as the replay's status)
+    assert model.maybe_start_round(now=0.0) == 3
+    for _ in range(3):
+        answer(0.5)
+    assert model.maybe_train(now=1.0) is not None and model.version == 1  # the whole round: trained at once
+    model.observe_run_steps(model.env_steps + 1_000)
+    assert model.maybe_start_round(now=200.0) == 3  # round 2, due now: its deadline runs 200 -> 205
+    answer(201.0)
+    assert model.maybe_train(now=201.5) is None  # one label: neither its deadline nor train_every_labels yet
+    assert model.maybe_train(now=205.0) is not None and model.version == 2  # its own deadline, with what it has
+
+
 def test_labels_carry_who_gave_them_and_people_are_compared(tmp_path):
     """A label is stored under the sender its key names (a forged source_id is refused as ``key``) and the person
     behind a source serving several; other people's labels of a labelled query are second opinions, and the status
