@@ -405,17 +405,23 @@ def test_unanswered_queries_are_reoffered_then_expire_and_budget_holds():
     assert model.maybe_start_round() == 2 and model.budget_left() == 0  # 1 label + 2 live = max_feedback 3
 
 
+def _fed_model(**fields) -> RewardModel:
+    """A small reward model (one 16-unit member, no held-out split) fed 40 steps of 4 environments."""
+    cfg = RewardModelConfig(**{"segment_length": 5, "hidden": (16,), "holdout_fraction": 0.0, "train_epochs": 2,
+                               "members": 1, **fields})
+    model = RewardModel(cfg, 4, 0.25)
+    for arrays in rollout(40):
+        model.add_transitions(arrays, "a0")
+    return model
+
+
 def test_a_walk_away_holds_the_first_version_only_until_the_rounds_deadline():
     """One person holds a query of the first round and walks away: before, the first version waited until that
     query had used all its offers (max_offers x query_timeout_s: 90 s by default) while the learner waited for it;
     now the round trains with what it has at round_deadline_s, and the held query is re-offered on time by the
     service loop itself (no other source need ask)."""
-    cfg = RewardModelConfig(segment_length=5, first_round_steps=0, queries_per_round=4, query_timeout_s=30.0,
-                            max_offers=3, round_deadline_s=5.0, hidden=(16,), holdout_fraction=0.0,
-                            train_epochs=2, members=1)
-    model = RewardModel(cfg, 4, 0.25)
-    for arrays in rollout(40):
-        model.add_transitions(arrays, "a0")
+    model = _fed_model(first_round_steps=0, queries_per_round=4, query_timeout_s=30.0, max_offers=3,
+                       round_deadline_s=5.0)
     assert model.maybe_start_round(now=0.0) == 4
     held = model.next_query("walks-away", now=0.0)  # opened, never answered
     for _ in range(3):
@@ -454,12 +460,8 @@ def test_the_next_round_queued_ahead_does_not_hold_off_the_first_rounds_deadline
     round was counted from the step the first was queued at, so it was queued at 3,600 with a due step of 5,100
     that replaced the first's; the learner waited at 4,000 with the actors paused, 5,100 never came, and the first
     version waited for every query of the round (119 s with two people in bench/web_labelling.py)."""
-    cfg = RewardModelConfig(segment_length=5, first_round_steps=4_000, unsupervised_steps=0, round_lead_steps=1_500,
-                            round_every_steps=2_500, queries_per_round=4, round_deadline_s=5.0, hidden=(16,),
-                            holdout_fraction=0.0, train_epochs=2, members=1)
-    model = RewardModel(cfg, 4, 0.25)
-    for arrays in rollout(40):
-        model.add_transitions(arrays, "a0")
+    model = _fed_model(first_round_steps=4_000, unsupervised_steps=0, round_lead_steps=1_500,
+                       round_every_steps=2_500, queries_per_round=4, round_deadline_s=5.0)
     model.observe_run_steps(2_600)
     assert model.maybe_start_round(now=0.0) == 4  # the first round, queued ahead of its step
     q = model.next_query("alice", now=0.0)
@@ -476,12 +478,8 @@ def test_the_next_round_queued_ahead_does_not_hold_off_the_first_rounds_deadline
 def test_a_round_answered_in_full_leaves_no_deadline_for_the_next_rounds_first_label():
     """Round 1 is answered at once and trains; round 2 is queued later: its first label must not train a version
     on one label through round 1's deadline, which was still armed (its deadline starts at its own due step)."""
-    cfg = RewardModelConfig(segment_length=5, first_round_steps=0, round_every_steps=1_000, queries_per_round=3,
-                            train_every_labels=3, round_deadline_s=5.0, hidden=(16,), holdout_fraction=0.0,
-                            train_epochs=2, members=1)
-    model = RewardModel(cfg, 4, 0.25)
-    for arrays in rollout(40):
-        model.add_transitions(arrays, "a0")
+    model = _fed_model(first_round_steps=0, round_every_steps=1_000, queries_per_round=3, train_every_labels=3,
+                       round_deadline_s=5.0)
 
     def answer(now: float) -> None:
         q = model.next_query("teacher", now=now)
