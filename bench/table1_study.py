@@ -85,11 +85,15 @@ def append_benchmark(runs: Path, out: Path, commit: str, placement: str, release
     import datetime
     import time
 
+    import torch
+
     from navistar.builders import load_policy
     from navistar.evaluation import evaluate_policy
     from navistar.policies import export_policy
     from navistar.training import TrainConfig
 
+    torch.set_num_threads(1)  # beside training cells, two threads each made the evaluations 5-10x slower here
+    runs, release = runs.resolve(), release.resolve() if release is not None else None
     spec = json.loads((out / "sweep.json").read_text())
     have = {(r["cell"], checkpoint_rule(r["policy"])) for r in read_rows(runs)} if runs.exists() else set()
     reference = round(reference_gflops(), 1)
