@@ -64,9 +64,9 @@ def summarise(rows: list[dict[str, str]]) -> list[dict]:
         groups[key].append(row)
     out = []
     for (setting, preset, budget, method, rule), members in groups.items():
-        seeds = sorted({m["seed"] for m in members}, key=lambda s: (s == "", s))
+        seeds = sorted({m["seed"] for m in members if m["seed"] != ""}, key=int)  # baselines have none
         entry = {"setting": setting, "preset": preset, "budget": budget, "method": method, "checkpoint": rule,
-                 "seeds": [s for s in seeds if s != ""], "runs": len(members)}
+                 "seeds": seeds, "runs": len(members)}
         for column, _, _ in METRICS:
             values = [float(m[column]) for m in members if m.get(column, "") not in ("", "nan")]
             entry[column] = mean_ci95(values) if values else None

@@ -178,9 +178,8 @@ def query_scene(query: Message, env_cfg) -> dict:
             "sides": sides}
 
 
-def _rounded(values) -> list[float] | float:
-    array = np.asarray(values, np.float64)
-    return round(float(array), 3) if array.ndim == 0 else [round(float(v), 3) for v in array.ravel()]
+def _rounded(values) -> list[float]:
+    return [round(float(v), 3) for v in np.asarray(values, np.float64).ravel()]
 
 
 def prepare_query(query: Message, env_cfg) -> tuple[bytes, tuple[str, str]]:
