@@ -48,7 +48,9 @@ class RewardModelLoop:
         now = time.monotonic()
         if weights is not None:
             self.weights.publish(weights)
-            self._last_publish = self._last_agreement = now  # training measured the agreement
+            self._last_publish = self._last_agreement = now
+            agreement = self.model.measure_teacher_agreement()  # the new version's, once it is out
+            log.info("reward model v%d: teacher agreement %.3f", self.model.version, agreement)
         elif now - self._last_agreement >= self.model.cfg.agreement_every_s:
             self.model.measure_teacher_agreement()  # the policy moved on since: same r̂, newer segments
             self._last_agreement = now

@@ -284,15 +284,18 @@ class RewardModel:
             held = self._dataset(holdout=True)
         if train is None:
             return None
+        started = time.monotonic()
         self.trainer.fit(train, held)
+        fitted = time.monotonic()
         with self._lock:
             weights = self.trainer.publish()
             self.store.save_published(self.version, encode(weights), self.trainer.figures().to_json())
-        self.measure_teacher_agreement()
+        # The teacher-agreement diagnostic is measured after the weights go out (RewardModelLoop), not here:
+        # a learner waiting for its first reward never waits on a diagnostic.
         log.info("reward model v%d: %d labels, loss %.3f, train acc %.3f, held-out acc %.3f, arrival %+.1f, "
-                 "collision %+.1f (std of a step), teacher agreement %.3f", self.version, len(self.labels),
+                 "collision %+.1f (std of a step); fit %.2f s, stored %.2f s", self.version, len(self.labels),
                  self.last_loss, self.train_accuracy, self.holdout_accuracy, self.arrival_value,
-                 self.collision_value, self.teacher_agreement)
+                 self.collision_value, fitted - started, time.monotonic() - fitted)
         wrong = [text for text, bad in ((f"arriving {self.arrival_value:+.1f}", self.arrival_value <= 0),
                                         (f"colliding {self.collision_value:+.1f}", self.collision_value >= 0)) if bad]
         if wrong:

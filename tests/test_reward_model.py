@@ -767,6 +767,8 @@ def test_status_reports_teacher_agreement_on_the_newest_segments(caplog):
     assert math.isnan(RewardModel(cfg, 4, ENV.time_step).stats().get("teacher_agreement", math.nan))
     fit = _first_round(cfg)
     inverted = _first_round(cfg, invert=True)
+    assert math.isnan(fit.teacher_agreement)  # measured once the new version is out (RewardModelLoop), not before
+    fit.measure_teacher_agreement(), inverted.measure_teacher_agreement()
     good, bad = fit.stats()["teacher_agreement"], inverted.stats()["teacher_agreement"]
     assert good > 0.7 and bad < 0.4, (good, bad)
     assert "disagrees with the teacher on terminal outcomes" in caplog.text  # the inverted one pays collisions

@@ -247,9 +247,11 @@ def test_people_label_a_live_run_in_a_browser(tmp_path):
     waiting = [t for t, state, _ in learner_states if state == "waiting for reward"]
     rewarded = min(t for t, _, version in learner_states if version >= 1)
     first_label = min(lab.created for lab in store.labels())
-    if waiting:
-        assert rewarded - max(waiting[0] + deadline_s, first_label) < 5.0, (waiting[0], first_label, rewarded)
     reward_log = (run_dir / "logs" / "reward-model.log").read_text()
+    if waiting:
+        first_fit = next((line for line in reward_log.splitlines() if "reward model v1:" in line), "no v1 line")
+        assert rewarded - max(waiting[0] + deadline_s, first_label) < 5.0, (waiting[0], first_label, rewarded,
+                                                                          first_fit)
     assert f"round 1 deadline ({deadline_s:.0f} s) passed" in reward_log, reward_log[-3000:]
     load_ms = [ms for p in people for ms in p.page_load_ms]
     next_ms = [ms for p in people for ms in p.timings]
