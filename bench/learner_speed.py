@@ -51,6 +51,7 @@ from learner import LearnerConfig, SacAgent, batch_from_message  # noqa: E402
 from navistar.training import TrainConfig  # noqa: E402
 from networks.config import EncoderConfig, MlpConfig  # noqa: E402
 from replay.store import ReplayConfig, ReplayStore  # noqa: E402
+from runtime.allocator import tune_allocator  # noqa: E402
 from runtime.transport import InProcessHub  # noqa: E402
 
 RESULTS = ROOT / "docs" / "results" / "learner_speed.csv"
@@ -183,6 +184,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="FLOPs, achieved GFLOP/s, share of the reference, operators and top operators per row")
     parser.add_argument("--no-append", action="store_true", help="do not append to docs/results/learner_speed.csv")
     args = parser.parse_args(argv)
+    tune_allocator()  # as the learner runs in either placement (runtime/allocator.py); NAVISTAR_MALLOC_DEFAULTS=1: not
     warnings.filterwarnings("ignore")
     # Compiled graphs draw their random numbers (SAC's sampled actions, dropout) from torch's generator, as eager
     # does, so the paths can be compared on one batch; its cost is a few small kernels per update.

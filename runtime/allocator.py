@@ -6,6 +6,12 @@ payload copied out). With glibc's defaults, blocks above the mmap threshold (128
 next message of that size page-faults its memory in again: 114 minor faults per 300 kB message sent and
 received (tests/test_allocator.py), which made a fresh copy of a 283 KiB payload 5-7x slower to send than
 the payload itself (bench/transport.py, "raw, copies"). Fixed thresholds keep that memory in the process.
+
+The learner's update is the other client: each of its activations and gradients is a fresh 1-3 MB tensor
+(STAR at paper-cpu, batch 128), so with the defaults the first write into each (often the bias copy in
+``addmm``) page-faults it in. Measured beside each other on one thread (4 alternating runs, a loaded host):
+a paper-cpu update (10 humans) 334-348 ms with the defaults, 285-299 ms tuned (1.16x); STAR quick (5 humans,
+smaller tensors) 77 vs 72-76 ms. The serial runner and bench/learner_speed.py tune it as every Node does.
 """
 
 from __future__ import annotations

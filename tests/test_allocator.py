@@ -69,3 +69,46 @@ def test_tuned_allocator_stops_page_faults_of_fresh_frames():
     default, tuned, node = (_faults_per_message(setting) for setting in ("glibc", "tuned", "node"))
     # Seen here: about 114 minor faults per frame with glibc's defaults, 0.1-1.2 tuned.
     assert default > 20 and tuned * 10 < default and node * 10 < default, (default, tuned, node)
+
+
+# A STAR learner's update at the paper scenario's size (10 humans, T=4, batch 128): its activations and
+# gradients are fresh MB-sized tensors every update (the serial runner and every Node tune the allocator).
+UPDATE_PROBE = textwrap.dedent("""
+    import resource, sys
+    import torch
+    from tensordict import TensorDict
+    from crowd_env.config import EnvConfig
+    from learner import LearnerConfig, SacAgent
+    from runtime.allocator import tune_allocator
+
+    torch.set_num_threads(1)
+    if sys.argv[1] == "tuned":
+        assert tune_allocator()
+    B, T, A = 128, 4, 11
+    def obs():
+        return {"agents": torch.randn(B, T, A, 5), "visible": torch.ones(B, T, A, dtype=torch.bool),
+                "robot": torch.randn(B, 8)}
+    batch = TensorDict({**obs(), "action": torch.rand(B, 2) - 0.5,
+                        "next": {**obs(), "reward": torch.randn(B, 1), "done": torch.zeros(B, 1, dtype=torch.bool),
+                                 "terminated": torch.zeros(B, 1, dtype=torch.bool)}}, batch_size=[B])
+    agent = SacAgent(EnvConfig(num_humans=A - 1, history_length=T), learner_config=LearnerConfig(batch_size=B))
+    for _ in range(3):
+        agent.update(batch)
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    for _ in range(5):
+        agent.update(batch)
+    print((resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before) / 5)
+""")
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt: Linux only")
+def test_tuned_allocator_stops_page_faults_of_the_learner_update():
+    if not tune_allocator():
+        pytest.skip("not glibc: mallopt is missing or refused the thresholds")
+    faults = {}
+    for setting in ("glibc", "tuned"):
+        out = subprocess.run([sys.executable, "-c", UPDATE_PROBE, setting], capture_output=True, text=True,
+                             check=True, timeout=300)
+        faults[setting] = float(out.stdout.splitlines()[-1])
+    # Seen here: ~23,000-25,000 minor faults per update with glibc's defaults (~100 MB faulted in), 200-8,000 tuned.
+    assert faults["glibc"] > 5000 and faults["tuned"] * 2 < faults["glibc"], faults

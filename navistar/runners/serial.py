@@ -50,6 +50,7 @@ from protocol.messages import OUTCOME_CODES
 from protocol.rejections import RejectionCounter
 from protocol.schemas import transition_bytes
 from replay.store import ReplayStore
+from runtime.allocator import tune_allocator
 from runtime.config import ConfigError
 from runtime.interfaces import Saveable
 from runtime.transport import InProcessHub
@@ -85,6 +86,9 @@ def train(config: TrainConfig, run_dir: str | Path | None = None, resume: bool =
         started()
     if config.cluster.learner_torch_threads:
         torch.set_num_threads(config.cluster.learner_torch_threads)
+    # As every cluster role's Node does: the learner's activations (MBs each, freed every update) stay mapped
+    # instead of page-faulting in again (paper-cpu's update 1.16x faster, runtime/allocator.py).
+    tune_allocator()
     T, A = config.env.history_length, config.env.num_humans + 1
     last = run_dir / "checkpoints" / "last.pt"
     rejections = RejectionCounter("serial")  # in one process a rejection is a bug: it is logged and counted
