@@ -22,7 +22,9 @@ from __future__ import annotations
 
 import argparse
 import csv
+import hashlib
 import json
+import re
 import sys
 from collections import defaultdict
 from pathlib import Path
@@ -79,6 +81,15 @@ def read_rows(path: Path) -> list[dict[str, str]]:
         return list(csv.DictReader(f))
 
 
+def release_name(spec: dict, cell: str) -> str:
+    """The released best policy's file name: preset, the overrides the cells trained with (if any; a hash of them
+    where spelt out they would make the name long), cell."""
+    overrides = "".join(f"-{re.sub(r'[^A-Za-z0-9]+', '_', o).strip('_')}" for o in spec.get("overrides", []))
+    if len(overrides) > 48:
+        overrides = "-o" + hashlib.sha1(" ".join(spec["overrides"]).encode()).hexdigest()[:10]
+    return f"{spec['preset'].replace('-', '_')}{overrides}-{cell}-best.pt"
+
+
 def append_benchmark(runs: Path, out: Path, commit: str, placement: str, release: Path | None) -> list[dict]:
     """Rows for the trained cells of benchmark folder ``out`` that ``runs`` lacks (the last checkpoint as the
     benchmark tested it, and best.pt evaluated here), appended to ``runs``; returns them."""
@@ -95,7 +106,9 @@ def append_benchmark(runs: Path, out: Path, commit: str, placement: str, release
     torch.set_num_threads(1)  # beside training cells, two threads each made the evaluations 5-10x slower here
     runs, release = runs.resolve(), release.resolve() if release is not None else None
     spec = json.loads((out / "sweep.json").read_text())
-    have = {(r["cell"], checkpoint_rule(r["policy"])) for r in read_rows(runs)} if runs.exists() else set()
+    variant = " ".join([spec["preset"], *spec.get("overrides", [])])  # a T=1 ablation's cells keep their names
+    have = ({(r["preset"], r["cell"], checkpoint_rule(r["policy"])) for r in read_rows(runs)}
+            if runs.exists() else set())
     reference = round(reference_gflops(), 1)
     new = []
     for result_path in sorted(out.glob("cells/*/result.json")):
@@ -105,7 +118,7 @@ def append_benchmark(runs: Path, out: Path, commit: str, placement: str, release
             continue  # evaluated baselines and found runs carry no training of this study
         cfg = TrainConfig.load(run_dir / "config.json")
         common = {"date": datetime.date.today().isoformat(), "commit": commit,
-                  "preset": " ".join([spec["preset"], *spec.get("overrides", [])]),
+                  "preset": variant,
                   "budget_env_steps": cfg.total_env_steps, "placement": placement, "cell": result["cell"],
                   "method": result["label"], "setting": result["setting"], "seed": result["seed"],
                   "fov_deg": result["fov_deg"], "num_humans": result["num_humans"], "episodes": result["episodes"],
@@ -114,15 +127,15 @@ def append_benchmark(runs: Path, out: Path, commit: str, placement: str, release
         best = run_dir / "checkpoints" / "best.pt"
         released = ""
         if release is not None and best.is_file():
-            path = release / f"{spec['preset'].replace('-', '_')}-{result['cell']}-best.pt"
+            path = release / release_name(spec, result["cell"])
             released = str(path.relative_to(runs.parent)) if path.is_relative_to(runs.parent) else str(path)
             if not path.exists():
                 export_policy(best, path)
-        if (result["cell"], "last") not in have:
+        if (variant, result["cell"], "last") not in have:
             new.append({**common, "policy": Path(result["checkpoint"]).name,
                         **{c: result[c] for c, _, _ in METRICS}, "eval_s": result["eval_s"],
                         "released_policy": ""})
-        if (result["cell"], "best") not in have and best.is_file():
+        if (variant, result["cell"], "best") not in have and best.is_file():
             policy, env = load_policy(best)
             started = time.monotonic()
             figures = evaluate_policy(policy, env, episodes=int(result["episodes"]), progress=False,

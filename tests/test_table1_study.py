@@ -86,3 +86,27 @@ def test_a_benchmark_folders_trained_cells_are_appended_once_with_their_best_che
     assert float(rows[1]["eval_s"]) >= 0 and rows[1]["released_policy"].endswith("-best.pt")
     assert (release / Path(rows[1]["released_policy"]).name).is_file()
     assert table1_study.main(argv) == 0 and len(table1_study.read_rows(runs)) == 2  # nothing appended twice
+
+    # The same cells trained with one more override (a T=1 ablation keeps the cell names): their own rows and
+    # their own released file, not taken for the cells already there.
+    import json
+    import shutil
+
+    ablation = tmp_path / "bench_t1"
+    shutil.copytree(out, ablation)
+    spec = json.loads((ablation / "sweep.json").read_text())
+    spec["overrides"] = [*spec.get("overrides", []), "env.history_length=1"]
+    (ablation / "sweep.json").write_text(json.dumps(spec))
+    argv[argv.index(str(out))] = str(ablation)
+    assert table1_study.main(argv) == 0
+    rows = table1_study.read_rows(runs)
+    assert len(rows) == 4 and rows[2]["preset"] == rows[0]["preset"] + " env.history_length=1", rows
+    assert rows[3]["released_policy"] != rows[1]["released_policy"]
+    assert rows[3]["released_policy"].endswith("-mlp-handcrafted-fov90-seed0-best.pt")
+    assert (release / Path(rows[3]["released_policy"]).name).is_file()
+    # Spelt out where short (the study's names), hashed where long (the tiny run's eleven overrides).
+    assert table1_study.release_name({"preset": "paper-cpu"}, "navistar-fov360-seed0") == \
+        "paper_cpu-navistar-fov360-seed0-best.pt"
+    t1 = {"preset": "paper-cpu", "overrides": ["env.history_length=1"]}
+    assert table1_study.release_name(t1, "navistar-fov360-seed0") == \
+        "paper_cpu-env_history_length_1-navistar-fov360-seed0-best.pt"
