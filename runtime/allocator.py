@@ -12,6 +12,8 @@ The learner's update is the other client: each of its activations and gradients 
 ``addmm``) page-faults it in. Measured beside each other on one thread (4 alternating runs, a loaded host):
 a paper-cpu update (10 humans) 334-348 ms with the defaults, 285-299 ms tuned (1.16x); STAR quick (5 humans,
 smaller tensors) 77 vs 72-76 ms. The serial runner and bench/learner_speed.py tune it as every Node does.
+Such an update allocates and frees ~125 MB (its ~31,000 faults an update with the defaults), so the trim
+threshold keeps more than that.
 """
 
 from __future__ import annotations
@@ -27,7 +29,9 @@ log = logging.getLogger("runtime.allocator")
 _M_TRIM_THRESHOLD = -1  # glibc's mallopt parameters (malloc.h)
 _M_MMAP_THRESHOLD = -3
 MMAP_THRESHOLD = 32 << 20  # glibc's largest (HEAP_MAX_SIZE / 2 on 64-bit): a larger one is refused
-TRIM_THRESHOLD = 128 << 20  # free memory at the heap's top kept for reuse before it goes back to the kernel
+# Free memory at the heap's top kept for reuse before it goes back to the kernel. A paper-cpu update frees
+# ~125 MB at once: with 128 MB kept, some processes still faulted 8,000-15,000 times an update; 512 MB: <= 282.
+TRIM_THRESHOLD = 512 << 20
 
 
 def tune_allocator(mmap_threshold: int = MMAP_THRESHOLD, trim_threshold: int = TRIM_THRESHOLD) -> bool:

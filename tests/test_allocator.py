@@ -92,7 +92,7 @@ UPDATE_PROBE = textwrap.dedent("""
                         "next": {**obs(), "reward": torch.randn(B, 1), "done": torch.zeros(B, 1, dtype=torch.bool),
                                  "terminated": torch.zeros(B, 1, dtype=torch.bool)}}, batch_size=[B])
     agent = SacAgent(EnvConfig(num_humans=A - 1, history_length=T), learner_config=LearnerConfig(batch_size=B))
-    for _ in range(3):
+    for _ in range(10):  # the heap grows over the first few updates
         agent.update(batch)
     before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
     for _ in range(5):
@@ -110,5 +110,6 @@ def test_tuned_allocator_stops_page_faults_of_the_learner_update():
         out = subprocess.run([sys.executable, "-c", UPDATE_PROBE, setting], capture_output=True, text=True,
                              check=True, timeout=300)
         faults[setting] = float(out.stdout.splitlines()[-1])
-    # Seen here: ~23,000-25,000 minor faults per update with glibc's defaults (~100 MB faulted in), 200-8,000 tuned.
-    assert faults["glibc"] > 5000 and faults["tuned"] * 2 < faults["glibc"], faults
+    # Seen here after 10 updates: 23,000-31,000 minor faults per update with glibc's defaults (~125 MB faulted
+    # in), 0.6-282 tuned (with a 128 MB trim threshold, 8,000-15,000 in some runs: runtime/allocator.py).
+    assert faults["glibc"] > 5000 and faults["tuned"] * 10 < faults["glibc"], faults
