@@ -114,8 +114,17 @@ def append_benchmark(runs: Path, out: Path, commit: str, placement: str, release
     for result_path in sorted(out.glob("cells/*/result.json")):
         result = json.loads(result_path.read_text())
         run_dir = result_path.parent / "run"
-        if result.get("method") in ("orca", "still", "run") or not (run_dir / "config.json").exists():
-            continue  # evaluated baselines and found runs carry no training of this study
+        if result.get("method") in ("orca", "still"):  # evaluated on the same cases, nothing trained
+            if (variant, result["cell"], "-") not in have:
+                new.append({"date": datetime.date.today().isoformat(), "commit": commit, "preset": variant,
+                            "placement": "evaluation only", "policy": "", "cell": result["cell"],
+                            "method": result["label"], "setting": result["setting"], "fov_deg": result["fov_deg"],
+                            "num_humans": result["num_humans"], "episodes": result["episodes"],
+                            **{c: "" if result[c] is None else result[c] for c, _, _ in METRICS},
+                            "eval_s": result["eval_s"], "reference_gflops": reference})
+            continue
+        if result.get("method") == "run" or not (run_dir / "config.json").exists():
+            continue  # found runs carry no training of this study
         cfg = TrainConfig.load(run_dir / "config.json")
         common = {"date": datetime.date.today().isoformat(), "commit": commit,
                   "preset": variant,

@@ -71,7 +71,7 @@ def test_a_benchmark_folders_trained_cells_are_appended_once_with_their_best_che
             "learner.batch_size=32", "warmup_steps=100", "num_envs=4", "eval_interval=150", "eval_episodes=2",
             "env.history_length=1", "total_env_steps=300"]
     done = subprocess.run([sys.executable, "-m", "navistar.cli", "benchmark", "--out", str(out), "--settings", "fov90",
-                           "--train", "mlp-handcrafted", "--baselines", "--serial", "--minutes", "2",
+                           "--train", "mlp-handcrafted", "--baselines", "still", "--serial", "--minutes", "2",
                            *[a for o in tiny for a in ("--set", o)], "--episodes", "2", "--num-envs", "2",
                            "--no-progress"], cwd=root, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
@@ -79,13 +79,15 @@ def test_a_benchmark_folders_trained_cells_are_appended_once_with_their_best_che
     argv = ["--runs", str(runs), "--out", str(tmp_path / "t.md"), "--append", str(out), "--commit", "abc1234",
             "--placement", "serial", "--release", str(release)]
     assert table1_study.main(argv) == 0
-    rows = table1_study.read_rows(runs)
+    *rows, still = table1_study.read_rows(runs)  # cells in name order: the evaluated baseline's row last
+    assert still["cell"] == "still-fov90" and table1_study.checkpoint_rule(still["policy"]) == "-"
+    assert still["placement"] == "evaluation only" and still["timeout_rate"] == "1.0" and still["seed"] == ""
     assert [table1_study.checkpoint_rule(r["policy"]) for r in rows] == ["last", "best"]
     assert {r["cell"] for r in rows} == {"mlp-handcrafted-fov90-seed0"} and {r["commit"] for r in rows} == {"abc1234"}
     assert rows[0]["budget_env_steps"] == "300" and rows[0]["episodes"] == "2" and rows[0]["seed"] == "0"
     assert float(rows[1]["eval_s"]) >= 0 and rows[1]["released_policy"].endswith("-best.pt")
     assert (release / Path(rows[1]["released_policy"]).name).is_file()
-    assert table1_study.main(argv) == 0 and len(table1_study.read_rows(runs)) == 2  # nothing appended twice
+    assert table1_study.main(argv) == 0 and len(table1_study.read_rows(runs)) == 3  # nothing appended twice
 
     # The same cells trained with one more override (a T=1 ablation keeps the cell names): their own rows and
     # their own released file, not taken for the cells already there.
@@ -99,7 +101,7 @@ def test_a_benchmark_folders_trained_cells_are_appended_once_with_their_best_che
     (ablation / "sweep.json").write_text(json.dumps(spec))
     argv[argv.index(str(out))] = str(ablation)
     assert table1_study.main(argv) == 0
-    rows = table1_study.read_rows(runs)
+    rows = [r for r in table1_study.read_rows(runs) if r["cell"] != "still-fov90"]
     assert len(rows) == 4 and rows[2]["preset"] == rows[0]["preset"] + " env.history_length=1", rows
     assert rows[3]["released_policy"] != rows[1]["released_policy"]
     assert rows[3]["released_policy"].endswith("-mlp-handcrafted-fov90-seed0-best.pt")
