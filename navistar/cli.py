@@ -144,7 +144,12 @@ def cmd_benchmark(args: argparse.Namespace) -> int:
         return benchmark.work_one_cell(out, index=args.cell_index, name=args.cell, spec_path=args.spec)
     if args.merge:
         return benchmark.merge_table(out, progress=not args.no_progress)
-    sweep = dict(settings=args.settings, baselines=args.baselines, train=args.train, seeds=args.seeds,
+    if "none" in args.baselines and len(args.baselines) > 1:
+        print("navistar benchmark: --baselines none cannot be combined with methods "
+              f"(got {' '.join(args.baselines)})", file=sys.stderr)
+        return 2
+    baselines = [b for b in args.baselines if b != "none"]
+    sweep = dict(settings=args.settings, baselines=baselines, train=args.train, seeds=args.seeds,
                  minutes=args.minutes, preset_name=args.preset, overrides=args.overrides, serial=args.serial,
                  episodes=args.episodes, num_envs=args.num_envs)
     if args.plan:
@@ -376,9 +381,10 @@ def _add_benchmark_parser(sub: argparse._SubParsersAction) -> None:
     bm.add_argument("--settings", nargs="+", default=list(SETTING_NAMES), choices=SETTING_NAMES, metavar="SETTING",
                     help=f"which columns (default all: {' '.join(SETTING_NAMES)})")
     bm.add_argument("--runs", help="folder searched for trained runs (config.json + checkpoints/) in a setting")
-    bm.add_argument("--baselines", nargs="*", default=["orca"], choices=list(BASELINES), metavar="METHOD",
+    bm.add_argument("--baselines", nargs="*", default=["orca"], choices=[*BASELINES, "none"], metavar="METHOD",
                     help="methods evaluated in every chosen setting without training: orca (ORCA), still (the robot "
-                         "that never moves: Table I's floor) (default orca; none: only the trained rows)")
+                         "that never moves: Table I's floor) (default orca; 'none', or the flag with no method: "
+                         "only the trained rows)")
     bm.add_argument("--train", nargs="+", default=[], choices=list(TRAINABLE), metavar="METHOD",
                     help=f"train these methods in every chosen setting and seed (a cell each, trained once: "
                          f"OUT/cells/METHOD-SETTING-seedS/run) ({', '.join(TRAINABLE)})")

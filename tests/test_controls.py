@@ -86,6 +86,14 @@ def test_the_benchmark_cli_takes_the_stand_still_baseline(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["benchmark", "--out", str(out), "--baselines", "rgl"])
     assert "invalid choice: 'rgl'" in capsys.readouterr().err
+    # 'none' is the trained rows only, as the flag with no method is; beside a method it is refused.
+    for none in (["none"], []):
+        none_out = tmp_path / f"none{len(none)}"
+        assert main(["benchmark", "--out", str(none_out), "--plan", "--settings", "fov90", "--train", "navistar",
+                     "--baselines", *none]) == 0
+        assert (none_out / "cells.txt").read_text() == "navistar-fov90-seed0\n"
+    assert main(["benchmark", "--out", str(out), "--plan", "--baselines", "none", "orca"]) == 2
+    assert "--baselines none cannot be combined with methods (got none orca)" in capsys.readouterr().err
 
 
 # ------------------------------------------------------------------------------------------------ the controls
