@@ -9,7 +9,9 @@ them all and prints, per setting, method and checkpoint rule (``last``: the run'
 rule; ``best``: its highest-validation checkpoint), the seeds, and the mean of each metric with the half-width of
 its 95 % confidence interval (Student's t; none for one seed). Rows that disagree on the preset or the env-step
 budget are never pooled: they are grouped apart. Writes the same table as Markdown to ``--out`` (overwritten; the
-rows are the record).
+rows are the record). Below it, the issue's claims on the seeds so far (``claims``): NaviSTAR beside each other
+row of its setting, the difference of the means with a 95 % Welch interval, and whether the claim holds, is
+contradicted or is not established.
 
 ``--append OUT`` first adds what a ``navistar benchmark`` folder trained: for each of ``OUT/cells/*/result.json``
 not yet in ``--runs`` a row for the cell as the benchmark tested it (its last checkpoint) and a row for its
@@ -36,7 +38,7 @@ sys.path.insert(0, str(ROOT / "bench"))
 
 from results import reference_gflops  # noqa: E402
 
-from navistar.sweep import mean_ci95  # noqa: E402
+from navistar.sweep import T975, mean_ci95  # noqa: E402
 
 RUNS = ROOT / "docs" / "results" / "table1_paper_cpu_runs.csv"
 COLUMNS = ("date", "commit", "preset", "budget_env_steps", "placement", "policy", "cell", "method", "setting", "seed",
@@ -74,6 +76,107 @@ def summarise(rows: list[dict[str, str]]) -> list[dict]:
             entry[column] = mean_ci95(values) if values else None
         out.append(entry)
     return out
+
+
+NAVISTAR = "NaviSTAR"
+HANDCRAFTED = "STAR+SAC (handcrafted reward)"
+T1_ABLATION = "env.history_length=1"  # the override that makes a variant the T = 1 ablation of its preset
+
+
+def _values(rows: list[dict[str, str]], column: str) -> list[float]:
+    return [float(r[column]) for r in rows if r.get(column, "") not in ("", "nan")]
+
+
+def difference_ci95(a: list[float], b: list[float], b_is_constant: bool = False) -> tuple[float, float | None]:
+    """mean(a) − mean(b) and the half-width of its 95 % interval: Welch's t, its degrees of freedom rounded down
+    (conservative). ``b_is_constant``: b is one evaluation of a deterministic baseline (ORCA, stand still), not a
+    sample of seeds, so it adds no variance. None: a group of one seed leaves the interval unknown."""
+    mean_a, mean_b = sum(a) / len(a), sum(b) / len(b)
+    terms = []
+    for values, constant in ((a, False), (b, b_is_constant)):
+        if constant:
+            continue
+        if len(values) < 2:
+            return mean_a - mean_b, None
+        mean = sum(values) / len(values)
+        terms.append((sum((v - mean) ** 2 for v in values) / (len(values) - 1) / len(values), len(values) - 1))
+    variance = sum(v for v, _ in terms)
+    if variance == 0.0:
+        return mean_a - mean_b, 0.0
+    dof = variance ** 2 / sum(v ** 2 / d for v, d in terms if v > 0)
+    t = T975[min(max(int(dof), 1), len(T975)) - 1]
+    return mean_a - mean_b, t * variance ** 0.5
+
+
+def verdict(difference: float, half: float | None, higher_is_claimed: bool = True) -> str:
+    """A claim that the difference is ≥ 0 (``higher_is_claimed``) or ≤ 0, read off its 95 % interval."""
+    d = difference if higher_is_claimed else -difference
+    if half is None:
+        return "not established (one seed)"
+    if half < 1e-9:  # every seed alike (sums of equal floats leave a rounding-sized spread)
+        return "holds" if d >= -1e-9 else "contradicted"
+    if d - half > 0:
+        return "holds"
+    if d + half < 0:
+        return "contradicted"
+    return "not established (interval spans 0)"
+
+
+def _claim(subject: dict, mine: list[dict[str, str]], claim: str, column: str, other: list[float],
+           other_seeds: str, higher: bool = True, constant: bool = False) -> dict | None:
+    a = _values(mine, column)
+    if not a or not other:
+        return None
+    d, h = difference_ci95(a, other, b_is_constant=constant)
+    return {**subject, "claim": claim, "mean": sum(a) / len(a), "other_seeds": other_seeds,
+            "other_mean": sum(other) / len(other), "difference": d, "half": h, "verdict": verdict(d, h, higher)}
+
+
+def claims(rows: list[dict[str, str]]) -> list[dict]:
+    """Issue 29's targets, per setting, budget and checkpoint rule, tested on the seeds so far: NaviSTAR's success
+    beside every other method of its preset (ORCA and stand still as constants), ≥ 0.80 at FOV 360, its discomfort
+    beside STAR+SAC on the handcrafted reward, and T = 4 beside its T = 1 ablation. Only rows of one preset without
+    overrides (and its T = 1 variant) are compared; another budget is another comparison."""
+    groups: dict[tuple, list[dict[str, str]]] = defaultdict(list)
+    for row in rows:
+        groups[(row["setting"], row["preset"], row["budget_env_steps"], row["method"],
+                checkpoint_rule(row["policy"]))].append(row)
+    out: list[dict | None] = []
+    for (setting, preset, budget, method, rule), mine in groups.items():
+        if method != NAVISTAR or rule == "-" or " " in preset:
+            continue
+        subject = {"setting": setting, "preset": preset, "budget": budget, "checkpoint": rule,
+                   "seeds": ", ".join(sorted({r["seed"] for r in mine}, key=int))}
+        for (o_setting, o_preset, o_budget, o_method, o_rule), theirs in groups.items():
+            if o_setting != setting or (o_method == NAVISTAR and o_preset == preset):
+                continue
+            seeds = ", ".join(sorted({r["seed"] for r in theirs if r["seed"]}, key=int)) or "-"
+            success, discomfort = _values(theirs, "success_rate"), _values(theirs, "discomfort_frequency")
+            if o_rule == "-" and o_preset == preset:  # an evaluated baseline: the same cases, nothing trained
+                out.append(_claim(subject, mine, f"success ≥ {o_method}", "success_rate", success, seeds,
+                                  constant=True))
+            elif o_rule == rule and o_budget == budget and o_preset == preset:
+                out.append(_claim(subject, mine, f"success ≥ {o_method}", "success_rate", success, seeds))
+                if o_method == HANDCRAFTED:
+                    out.append(_claim(subject, mine, f"discomfort ≤ {o_method}", "discomfort_frequency",
+                                      discomfort, seeds, higher=False))
+            elif (o_rule == rule and o_budget == budget and o_method == NAVISTAR
+                  and o_preset == f"{preset} {T1_ABLATION}"):
+                out.append(_claim(subject, mine, "success: T = 4 ≥ T = 1 (its ablation)", "success_rate", success,
+                                  seeds))
+        if setting == "fov360":
+            out.append(_claim(subject, mine, "success ≥ 0.80 (Fig. 5)", "success_rate", [0.80], "-", constant=True))
+    return [c for c in out if c is not None]
+
+
+def claims_markdown(entries: list[dict]) -> str:
+    lines = ["| setting | checkpoint | NaviSTAR's claim | NaviSTAR seeds | mean | other seeds | other mean | "
+             "difference ± 95 % | verdict |", "|---|---|---|---|---|---|---|---|---|"]
+    for e in entries:
+        half = "" if e["half"] is None else f" ± {e['half']:.3f}"
+        lines.append(f"| {e['setting']} | {e['checkpoint']} | {e['claim']} | {e['seeds']} | {e['mean']:.3f} | "
+                     f"{e['other_seeds']} | {e['other_mean']:.3f} | {e['difference']:+.3f}{half} | {e['verdict']} |")
+    return "\n".join(lines) + "\n"
 
 
 def read_rows(path: Path) -> list[dict[str, str]]:
@@ -212,8 +315,15 @@ def main(argv: list[str] | None = None) -> int:
               "95 % confidence interval over seeds (Student's t); one seed: the mean alone. `last`: the run's "
               "last checkpoint (the benchmark's rule, every method alike); `best`: its highest-validation "
               "checkpoint (100 validation cases, never the test cases).\n\n")
-    args.out.write_text(header + text)
+    tested = claims(rows)
+    claims_text = ("\n## The issue's claims on these seeds\n\nNaviSTAR beside each row of its setting: the "
+                   "difference of the means and its 95 % interval (Welch's t, degrees of freedom rounded down; ORCA "
+                   "and stand still are one deterministic evaluation on the same cases, so they add no variance). "
+                   "*holds*: the interval lies on the claimed side of 0; *contradicted*: on the other side; "
+                   "*not established*: it spans 0, or a group has one seed.\n\n" + claims_markdown(tested))
+    args.out.write_text(header + text + claims_text)
     print(text, end="")
+    print(claims_markdown(tested), end="")
     print(f"wrote {args.out}")
     return 0
 

@@ -112,3 +112,36 @@ def test_a_benchmark_folders_trained_cells_are_appended_once_with_their_best_che
     t1 = {"preset": "paper-cpu", "overrides": ["env.history_length=1"]}
     assert table1_study.release_name(t1, "navistar-fov360-seed0") == \
         "paper_cpu-env_history_length_1-navistar-fov360-seed0-best.pt"
+
+
+def test_the_claims_are_read_off_welch_intervals_with_baselines_as_constants():
+    t1 = "paper-cpu env.history_length=1"
+    rows = [_row("NaviSTAR", "0", 0.8), _row("NaviSTAR", "1", 0.9), _row("NaviSTAR", "2", 1.0),
+            _row(table1_study.HANDCRAFTED, "0", 0.5), _row(table1_study.HANDCRAFTED, "1", 0.7),
+            _row("ORCA", "", 0.54, policy=""), _row("ORCA", "", 0.54, policy="", preset=t1),
+            _row("NaviSTAR", "0", 0.95, preset=t1), _row("NaviSTAR", "1", 0.85, preset=t1),
+            _row("NaviSTAR", "2", 0.90, preset=t1),
+            _row("NaviSRNN", "0", 0.3),  # one seed: no interval
+            _row("NaviSTAR", "4", 0.1, budget="80000")]  # another budget: compared with nothing of 40k
+    found = {(c["budget"], c["claim"]): c for c in table1_study.claims(rows)}
+    # Welch: var/n 0.01/3 and 0.02/2, dof (0.01/3 + 0.01)^2 / ((0.01/3)^2/2 + 0.01^2/1) = 1.69 -> 1: t = 12.706
+    hand = found[("40000", f"success ≥ {table1_study.HANDCRAFTED}")]
+    assert hand["difference"] == pytest.approx(0.3)
+    assert hand["half"] == pytest.approx(12.706 * (0.01 / 3 + 0.01) ** 0.5)
+    assert hand["verdict"] == "not established (interval spans 0)"
+    # ORCA is one evaluation: only NaviSTAR's spread counts (sd 0.1, t(2 dof) = 4.303).
+    orca = found[("40000", "success ≥ ORCA")]
+    assert orca["half"] == pytest.approx(4.303 * 0.1 / 3**0.5) and orca["verdict"] == "holds"
+    assert found[("40000", "success ≥ 0.80 (Fig. 5)")]["verdict"] == "not established (interval spans 0)"
+    # Discomfort is claimed lower: equal everywhere (0.1) and no spread, so it holds with a zero-width interval.
+    assert found[("40000", f"discomfort ≤ {table1_study.HANDCRAFTED}")]["verdict"] == "holds"
+    ablation = found[("40000", "success: T = 4 ≥ T = 1 (its ablation)")]
+    assert ablation["difference"] == pytest.approx(0.0) and ablation["other_seeds"] == "0, 1, 2"
+    assert found[("40000", "success ≥ NaviSRNN")]["verdict"] == "not established (one seed)"
+    # The T = 1 variant is never the subject of a claim, and the 80k run is compared with its own budget only.
+    assert {c["preset"] for c in table1_study.claims(rows)} == {"paper-cpu"}
+    assert set(k[1] for k in found if k[0] == "80000") == {"success ≥ ORCA", "success ≥ 0.80 (Fig. 5)"}
+    assert found[("80000", "success ≥ ORCA")]["verdict"] == "not established (one seed)"
+    # A claim read the other way round: a clearly worse NaviSTAR is contradicted.
+    assert table1_study.verdict(-0.5, 0.1) == "contradicted"
+    assert table1_study.verdict(0.2, 0.1, higher_is_claimed=False) == "contradicted"
