@@ -339,6 +339,10 @@ class SacAgent(EncoderActorAgent):
         # Data-parallel replicas (learner.data_parallel): averages each gradient phase's gradients across the
         # replicas in place, between backward and the optimiser step; None for one learner.
         self.grad_reduce: Callable[[list[torch.Tensor]], None] | None = None
+        # Data-parallel over the run's network (learner/replicas.py): after relabelling, keeps this learner's
+        # share of the batch (and its reward) and hands the replicas theirs; None: the whole batch here.
+        self.share_batch: Callable[[TensorDictBase, torch.Tensor], tuple[TensorDictBase, torch.Tensor]] | None = None
+        self.critic_resets = 0  # reset_critic calls: data-parallel replicas must then be sent the new Q heads
 
     @torch.no_grad()
     def q_values(self, batch: TensorDictBase) -> torch.Tensor:
@@ -377,6 +381,7 @@ class SacAgent(EncoderActorAgent):
             for key, value in fresh.qvalue_network_params.items(True, True):
                 ours.get(key).data.copy_(value.data)
         self.critic_optim.state.pop(self._flat_q.data, None)  # fresh Adam moments for the heads; the encoder's stay
+        self.critic_resets += 1
 
     # ------------------------------------------------------------------ update
     def _features(self, encoder: torch.nn.Module, agents: torch.Tensor, visible: torch.Tensor,
@@ -430,8 +435,16 @@ class SacAgent(EncoderActorAgent):
         batch moves to the learner's device. All statistics are read back in one transfer at the end, so
         a GPU update synchronises once.
         """
+        reward = relabel(self.reward_fn, batch, self.config.reward_scale)
+        if self.share_batch is not None:  # data-parallel: the replicas get the other shares, relabelled here
+            batch, reward = self.share_batch(batch, reward)
+        return self.update_relabelled(batch, reward)
+
+    def update_relabelled(self, batch: TensorDictBase, reward: torch.Tensor) -> dict[str, float]:
+        """:meth:`update` on a batch whose reward is already relabelled and scaled (B, 1): a data-parallel
+        replica's share (learner/replicas.py), relabelled by the learner with the reward of that update."""
         cfg = self.config
-        reward = relabel(self.reward_fn, batch, cfg.reward_scale).to(self.device, non_blocking=True)
+        reward = reward.to(self.device, non_blocking=True)
         batch = batch.to(self.device, non_blocking=True)
         self.encoder.train()
         nxt = batch.get("next")

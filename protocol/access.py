@@ -11,7 +11,9 @@ liveliness token; what it may *write* depends on its role:
 role      may also
 ========  =====================================================================
 actor     put ``transitions/<id>`` and ``episodes/<id>`` (its own id only)
-learner   put ``weights/policy``; query ``replay/sample``
+learner   put ``weights/policy``; query ``replay/sample``; put ``replicas/batch/*``, ``replicas/average``
+          and ``replicas/state`` (data-parallel replicas, learner/replicas.py)
+replica   put ``replicas/gradient/<id>`` (its own id only)
 replay    answer ``replay/sample``
 reward    put ``weights/reward``; answer ``prefs/query/*`` and ``prefs/label/*``
 source    query ``prefs/query/<id>`` and ``prefs/label/<id>`` (its own id only: teacher, humans)
@@ -28,7 +30,7 @@ from collections.abc import Iterable
 
 from protocol.keys import Keys, check_id
 
-ROLES = ("actor", "learner", "replay", "reward", "source")
+ROLES = ("actor", "learner", "replay", "reward", "source", "replica")
 
 # Zenoh 1.x ACL message kinds.
 READ_INGRESS = ("declare_subscriber", "declare_liveliness_subscriber", "liveliness_query")
@@ -53,7 +55,10 @@ def _writes(keys: Keys, role: str, node_id: str) -> list[tuple[tuple[str, ...], 
     if role == "actor":
         return [(("put",), [keys.transitions(node_id), keys.episodes(node_id)])]
     if role == "learner":
-        return [(("put",), [keys.weights("policy")]), (("query",), [keys.replay_sample])]
+        return [(("put",), [keys.weights("policy"), keys.replica_batch(), keys.replica_average, keys.replica_state]),
+                (("query",), [keys.replay_sample])]
+    if role == "replica":  # its gradient on a key that names it: the key a gradient arrives on is its sender
+        return [(("put",), [keys.replica_gradient(node_id)])]
     if role == "replay":
         return [(("declare_queryable", "reply"), [keys.replay_sample])]
     if role == "reward":

@@ -58,6 +58,25 @@ class Keys:
         """put, message ``control``: supervisor -> all roles."""
         return f"{self.prefix}/control"
 
+    def replica_batch(self, replica_id: str = "*") -> str:
+        """put, message ``replica_batch``: learner -> one data-parallel replica (its share of an update's batch)."""
+        return f"{self.prefix}/replicas/batch/{replica_id if replica_id == '*' else check_id('replica_id', replica_id)}"
+
+    def replica_gradient(self, replica_id: str = "*") -> str:
+        """put, message ``gradient``: a replica -> the learner (its share's gradient of one phase)."""
+        return (f"{self.prefix}/replicas/gradient/"
+                f"{replica_id if replica_id == '*' else check_id('replica_id', replica_id)}")
+
+    @property
+    def replica_average(self) -> str:
+        """put, message ``gradient``: learner -> replicas (the averaged gradient every replica steps with)."""
+        return f"{self.prefix}/replicas/average"
+
+    @property
+    def replica_state(self) -> str:
+        """put, message ``learner_state``: learner -> replicas (everything an update reads, to (re)join)."""
+        return f"{self.prefix}/replicas/state"
+
     def prefs_query(self, source_id: str = "*") -> str:
         """queryable (reward model): payload ``query_request``, reply ``preference_query`` or ``no_query``.
         A source asks on its own ``prefs/query/<source_id>`` (the ACL lets it write no other)."""

@@ -121,6 +121,18 @@ TRANSITION_ARRAYS: dict[str, ArraySpec] = {
     "policy_version": ArraySpec(("int64",), ("B",), 0),
 }
 
+# A data-parallel replica's share of one update (learner -> replica): what the update reads, with the reward the
+# learner relabelled (the learned or exploration reward, scaled: the replica relabels nothing).
+SHARE_ARRAYS: dict[str, ArraySpec] = {
+    **_OBS,
+    "action": ArraySpec(F32, ("B", 2)),
+    "reward": ArraySpec(F32, ("B",)),
+    **{f"next_{k}": v for k, v in _OBS.items()},
+    "terminated": ArraySpec(FLAG, ("B",), 0, 1),
+    "truncated": ArraySpec(FLAG, ("B",), 0, 1),
+}
+
+
 def transition_bytes(history_length: int, num_agents: int) -> int:
     """Array bytes of one transition (T = ``history_length``, A = ``num_agents``) in a transitions/sample frame."""
     dims = {"B": 1, "T": history_length, "A": num_agents}
@@ -172,6 +184,24 @@ SCHEMAS: dict[str, Schema] = {
                max_bytes=4096, about="supervisor commands"),
     ]
 }
+
+# ---------------------------------------------------------- data-parallel replicas (learner <-> replicas)
+SCHEMAS.update({
+    s.type: s
+    for s in [
+        Schema("replica_batch", {"epoch": ID, "update": VERSION, "state": VERSION},
+               SHARE_ARRAYS, about="learner -> one replica: its share of update `update`'s batch; `epoch` names "
+                                   "the learner process, `state` the update of the newest learner_state"),
+        Schema("gradient", {"epoch": ID, "update": VERSION, "phase": Field(int, min=0, max=1), "sender": ID,
+                            "count": Field(int, min=1, max=DIM_LIMITS["B"])},
+               {"flat": ArraySpec(F32, ("P",))}, max_bytes=128 * MIB,
+               about="one gradient phase (0 critic, 1 actor + temperature) as one flat float32 vector: a "
+                     "replica's on its `count` transitions, or the learner's average over `count`"),
+        Schema("learner_state", {"epoch": ID, "version": VERSION}, free_arrays=True, max_bytes=512 * MIB,
+               about="learner -> replicas: every tensor an update reads (weights, targets, temperature, optimiser "
+                     "moments) after `version` updates"),
+    ]
+})
 
 
 # ------------------------------------------------------------ preference learning
@@ -225,7 +255,7 @@ def validate(message) -> None:
         raise ProtocolError("unknown_type", f"message type {message.type!r} is not one of {sorted(SCHEMAS)}")
     _validate_meta(schema, message.meta)
     if schema.free_arrays:
-        _validate_free_arrays(message.arrays)
+        _validate_free_arrays(schema.type, message.arrays)
     else:
         _validate_arrays(schema, message.arrays)
 
@@ -294,26 +324,26 @@ def _check_structure(kind: str, name: str, spec: ArraySpec, dtype_name: str, sha
                                          f"[1, {DIM_LIMITS[want]}]")
 
 
-def _validate_free_arrays(arrays: dict[str, np.ndarray]) -> None:
-    _check_free_count(arrays)
+def _validate_free_arrays(kind: str, arrays: dict[str, np.ndarray]) -> None:
+    _check_free_count(kind, arrays)
     for name, arr in arrays.items():
         arr = np.asarray(arr)
-        _check_free_structure(name, _dtype_name(arr.dtype), arr.size)
-        _check_values(f"weights.{name}", arr, None, None)
+        _check_free_structure(kind, name, _dtype_name(arr.dtype), arr.size)
+        _check_values(f"{kind}.{name}", arr, None, None)
 
 
-def _check_free_count(arrays: dict) -> None:
+def _check_free_count(kind: str, arrays: dict) -> None:
     if not arrays or len(arrays) > 4096:
-        raise ProtocolError("schema", f"weights: expected 1..4096 named arrays, got {len(arrays)}")
+        raise ProtocolError("schema", f"{kind}: expected 1..4096 named arrays, got {len(arrays)}")
 
 
-def _check_free_structure(name: str, dtype_name: str, size: int) -> None:
+def _check_free_structure(kind: str, name: str, dtype_name: str, size: int) -> None:
     if not PARAM_NAME.match(name):
-        raise ProtocolError("schema", f"weights: bad parameter name {name[:80]!r}")
+        raise ProtocolError("schema", f"{kind}: bad parameter name {name[:80]!r}")
     if dtype_name != "float32":
-        raise ProtocolError("dtype", f"weights.{name}: dtype {dtype_name}, expected float32")
+        raise ProtocolError("dtype", f"{kind}.{name}: dtype {dtype_name}, expected float32")
     if size > DIM_LIMITS["P"]:
-        raise ProtocolError("size", f"weights.{name}: {size} values exceed {DIM_LIMITS['P']}")
+        raise ProtocolError("size", f"{kind}.{name}: {size} values exceed {DIM_LIMITS['P']}")
 
 
 def _check_values(where: str, arr: np.ndarray, low: float | None, high: float | None) -> None:
@@ -355,9 +385,9 @@ def check_layout(kind: str, arrays: list[tuple[str, str, tuple[int, ...]]]) -> N
     if len(set(names)) != len(names):
         raise ProtocolError("schema", f"{kind}: an array name appears twice")
     if schema.free_arrays:
-        _check_free_count(dict.fromkeys(names))
+        _check_free_count(kind, dict.fromkeys(names))
         for name, dtype_name, shape in arrays:
-            _check_free_structure(name, dtype_name, math.prod(shape))
+            _check_free_structure(kind, name, dtype_name, math.prod(shape))
         return
     given = {name: (dtype_name, shape) for name, dtype_name, shape in arrays}
     if given.keys() != schema.arrays.keys():

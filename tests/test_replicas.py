@@ -1,0 +1,208 @@
+"""learner.replicas: data-parallel SAC over Zenoh. A learner and a replica (two Zenoh sessions on loopback, one
+thread each) take the update one learner takes on the whole batch; a replica that joins late gets the learner's
+state and stays bit-equal to it; the shares, the state and the averaging on constructed inputs."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+import torch
+import torch.distributions.normal as normal_module
+
+from crowd_env import EnvConfig
+from learner import LearnerConfig, SacAgent, batch_from_message
+from learner.replicas import (
+    ReplicaFollower,
+    ReplicaLeader,
+    load_state_arrays,
+    share_arrays,
+    share_from_message,
+    share_sizes,
+    state_arrays,
+    state_digest,
+    weighted_average,
+)
+from networks.config import EncoderConfig, StarConfig
+from protocol import Keys, Message, decode, encode
+from runtime.node import Node
+from tests.conftest import random_experience
+
+ENV = EnvConfig(time_limit=5.0, history_length=2, num_humans=3)
+ENCODER = EncoderConfig(kind="star", star=StarConfig(d_model=16, num_heads=2, ff_dim=32))
+LEARNER = LearnerConfig(actor_hidden=(32,), critic_hidden=(32,), batch_size=30, max_grad_norm=0.5)
+BATCH = 30
+
+
+class ThreadNoise:
+    """``torch.distributions.normal._standard_normal`` for threads that each update on some rows of a batch: the
+    n-th call of a thread returns its rows of the n-th noise tensor drawn for the whole batch, so every share gets
+    the noise the one learner draws for those transitions."""
+
+    def __init__(self, noise: list[torch.Tensor]) -> None:
+        self.noise, self.rows, self.calls = noise, {}, {}
+
+    def give(self, rows: slice) -> None:
+        self.rows[threading.get_ident()], self.calls[threading.get_ident()] = rows, 0
+
+    def __call__(self, shape, dtype=None, device=None):
+        me = threading.get_ident()
+        out = self.noise[self.calls[me]][self.rows[me]]
+        self.calls[me] += 1
+        assert tuple(shape) == tuple(out.shape), (threading.current_thread().name, shape, out.shape, self.calls[me])
+        return out.to(dtype=dtype, device=device).clone()
+
+
+def _weights(agent: SacAgent) -> list[torch.Tensor]:
+    return [t.detach().clone() for t in (*agent.encoder.parameters(), *agent.loss.parameters(),
+                                         *agent.target_encoder.parameters())]
+
+
+def test_shares_split_a_batch_and_travel_as_a_valid_message():
+    assert share_sizes(30, 1) == [15, 15] and share_sizes(32, 2) == [11, 11, 10] and share_sizes(5, 0) == [5]
+    batch = batch_from_message(random_experience(ENV, 64, seed=3).sample(12))
+    reward = torch.arange(12, dtype=torch.float32).reshape(12, 1)
+    message = decode(encode(Message("replica_batch", {"epoch": "learner-0.ab", "update": 3, "state": 0},
+                                    share_arrays(batch, reward, 4, 9))))
+    share, got = share_from_message(message)
+    assert torch.equal(got, reward[4:9])
+    for key in ("agents", "visible", "robot", "action", ("next", "agents"), ("next", "done"),
+                ("next", "terminated")):
+        assert torch.equal(share.get(key), batch[4:9].get(key)), key
+    parts = [(3, torch.tensor([1.0, 2.0])), (1, torch.tensor([5.0, -2.0]))]
+    assert torch.allclose(weighted_average(parts), torch.tensor([2.0, 1.0]))
+
+
+def test_the_learner_state_travels_whole_and_refuses_another_architecture():
+    hub = random_experience(ENV, 128, seed=1)
+    torch.manual_seed(0)
+    trained = SacAgent(ENV, ENCODER, LEARNER)
+    for _ in range(3):
+        trained.update(batch_from_message(hub.sample(BATCH)))
+    torch.manual_seed(1)
+    fresh = SacAgent(ENV, ENCODER, LEARNER)
+    assert state_digest(fresh) != state_digest(trained)
+    message = decode(encode(Message("learner_state", {"epoch": "learner-0.ab", "version": 3}, state_arrays(trained))))
+    load_state_arrays(fresh, message.arrays, message.meta["version"])
+    assert state_digest(fresh) == state_digest(trained) and fresh.num_updates == 3
+    # ...and the next update of both is the same update (Adam moments and steps came along).
+    batch = batch_from_message(hub.sample(BATCH))
+    torch.manual_seed(5)
+    trained.update(batch)
+    torch.manual_seed(5)
+    fresh.update(batch)
+    assert state_digest(fresh) == state_digest(trained)
+    other = SacAgent(ENV, EncoderConfig(kind="star", star=StarConfig(d_model=8, num_heads=2, ff_dim=16)), LEARNER)
+    with pytest.raises(ValueError, match="learner_state: .* is .*this agent's"):
+        load_state_arrays(other, message.arrays, 3)
+    with pytest.raises(ValueError, match="missing"):
+        load_state_arrays(fresh, {k: v for k, v in message.arrays.items() if not k.startswith("loss.")}, 3)
+
+
+def _poll(predicate, timeout: float = 20.0) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.02)
+    return False
+
+
+def test_a_learner_and_a_replica_take_one_learners_update_and_a_late_replica_catches_up(zenoh_pair, monkeypatch):
+    listen, connect = zenoh_pair
+    hub = random_experience(ENV, 256, seed=1)
+    batches = [batch_from_message(hub.sample(BATCH)) for _ in range(5)]
+    gen = torch.Generator().manual_seed(7)
+    noise = [torch.randn(BATCH, 2, generator=gen) for _ in range(2 * len(batches))]  # 2 draws per update
+    shared = ThreadNoise(noise)
+    monkeypatch.setattr(normal_module, "_standard_normal", shared)
+    keys = Keys("dp")
+
+    # The one learner, on the whole batches.
+    shared.give(slice(0, BATCH))
+    torch.manual_seed(0)
+    one = SacAgent(ENV, ENCODER, LEARNER)
+    for batch in batches:
+        one.update(batch.clone())
+    reference = _weights(one)
+
+    torch.manual_seed(0)
+    learner = SacAgent(ENV, ENCODER, LEARNER)
+    torch.manual_seed(1)  # other initial weights: the replica must be sent the learner's
+    replica = SacAgent(ENV, ENCODER, LEARNER)
+    leader_node = Node("learner", "learner-0", keys, listen)
+    replica_node = Node("replica", "replica-1", keys, connect)
+    try:
+        leader = ReplicaLeader(leader_node, learner, timeout_s=20.0, state_every_s=0.0)
+        follower = ReplicaFollower(replica_node, replica, timeout_s=20.0)
+        stop = threading.Event()
+
+        def follow() -> None:
+            shared.give(slice(BATCH // 2, BATCH))
+            while not stop.is_set():
+                follower.step(wait_s=0.1)
+
+        thread = threading.Thread(target=follow, daemon=True)
+        thread.start()
+        assert _poll(lambda: "replica-1" in leader.live), "the learner never saw the replica's liveliness token"
+        shared.give(slice(0, BATCH // 2))
+        for batch in batches:
+            learner.update(batch.clone())
+        assert _poll(lambda: replica.num_updates == len(batches)), replica.num_updates
+        stop.set()
+        thread.join(timeout=10)
+        assert leader.stats["replica_updates"] == len(batches) and leader.stats["replica_shares_missed"] == 0
+        assert leader.stats["replica_states_sent"] == 1 and follower.updates == len(batches)
+        # Bit-equal to each other; the one learner's update up to float rounding (sums in another order).
+        assert state_digest(replica) == state_digest(learner)
+        for mine, ref in zip(_weights(learner), reference, strict=True):
+            torch.testing.assert_close(mine, ref, rtol=1e-4, atol=1e-5)
+
+        # Alone (the replica stopped stepping), the learner misses its share once, leaves it out and goes on.
+        leader.timeout_s = 0.5
+        started = time.monotonic()
+        shared.give(slice(0, BATCH // 2))
+        learner.update(batches[0].clone())
+        shared.give(slice(0, BATCH))
+        learner.update(batches[1].clone())
+        assert leader.stats["replica_shares_missed"] == 1 and time.monotonic() - started < 5
+        assert leader.members == []  # the second update: on the whole batch, nobody waited for
+        # Back, the replica is out of step (behind); the learner sends its state after the backoff and both
+        # are equal again after the next updates.
+        leader.left_out.clear()
+        leader.timeout_s = 20.0
+        stop.clear()
+        thread = threading.Thread(target=follow, daemon=True)
+        thread.start()
+        shared.give(slice(0, BATCH // 2))
+        for batch in batches[2:4]:
+            learner.update(batch.clone())
+        assert _poll(lambda: replica.num_updates == learner.num_updates), (replica.num_updates, learner.num_updates)
+        stop.set()
+        thread.join(timeout=10)
+        assert state_digest(replica) == state_digest(learner)
+        assert leader.stats["replica_states_sent"] == 2
+    finally:
+        replica_node.close()
+        leader_node.close()
+
+
+def test_a_gradient_on_another_replicas_key_is_refused(zenoh_pair):
+    listen, connect = zenoh_pair
+    keys = Keys("dpkey")
+    torch.manual_seed(0)
+    learner = SacAgent(ENV, ENCODER, LEARNER)
+    leader_node = Node("learner", "learner-0", keys, listen)
+    other = Node("replica", "replica-2", keys, connect)
+    try:
+        leader = ReplicaLeader(leader_node, learner)
+        forged = Message("gradient", {"epoch": leader.epoch, "update": 0, "phase": 0, "sender": "replica-1",
+                                      "count": 4}, {"flat": np.zeros(8, np.float32)})
+        other.session.put(keys.replica_gradient("replica-2"), encode(forged))
+        assert _poll(lambda: leader_node.rejections.rejected >= 1, 10)
+        assert leader._grads == {}
+    finally:
+        other.close()
+        leader_node.close()
