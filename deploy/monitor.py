@@ -220,7 +220,8 @@ class RunMonitor:
             f"env {int(s['env_steps'])} ({s['env_steps_per_s']:.0f}/s) upd/s {s['updates_per_s']:.1f} "
             f"replay {int(s['replay_size'])} lag {s['policy_lag']:.1f} "
             # The actors' newest 200 episodes (exploring, older policies): it lags the validation (val).
-            f"actors' succ {s['success_rate']:.2f} coll {s['collision_rate']:.2f}" + ("" if val != val else f" val {val:.2f}")
+            f"actors' succ {s['success_rate']:.2f} coll {s['collision_rate']:.2f}"
+            + ("" if val != val else f" val {val:.2f}")
             + f" actors {int(s['actors_alive'])}" + ("" if cpu != cpu else f" learner cpu {cpu:.2f}")
             + self.reward_text(s), refresh=False)
         self.bar.refresh()

@@ -283,11 +283,13 @@ class LearnerLoop:
 def run_learner(agent: AgentBase, make_worker: MakeWorker, cfg: LearnerLoopConfig, run_dir: Path, keys: Keys,
                 zenoh_cfg: ZenohConfig, resume: bool = False, reward: RewardPlan | None = None,
                 torch_threads: int = 1, hooks: tuple[Callable[[LearnerLoop], None], ...] = (),
-                node_id: str = "learner-0") -> int:
+                node_id: str = "learner-0", replica_timeout_s: float | None = None) -> int:
     """``navistar learner``: the learner of a cluster, until the budget or the supervisor's stop.
 
     ``agent`` and ``make_worker`` come from the run's method builder (navistar.builders): ``make_worker(agent,
-    node)`` returns the worker and the Zenoh source it reads from (closed at the end)."""
+    node)`` returns the worker and the Zenoh source it reads from (closed at the end). ``replica_timeout_s``:
+    share the updates with data-parallel replicas (learner/replicas.py), waiting this long for each at most;
+    None: the learner alone."""
     from torch.utils.tensorboard import SummaryWriter
 
     from runtime.node import Node
@@ -298,6 +300,12 @@ def run_learner(agent: AgentBase, make_worker: MakeWorker, cfg: LearnerLoopConfi
     last = run_dir / "checkpoints" / "last.pt"
     node = Node("learner", node_id, keys, zenoh_cfg)
     worker, source = make_worker(agent, node)
+    leader = None
+    if replica_timeout_s is not None:
+        from learner.replicas import ReplicaLeader
+
+        leader = ReplicaLeader(node, agent, timeout_s=replica_timeout_s)
+        hooks = (*hooks, lambda loop: loop.hook_stats.update(leader.stats))  # replicas, missed shares, states
     writer = GuardedWriter(SummaryWriter(str(run_dir / "tb")), reopen=lambda: tensorboard_writer(run_dir / "tb"))
     loop = LearnerLoop(agent, worker, cfg, last, node.report, node.rejections.reject, reward=reward,
                        reward_weights=ZenohWeightsSource(node, "reward") if reward is not None else None,
@@ -314,6 +322,12 @@ def run_learner(agent: AgentBase, make_worker: MakeWorker, cfg: LearnerLoopConfi
         failed = err
         log.error("learner stopped: %s (the previous checkpoint, if any, is intact)", err)
     finally:
+        if leader is not None:
+            from learner.replicas import state_digest
+
+            log.info("learner at update %d: state digest %s (replicas that stayed in step hold the same)",
+                     agent.num_updates, state_digest(agent))
+            leader.close()
         source.close()
         writer.close()
         node.report("stopped", loop.stats(), force=True)

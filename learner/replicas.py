@@ -200,6 +200,7 @@ class ReplicaLeader:
         self.epoch = f"{node.id}.{secrets.token_hex(4)}"
         self.live: set[str] = set()
         self.synced: set[str] = set()  # live replicas holding this epoch's state as of the last update
+        self.asking: set[str] = set()  # replicas whose status asks for the state (listening, not in step)
         self.left_out: dict[str, tuple[float, float]] = {}  # replica -> (until, backoff) after a missed deadline
         self.members: list[str] = []
         self.sharing = False
@@ -232,17 +233,24 @@ class ReplicaLeader:
             else:
                 self.live.discard(replica)
                 self.synced.discard(replica)
+                self.asking.discard(replica)
+                self.left_out.pop(replica, None)
             self._cond.notify_all()
 
     def _on_status(self, sample) -> None:
         message = self.node.status_from(sample)
         if message is None:
             return
-        stats = message.meta.get("stats", {})
-        # A replica that saw a share at or after our last state and could not use it needs a new one.
-        if stats.get("needs_state", 0.0) == 1.0 and stats.get("seen_update", -1.0) >= self.state_version:
-            with self._cond:
-                self.synced.discard(message.meta["id"])
+        stats, replica = message.meta.get("stats", {}), message.meta["id"]
+        if stats.get("needs_state", 0.0) != 1.0:
+            return
+        with self._cond:
+            # A replica asks once it listens (its token alone may come before its subscriptions); one in step
+            # asks again only if it saw a share at or after our last state and could not use it (an older
+            # status, sent before that state reached it, is no request).
+            if replica not in self.synced or stats.get("seen_update", -1.0) >= self.state_version:
+                self.synced.discard(replica)
+                self.asking.add(replica)
 
     def _on_gradient(self, sample) -> None:
         message = self.node.rejections.decode(sample.payload.to_bytes(), "gradient")
@@ -270,10 +278,12 @@ class ReplicaLeader:
             self.update_index, self.phase = updates, 0
             for old in [k for k in self._grads if k[0] < updates]:
                 del self._grads[old]
-            waiting = {r for r in self.live - self.synced if self.left_out.get(r, (0.0, 0.0))[0] <= now}
+            waiting = {r for r in (self.asking & self.live) - self.synced
+                       if self.left_out.get(r, (0.0, 0.0))[0] <= now}
             reset = self.agent.critic_resets != self.resets_sent
             if reset or (waiting and now - self.last_state_at >= self.state_every_s):
                 self.synced |= waiting
+                self.asking -= waiting
                 if self.synced:
                     self._send_state(updates)
                 self.resets_sent = self.agent.critic_resets
@@ -339,11 +349,16 @@ class ReplicaLeader:
 
     def _leave_out(self, member: str) -> None:
         self.stats["replica_shares_missed"] += 1
-        backoff = min(2 * self.left_out.get(member, (0.0, self.timeout_s / 2))[1], MAX_BACKOFF_S)
-        self.left_out[member] = (time.monotonic() + backoff, backoff)
         self.members.remove(member)  # its later phases of this update are not waited for either
         with self._cond:
             self.synced.discard(member)
+            gone = member not in self.live
+        if gone:  # it died: whoever comes back under its id is a new process, sent the state when it appears
+            log.warning("replica %s left during update %d", member, self.update_index)
+            return
+        # Alive but late (slow, stuck, on a slow link): waiting for it every update would slow every update.
+        backoff = min(2 * self.left_out.get(member, (0.0, self.timeout_s / 2))[1], MAX_BACKOFF_S)
+        self.left_out[member] = (time.monotonic() + backoff, backoff)
         log.warning("replica %s missed update %d (left out for %.0f s; it rejoins with the learner's state)",
                     member, self.update_index, backoff)
 
@@ -371,6 +386,8 @@ class ReplicaFollower:
         node.subscribe(self.keys.replica_batch(node.id), self._on_batch)
         node.subscribe(self.keys.replica_average, self._on_average)
         node.subscribe(self.keys.replica_state, self._on_state)
+        node.subscribe(self.keys.status("learner"), self._on_learner_status)
+        self.learner_updates = -1.0  # the learner's update count, from its status: a left-out replica sees it pass
         agent.grad_reduce = self.reduce
 
     def _decode(self, sample, kind: str) -> Message | None:
@@ -402,10 +419,19 @@ class ReplicaFollower:
                     self._states = {message.meta["epoch"]: message}  # an older epoch's is of no use any more
                 self._cond.notify_all()
 
+    def _on_learner_status(self, sample) -> None:
+        message = self.node.status_from(sample)
+        if message is not None:
+            self.learner_updates = message.meta.get("stats", {}).get("updates", self.learner_updates)
+
     def step(self, wait_s: float = 0.5) -> bool:
         """One update if a share came (False: none, or this replica is out of step and waits for a state)."""
         with self._cond:
             if not self._batches and not self._cond.wait_for(lambda: bool(self._batches), wait_s):
+                if not self.needs_state and self.learner_updates > self.agent.num_updates + 1:
+                    # No share, and the learner updates on: it left this replica out (late, or its state lost).
+                    self._need_state(f"the learner is at update {self.learner_updates:.0f}, this replica at "
+                                     f"{self.agent.num_updates}")
                 return False
             message = self._batches.popleft()
         epoch, update, state = (message.meta[k] for k in ("epoch", "update", "state"))
@@ -487,14 +513,19 @@ def run_replica(agent, keys: Keys, zenoh_cfg: ZenohConfig, node_id: str, timeout
         torch.set_num_threads(torch_threads)
     node = Node("replica", node_id, keys, zenoh_cfg)
     follower = ReplicaFollower(node, agent, timeout_s)
-    log.info("replica %s: waiting for the learner's shares", node_id)
+    follower.report(force=True)  # listening: asks the learner for its state
+    log.info("replica %s: waiting for the learner's state", node_id)
     try:
         while not node.stop.is_set():
             follower.step()
             follower.report()
+        # The learner's last shares may have come with the stop (its averages are out before it steps): take them.
+        follower.average_timeout_s = 2.0
+        while follower.step(wait_s=0.2):
+            pass
     finally:
-        log.info("replica %s stopped after %d updates (%d its own shares) at update %d: state digest %s",
-                 node_id, agent.num_updates, follower.updates, agent.num_updates, state_digest(agent))
+        log.info("replica %s stopped at update %d (%d shares of its own): state digest %s", node_id,
+                 agent.num_updates, follower.updates, state_digest(agent))
         node.report("stopped", {"updates": float(agent.num_updates)}, force=True)
         node.close()
     return 0

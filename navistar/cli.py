@@ -251,12 +251,13 @@ def _add_prepare_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def _add_role_parsers(sub: argparse._SubParsersAction) -> None:
-    """replay, learner, actor, reward-model, teacher: one parser each, the same options."""
+    """replay, learner, actor, reward-model, teacher, replica: one parser each, the same options."""
     for role, text in (("replay", "the replay service (stores transitions, serves sample batches)"),
                        ("learner", "the SAC learner (samples from replay, publishes policy weights)"),
                        ("actor", "an actor (steps environments, streams transitions)"),
                        ("reward-model", "the reward model (segments, preference queries, labels, reward weights)"),
-                       ("teacher", "the scripted teacher (a preference source labelling by social ground truth)")):
+                       ("teacher", "the scripted teacher (a preference source labelling by social ground truth)"),
+                       ("replica", "a data-parallel SAC replica (takes a share of each update, learner/replicas.py)")):
         rp = sub.add_parser(role, help=f"run {text} of a distributed run",
                             description=f"Run {text}. It reads RUN_DIR/config.json (written by navistar train) "
                                         "and joins the run's Zenoh network at --connect.")
@@ -277,6 +278,10 @@ def _add_role_parsers(sub: argparse._SubParsersAction) -> None:
             rp.add_argument("--id", default="actor-0", help="actor id, unique within the run (default actor-0)")
         if role == "teacher":
             rp.add_argument("--id", default="teacher-0", help="source id recorded with its labels (default teacher-0)")
+        if role == "replica":
+            rp.add_argument("--id", default="replica-remote-0",
+                            help="replica id, unique within the run (default replica-remote-0: the first of the "
+                                 "cluster.remote_replicas credentials made for other machines)")
         if role == "learner":
             rp.add_argument("--resume", action="store_true", help="start from RUN_DIR/checkpoints/last.pt")
         rp.set_defaults(func=cmd_role)

@@ -113,6 +113,14 @@ class TrainConfig(Config):
                 raise ConfigError(f"reward.kind: learner.algorithm=ppo (the STAR+PPO baseline) trains on the "
                                   f"handcrafted reward only, got {self.reward.kind!r}; add "
                                   "--set reward.kind=handcrafted")
+        if self.cluster.data_parallel:
+            if self.learner.algorithm != "sac" or self.encoder.is_value_network:
+                raise ConfigError(f"cluster.learner_replicas: data-parallel replicas split SAC's updates; this run "
+                                  f"trains {self.learner.algorithm if self.learner.algorithm != 'sac' else ''}"
+                                  f"{self.encoder.kind if self.encoder.is_value_network else ''} (set "
+                                  "cluster.learner_replicas=0 and cluster.remote_replicas=0)")
+            self._require(self.learner.batch_size >= 2, "learner.batch_size",
+                          "must be >= 2 to share an update with a replica")
         self._check_protocol_limits()
 
     def _check_protocol_limits(self) -> None:

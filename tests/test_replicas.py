@@ -95,7 +95,7 @@ def test_the_learner_state_travels_whole_and_refuses_another_architecture():
     fresh.update(batch)
     assert state_digest(fresh) == state_digest(trained)
     other = SacAgent(ENV, EncoderConfig(kind="star", star=StarConfig(d_model=8, num_heads=2, ff_dim=16)), LEARNER)
-    with pytest.raises(ValueError, match="learner_state: .* is .*this agent's"):
+    with pytest.raises(ValueError, match=r"learner_state: .* is .*this agent's"):
         load_state_arrays(other, message.arrays, 3)
     with pytest.raises(ValueError, match="missing"):
         load_state_arrays(fresh, {k: v for k, v in message.arrays.items() if not k.startswith("loss.")}, 3)
@@ -137,16 +137,18 @@ def test_a_learner_and_a_replica_take_one_learners_update_and_a_late_replica_cat
     try:
         leader = ReplicaLeader(leader_node, learner, timeout_s=20.0, state_every_s=0.0)
         follower = ReplicaFollower(replica_node, replica, timeout_s=20.0)
+        follower.report(force=True)  # listening: asks for the learner's state
         stop = threading.Event()
 
         def follow() -> None:
             shared.give(slice(BATCH // 2, BATCH))
             while not stop.is_set():
                 follower.step(wait_s=0.1)
+                follower.report()
 
         thread = threading.Thread(target=follow, daemon=True)
         thread.start()
-        assert _poll(lambda: "replica-1" in leader.live), "the learner never saw the replica's liveliness token"
+        assert _poll(lambda: "replica-1" in leader.asking), "the learner never heard the replica ask for its state"
         shared.give(slice(0, BATCH // 2))
         for batch in batches:
             learner.update(batch.clone())
@@ -167,17 +169,20 @@ def test_a_learner_and_a_replica_take_one_learners_update_and_a_late_replica_cat
         learner.update(batches[0].clone())
         shared.give(slice(0, BATCH))
         learner.update(batches[1].clone())
+        learner.update(batches[2].clone())
         assert leader.stats["replica_shares_missed"] == 1 and time.monotonic() - started < 5
-        assert leader.members == []  # the second update: on the whole batch, nobody waited for
-        # Back, the replica is out of step (behind); the learner sends its state after the backoff and both
-        # are equal again after the next updates.
+        assert leader.members == []  # the later updates: on the whole batch, nobody waited for
+        # Back, the replica takes the share it had (update 5: its averages are out) and then sees from the
+        # learner's status that it was left behind: it asks, is sent the state, and both are equal again.
+        leader_node.report("running", {"updates": float(learner.num_updates)}, force=True)
         leader.left_out.clear()
         leader.timeout_s = 20.0
         stop.clear()
         thread = threading.Thread(target=follow, daemon=True)
         thread.start()
+        assert _poll(lambda: "replica-1" in leader.asking), (replica.num_updates, follower.learner_updates)
         shared.give(slice(0, BATCH // 2))
-        for batch in batches[2:4]:
+        for batch in batches[3:5]:
             learner.update(batch.clone())
         assert _poll(lambda: replica.num_updates == learner.num_updates), (replica.num_updates, learner.num_updates)
         stop.set()
@@ -206,3 +211,54 @@ def test_a_gradient_on_another_replicas_key_is_refused(zenoh_pair):
     finally:
         other.close()
         leader_node.close()
+
+
+def _digests(text: str, pattern: str) -> list[tuple[int, str]]:
+    import re
+
+    return [(int(u), d) for u, d in re.findall(pattern, text)]
+
+
+def test_navistar_train_with_a_replica_that_is_killed_ends_in_step_with_the_learner(tmp_path):
+    """The cluster starts a replica beside the learner; SIGKILLed mid-run it is restarted, is sent the learner's
+    state and takes shares again; at the end the learner and the replica hold the same state, and the run
+    tests like any other. The serial placement refuses replicas in one line."""
+    import os
+    import signal
+
+    from navistar.cluster import launch
+    from navistar.runners.serial import train as train_serial
+    from runtime.config import ConfigError
+    from tests.conftest import processes_mentioning, tiny
+
+    run_dir = tmp_path / "run"
+    cfg = tiny(total_env_steps=3000, updates_per_step=0.25).with_overrides(
+        ["cluster.learner_replicas=1", "cluster.warm_spares=0"])
+    with pytest.raises(ConfigError, match="cluster.learner_replicas: data-parallel replicas are processes"):
+        train_serial(cfg, tmp_path / "serial", progress=False)
+    killed: list[int] = []
+
+    def killer() -> None:
+        log = run_dir / "logs" / "replica-1.log"
+        if _poll(lambda: log.exists() and "holds the learner's state" in log.read_text(), 120):
+            time.sleep(2.0)  # a few shares in
+            killed.extend(p for p in processes_mentioning(f"{run_dir} --run-id dp")
+                          if p in processes_mentioning("replica --connect"))
+            for pid in killed:
+                os.kill(pid, signal.SIGKILL)
+
+    thread = threading.Thread(target=killer, daemon=True)
+    thread.start()
+    code, summary = launch(cfg, run_dir, run_id="dp", progress=False)
+    thread.join(timeout=5)
+    assert code == 0 and killed, (code, killed)
+    assert summary["restarts"] >= 1
+    learner_log = (run_dir / "logs" / "learner.log").read_text()
+    replica_log = (run_dir / "logs" / "replica-1.log").read_text()
+    (learner_end,) = _digests(learner_log, r"learner at update (\d+): state digest (\w+)")
+    ends = _digests(replica_log, r"stopped at update (\d+) \(\d+ shares of its own\): state digest (\w+)")
+    assert ends and ends[-1] == learner_end, (ends, learner_end)  # the restarted replica, in step at the end
+    assert replica_log.count("holds the learner's state") >= 2  # joined, then rejoined after the kill
+    shares = [int(n) for n in __import__("re").findall(r"\((\d+) shares of its own\)", replica_log)]
+    assert shares[-1] > 0, replica_log[-2000:]
+    assert processes_mentioning(str(run_dir)) == []

@@ -67,6 +67,7 @@ def run_members(cfg: TrainConfig) -> list[tuple[str, str]]:
     members = local_roles(cfg)
     members += [("actor", f"actor-remote-{i}") for i in range(cfg.cluster.remote_actors)]
     members += [("source", f"human-{i}") for i in range(cfg.cluster.remote_sources)]
+    members += [("replica", f"replica-remote-{i}") for i in range(cfg.cluster.remote_replicas)]
     return members
 
 
@@ -128,8 +129,8 @@ def _role_process(role: str, node_id: str, common: list[str], resume: bool, logs
         return RoleProcess(role, node_id, role_argv("learner", *common, *(["--resume"] if resume else [])),
                            restart=False, log_path=logs / "learner.log",
                            restart_argv=role_argv("learner", *common, "--resume"))  # after a kill: from its checkpoint
-    if role == "actor":
-        return RoleProcess(role, node_id, role_argv("actor", *common, "--id", node_id), restart=True,
+    if role in ("actor", "replica"):  # a replica restarted comes back with the learner's state
+        return RoleProcess(role, node_id, role_argv(role, *common, "--id", node_id), restart=True,
                            log_path=logs / f"{node_id}.log")
     command = ROLE_COMMANDS[role]
     return RoleProcess(role, node_id, role_argv(command, *common), restart=True, log_path=logs / f"{command}.log")
@@ -137,7 +138,7 @@ def _role_process(role: str, node_id: str, common: list[str], resume: bool, logs
 
 # The ``navistar`` command of each protocol role (the actors' and the learner's: their own).
 ROLE_COMMANDS = {"replay": "replay", "learner": "learner", "actor": "actor", "reward": "reward-model",
-                 "source": "teacher"}
+                 "source": "teacher", "replica": "replica"}
 
 
 def launch(cfg: TrainConfig, run_dir: Path, run_id: str, resume: bool = False, progress: bool = True,

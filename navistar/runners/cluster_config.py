@@ -73,6 +73,21 @@ class ClusterConfig(Config):
     remote_sources: int = field(
         default=2, metadata=doc("credentials made for preference sources on other machines: ids human-0 ...")
     )
+    learner_replicas: int = field(
+        default=0,
+        metadata=doc("data-parallel SAC replica processes started beside the learner (ids replica-1 ...): each "
+                     "update's batch is split among the learner and the replicas that hold its state, and all "
+                     "step with the average of their gradients (learner/replicas.py; a gain only where each has "
+                     "its own cores: docs/learner.md); 0 = the learner alone"),
+    )
+    remote_replicas: int = field(
+        default=0, metadata=doc("credentials made for data-parallel replicas on other machines: ids "
+                                "replica-remote-0 ... (`navistar replica --id replica-remote-0`)")
+    )
+    replica_timeout_s: float = field(
+        default=10.0, metadata=doc("the longest the learner waits for a replica's gradient before it steps "
+                                   "without that share and leaves the replica out for a while (s)")
+    )
 
     def validate(self) -> None:
         self._require(self.num_actors >= 0, "num_actors", "must be >= 0")
@@ -99,10 +114,18 @@ class ClusterConfig(Config):
         self._require(self.max_restarts >= 0, "max_restarts", "must be >= 0")
         self._require(self.remote_actors >= 0, "remote_actors", "must be >= 0")
         self._require(self.remote_sources >= 0, "remote_sources", "must be >= 0")
+        self._require(0 <= self.learner_replicas <= 64, "learner_replicas", "must be in [0, 64]")
+        self._require(0 <= self.remote_replicas <= 64, "remote_replicas", "must be in [0, 64]")
+        self._require(self.replica_timeout_s > 0, "replica_timeout_s", "must be > 0")
         self._require(self.security == "on" or loopback, "security",
                       f"off would open the run to anyone who reaches {self.listen}; keep it on beyond loopback")
         self._require(self.count_refusals != "on" or self.security == "on", "count_refusals",
                       "on needs security=on (without access control and credentials nothing is refused)")
+
+    @property
+    def data_parallel(self) -> bool:
+        """Whether the learner shares its updates with replicas (local or on other machines)."""
+        return self.learner_replicas + self.remote_replicas > 0
 
     @property
     def counts_refusals(self) -> bool:

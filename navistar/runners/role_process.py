@@ -27,7 +27,8 @@ if TYPE_CHECKING:
     from runtime.session import ZenohConfig
 
 # The protocol role (protocol/access.py) and the fixed id of each role command.
-CLI_ROLES = {"replay": "replay", "learner": "learner", "actor": "actor", "reward-model": "reward", "teacher": "source"}
+CLI_ROLES = {"replay": "replay", "learner": "learner", "actor": "actor", "reward-model": "reward", "teacher": "source",
+             "replica": "replica"}
 ROLE_IDS = {"replay": "replay-0", "learner": "learner-0", "reward-model": "reward-0"}
 
 
@@ -35,14 +36,14 @@ ROLE_IDS = {"replay": "replay-0", "learner": "learner-0", "reward-model": "rewar
 class RoleStart:
     """What the command line says of a role process."""
 
-    command: str  # the role's command: replay, learner, actor, reward-model or teacher
+    command: str  # the role's command: replay, learner, actor, reward-model, teacher or replica
     run_dir: Path
     connect: Sequence[str] = ()  # the router's endpoints
     config: str | None = None  # the run config, if not RUN_DIR/config.json
     run_id: str | None = None  # the run's Zenoh id (default: the run folder's name)
     connect_timeout: float = 60.0
     credentials: str | None = None  # default: RUN_DIR/secrets/<role>.<id>.json when it exists
-    node_id: str | None = None  # --id of an actor or a teacher (the others have a fixed one: ROLE_IDS)
+    node_id: str | None = None  # --id of an actor, a teacher or a replica (the others have a fixed one: ROLE_IDS)
     resume: bool = False  # the learner's --resume
 
 
@@ -126,7 +127,19 @@ def _learner(start: RoleStart, cfg: TrainConfig, method: MethodBuilder, keys: Ke
     return run_learner(agent, lambda agent, node: method.make_cluster_worker(agent, node, cfg),
                        roles.learner_loop_config(cfg), start.run_dir, keys, zcfg, resume=start.resume,
                        reward=roles.reward_plan(cfg), torch_threads=cfg.cluster.learner_torch_threads,
-                       hooks=(validation,))
+                       hooks=(validation,),
+                       replica_timeout_s=cfg.cluster.replica_timeout_s if cfg.cluster.data_parallel else None)
+
+
+def _replica(start: RoleStart, cfg: TrainConfig, method: MethodBuilder, keys: Keys, zcfg: ZenohConfig) -> int:
+    from learner.replicas import run_replica
+
+    if not cfg.cluster.data_parallel:
+        raise ConfigError("navistar replica: this run shares no updates (cluster.learner_replicas and "
+                          "cluster.remote_replicas are 0 in its config), so its learner would never use a replica")
+    agent = method.make_agent(cfg.env, cfg.encoder, cfg.learner, cfg.seed)  # its weights come from the learner
+    return run_replica(agent, keys, zcfg, str(start.node_id), timeout_s=cfg.cluster.replica_timeout_s,
+                       torch_threads=cfg.cluster.learner_torch_threads)
 
 
 def _reward_model(start: RoleStart, cfg: TrainConfig, method: MethodBuilder, keys: Keys, zcfg: ZenohConfig) -> int:
@@ -155,4 +168,5 @@ def _actor(start: RoleStart, cfg: TrainConfig, method: MethodBuilder, keys: Keys
 
 
 _ROLE_MAINS: dict[str, Callable[[RoleStart, TrainConfig, MethodBuilder, Keys, ZenohConfig], int]] = {
-    "replay": _replay, "learner": _learner, "reward-model": _reward_model, "teacher": _teacher, "actor": _actor}
+    "replay": _replay, "learner": _learner, "reward-model": _reward_model, "teacher": _teacher, "actor": _actor,
+    "replica": _replica}

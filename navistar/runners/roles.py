@@ -22,10 +22,11 @@ if TYPE_CHECKING:
 
 
 def local_roles(cfg: TrainConfig) -> list[tuple[str, str]]:
-    """The (protocol role, id) of every role a placement runs for ``cfg``: the replay, the learner,
-    ``cluster.num_actors`` actors and, when the method uses one, the reward model with (unless people label)
-    its scripted teacher."""
+    """The (protocol role, id) of every role a placement runs for ``cfg``: the replay, the learner, its
+    ``cluster.learner_replicas`` data-parallel replicas (cluster only), ``cluster.num_actors`` actors and, when the
+    method uses one, the reward model with (unless people label) its scripted teacher."""
     roles = [("replay", "replay-0"), ("learner", "learner-0")]
+    roles += [("replica", f"replica-{i + 1}") for i in range(cfg.cluster.learner_replicas)]
     roles += [("actor", f"actor-{i}") for i in range(cfg.cluster.num_actors)]
     if run_builder(cfg).uses_reward_model(cfg):
         roles.append(("reward", "reward-0"))

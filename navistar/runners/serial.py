@@ -63,6 +63,10 @@ def _check_serial(config: TrainConfig) -> None:
     if config.cluster.num_actors < 1:
         raise ConfigError("cluster.num_actors: a serial run has no remote actors; it needs at least 1 (each steps "
                           "num_envs environments in this process)")
+    if config.cluster.data_parallel:
+        raise ConfigError("cluster.learner_replicas: data-parallel replicas are processes beside the learner (each "
+                          "on its own cores); a serial run has one process: use the cluster (navistar train "
+                          "without --serial), or set cluster.learner_replicas=0 and cluster.remote_replicas=0")
     if ("reward", "reward-0") in local_roles(config) and not config.reward.scripted_teacher:
         raise ConfigError("reward.scripted_teacher: a serial run has no other preference source (nobody could "
                           "label, and the learner would wait for its first reward forever); use the cluster "
