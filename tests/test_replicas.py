@@ -234,7 +234,7 @@ def test_navistar_train_with_a_replica_that_is_killed_ends_in_step_with_the_lear
     run_dir = tmp_path / "run"
     cfg = tiny(total_env_steps=3000, updates_per_step=0.25).with_overrides(
         ["cluster.learner_replicas=1", "cluster.warm_spares=0"])
-    with pytest.raises(ConfigError, match="cluster.learner_replicas: data-parallel replicas are processes"):
+    with pytest.raises(ConfigError, match=r"cluster\.learner_replicas: data-parallel replicas are processes"):
         train_serial(cfg, tmp_path / "serial", progress=False)
     killed: list[int] = []
 
