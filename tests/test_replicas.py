@@ -262,3 +262,15 @@ def test_navistar_train_with_a_replica_that_is_killed_ends_in_step_with_the_lear
     shares = [int(n) for n in __import__("re").findall(r"\((\d+) shares of its own\)", replica_log)]
     assert shares[-1] > 0, replica_log[-2000:]
     assert processes_mentioning(str(run_dir)) == []
+
+
+def test_replicas_are_refused_where_no_sac_update_can_be_shared():
+    from navistar.training import TrainConfig
+    from runtime.config import ConfigError
+
+    for preset in ("quick-ppo", "quick-cadrl"):
+        with pytest.raises(ConfigError, match=r"cluster\.learner_replicas: data-parallel replicas split SAC"):
+            TrainConfig.preset(preset).with_overrides(["cluster.remote_replicas=2"])
+    with pytest.raises(ConfigError, match=r"cluster\.learner_replicas: must be in \[0, 64\]"):
+        TrainConfig.quick().with_overrides(["cluster.learner_replicas=-1"])
+    assert TrainConfig.quick().with_overrides(["cluster.learner_replicas=2"]).cluster.data_parallel
