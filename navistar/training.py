@@ -119,8 +119,10 @@ class TrainConfig(Config):
                                   f"trains {self.learner.algorithm if self.learner.algorithm != 'sac' else ''}"
                                   f"{self.encoder.kind if self.encoder.is_value_network else ''} (set "
                                   "cluster.learner_replicas=0 and cluster.remote_replicas=0)")
-            self._require(self.learner.batch_size >= 2, "learner.batch_size",
-                          "must be >= 2 to share an update with a replica")
+            replicas = self.cluster.learner_replicas + self.cluster.remote_replicas
+            self._require(self.learner.batch_size > replicas, "learner.batch_size",
+                          f"must exceed the {replicas} replicas (cluster.learner_replicas + remote_replicas), so "
+                          "that each gets a share")
         self._check_protocol_limits()
 
     def _check_protocol_limits(self) -> None:

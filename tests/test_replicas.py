@@ -274,3 +274,12 @@ def test_replicas_are_refused_where_no_sac_update_can_be_shared():
     with pytest.raises(ConfigError, match=r"cluster\.learner_replicas: must be in \[0, 64\]"):
         TrainConfig.quick().with_overrides(["cluster.learner_replicas=-1"])
     assert TrainConfig.quick().with_overrides(["cluster.learner_replicas=2"]).cluster.data_parallel
+
+
+def test_every_replica_needs_a_share_of_the_batch():
+    from navistar.training import TrainConfig
+    from runtime.config import ConfigError
+
+    with pytest.raises(ConfigError, match=r"learner\.batch_size: must exceed the 4 replicas"):
+        TrainConfig.quick().with_overrides(["cluster.learner_replicas=1", "cluster.remote_replicas=3",
+                                            "learner.batch_size=4"])
