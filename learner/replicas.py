@@ -42,6 +42,7 @@ from runtime.session import ZenohConfig
 log = logging.getLogger("navistar.replicas")
 
 STATE_EVERY_S = 1.0  # the most often a learner sends its state (joins, resyncs); a critic reset sends at once
+DIGEST_EVERY = 100  # updates between the learner's state digests in a share (a member that drifted resyncs)
 MAX_BACKOFF_S = 60.0  # the longest a replica that missed a deadline is left out
 OPTIMISERS = ("actor_optim", "critic_optim", "alpha_optim")
 
@@ -260,7 +261,8 @@ class ReplicaLeader:
         if meta["epoch"] != self.epoch:
             return  # for a learner process before this one: nothing to do with it
         with self._cond:
-            if meta["update"] >= self.update_index:
+            # Only this update's, from its members: anything else is late (ignored) or would pile up unread.
+            if meta["update"] == self.update_index and meta["sender"] in self.members:
                 self._grads[(meta["update"], meta["phase"])][meta["sender"]] = message
                 self._cond.notify_all()
 
@@ -268,8 +270,6 @@ class ReplicaLeader:
     def _send_state(self, updates: int) -> None:
         self._state.put(encode(Message("learner_state", {"epoch": self.epoch, "version": updates},
                                        state_arrays(self.agent))))
-        self.state_version, self.last_state_at = updates, time.monotonic()
-        self.resets_sent = self.agent.critic_resets
         self.stats["replica_states_sent"] += 1
 
     def share_batch(self, batch: TensorDictBase, reward: torch.Tensor) -> tuple[TensorDictBase, torch.Tensor]:
@@ -281,27 +281,32 @@ class ReplicaLeader:
             waiting = {r for r in (self.asking & self.live) - self.synced
                        if self.left_out.get(r, (0.0, 0.0))[0] <= now}
             reset = self.agent.critic_resets != self.resets_sent
-            if reset or (waiting and now - self.last_state_at >= self.state_every_s):
-                self.synced |= waiting
-                self.asking -= waiting
-                if self.synced:
-                    self._send_state(updates)
+            send = (reset or (waiting and now - self.last_state_at >= self.state_every_s)) \
+                and bool(self.synced | waiting)
+            if reset or send:
+                self.synced |= waiting if send else set()
+                self.asking -= waiting if send else set()
                 self.resets_sent = self.agent.critic_resets
+            if send:
+                self.state_version, self.last_state_at = updates, now
             self.members = sorted(self.synced)[:batch.batch_size[0] - 1]
+        if send:  # outside the lock: a big state must not hold up the Zenoh callbacks
+            self._send_state(updates)
         self.stats["replicas"] = float(len(self.members))
         self.sharing = bool(self.members)  # every phase of a shared update gets an average, even if all missed
         if not self.members:
             return batch, reward
         sizes = share_sizes(batch.batch_size[0], len(self.members))
         self.shares = {self.node.id: sizes[0]}
+        meta = {"epoch": self.epoch, "update": updates, "state": max(self.state_version, 0)}
+        if updates % DIGEST_EVERY == 0:  # the members check that they still hold what this learner holds
+            meta["digest"] = state_digest(self.agent)
         lo = sizes[0]
         for member, size in zip(self.members, sizes[1:], strict=True):
             pub = self._batch_pubs.get(member)
             if pub is None:
                 pub = self._batch_pubs[member] = self.node.publisher(self.keys.replica_batch(member))
-            pub.put(encode(Message("replica_batch", {"epoch": self.epoch, "update": updates,
-                                                     "state": max(self.state_version, 0)},
-                                   share_arrays(batch, reward, lo, lo + size))))
+            pub.put(encode(Message("replica_batch", meta, share_arrays(batch, reward, lo, lo + size))))
             self.shares[member] = size
             lo += size
         self.stats["replica_updates"] += 1
@@ -338,27 +343,27 @@ class ReplicaLeader:
             if message is None:
                 self._leave_out(member)
                 continue
-            parts.append((self.shares[member], torch.from_numpy(np.array(flat, dtype=np.float32))))
+            parts.append((self.shares[member], torch.from_numpy(np.array(flat, dtype=np.float32)).to(own.device)))
             self.left_out.pop(member, None)
         average = weighted_average(parts)
         total = sum(count for count, _ in parts)
         self._average.put(encode(Message("gradient", {"epoch": self.epoch, "update": key[0], "phase": phase,
                                                       "sender": self.node.id, "count": total},
-                                         {"flat": average.numpy()})))
+                                         {"flat": average.cpu().numpy()})))
         _write_gradient(grads, average)
 
     def _leave_out(self, member: str) -> None:
         self.stats["replica_shares_missed"] += 1
-        self.members.remove(member)  # its later phases of this update are not waited for either
         with self._cond:
+            self.members.remove(member)  # its later phases of this update are not waited for either
             self.synced.discard(member)
             gone = member not in self.live
+            if not gone:  # alive but late (slow, stuck, a slow link): waiting for it every update slows them all
+                backoff = min(2 * self.left_out.get(member, (0.0, self.timeout_s / 2))[1], MAX_BACKOFF_S)
+                self.left_out[member] = (time.monotonic() + backoff, backoff)
         if gone:  # it died: whoever comes back under its id is a new process, sent the state when it appears
             log.warning("replica %s left during update %d", member, self.update_index)
             return
-        # Alive but late (slow, stuck, on a slow link): waiting for it every update would slow every update.
-        backoff = min(2 * self.left_out.get(member, (0.0, self.timeout_s / 2))[1], MAX_BACKOFF_S)
-        self.left_out[member] = (time.monotonic() + backoff, backoff)
         log.warning("replica %s missed update %d (left out for %.0f s; it rejoins with the learner's state)",
                     member, self.update_index, backoff)
 
@@ -373,6 +378,8 @@ class ReplicaFollower:
     def __init__(self, node, agent, timeout_s: float = 10.0) -> None:
         self.node, self.agent, self.keys = node, agent, node.keys
         self.average_timeout_s = 2 * timeout_s + 5.0  # the learner may wait timeout_s for another replica first
+        self.state_wait_s = timeout_s  # for a state that goes out just before its share (a big one takes a while)
+        self.loaded: tuple[str, int] = ("", -1)  # the (epoch, version) of the last state loaded
         self.epoch = ""  # the learner process whose state this replica holds ("": none yet)
         self.current: tuple[str, int] = ("", -1)
         self.phase, self.count = 0, 0
@@ -436,9 +443,18 @@ class ReplicaFollower:
             message = self._batches.popleft()
         epoch, update, state = (message.meta[k] for k in ("epoch", "update", "state"))
         self.seen_update = update
-        if (epoch, update) != (self.epoch, self.agent.num_updates) and not self._load_state(epoch, state, update):
+        in_step = (epoch, update) == (self.epoch, self.agent.num_updates)
+        # A state sent with this very share (a replica joined or resynced, or PEBBLE reset the critic): every
+        # member loads it, in step or not; the learner's state after a critic reset is not ours.
+        sent_now = state == update and (epoch, state) != self.loaded
+        if (sent_now or not in_step) and not self._load_state(epoch, state, update):
             self._need_state(f"a share of update {update} came while this replica is at "
-                             f"{self.agent.num_updates} of {self.epoch or 'no learner'}")
+                             f"{self.agent.num_updates} of {self.epoch or 'no learner'}"
+                             + (" (and its state did not)" if sent_now else ""))
+            return False
+        digest = message.meta.get("digest")
+        if digest is not None and digest != state_digest(self.agent):
+            self._need_state(f"its state differs from the learner's at update {update} (digest {digest})")
             return False
         batch, reward = share_from_message(message)
         self.current, self.phase, self.count = (epoch, update), 0, batch.batch_size[0]
@@ -451,13 +467,13 @@ class ReplicaFollower:
         self.updates += 1
         return True
 
-    def _load_state(self, epoch: str, version: int, update: int, wait_s: float = 2.0) -> bool:
+    def _load_state(self, epoch: str, version: int, update: int) -> bool:
         """Load the learner's state ``version`` of ``epoch`` if it is this share's (it goes out just before)."""
         if version != update:
             return False
         with self._cond:
             self._cond.wait_for(lambda: epoch in self._states and self._states[epoch].meta["version"] >= version,
-                                wait_s)
+                                self.state_wait_s)
             message = self._states.get(epoch)
         if message is None or message.meta["version"] != version:
             return False
@@ -466,14 +482,14 @@ class ReplicaFollower:
         except ValueError as err:
             self.node.rejections.reject("schema", str(err))
             return False
-        self.epoch = epoch
+        self.epoch, self.loaded = epoch, (epoch, version)
         log.info("replica %s: holds the learner's state at update %d (%s)", self.node.id, version, epoch)
         return True
 
     def _need_state(self, why: str) -> None:
         if not self.needs_state:
             log.warning("replica %s: out of step (%s); waiting for the learner's state", self.node.id, why)
-        self.needs_state, self.epoch = True, ""
+        self.needs_state, self.epoch, self.loaded = True, "", ("", -1)
         self.report(force=True)
 
     def reduce(self, params: list[torch.Tensor]) -> None:
@@ -483,7 +499,7 @@ class ReplicaFollower:
         grads, own = _flat_gradient(params)
         self._gradient.put(encode(Message("gradient", {"epoch": epoch, "update": update, "phase": phase,
                                                        "sender": self.node.id, "count": self.count},
-                                          {"flat": own.numpy()})))
+                                          {"flat": own.cpu().numpy()})))
         key = (epoch, update, phase)
         with self._cond:
             self._cond.wait_for(lambda: key in self._averages, self.average_timeout_s)
@@ -495,7 +511,7 @@ class ReplicaFollower:
         if flat.size != own.numel():
             self.node.rejections.reject("shape", f"an average of {flat.size} values for {own.numel()} parameters")
             raise ReplicaOutOfStepError("the learner's average has another size")
-        _write_gradient(grads, torch.from_numpy(np.array(flat, dtype=np.float32)))
+        _write_gradient(grads, torch.from_numpy(np.array(flat, dtype=np.float32)).to(own.device))
 
     def report(self, force: bool = False) -> None:
         self.node.report("waiting for the learner's state" if self.needs_state else "running",

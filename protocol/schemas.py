@@ -189,7 +189,9 @@ SCHEMAS: dict[str, Schema] = {
 SCHEMAS.update({
     s.type: s
     for s in [
-        Schema("replica_batch", {"epoch": ID, "update": VERSION, "state": VERSION},
+        Schema("replica_batch", {"epoch": ID, "update": VERSION, "state": VERSION,
+                                 "digest": Field(str, required=False, check=lambda v: len(v) <= 64,
+                                                 about="<= 64 characters")},
                SHARE_ARRAYS, about="learner -> one replica: its share of update `update`'s batch; `epoch` names "
                                    "the learner process, `state` the update of the newest learner_state"),
         Schema("gradient", {"epoch": ID, "update": VERSION, "phase": Field(int, min=0, max=1), "sender": ID,

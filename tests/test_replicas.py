@@ -55,6 +55,24 @@ class ThreadNoise:
         return out.to(dtype=dtype, device=device).clone()
 
 
+LOSS_LOCK = threading.Lock()
+
+
+def one_loss_at_a_time(agent: SacAgent) -> SacAgent:
+    """TorchRL's SAC loss switches tensordict's ``composite_lp_aggregate`` mode, a process-wide setting, while it
+    samples actions, so two agents in two threads of one process (this test's learner and replica; in a run they
+    are two processes) must not compute their losses, or build one, at the same time."""
+    for name in ("_critic_graph", "_actor_graph", "reset_critic"):
+        inner = getattr(agent, name)
+
+        def locked(*args, _inner=inner, **kwargs):
+            with LOSS_LOCK:
+                return _inner(*args, **kwargs)
+
+        setattr(agent, name, locked)
+    return agent
+
+
 def _weights(agent: SacAgent) -> list[torch.Tensor]:
     return [t.detach().clone() for t in (*agent.encoder.parameters(), *agent.loss.parameters(),
                                          *agent.target_encoder.parameters())]
@@ -115,7 +133,7 @@ def test_a_learner_and_a_replica_take_one_learners_update_and_a_late_replica_cat
     hub = random_experience(ENV, 256, seed=1)
     batches = [batch_from_message(hub.sample(BATCH)) for _ in range(5)]
     gen = torch.Generator().manual_seed(7)
-    noise = [torch.randn(BATCH, 2, generator=gen) for _ in range(2 * len(batches))]  # 2 draws per update
+    noise = [torch.randn(BATCH, 2, generator=gen) for _ in range(4 * len(batches))]  # 2 draws per update
     shared = ThreadNoise(noise)
     monkeypatch.setattr(normal_module, "_standard_normal", shared)
     keys = Keys("dp")
@@ -129,9 +147,9 @@ def test_a_learner_and_a_replica_take_one_learners_update_and_a_late_replica_cat
     reference = _weights(one)
 
     torch.manual_seed(0)
-    learner = SacAgent(ENV, ENCODER, LEARNER)
+    learner = one_loss_at_a_time(SacAgent(ENV, ENCODER, LEARNER))
     torch.manual_seed(1)  # other initial weights: the replica must be sent the learner's
-    replica = SacAgent(ENV, ENCODER, LEARNER)
+    replica = one_loss_at_a_time(SacAgent(ENV, ENCODER, LEARNER))
     leader_node = Node("learner", "learner-0", keys, listen)
     replica_node = Node("replica", "replica-1", keys, connect)
     try:
@@ -153,14 +171,20 @@ def test_a_learner_and_a_replica_take_one_learners_update_and_a_late_replica_cat
         for batch in batches:
             learner.update(batch.clone())
         assert _poll(lambda: replica.num_updates == len(batches)), replica.num_updates
-        stop.set()
-        thread.join(timeout=10)
         assert leader.stats["replica_updates"] == len(batches) and leader.stats["replica_shares_missed"] == 0
         assert leader.stats["replica_states_sent"] == 1 and follower.updates == len(batches)
         # Bit-equal to each other; the one learner's update up to float rounding (sums in another order).
         assert state_digest(replica) == state_digest(learner)
         for mine, ref in zip(_weights(learner), reference, strict=True):
             torch.testing.assert_close(mine, ref, rtol=1e-4, atol=1e-5)
+
+        # PEBBLE's critic reset draws new Q heads on the learner: the replica, in step, must take them too.
+        learner.reset_critic()
+        learner.update(batches[0].clone())
+        assert _poll(lambda: replica.num_updates == learner.num_updates), replica.num_updates
+        assert leader.stats["replica_states_sent"] == 2 and state_digest(replica) == state_digest(learner)
+        stop.set()
+        thread.join(timeout=10)
 
         # Alone (the replica stopped stepping), the learner misses its share once, leaves it out and goes on.
         leader.timeout_s = 0.5
@@ -188,7 +212,7 @@ def test_a_learner_and_a_replica_take_one_learners_update_and_a_late_replica_cat
         stop.set()
         thread.join(timeout=10)
         assert state_digest(replica) == state_digest(learner)
-        assert leader.stats["replica_states_sent"] == 2
+        assert leader.stats["replica_states_sent"] == 3
     finally:
         replica_node.close()
         leader_node.close()
@@ -203,11 +227,18 @@ def test_a_gradient_on_another_replicas_key_is_refused(zenoh_pair):
     other = Node("replica", "replica-2", keys, connect)
     try:
         leader = ReplicaLeader(leader_node, learner)
-        forged = Message("gradient", {"epoch": leader.epoch, "update": 0, "phase": 0, "sender": "replica-1",
-                                      "count": 4}, {"flat": np.zeros(8, np.float32)})
-        other.session.put(keys.replica_gradient("replica-2"), encode(forged))
-        assert _poll(lambda: leader_node.rejections.rejected >= 1, 10)
-        assert leader._grads == {}
+        leader.update_index, leader.members = 0, ["replica-2"]  # as in an update shared with replica-2
+
+        def gradient(sender: str, update: int = 0) -> bytes:
+            return encode(Message("gradient", {"epoch": leader.epoch, "update": update, "phase": 0,
+                                               "sender": sender, "count": 4}, {"flat": np.zeros(8, np.float32)}))
+
+        other.session.put(keys.replica_gradient("replica-2"), gradient("replica-1"))  # on replica-2's key
+        assert _poll(lambda: leader_node.rejections.counts["key"] == 1, 10)
+        other.session.put(keys.replica_gradient("replica-2"), gradient("replica-2", update=10**9))  # not this one
+        other.session.put(keys.replica_gradient("replica-2"), gradient("replica-2"))  # its own: kept
+        assert _poll(lambda: "replica-2" in leader._grads.get((0, 0), {}), 10)
+        assert list(leader._grads) == [(0, 0)] and leader_node.rejections.rejected == 1
     finally:
         other.close()
         leader_node.close()
