@@ -85,6 +85,15 @@ def tiny(**changes):
     return TrainConfig.quick().with_overrides(TINY).replace(**{"time_budget_s": None, **changes})
 
 
+def sigkill_role(run_dir, run_id: str, command: str) -> list[int]:
+    """SIGKILL the processes of run ``run_id`` (in ``run_dir``) whose command line runs ``command`` (e.g.
+    ``"learner --connect"``); returns their pids."""
+    victims = [p for p in processes_mentioning(f"{run_dir} --run-id {run_id}") if p in processes_mentioning(command)]
+    for pid in victims:
+        os.kill(pid, signal.SIGKILL)
+    return victims
+
+
 def processes_mentioning(text: str) -> list[int]:
     """Pids of the other processes whose command line holds ``text`` (what a test left behind)."""
     pids = []

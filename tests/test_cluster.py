@@ -27,7 +27,7 @@ from replay.store import ReplayStore
 from runtime.node import Node
 from runtime.session import ZenohConfig, open_session
 from runtime.transport import InProcessHub, ZenohReplayPace, ZenohWeightsSource, poll
-from tests.conftest import TINY, free_port, processes_mentioning, tiny
+from tests.conftest import TINY, free_port, processes_mentioning, sigkill_role, tiny
 
 pytestmark = pytest.mark.cluster  # Zenoh sessions or role processes (run the fast tests with -m 'not cluster')
 
@@ -111,10 +111,7 @@ def test_a_killed_learner_is_restarted_from_its_checkpoint_and_the_run_finishes(
         learner = "learner --connect"
         if not poll(lambda: (run_dir / "checkpoints" / "last.pt").exists(), 90, 0.2):
             return
-        victims = [p for p in processes_mentioning(f"{run_dir} --run-id kl") if p in processes_mentioning(learner)]
-        seen["killed"] = victims
-        for pid in victims:
-            os.kill(pid, signal.SIGKILL)
+        seen["killed"] = sigkill_role(run_dir, "kl", learner)
 
     thread = threading.Thread(target=killer, daemon=True)
     thread.start()

@@ -28,6 +28,7 @@ from learner.replicas import (
 from networks.config import EncoderConfig, StarConfig
 from protocol import Keys, Message, decode, encode
 from runtime.node import Node
+from runtime.transport import poll
 from tests.conftest import random_experience
 
 ENV = EnvConfig(time_limit=5.0, history_length=2, num_humans=3)
@@ -119,15 +120,6 @@ def test_the_learner_state_travels_whole_and_refuses_another_architecture():
         load_state_arrays(fresh, {k: v for k, v in message.arrays.items() if not k.startswith("loss.")}, 3)
 
 
-def _poll(predicate, timeout: float = 20.0) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.02)
-    return False
-
-
 def test_a_learner_and_a_replica_take_one_learners_update_and_a_late_replica_catches_up(zenoh_pair, monkeypatch):
     listen, connect = zenoh_pair
     hub = random_experience(ENV, 256, seed=1)
@@ -166,11 +158,11 @@ def test_a_learner_and_a_replica_take_one_learners_update_and_a_late_replica_cat
 
         thread = threading.Thread(target=follow, daemon=True)
         thread.start()
-        assert _poll(lambda: "replica-1" in leader.asking), "the learner never heard the replica ask for its state"
+        assert poll(lambda: "replica-1" in leader.asking, 20), "the learner never heard the replica ask for its state"
         shared.give(slice(0, BATCH // 2))
         for batch in batches:
             learner.update(batch.clone())
-        assert _poll(lambda: replica.num_updates == len(batches)), replica.num_updates
+        assert poll(lambda: replica.num_updates == len(batches), 20), replica.num_updates
         assert leader.stats["replica_updates"] == len(batches) and leader.stats["replica_shares_missed"] == 0
         assert leader.stats["replica_states_sent"] == 1 and follower.updates == len(batches)
         # Bit-equal to each other; the one learner's update up to float rounding (sums in another order).
@@ -181,7 +173,7 @@ def test_a_learner_and_a_replica_take_one_learners_update_and_a_late_replica_cat
         # PEBBLE's critic reset draws new Q heads on the learner: the replica, in step, must take them too.
         learner.reset_critic()
         learner.update(batches[0].clone())
-        assert _poll(lambda: replica.num_updates == learner.num_updates), replica.num_updates
+        assert poll(lambda: replica.num_updates == learner.num_updates, 20), replica.num_updates
         assert leader.stats["replica_states_sent"] == 2 and state_digest(replica) == state_digest(learner)
         stop.set()
         thread.join(timeout=10)
@@ -204,11 +196,11 @@ def test_a_learner_and_a_replica_take_one_learners_update_and_a_late_replica_cat
         stop.clear()
         thread = threading.Thread(target=follow, daemon=True)
         thread.start()
-        assert _poll(lambda: "replica-1" in leader.asking), (replica.num_updates, follower.learner_updates)
+        assert poll(lambda: "replica-1" in leader.asking, 20), (replica.num_updates, follower.learner_updates)
         shared.give(slice(0, BATCH // 2))
         for batch in batches[3:5]:
             learner.update(batch.clone())
-        assert _poll(lambda: replica.num_updates == learner.num_updates), (replica.num_updates, learner.num_updates)
+        assert poll(lambda: replica.num_updates == learner.num_updates, 20), (replica.num_updates, learner.num_updates)
         stop.set()
         thread.join(timeout=10)
         assert state_digest(replica) == state_digest(learner)
@@ -234,10 +226,10 @@ def test_a_gradient_on_another_replicas_key_is_refused(zenoh_pair):
                                                "sender": sender, "count": 4}, {"flat": np.zeros(8, np.float32)}))
 
         other.session.put(keys.replica_gradient("replica-2"), gradient("replica-1"))  # on replica-2's key
-        assert _poll(lambda: leader_node.rejections.counts["key"] == 1, 10)
+        assert poll(lambda: leader_node.rejections.counts["key"] == 1, 10)
         other.session.put(keys.replica_gradient("replica-2"), gradient("replica-2", update=10**9))  # not this one
         other.session.put(keys.replica_gradient("replica-2"), gradient("replica-2"))  # its own: kept
-        assert _poll(lambda: "replica-2" in leader._grads.get((0, 0), {}), 10)
+        assert poll(lambda: "replica-2" in leader._grads.get((0, 0), {}), 10)
         assert list(leader._grads) == [(0, 0)] and leader_node.rejections.rejected == 1
     finally:
         other.close()
@@ -254,16 +246,14 @@ def test_navistar_train_with_a_replica_that_is_killed_ends_in_step_with_the_lear
     """The cluster starts a replica beside the learner; SIGKILLed mid-run it is restarted, is sent the learner's
     state and takes shares again; at the end the learner and the replica hold the same state, and the run
     tests like any other. The serial placement refuses replicas in one line."""
-    import os
-    import signal
-
     from navistar.cluster import launch
     from navistar.runners.serial import train as train_serial
     from runtime.config import ConfigError
-    from tests.conftest import processes_mentioning, tiny
+    from tests.conftest import processes_mentioning, sigkill_role, tiny
 
     run_dir = tmp_path / "run"
-    cfg = tiny(total_env_steps=3000, updates_per_step=0.25).with_overrides(
+    # A time budget, not env steps: the restarted replica must find the run still going on a fast machine too.
+    cfg = tiny(total_env_steps=10**6, updates_per_step=0.25, time_budget_s=30.0).with_overrides(
         ["cluster.learner_replicas=1", "cluster.warm_spares=0"])
     with pytest.raises(ConfigError, match=r"cluster\.learner_replicas: data-parallel replicas are processes"):
         train_serial(cfg, tmp_path / "serial", progress=False)
@@ -271,12 +261,9 @@ def test_navistar_train_with_a_replica_that_is_killed_ends_in_step_with_the_lear
 
     def killer() -> None:
         log = run_dir / "logs" / "replica-1.log"
-        if _poll(lambda: log.exists() and "holds the learner's state" in log.read_text(), 120):
+        if poll(lambda: log.exists() and "holds the learner's state" in log.read_text(), 120):
             time.sleep(2.0)  # a few shares in
-            killed.extend(p for p in processes_mentioning(f"{run_dir} --run-id dp")
-                          if p in processes_mentioning("replica --connect"))
-            for pid in killed:
-                os.kill(pid, signal.SIGKILL)
+            killed.extend(sigkill_role(run_dir, "dp", "replica --connect"))
 
     thread = threading.Thread(target=killer, daemon=True)
     thread.start()
