@@ -46,7 +46,7 @@ class RunMonitor:
                      "reward_version", "reward_holdout_accuracy", "reward_labels", "arrival_value", "collision_value",
                      "learner_reward_version", "learner_waiting_for_reward", "reward_teacher_agreement",
                      "sac_arrival", "sac_collision",
-                     "val_success_rate", "learner_updates_lost")
+                     "val_success_rate", "learner_updates_lost", "replicas", "replica_shares_missed")
 
     def __init__(self, curve_path: Path | None = None, curve_every_s: float = 10.0, tb_dir: Path | None = None,
                  progress: bool = True, desc: str = "training", waiting_hint: str = "",
@@ -200,6 +200,10 @@ class RunMonitor:
             "sac_collision": learner.get("sac_collision", float("nan")),
             # The learner's newest validation (navistar.runners.hooks.Validation), NaN before the first.
             "val_success_rate": learner.get("val_success_rate", float("nan")),
+            # Data-parallel replicas that took a share of the learner's last update, and shares never counted
+            # (learner/replicas.py; NaN in a run without replicas).
+            "replicas": learner.get("replicas", float("nan")),
+            "replica_shares_missed": learner.get("replica_shares_missed", float("nan")),
         }
 
     def tick(self) -> dict[str, float]:
@@ -223,6 +227,7 @@ class RunMonitor:
             f"actors' succ {s['success_rate']:.2f} coll {s['collision_rate']:.2f}"
             + ("" if val != val else f" val {val:.2f}")
             + f" actors {int(s['actors_alive'])}" + ("" if cpu != cpu else f" learner cpu {cpu:.2f}")
+            + ("" if s["replicas"] != s["replicas"] else f" replicas {int(s['replicas'])}")
             + self.reward_text(s), refresh=False)
         self.bar.refresh()
 

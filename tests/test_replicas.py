@@ -279,6 +279,10 @@ def test_navistar_train_with_a_replica_that_is_killed_ends_in_step_with_the_lear
     assert replica_log.count("holds the learner's state") >= 2  # joined, then rejoined after the kill
     shares = [int(n) for n in __import__("re").findall(r"\((\d+) shares of its own\)", replica_log)]
     assert shares[-1] > 0, replica_log[-2000:]
+    import csv
+
+    with open(run_dir / "cluster_curve.csv") as fh:  # the run's status curve says how many replicas shared
+        assert any(row["replicas"] == "1" for row in csv.DictReader(fh))
     assert processes_mentioning(str(run_dir)) == []
 
 
