@@ -276,7 +276,9 @@ def markdown(entries: list[dict]) -> str:
              "|---|---|---|---|" + "---|" * len(METRICS)]
     for e in entries:
         seeds = ", ".join(e["seeds"]) if e["seeds"] else "-"
-        lines.append(f"| {e['setting']} | {e['method']} | {e['checkpoint']} | {seeds} | "
+        # a variant of the preset (the T = 1 ablation) keeps its method's name: say what it changed
+        method = e["method"] + (f" ({e['preset'].split(' ', 1)[1]})" if " " in e["preset"] else "")
+        lines.append(f"| {e['setting']} | {method} | {e['checkpoint']} | {seeds} | "
                      + " | ".join(_cell(e[c], d) for c, _, d in METRICS) + " |")
     return "\n".join(lines) + "\n"
 

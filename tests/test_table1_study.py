@@ -135,6 +135,8 @@ def test_the_claims_are_read_off_welch_intervals_with_baselines_as_constants():
     assert found[("40000", "success ≥ 0.80 (Fig. 5)")]["verdict"] == "not established (interval spans 0)"
     # Discomfort is claimed lower: equal everywhere (0.1) and no spread, so it holds with a zero-width interval.
     assert found[("40000", f"discomfort ≤ {table1_study.HANDCRAFTED}")]["verdict"] == "holds"
+    assert "| fov360 | NaviSTAR (env.history_length=1) | last | 0, 1, 2 |" in table1_study.markdown(
+        table1_study.summarise(rows))  # the ablation's rows say what they changed
     ablation = found[("40000", "success: T = 4 ≥ T = 1 (its ablation)")]
     assert ablation["difference"] == pytest.approx(0.0) and ablation["other_seeds"] == "0, 1, 2"
     assert found[("40000", "success ≥ NaviSRNN")]["verdict"] == "not established (one seed)"
