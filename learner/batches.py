@@ -28,27 +28,29 @@ def obs_to_tensors(obs: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
     }
 
 
+def observation_tensors(arrays: dict[str, np.ndarray], prefix: str = "") -> dict[str, torch.Tensor]:
+    """The observation (``prefix`` "next_": the next one) of a message's transition arrays, as learner tensors."""
+    return {
+        "agents": torch.from_numpy(np.array(arrays[f"{prefix}agents"], dtype=np.float32)),
+        "visible": torch.from_numpy(np.asarray(arrays[f"{prefix}visible"]) != 0),
+        "robot": torch.from_numpy(np.array(arrays[f"{prefix}robot"], dtype=np.float32)),
+    }
+
+
 def batch_from_message(message: Message) -> TensorDict:
     """A ``sample`` message (the protocol's transition layout) -> the learner's transition TensorDict."""
     a = message.arrays
     B = len(a["reward"])
 
-    def obs(prefix: str) -> dict[str, torch.Tensor]:
-        return {
-            "agents": torch.from_numpy(np.array(a[f"{prefix}agents"], dtype=np.float32)),
-            "visible": torch.from_numpy(np.asarray(a[f"{prefix}visible"]) != 0),
-            "robot": torch.from_numpy(np.array(a[f"{prefix}robot"], dtype=np.float32)),
-        }
-
     terminated = torch.from_numpy(np.asarray(a["terminated"]) != 0).reshape(B, 1)
     truncated = torch.from_numpy(np.asarray(a["truncated"]) != 0).reshape(B, 1)
     return TensorDict(
         {
-            **obs(""),
+            **observation_tensors(a),
             "action": torch.from_numpy(np.array(a["action"], dtype=np.float32)),
             "reward_components": torch.from_numpy(np.array(a["reward_components"], dtype=np.float32)),
             "next": {
-                **obs("next_"),
+                **observation_tensors(a, "next_"),
                 "reward": torch.from_numpy(np.array(a["reward"], dtype=np.float32)).reshape(B, 1),
                 "done": terminated | truncated,
                 "terminated": terminated,

@@ -25,6 +25,8 @@ import torch
 import torch.distributed as dist
 from tensordict import TensorDictBase
 
+from learner.flat import gradients_as_vector, write_vector_into
+
 
 def init_replica_group(rank: int, world: int, address: str, port: int, backend: str | None = None,
                        timeout_s: float = 60.0) -> None:
@@ -49,17 +51,12 @@ class GradientAverager:
 
     def __call__(self, params: list[torch.Tensor]) -> None:
         # Every replica runs the same graph, so the same parameters have a gradient everywhere.
-        grads = [p.grad for p in params if p.grad is not None]
+        grads, flat = gradients_as_vector(params)
         if not grads or self.world == 1:
             return
-        flat = torch.cat([g.reshape(-1) for g in grads])
         dist.all_reduce(flat, op=dist.ReduceOp.SUM, group=self.group)
         flat.div_(self.world)
-        offset = 0
-        for g in grads:
-            n = g.numel()
-            g.copy_(flat[offset:offset + n].view_as(g))
-            offset += n
+        write_vector_into(grads, flat)
 
 
 @torch.no_grad()

@@ -68,6 +68,22 @@ class FlatParameters:
                 raise RuntimeError("FlatParameters: a parameter's data was replaced; it no longer trains")
 
 
+def gradients_as_vector(params: Sequence[torch.Tensor]) -> tuple[list[torch.Tensor], torch.Tensor]:
+    """The gradients of ``params`` that exist, and them concatenated into one vector (a data-parallel exchange
+    sends one message per gradient phase, not one per tensor)."""
+    grads = [p.grad for p in params if p.grad is not None]
+    return grads, torch.cat([g.reshape(-1) for g in grads]) if grads else torch.zeros(0)
+
+
+def write_vector_into(grads: Sequence[torch.Tensor], flat: torch.Tensor) -> None:
+    """Copy ``flat`` (laid out as :func:`gradients_as_vector` made it) back into ``grads``, in place."""
+    offset = 0
+    for g in grads:
+        n = g.numel()
+        g.copy_(flat[offset:offset + n].view_as(g))
+        offset += n
+
+
 def flat_grad_norm(flats: Sequence[FlatParameters]) -> torch.Tensor:
     """The 2-norm of all the flat gradients together."""
     norms = [torch.linalg.vector_norm(f.grad) for f in flats if f.grad is not None]

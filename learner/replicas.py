@@ -36,6 +36,8 @@ import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 
+from learner.batches import observation_tensors
+from learner.flat import gradients_as_vector, write_vector_into
 from protocol import Keys, Message, encode
 from runtime.session import ZenohConfig
 
@@ -78,17 +80,11 @@ def share_from_message(message: Message) -> tuple[TensorDict, torch.Tensor]:
     """A ``replica_batch`` -> (the learner's transition TensorDict, the relabelled reward (B, 1))."""
     a = message.arrays
     size = len(a["reward"])
-
-    def obs(prefix: str) -> dict[str, torch.Tensor]:
-        return {"agents": torch.from_numpy(np.array(a[f"{prefix}agents"], dtype=np.float32)),
-                "visible": torch.from_numpy(np.asarray(a[f"{prefix}visible"]) != 0),
-                "robot": torch.from_numpy(np.array(a[f"{prefix}robot"], dtype=np.float32))}
-
     reward = torch.from_numpy(np.array(a["reward"], dtype=np.float32)).reshape(size, 1)
     terminated = torch.from_numpy(np.asarray(a["terminated"]) != 0).reshape(size, 1)
     truncated = torch.from_numpy(np.asarray(a["truncated"]) != 0).reshape(size, 1)
-    batch = TensorDict({**obs(""), "action": torch.from_numpy(np.array(a["action"], dtype=np.float32)),
-                        "next": {**obs("next_"), "reward": reward, "done": terminated | truncated,
+    batch = TensorDict({**observation_tensors(a), "action": torch.from_numpy(np.array(a["action"], dtype=np.float32)),
+                        "next": {**observation_tensors(a, "next_"), "reward": reward, "done": terminated | truncated,
                                  "terminated": terminated}}, batch_size=[size])
     return batch, reward
 
@@ -165,19 +161,6 @@ def state_digest(agent) -> str:
         digest.update(name.encode())
         digest.update(array.tobytes())
     return digest.hexdigest()[:16]
-
-
-def _flat_gradient(params: list[torch.Tensor]) -> tuple[list[torch.Tensor], torch.Tensor]:
-    grads = [p.grad for p in params if p.grad is not None]  # every process runs the same graph: the same ones
-    return grads, torch.cat([g.reshape(-1) for g in grads]) if grads else torch.zeros(0)
-
-
-def _write_gradient(grads: list[torch.Tensor], flat: torch.Tensor) -> None:
-    offset = 0
-    for g in grads:
-        n = g.numel()
-        g.copy_(flat[offset:offset + n].view_as(g))
-        offset += n
 
 
 def weighted_average(parts: list[tuple[int, torch.Tensor]]) -> torch.Tensor:
@@ -317,7 +300,7 @@ class ReplicaLeader:
             return
         phase, key = self.phase, (self.update_index, self.phase)
         self.phase += 1
-        grads, own = _flat_gradient(params)
+        grads, own = gradients_as_vector(params)
         started = time.monotonic()
         deadline = started + self.timeout_s
         with self._cond:
@@ -350,7 +333,7 @@ class ReplicaLeader:
         self._average.put(encode(Message("gradient", {"epoch": self.epoch, "update": key[0], "phase": phase,
                                                       "sender": self.node.id, "count": total},
                                          {"flat": average.cpu().numpy()})))
-        _write_gradient(grads, average)
+        write_vector_into(grads, average)
 
     def _leave_out(self, member: str) -> None:
         self.stats["replica_shares_missed"] += 1
@@ -496,7 +479,7 @@ class ReplicaFollower:
         epoch, update = self.current
         phase = self.phase
         self.phase += 1
-        grads, own = _flat_gradient(params)
+        grads, own = gradients_as_vector(params)
         self._gradient.put(encode(Message("gradient", {"epoch": epoch, "update": update, "phase": phase,
                                                        "sender": self.node.id, "count": self.count},
                                           {"flat": own.cpu().numpy()})))
@@ -511,7 +494,7 @@ class ReplicaFollower:
         if flat.size != own.numel():
             self.node.rejections.reject("shape", f"an average of {flat.size} values for {own.numel()} parameters")
             raise ReplicaOutOfStepError("the learner's average has another size")
-        _write_gradient(grads, torch.from_numpy(np.array(flat, dtype=np.float32)).to(own.device))
+        write_vector_into(grads, torch.from_numpy(np.array(flat, dtype=np.float32)).to(own.device))
 
     def report(self, force: bool = False) -> None:
         self.node.report("waiting for the learner's state" if self.needs_state else "running",

@@ -115,10 +115,9 @@ class TrainConfig(Config):
                                   "--set reward.kind=handcrafted")
         if self.cluster.data_parallel:
             if self.learner.algorithm != "sac" or self.encoder.is_value_network:
+                trains = self.encoder.kind if self.encoder.is_value_network else self.learner.algorithm
                 raise ConfigError(f"cluster.learner_replicas: data-parallel replicas split SAC's updates; this run "
-                                  f"trains {self.learner.algorithm if self.learner.algorithm != 'sac' else ''}"
-                                  f"{self.encoder.kind if self.encoder.is_value_network else ''} (set "
-                                  "cluster.learner_replicas=0 and cluster.remote_replicas=0)")
+                                  f"trains {trains} (set cluster.learner_replicas=0 and cluster.remote_replicas=0)")
             replicas = self.cluster.learner_replicas + self.cluster.remote_replicas
             self._require(self.learner.batch_size > replicas, "learner.batch_size",
                           f"must exceed the {replicas} replicas (cluster.learner_replicas + remote_replicas), so "
